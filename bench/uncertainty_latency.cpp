@@ -1,0 +1,207 @@
+// PolicyOutput -> Uncertainty latency through the real qualm-uncertainty process, next to
+// a bare Fast DDS echo of the same payload between two processes, measured in one run.
+//
+//   bench_uncertainty_latency [--samples N] [--domain D] [--service PATH]
+//
+// The driver (this process) sends one PolicyOutput (K = 5, H = 8, d = 7) at a time and
+// waits for the reply: from the echo peer (a child process that writes every PolicyOutput
+// it reads straight back, from a Fast DDS listener) or from qualm-uncertainty (its
+// Uncertainty message for that step). Round-trip p50/p99 are printed for both, and the
+// service's overhead beyond the echo.
+#include "services/common/dds.hpp"
+
+#include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
+#include <fastdds/dds/subscriber/DataReaderListener.hpp>
+
+#include <signal.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <random>
+#include <thread>
+
+namespace {
+using namespace std::chrono_literals;
+using qualm::topics::PolicyOutput;
+constexpr const char* kEchoRequest = "qualm/bench/echo_request";
+constexpr const char* kEchoReply = "qualm/bench/echo_reply";
+
+PolicyOutput payload(std::uint32_t step, std::mt19937_64& rng) {
+  constexpr int K = 5, H = 8, D = 7;
+  std::normal_distribution<float> noise(0.f, 0.1f);
+  PolicyOutput o;
+  o.robot_id("bench-robot");
+  o.version(qualm::topics::TOPIC_VERSION);
+  o.episode_id("bench-episode");
+  o.step(step);
+  o.model_id("bench");
+  o.head("flow");
+  o.horizon(H);
+  o.action_dim(D);
+  o.samples(K);
+  o.sigma(0.25f);
+  o.nominal().resize(H * D);
+  o.perturbed().resize(K * H * D);
+  o.sampled().resize(K * H * D);
+  for (auto* v : {&o.nominal(), &o.perturbed(), &o.sampled()}) {
+    for (auto& x : *v) x = noise(rng);
+  }
+  return o;
+}
+
+// The bare peer: a listener that writes each request back unchanged.
+int run_echo(int domain) {
+  qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-echo"});
+  auto reply = participant.make_writer<PolicyOutput>(kEchoReply);
+  struct Echo : eprosima::fastdds::dds::DataReaderListener {
+    qualm::dds::Writer<PolicyOutput>* reply;
+    void on_data_available(eprosima::fastdds::dds::DataReader* reader) override {
+      PolicyOutput o;
+      eprosima::fastdds::dds::SampleInfo info;
+      while (reader->take_next_sample(&o, &info) ==
+             eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
+        if (info.valid_data) reply->write(o);
+      }
+    }
+  } echo;
+  echo.reply = &reply;
+  auto request = participant.make_reader<PolicyOutput>(kEchoRequest);
+  request.raw()->set_listener(&echo);
+  // Runs until the driver kills it.
+  for (;;) std::this_thread::sleep_for(1s);
+}
+
+struct Stats {
+  double p50, p99, mean;
+};
+
+Stats summarise(std::vector<double> us) {
+  std::sort(us.begin(), us.end());
+  auto at = [&](double q) {
+    return us[std::min(us.size() - 1, std::size_t(q * double(us.size())))];
+  };
+  double sum = 0;
+  for (double v : us) sum += v;
+  return {at(0.50), at(0.99), sum / double(us.size())};
+}
+
+template <typename Reply, typename Match>
+std::vector<double> ping_pong(qualm::dds::Writer<PolicyOutput>& out, qualm::dds::Reader<Reply>& in,
+                              int samples, int warmup, std::uint32_t first_step, Match match) {
+  std::mt19937_64 rng(1);
+  std::vector<double> latencies_us;
+  for (int i = 0; i < warmup + samples; ++i) {
+    const std::uint32_t step = first_step + std::uint32_t(i) * 4;
+    PolicyOutput o = payload(step, rng);
+    const auto t0 = std::chrono::steady_clock::now();
+    o.stamp_ns(qualm::dds::now_ns());
+    out.write(o);
+    bool got = false;
+    while (!got) {
+      if (!in.raw()->wait_for_unread_message(eprosima::fastrtps::Duration_t(5, 0))) {
+        throw std::runtime_error("no reply within 5 s at sample " + std::to_string(i));
+      }
+      for (auto& r : in.take()) got = got || match(r, step);
+    }
+    const double us =
+        std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - t0).count();
+    if (i >= warmup) latencies_us.push_back(us);
+  }
+  return latencies_us;
+}
+
+std::string default_service_path(const char* argv0) {
+  auto here = std::filesystem::absolute(argv0).parent_path();
+  return (here.parent_path() / "services" / "uncertainty" / "qualm-uncertainty").string();
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"PolicyOutput -> Uncertainty latency over Fast DDS, against a bare echo peer"};
+  int samples = 2000, warmup = 200, domain = 80;
+  std::string role = "driver", service;
+  app.add_option("--samples", samples, "measured round trips per peer")->capture_default_str();
+  app.add_option("--warmup", warmup, "round trips before measuring")->capture_default_str();
+  app.add_option("--domain", domain, "DDS domain id for the run")->capture_default_str();
+  app.add_option("--service", service, "path of qualm-uncertainty (default: from the build tree)");
+  app.add_option("--role", role, "driver | echo (internal: the echo child)")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+  spdlog::set_level(spdlog::level::warn);
+  if (role == "echo") return run_echo(domain);
+  if (service.empty()) service = default_service_path(argv[0]);
+
+  auto spawn = [](std::vector<std::string> args) {
+    const pid_t pid = fork();
+    if (pid == 0) {
+      std::vector<char*> cargs;
+      for (auto& a : args) cargs.push_back(a.data());
+      cargs.push_back(nullptr);
+      execv(cargs[0], cargs.data());
+      std::perror("execv");
+      _exit(127);
+    }
+    return pid;
+  };
+  const std::string self = std::filesystem::canonical("/proc/self/exe").string();
+  const pid_t echo_pid = spawn({self, "--role", "echo", "--domain", std::to_string(domain)});
+  const pid_t service_pid =
+      spawn({service, "--domain", std::to_string(domain), "--log-level", "warn"});
+  int rc = 0;
+  try {
+    qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-driver"});
+    auto echo_out = participant.make_writer<PolicyOutput>(kEchoRequest);
+    auto echo_in = participant.make_reader<PolicyOutput>(kEchoReply);
+    auto events = participant.make_writer<qualm::topics::EpisodeEvent>();
+    auto outputs = participant.make_writer<PolicyOutput>();
+    auto scores = participant.make_reader<qualm::topics::Uncertainty>();
+    const auto deadline = std::chrono::steady_clock::now() + 20s;
+    while ((echo_out.matched_readers() < 1 || echo_in.matched_writers() < 1 ||
+            outputs.matched_readers() < 1 || scores.matched_writers() < 1 ||
+            events.matched_readers() < 1) &&
+           std::chrono::steady_clock::now() < deadline) {
+      std::this_thread::sleep_for(20ms);
+    }
+    if (scores.matched_writers() < 1)
+      throw std::runtime_error("qualm-uncertainty not found at " + service);
+
+    const auto echo =
+        summarise(ping_pong(echo_out, echo_in, samples, warmup, 0,
+                            [](const PolicyOutput& r, std::uint32_t s) { return r.step() == s; }));
+    qualm::topics::EpisodeEvent start;
+    start.robot_id("bench-robot");
+    start.version(qualm::topics::TOPIC_VERSION);
+    start.episode_id("bench-episode");
+    start.phase(qualm::topics::EPISODE_START);
+    start.max_steps(1000000000);
+    events.write(start);
+    std::this_thread::sleep_for(200ms);
+    const auto svc = summarise(ping_pong(
+        outputs, scores, samples, warmup, 0,
+        [](const qualm::topics::Uncertainty& r, std::uint32_t s) { return r.step() == s; }));
+
+    std::printf("PolicyOutput K=5 H=8 d=7, %d round trips each, two processes over Fast DDS\n",
+                samples);
+    std::printf("%-28s %10s %10s %10s\n", "peer", "p50 us", "p99 us", "mean us");
+    std::printf("%-28s %10.1f %10.1f %10.1f\n", "bare Fast DDS echo", echo.p50, echo.p99,
+                echo.mean);
+    std::printf("%-28s %10.1f %10.1f %10.1f\n", "qualm-uncertainty", svc.p50, svc.p99, svc.mean);
+    std::printf(
+        "overhead beyond echo: p50 %+.1f us (goal <= 2000), p99 %+.1f us (goal <= 10000); "
+        "ratio p50 %.2fx\n",
+        svc.p50 - echo.p50, svc.p99 - echo.p99, svc.p50 / echo.p50);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "bench_uncertainty_latency: %s\n", e.what());
+    rc = 1;
+  }
+  kill(echo_pid, SIGTERM);
+  kill(service_pid, SIGTERM);
+  waitpid(echo_pid, nullptr, 0);
+  waitpid(service_pid, nullptr, 0);
+  return rc;
+}

@@ -1,0 +1,158 @@
+#include "services/common/dds.hpp"
+
+#include <spdlog/spdlog.h>
+#include <fastdds/dds/domain/DomainParticipantFactory.hpp>
+#include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
+#include <fastdds/dds/subscriber/qos/DataReaderQos.hpp>
+
+#include <cstdlib>
+#include <filesystem>
+#include <mutex>
+#include <set>
+#include <stdexcept>
+
+namespace qualm::dds {
+namespace fdds = eprosima::fastdds::dds;
+using ReturnCode = eprosima::fastrtps::types::ReturnCode_t;
+
+namespace {
+
+// Fast DDS keeps loaded profiles process-wide; load each file once.
+void load_profiles_once(const std::string& path) {
+  static std::mutex mutex;
+  static std::set<std::string> loaded;
+  std::lock_guard lock(mutex);
+  if (loaded.count(path)) return;
+  if (!std::filesystem::exists(path)) {
+    throw std::runtime_error("QoS profile file not found: " + path +
+                             " (set --qos-file or QUALM_QOS_FILE)");
+  }
+  if (fdds::DomainParticipantFactory::get_instance()->load_XML_profiles_file(path) !=
+      ReturnCode::RETCODE_OK) {
+    throw std::runtime_error("cannot load QoS profiles from " + path +
+                             " (Fast DDS rejected the XML; its log above says where)");
+  }
+  loaded.insert(path);
+}
+
+}  // namespace
+
+int resolve_domain_id(std::optional<int> flag) {
+  int id = 0;
+  std::string source = "default";
+  if (flag) {
+    id = *flag;
+    source = "--domain";
+  } else if (const char* env = std::getenv("QUALM_DOMAIN"); env && *env) {
+    char* end = nullptr;
+    const long value = std::strtol(env, &end, 10);
+    if (*end != '\0') {
+      throw std::runtime_error(std::string("QUALM_DOMAIN is not an integer: '") + env + "'");
+    }
+    id = int(value);
+    source = "QUALM_DOMAIN";
+  }
+  // RTPS maps domain ids to UDP ports; beyond 232 the default port mapping overflows.
+  if (id < 0 || id > 232) {
+    throw std::runtime_error("domain id " + std::to_string(id) + " (from " + source +
+                             ") is outside [0, 232]");
+  }
+  return id;
+}
+
+std::string resolve_qos_file(const std::string& flag) {
+  if (!flag.empty()) return flag;
+  if (const char* env = std::getenv("QUALM_QOS_FILE"); env && *env) return env;
+  return QUALM_SOURCE_QOS_FILE;
+}
+
+Participant::Participant(const ParticipantOptions& options)
+    : domain_id_(options.domain_id), qos_file_(resolve_qos_file(options.qos_file)) {
+  load_profiles_once(qos_file_);
+  auto* factory = fdds::DomainParticipantFactory::get_instance();
+  fdds::DomainParticipantQos qos;
+  if (factory->get_participant_qos_from_profile(options.participant_profile, qos) !=
+      ReturnCode::RETCODE_OK) {
+    throw std::runtime_error("participant profile '" + options.participant_profile +
+                             "' is not in " + qos_file_);
+  }
+  qos.name(options.name);
+  participant_ = factory->create_participant(domain_id_, qos);
+  if (!participant_) {
+    throw std::runtime_error("cannot create a DDS participant on domain " +
+                             std::to_string(domain_id_));
+  }
+  publisher_ = participant_->create_publisher(fdds::PUBLISHER_QOS_DEFAULT);
+  subscriber_ = participant_->create_subscriber(fdds::SUBSCRIBER_QOS_DEFAULT);
+  if (!publisher_ || !subscriber_) {
+    participant_->delete_contained_entities();
+    factory->delete_participant(participant_);
+    throw std::runtime_error("cannot create the DDS publisher/subscriber on domain " +
+                             std::to_string(domain_id_));
+  }
+}
+
+Participant::~Participant() {
+  if (!participant_) return;
+  if (participant_->delete_contained_entities() != ReturnCode::RETCODE_OK) {
+    spdlog::warn("dds: delete_contained_entities failed on domain {}", domain_id_);
+  }
+  if (fdds::DomainParticipantFactory::get_instance()->delete_participant(participant_) !=
+      ReturnCode::RETCODE_OK) {
+    spdlog::warn("dds: delete_participant failed on domain {}", domain_id_);
+  }
+}
+
+fdds::Topic* Participant::find_or_create_topic(const std::string& name, fdds::TopicDataType* type) {
+  fdds::TypeSupport support(type);  // owns `type` from here on
+  const std::string type_name = support.get_type_name();
+  if (!participant_->find_type(type_name)) {
+    if (support.register_type(participant_) != ReturnCode::RETCODE_OK) {
+      throw std::runtime_error("cannot register DDS type " + type_name);
+    }
+  }
+  if (auto* existing = participant_->lookup_topicdescription(name)) {
+    auto* topic = dynamic_cast<fdds::Topic*>(existing);
+    if (!topic) throw std::runtime_error("DDS name " + name + " is not a topic");
+    return topic;
+  }
+  auto* topic = participant_->create_topic(name, type_name, fdds::TOPIC_QOS_DEFAULT);
+  if (!topic) throw std::runtime_error("cannot create DDS topic " + name);
+  return topic;
+}
+
+fdds::DataWriter* Participant::create_writer(fdds::Topic* topic, const std::string& profile) {
+  fdds::DataWriterQos qos;
+  if (publisher_->get_datawriter_qos_from_profile(profile, qos) != ReturnCode::RETCODE_OK) {
+    throw std::runtime_error("data_writer profile '" + profile + "' is not in " + qos_file_);
+  }
+  auto* writer = publisher_->create_datawriter(topic, qos);
+  if (!writer) {
+    throw std::runtime_error("cannot create a DDS writer on " + topic->get_name() +
+                             " with profile " + profile);
+  }
+  return writer;
+}
+
+fdds::DataReader* Participant::create_reader(fdds::Topic* topic, const std::string& profile) {
+  fdds::DataReaderQos qos;
+  if (subscriber_->get_datareader_qos_from_profile(profile, qos) != ReturnCode::RETCODE_OK) {
+    throw std::runtime_error("data_reader profile '" + profile + "' is not in " + qos_file_);
+  }
+  auto* reader = subscriber_->create_datareader(topic, qos);
+  if (!reader) {
+    throw std::runtime_error("cannot create a DDS reader on " + topic->get_name() +
+                             " with profile " + profile);
+  }
+  return reader;
+}
+
+std::string Participant::writer_profile(QosKind kind) {
+  return kind == QosKind::Stream ? "qualm.stream.writer" : "qualm.state.writer";
+}
+
+std::string Participant::reader_profile(QosKind kind) {
+  return kind == QosKind::Stream ? "qualm.stream.reader" : "qualm.state.reader";
+}
+
+}  // namespace qualm::dds

@@ -1,0 +1,158 @@
+// The DDS layer: a participant on a domain with Qualm's QoS profiles, and typed
+// writers and readers for the topics in topics.hpp. Every Fast DDS return code is
+// checked; creation failures throw std::runtime_error saying what failed and where.
+//
+// Ownership: a Participant owns every entity it creates; Writers and Readers are
+// non-owning handles that must not outlive it. The destructor deletes all contained
+// entities, then the participant.
+// Thread-safety: write() and take() may be called from any thread (Fast DDS entities
+// are thread-safe); creating entities is not synchronised, do it from one thread.
+#pragma once
+
+#include "services/common/topics.hpp"
+
+#include <fastdds/dds/domain/DomainParticipant.hpp>
+#include <fastdds/dds/publisher/DataWriter.hpp>
+#include <fastdds/dds/publisher/Publisher.hpp>
+#include <fastdds/dds/subscriber/DataReader.hpp>
+#include <fastdds/dds/subscriber/SampleInfo.hpp>
+#include <fastdds/dds/subscriber/Subscriber.hpp>
+#include <fastdds/dds/topic/Topic.hpp>
+
+#include <optional>
+#include <string>
+#include <vector>
+
+namespace qualm::dds {
+
+/// The domain id to use: `flag` if given, else $QUALM_DOMAIN, else 0.
+/// Throws std::runtime_error if the value is not an integer in [0, 232].
+int resolve_domain_id(std::optional<int> flag = std::nullopt);
+
+/// The QoS profile file: `flag` if non-empty, else $QUALM_QOS_FILE, else the
+/// services/qos/qualm.xml of the source tree this was built from.
+std::string resolve_qos_file(const std::string& flag = "");
+
+struct ParticipantOptions {
+  int domain_id = 0;
+  std::string qos_file;  // empty: resolve_qos_file()
+  std::string participant_profile = "qualm.participant";
+  std::string name = "qualm";  // shown in discovery tools
+};
+
+/// Writes samples of one topic type. Non-owning; valid while its Participant lives.
+template <typename T>
+class Writer {
+ public:
+  Writer() = default;
+  explicit Writer(eprosima::fastdds::dds::DataWriter* writer) : writer_(writer) {}
+
+  /// Publishes `sample`. Returns false (and the caller decides what to count or log)
+  /// when Fast DDS refuses it, e.g. when a reliable history stays full too long.
+  bool write(const T& sample) { return writer_ && writer_->write(const_cast<T*>(&sample)); }
+
+  /// Number of readers currently matched (discovery has completed with them).
+  int matched_readers() const;
+  eprosima::fastdds::dds::DataWriter* raw() const { return writer_; }
+
+ private:
+  eprosima::fastdds::dds::DataWriter* writer_ = nullptr;
+};
+
+/// Takes samples of one topic type. Non-owning; valid while its Participant lives.
+template <typename T>
+class Reader {
+ public:
+  Reader() = default;
+  explicit Reader(eprosima::fastdds::dds::DataReader* reader) : reader_(reader) {}
+
+  /// Takes every valid sample available now (disposals and unregistrations are skipped).
+  std::vector<T> take() {
+    std::vector<T> out;
+    if (!reader_) return out;
+    eprosima::fastdds::dds::SampleInfo info;
+    T sample;
+    while (reader_->take_next_sample(&sample, &info) == ReturnCode::RETCODE_OK) {
+      if (info.valid_data) out.push_back(std::move(sample));
+    }
+    return out;
+  }
+
+  int matched_writers() const;
+  eprosima::fastdds::dds::DataReader* raw() const { return reader_; }
+
+ private:
+  using ReturnCode = eprosima::fastrtps::types::ReturnCode_t;
+  eprosima::fastdds::dds::DataReader* reader_ = nullptr;
+};
+
+/// One DomainParticipant with a publisher and a subscriber, topics created on demand.
+class Participant {
+ public:
+  /// Loads the QoS file (once per process per path) and joins `options.domain_id`.
+  explicit Participant(const ParticipantOptions& options);
+  ~Participant();
+  Participant(const Participant&) = delete;
+  Participant& operator=(const Participant&) = delete;
+
+  /// A writer on T's topic (or `topic_name`, for tools and benchmarks) with T's writer
+  /// profile from the QoS file.
+  template <typename T>
+  Writer<T> make_writer(const std::string& topic_name = TopicTraits<T>::name) {
+    auto* topic = topic_for<T>(topic_name);
+    return Writer<T>(create_writer(topic, writer_profile(TopicTraits<T>::qos)));
+  }
+
+  /// A reader on T's topic (or `topic_name`) with T's reader profile from the QoS file.
+  template <typename T>
+  Reader<T> make_reader(const std::string& topic_name = TopicTraits<T>::name) {
+    auto* topic = topic_for<T>(topic_name);
+    return Reader<T>(create_reader(topic, reader_profile(TopicTraits<T>::qos)));
+  }
+
+  int domain_id() const { return domain_id_; }
+  eprosima::fastdds::dds::DomainParticipant* raw() const { return participant_; }
+
+ private:
+  template <typename T>
+  eprosima::fastdds::dds::Topic* topic_for(const std::string& name) {
+    return find_or_create_topic(name, new typename TopicTraits<T>::PubSubType());
+  }
+  // Takes ownership of `type` (registered once per type name, else deleted).
+  eprosima::fastdds::dds::Topic* find_or_create_topic(const std::string& name,
+                                                      eprosima::fastdds::dds::TopicDataType* type);
+  eprosima::fastdds::dds::DataWriter* create_writer(eprosima::fastdds::dds::Topic* topic,
+                                                    const std::string& profile);
+  eprosima::fastdds::dds::DataReader* create_reader(eprosima::fastdds::dds::Topic* topic,
+                                                    const std::string& profile);
+  static std::string writer_profile(QosKind kind);
+  static std::string reader_profile(QosKind kind);
+
+  int domain_id_ = 0;
+  std::string qos_file_;
+  eprosima::fastdds::dds::DomainParticipant* participant_ = nullptr;
+  eprosima::fastdds::dds::Publisher* publisher_ = nullptr;
+  eprosima::fastdds::dds::Subscriber* subscriber_ = nullptr;
+};
+
+template <typename T>
+int Writer<T>::matched_readers() const {
+  eprosima::fastdds::dds::PublicationMatchedStatus status;
+  if (!writer_ || writer_->get_publication_matched_status(status) !=
+                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
+    return 0;
+  }
+  return status.current_count;
+}
+
+template <typename T>
+int Reader<T>::matched_writers() const {
+  eprosima::fastdds::dds::SubscriptionMatchedStatus status;
+  if (!reader_ || reader_->get_subscription_matched_status(status) !=
+                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
+    return 0;
+  }
+  return status.current_count;
+}
+
+}  // namespace qualm::dds

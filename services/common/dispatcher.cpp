@@ -1,0 +1,105 @@
+#include "services/common/dispatcher.hpp"
+
+#include <pthread.h>
+#include <spdlog/spdlog.h>
+
+#include <csignal>
+#include <stdexcept>
+
+namespace qualm::dds {
+namespace fdds = eprosima::fastdds::dds;
+using ReturnCode = eprosima::fastrtps::types::ReturnCode_t;
+
+Dispatcher::Dispatcher() {
+  if (wait_set_.attach_condition(stop_condition_) != ReturnCode::RETCODE_OK) {
+    throw std::runtime_error("dispatcher: cannot attach the stop condition to the WaitSet");
+  }
+}
+
+Dispatcher::~Dispatcher() {
+  for (auto& source : sources_) wait_set_.detach_condition(*source.condition);
+  wait_set_.detach_condition(stop_condition_);
+}
+
+void Dispatcher::add_condition(fdds::DataReader* reader, std::function<void()> drain) {
+  if (!reader) throw std::runtime_error("dispatcher: reader is null");
+  fdds::StatusCondition& condition = reader->get_statuscondition();
+  if (condition.set_enabled_statuses(fdds::StatusMask::data_available()) !=
+          ReturnCode::RETCODE_OK ||
+      wait_set_.attach_condition(condition) != ReturnCode::RETCODE_OK) {
+    throw std::runtime_error("dispatcher: cannot wait on reader of " +
+                             reader->get_topicdescription()->get_name());
+  }
+  sources_.push_back({&condition, std::move(drain)});
+}
+
+void Dispatcher::every(std::chrono::milliseconds period, std::function<void()> task) {
+  periodic_.push_back({period, std::chrono::steady_clock::now() + period, std::move(task)});
+}
+
+void Dispatcher::run() {
+  using clock = std::chrono::steady_clock;
+  fdds::ConditionSeq active;
+  while (!stopped_) {
+    // Sleep until data, stop, or the next periodic task is due (at most 1 s).
+    auto timeout = std::chrono::milliseconds(1000);
+    const auto now = clock::now();
+    for (const auto& p : periodic_) {
+      timeout = std::min(timeout, std::chrono::duration_cast<std::chrono::milliseconds>(
+                                      std::max(p.next - now, clock::duration::zero())));
+    }
+    const auto ns = std::chrono::nanoseconds(timeout).count();
+    const ReturnCode rc = wait_set_.wait(
+        active,
+        eprosima::fastrtps::Duration_t(int32_t(ns / 1000000000), uint32_t(ns % 1000000000)));
+    if (rc != ReturnCode::RETCODE_OK && rc != ReturnCode::RETCODE_TIMEOUT) {
+      throw std::runtime_error("dispatcher: WaitSet::wait failed");
+    }
+    if (stopped_) break;
+    // Drain every reader, whichever condition woke us: taking from an empty reader is
+    // cheap, and this keeps one busy topic from starving the others.
+    for (auto& source : sources_) source.drain();
+    const auto after = clock::now();
+    for (auto& p : periodic_) {
+      if (after >= p.next) {
+        p.task();
+        p.next = after + p.period;
+      }
+    }
+  }
+}
+
+void Dispatcher::stop() {
+  stopped_ = true;
+  if (stop_condition_.set_trigger_value(true) != ReturnCode::RETCODE_OK) {
+    spdlog::warn("dispatcher: could not trigger the stop condition");
+  }
+}
+
+StopOnSignals::StopOnSignals(std::function<void()> on_signal) {
+  sigset_t set;
+  sigemptyset(&set);
+  sigaddset(&set, SIGINT);
+  sigaddset(&set, SIGTERM);
+  if (pthread_sigmask(SIG_BLOCK, &set, nullptr) != 0) {
+    throw std::runtime_error("cannot block SIGINT/SIGTERM");
+  }
+  watcher_ = std::thread([this, set, on_signal = std::move(on_signal)] {
+    int signal = 0;
+    if (sigwait(&set, &signal) != 0 || closing_) return;
+    received_ = signal;
+    on_signal();
+  });
+}
+
+StopOnSignals::~StopOnSignals() {
+  closing_ = true;
+  // Wake the watcher if no signal came: a signal sent to that thread alone, which it
+  // takes in sigwait and ignores because closing_ is set.
+  if (watcher_.joinable()) {
+    if (received_ == 0) pthread_kill(watcher_.native_handle(), SIGTERM);
+    watcher_.join();
+  }
+}
+
+}  // namespace qualm::dds

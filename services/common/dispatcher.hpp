@@ -1,0 +1,85 @@
+// The event loop of a service: one thread waits on a Fast DDS WaitSet for data on its
+// readers, runs periodic tasks, and returns when stop() triggers the loop's
+// GuardCondition. SIGINT/SIGTERM reach stop() through a StopOnSignals watcher thread,
+// not a signal handler, so nothing async-signal-unsafe runs in signal context.
+//
+// Thread-safety: add handlers before run(); run() on one thread; stop() from any thread.
+#pragma once
+
+#include "services/common/dds.hpp"
+
+#include <fastdds/dds/core/condition/GuardCondition.hpp>
+#include <fastdds/dds/core/condition/StatusCondition.hpp>
+#include <fastdds/dds/core/condition/WaitSet.hpp>
+
+#include <atomic>
+#include <chrono>
+#include <functional>
+#include <thread>
+#include <vector>
+
+namespace qualm::dds {
+
+class Dispatcher {
+ public:
+  Dispatcher();
+  ~Dispatcher();
+  Dispatcher(const Dispatcher&) = delete;
+  Dispatcher& operator=(const Dispatcher&) = delete;
+
+  /// Calls `handle(sample)` on the loop thread for every sample `reader` takes.
+  template <typename T>
+  void on(Reader<T>& reader, std::function<void(T&)> handle) {
+    Reader<T>* r = &reader;
+    add_condition(reader.raw(), [r, handle = std::move(handle)] {
+      for (T& sample : r->take()) handle(sample);
+    });
+  }
+
+  /// Calls `task()` on the loop thread about every `period` (first after one period).
+  void every(std::chrono::milliseconds period, std::function<void()> task);
+
+  /// Waits and dispatches until stop(). Handlers' exceptions propagate out of run().
+  void run();
+  /// Makes run() return after the handler in progress. Safe from any thread, any time.
+  void stop();
+  bool stopped() const { return stopped_.load(); }
+
+ private:
+  struct Source {
+    eprosima::fastdds::dds::StatusCondition* condition;
+    std::function<void()> drain;
+  };
+  struct Periodic {
+    std::chrono::milliseconds period;
+    std::chrono::steady_clock::time_point next;
+    std::function<void()> task;
+  };
+  void add_condition(eprosima::fastdds::dds::DataReader* reader, std::function<void()> drain);
+
+  eprosima::fastdds::dds::WaitSet wait_set_;
+  eprosima::fastdds::dds::GuardCondition stop_condition_;
+  std::vector<Source> sources_;
+  std::vector<Periodic> periodic_;
+  std::atomic<bool> stopped_{false};
+};
+
+/// Blocks SIGINT and SIGTERM in the calling thread (call it first in main(), before any
+/// thread starts, so every thread inherits the mask) and calls `on_signal` from a
+/// watcher thread when one arrives. The destructor ends the watcher.
+class StopOnSignals {
+ public:
+  explicit StopOnSignals(std::function<void()> on_signal);
+  ~StopOnSignals();
+  StopOnSignals(const StopOnSignals&) = delete;
+  StopOnSignals& operator=(const StopOnSignals&) = delete;
+  /// The signal that arrived (0 if none).
+  int received() const { return received_.load(); }
+
+ private:
+  std::thread watcher_;
+  std::atomic<bool> closing_{false};
+  std::atomic<int> received_{0};
+};
+
+}  // namespace qualm::dds

@@ -1,0 +1,92 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!--
+  Qualm's QoS profiles (Fast DDS 2.9). Loaded by name from services/common (dds.hpp).
+
+  Two kinds of topic:
+  - stream (Observation, PolicyOutput): reliable, volatile, keep-last. The newest
+    matters; a late joiner has no use for old frames.
+  - state (EpisodeEvent, Uncertainty, FailureAlert, ServiceStatus): reliable,
+    transient-local, so a storage service restarted mid-run catches up on what it
+    missed while down, up to the history depth per robot.
+
+  Resource limits are explicit: Fast DDS 2.9 defaults to 10 instances, and one
+  instance is one robot, so a fleet needs more. max_samples = instances * depth.
+-->
+<dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <profiles>
+    <participant profile_name="qualm.participant">
+      <rtps>
+        <name>qualm</name>
+        <allocation>
+          <max_user_data>256</max_user_data>
+        </allocation>
+      </rtps>
+    </participant>
+
+    <data_writer profile_name="qualm.stream.writer">
+      <topic>
+        <historyQos><kind>KEEP_LAST</kind><depth>8</depth></historyQos>
+        <resourceLimitsQos>
+          <max_samples>2048</max_samples>
+          <max_instances>256</max_instances>
+          <max_samples_per_instance>8</max_samples_per_instance>
+          <allocated_samples>64</allocated_samples>
+        </resourceLimitsQos>
+      </topic>
+      <qos>
+        <reliability><kind>RELIABLE</kind></reliability>
+        <durability><kind>VOLATILE</kind></durability>
+      </qos>
+      <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
+    </data_writer>
+    <data_reader profile_name="qualm.stream.reader">
+      <topic>
+        <historyQos><kind>KEEP_LAST</kind><depth>8</depth></historyQos>
+        <resourceLimitsQos>
+          <max_samples>2048</max_samples>
+          <max_instances>256</max_instances>
+          <max_samples_per_instance>8</max_samples_per_instance>
+          <allocated_samples>64</allocated_samples>
+        </resourceLimitsQos>
+      </topic>
+      <qos>
+        <reliability><kind>RELIABLE</kind></reliability>
+        <durability><kind>VOLATILE</kind></durability>
+      </qos>
+      <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
+    </data_reader>
+
+    <data_writer profile_name="qualm.state.writer">
+      <topic>
+        <historyQos><kind>KEEP_LAST</kind><depth>256</depth></historyQos>
+        <resourceLimitsQos>
+          <max_samples>65536</max_samples>
+          <max_instances>256</max_instances>
+          <max_samples_per_instance>256</max_samples_per_instance>
+          <allocated_samples>256</allocated_samples>
+        </resourceLimitsQos>
+      </topic>
+      <qos>
+        <reliability><kind>RELIABLE</kind></reliability>
+        <durability><kind>TRANSIENT_LOCAL</kind></durability>
+      </qos>
+      <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
+    </data_writer>
+    <data_reader profile_name="qualm.state.reader">
+      <topic>
+        <historyQos><kind>KEEP_LAST</kind><depth>256</depth></historyQos>
+        <resourceLimitsQos>
+          <max_samples>65536</max_samples>
+          <max_instances>256</max_instances>
+          <max_samples_per_instance>256</max_samples_per_instance>
+          <allocated_samples>256</allocated_samples>
+        </resourceLimitsQos>
+      </topic>
+      <qos>
+        <reliability><kind>RELIABLE</kind></reliability>
+        <durability><kind>TRANSIENT_LOCAL</kind></durability>
+      </qos>
+      <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
+    </data_reader>
+  </profiles>
+</dds>

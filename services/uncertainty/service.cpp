@@ -1,0 +1,61 @@
+#include "services/uncertainty/service.hpp"
+
+#include <spdlog/spdlog.h>
+
+namespace qualm::uncertainty {
+
+UncertaintyService::UncertaintyService(dds::Participant& participant, ServiceConfig config)
+    : config_(std::move(config)),
+      tracker_(config_.tracker),
+      outputs_(participant.make_reader<topics::PolicyOutput>()),
+      events_(participant.make_reader<topics::EpisodeEvent>()),
+      uncertainty_(participant.make_writer<topics::Uncertainty>()),
+      alerts_(participant.make_writer<topics::FailureAlert>()),
+      status_(participant.make_writer<topics::ServiceStatus>()) {
+  dispatcher_.on<topics::EpisodeEvent>(
+      events_, [this](topics::EpisodeEvent& e) { tracker_.on_episode_event(e); });
+  dispatcher_.on<topics::PolicyOutput>(outputs_, [this](topics::PolicyOutput& o) {
+    // Events first: a start published just before this output may sit unread in the
+    // other reader, and reading it now keeps the output from looking orphaned.
+    for (auto& e : events_.take()) tracker_.on_episode_event(e);
+    TrackerOutput out = tracker_.on_policy_output(o);
+    if (out.uncertainty && !uncertainty_.write(*out.uncertainty)) ++write_failures_;
+    for (const auto& alert : out.alerts) {
+      spdlog::info("ALERT robot={} episode={} step={} method={} U={:.6g} > delta={:.6g}",
+                   alert.robot_id(), alert.episode_id(), alert.step(), alert.method(),
+                   alert.score(), alert.threshold());
+      if (!alerts_.write(alert)) ++write_failures_;
+    }
+  });
+  dispatcher_.every(config_.status_period, [this] { publish_status(); });
+}
+
+void UncertaintyService::publish_status() {
+  topics::ServiceStatus s;
+  s.service_id(config_.service_id);
+  s.version(topics::TOPIC_VERSION);
+  s.stamp_ns(dds::now_ns());
+  s.received(tracker_.received());
+  s.published(tracker_.published());
+  for (int r = 0; r < kDropReasonCount; ++r) {
+    const auto reason = DropReason(r);
+    if (tracker_.dropped(reason) == 0) continue;
+    topics::DropCount d;
+    d.reason(drop_reason_name(reason));
+    d.count(tracker_.dropped(reason));
+    s.dropped().push_back(d);
+  }
+  if (!status_.write(s)) ++write_failures_;
+  spdlog::info(
+      "uncertainty: received={} published={} dropped={} open_episodes={} "
+      "write_failures={}",
+      tracker_.received(), tracker_.published(), tracker_.dropped_total(), tracker_.open_episodes(),
+      write_failures_);
+}
+
+void UncertaintyService::run() {
+  dispatcher_.run();
+  publish_status();
+}
+
+}  // namespace qualm::uncertainty

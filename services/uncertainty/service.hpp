@@ -1,0 +1,44 @@
+// qualm-uncertainty as a class: subscribes PolicyOutput and EpisodeEvent, publishes
+// Uncertainty for every policy query, a FailureAlert at the first threshold crossing
+// of an episode (per method), and a periodic ServiceStatus with its drop counters.
+// Owns no participant: the caller's Participant must outlive it.
+// Thread-safety: run() on one thread; stop() from any thread.
+#pragma once
+
+#include "services/common/dispatcher.hpp"
+#include "services/uncertainty/tracker.hpp"
+
+#include <chrono>
+#include <string>
+
+namespace qualm::uncertainty {
+
+struct ServiceConfig {
+  TrackerConfig tracker;
+  std::string service_id = "uncertainty";
+  std::chrono::milliseconds status_period{10000};  // ServiceStatus + one log line
+};
+
+class UncertaintyService {
+ public:
+  UncertaintyService(dds::Participant& participant, ServiceConfig config);
+
+  /// Serves until stop(); returns after publishing a last ServiceStatus.
+  void run();
+  void stop() { dispatcher_.stop(); }
+
+ private:
+  void publish_status();
+
+  ServiceConfig config_;
+  UncertaintyTracker tracker_;
+  dds::Reader<topics::PolicyOutput> outputs_;
+  dds::Reader<topics::EpisodeEvent> events_;
+  dds::Writer<topics::Uncertainty> uncertainty_;
+  dds::Writer<topics::FailureAlert> alerts_;
+  dds::Writer<topics::ServiceStatus> status_;
+  dds::Dispatcher dispatcher_;
+  std::uint64_t write_failures_ = 0;
+};
+
+}  // namespace qualm::uncertainty

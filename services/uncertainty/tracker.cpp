@@ -1,0 +1,225 @@
+#include "services/uncertainty/tracker.hpp"
+
+#include <spdlog/spdlog.h>
+
+#include <cmath>
+#include <limits>
+#include <numeric>
+
+namespace qualm::uncertainty {
+namespace {
+
+constexpr double kInf = std::numeric_limits<double>::infinity();
+constexpr const char* kMethodNames[2] = {"perturbation", "sampling"};
+
+bool all_finite(const std::vector<float>& v) {
+  for (float x : v) {
+    if (!std::isfinite(x)) return false;
+  }
+  return true;
+}
+
+topics::MethodScore to_message(const uq::MonitorUpdate& u, bool valid, double threshold) {
+  topics::MethodScore m;
+  m.valid(valid);
+  m.chunk(valid ? u.chunk : 0.0);
+  m.window(valid ? u.window : 0.0);
+  m.running_max(valid ? u.running_max : 0.0);
+  m.threshold(threshold);
+  m.alert(valid && u.alert);
+  return m;
+}
+
+}  // namespace
+
+const char* drop_reason_name(DropReason reason) {
+  switch (reason) {
+    case DropReason::kVersionMismatch:
+      return "version_mismatch";
+    case DropReason::kSizeMismatch:
+      return "size_mismatch";
+    case DropReason::kNonFinite:
+      return "non_finite";
+    case DropReason::kStepNotIncreasing:
+      return "step_not_increasing";
+    case DropReason::kUnknownEpisode:
+      return "unknown_episode";
+    case DropReason::kMalformedEvent:
+      return "malformed_event";
+  }
+  return "unknown";
+}
+
+UncertaintyTracker::UncertaintyTracker(TrackerConfig config) : config_(std::move(config)) {
+  if (!has_thresholds()) {
+    spdlog::info("uncertainty: no calibration file or threshold given: scores only, no alerts");
+  }
+}
+
+bool UncertaintyTracker::has_thresholds() const {
+  return config_.calibration || config_.perturbation_threshold || config_.sampling_threshold;
+}
+
+std::uint64_t UncertaintyTracker::dropped_total() const {
+  return std::accumulate(drops_.begin(), drops_.end(), std::uint64_t{0});
+}
+
+void UncertaintyTracker::count_drop(const std::string& robot, DropReason reason,
+                                    const std::string& detail) {
+  ++drops_[int(reason)];
+  if (logged_.insert({robot, int(reason)}).second) {
+    spdlog::warn("uncertainty: dropping {} from robot '{}': {} (logged once per robot and reason)",
+                 drop_reason_name(reason), robot, detail);
+  }
+}
+
+std::optional<DropReason> UncertaintyTracker::on_episode_event(const topics::EpisodeEvent& e) {
+  ++received_;
+  if (!dds::has_current_version(e)) {
+    count_drop(e.robot_id(), DropReason::kVersionMismatch,
+               "topic version " + std::to_string(e.version()) + ", expected " +
+                   std::to_string(topics::TOPIC_VERSION));
+    return DropReason::kVersionMismatch;
+  }
+  if (e.robot_id().empty() || e.episode_id().empty() ||
+      (e.phase() == topics::EPISODE_START && e.max_steps() == 0)) {
+    count_drop(e.robot_id(), DropReason::kMalformedEvent,
+               "episode event without robot id, episode id or max steps");
+    return DropReason::kMalformedEvent;
+  }
+  if (e.phase() == topics::EPISODE_START) {
+    Episode episode;
+    episode.episode_id = e.episode_id();
+    episode.max_steps = int(e.max_steps());
+    robots_[e.robot_id()] = std::move(episode);
+  } else {
+    auto it = robots_.find(e.robot_id());
+    if (it != robots_.end() && it->second.episode_id == e.episode_id()) robots_.erase(it);
+  }
+  return std::nullopt;
+}
+
+std::optional<double> UncertaintyTracker::threshold_for(const std::string& method,
+                                                        const topics::PolicyOutput& o) {
+  const auto& flag =
+      method == "perturbation" ? config_.perturbation_threshold : config_.sampling_threshold;
+  if (flag) return flag;
+  if (!config_.calibration) return std::nullopt;
+  if (auto entry =
+          config_.calibration->find(method, o.samples(), o.sigma(), config_.alpha, o.model_id())) {
+    return entry->delta;
+  }
+  const std::string key = method + " K=" + std::to_string(o.samples()) +
+                          " sigma=" + std::to_string(o.sigma()) + " model=" + o.model_id();
+  if (warned_uncalibrated_.insert(key).second) {
+    spdlog::warn("uncertainty: calibration has no threshold for {} at alpha={}: no alerts for it",
+                 key, config_.alpha);
+  }
+  return std::nullopt;
+}
+
+std::optional<DropReason> UncertaintyTracker::validate(const topics::PolicyOutput& o,
+                                                       const Episode* episode) const {
+  if (!dds::has_current_version(o)) return DropReason::kVersionMismatch;
+  const std::size_t chunk = std::size_t(o.horizon()) * o.action_dim();
+  const std::size_t k = o.samples();
+  if (chunk == 0 || k == 0 || o.nominal().size() != chunk || o.perturbed().size() != k * chunk ||
+      (!o.sampled().empty() && o.sampled().size() != k * chunk)) {
+    return DropReason::kSizeMismatch;
+  }
+  if (!all_finite(o.nominal()) || !all_finite(o.perturbed()) || !all_finite(o.sampled())) {
+    return DropReason::kNonFinite;
+  }
+  if (!episode || episode->episode_id != o.episode_id()) return DropReason::kUnknownEpisode;
+  if (int(o.step()) <= episode->last_step) return DropReason::kStepNotIncreasing;
+  return std::nullopt;
+}
+
+TrackerOutput UncertaintyTracker::on_policy_output(const topics::PolicyOutput& o) {
+  ++received_;
+  TrackerOutput out;
+  auto it = robots_.find(o.robot_id());
+  Episode* episode = it == robots_.end() ? nullptr : &it->second;
+  if (auto reason = validate(o, episode)) {
+    std::string detail;
+    switch (*reason) {
+      case DropReason::kVersionMismatch:
+        detail = "topic version " + std::to_string(o.version());
+        break;
+      case DropReason::kSizeMismatch:
+        detail = "K=" + std::to_string(o.samples()) + " H=" + std::to_string(o.horizon()) +
+                 " d=" + std::to_string(o.action_dim()) + " but nominal/perturbed/sampled have " +
+                 std::to_string(o.nominal().size()) + "/" + std::to_string(o.perturbed().size()) +
+                 "/" + std::to_string(o.sampled().size()) + " values";
+        break;
+      case DropReason::kNonFinite:
+        detail = "NaN or Inf in a chunk";
+        break;
+      case DropReason::kUnknownEpisode:
+        detail = "episode '" + o.episode_id() + "' has no start event";
+        break;
+      case DropReason::kStepNotIncreasing:
+        detail = "step " + std::to_string(o.step()) + " after step " +
+                 std::to_string(episode->last_step);
+        break;
+      case DropReason::kMalformedEvent:
+        break;
+    }
+    count_drop(o.robot_id(), *reason, detail);
+    out.dropped = reason;
+    return out;
+  }
+
+  if (!episode->methods) {
+    uq::MonitorConfig base;
+    base.window = config_.window;
+    base.max_steps = episode->max_steps;
+    base.early_fraction = config_.early_fraction;
+    std::array<Method, 2> methods;
+    for (int m = 0; m < 2; ++m) {
+      uq::MonitorConfig mc = base;
+      mc.threshold = threshold_for(kMethodNames[m], o);
+      methods[m] = Method{uq::EpisodeMonitor(mc), false, mc.threshold.value_or(kInf)};
+    }
+    episode->methods = methods;
+  }
+
+  const uq::ChunkShape shape{int(o.samples()), int(o.horizon()), int(o.action_dim())};
+  const std::vector<float>* chunks[2] = {&o.perturbed(), &o.sampled()};
+  topics::Uncertainty u;
+  u.robot_id(o.robot_id());
+  u.version(topics::TOPIC_VERSION);
+  u.episode_id(o.episode_id());
+  u.step(o.step());
+  u.stamp_ns(dds::now_ns());
+  u.query(episode->queries);
+  for (int m = 0; m < 2; ++m) {
+    Method& method = (*episode->methods)[m];
+    uq::MonitorUpdate update;
+    method.valid = !chunks[m]->empty();
+    if (method.valid) update = method.monitor.push(int(o.step()), *chunks[m], shape);
+    (m == 0 ? u.perturbation() : u.sampling()) = to_message(update, method.valid, method.threshold);
+    if (update.first_alert) {
+      topics::FailureAlert a;
+      a.robot_id(o.robot_id());
+      a.version(topics::TOPIC_VERSION);
+      a.episode_id(o.episode_id());
+      a.step(o.step());
+      a.stamp_ns(u.stamp_ns());
+      a.method(kMethodNames[m]);
+      a.score(update.window);
+      a.threshold(method.threshold);
+      a.alpha(config_.alpha);
+      a.max_steps(std::uint32_t(episode->max_steps));
+      out.alerts.push_back(std::move(a));
+    }
+  }
+  u.dropped(dropped_total());
+  episode->last_step = int(o.step());
+  ++episode->queries;
+  published_ += 1 + out.alerts.size();
+  out.uncertainty = std::move(u);
+  return out;
+}
+
+}  // namespace qualm::uncertainty

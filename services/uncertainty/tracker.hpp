@@ -1,0 +1,100 @@
+// The uncertainty service's logic, free of DDS entities so it can be tested directly:
+// one EpisodeMonitor per (robot, episode, method), fed by PolicyOutput samples and
+// bracketed by EpisodeEvent start/end.
+//
+// Bad input changes nothing else: a sample with the wrong topic version, chunk sizes
+// that disagree with K*H*d, NaN/Inf values, a step that does not increase, or an
+// unknown episode is counted by reason, logged once per (robot, reason), and dropped.
+// Not thread-safe: the service calls it from its one dispatcher thread.
+#pragma once
+
+#include "services/common/topics.hpp"
+#include "services/uncertainty/calibration.hpp"
+#include "uq/uncertainty.hpp"
+
+#include <array>
+#include <cstdint>
+#include <limits>
+#include <map>
+#include <optional>
+#include <set>
+#include <string>
+#include <utility>
+#include <vector>
+
+namespace qualm::uncertainty {
+
+enum class DropReason {
+  kVersionMismatch,    // the peer speaks another TOPIC_VERSION
+  kSizeMismatch,       // chunk lengths disagree with K, H, d
+  kNonFinite,          // NaN or Inf in a chunk
+  kStepNotIncreasing,  // a step equal to or before the episode's last query
+  kUnknownEpisode,     // no EpisodeEvent start seen for this robot and episode
+  kMalformedEvent,     // an EpisodeEvent without robot/episode id or max steps
+};
+inline constexpr int kDropReasonCount = 6;
+const char* drop_reason_name(DropReason reason);
+
+struct TrackerConfig {
+  int window = 5;               // T_w (Eq. 6)
+  double early_fraction = 0.7;  // early cut of the episode score
+  double alpha = 0.1;           // which calibrated threshold to use
+  std::optional<Calibration> calibration;
+  // Explicit thresholds (from flags) win over the calibration file.
+  std::optional<double> perturbation_threshold;
+  std::optional<double> sampling_threshold;
+};
+
+/// What one PolicyOutput produced.
+struct TrackerOutput {
+  std::optional<topics::Uncertainty> uncertainty;  // empty when dropped
+  std::vector<topics::FailureAlert> alerts;        // at most one per method per episode
+  std::optional<DropReason> dropped;
+};
+
+class UncertaintyTracker {
+ public:
+  explicit UncertaintyTracker(TrackerConfig config);
+
+  /// Start: begins a new episode for the robot (replacing any unfinished one).
+  /// End: forgets it. Returns the drop reason if the event was refused.
+  std::optional<DropReason> on_episode_event(const topics::EpisodeEvent& event);
+  TrackerOutput on_policy_output(const topics::PolicyOutput& output);
+
+  std::uint64_t received() const { return received_; }
+  std::uint64_t published() const { return published_; }
+  std::uint64_t dropped_total() const;
+  std::uint64_t dropped(DropReason reason) const { return drops_[int(reason)]; }
+  /// Episodes currently open (one per robot at most).
+  std::size_t open_episodes() const { return robots_.size(); }
+  /// Whether any threshold can ever fire (false: scores only, no alerts).
+  bool has_thresholds() const;
+
+ private:
+  struct Method {
+    uq::EpisodeMonitor monitor;
+    bool valid = false;
+    double threshold = std::numeric_limits<double>::infinity();
+  };
+  struct Episode {
+    std::string episode_id;
+    int max_steps = 0;
+    int last_step = -1;
+    std::uint32_t queries = 0;
+    std::optional<std::array<Method, 2>> methods;  // created at the first output
+  };
+
+  std::optional<double> threshold_for(const std::string& method, const topics::PolicyOutput& o);
+  std::optional<DropReason> validate(const topics::PolicyOutput& o, const Episode* episode) const;
+  void count_drop(const std::string& robot, DropReason reason, const std::string& detail);
+
+  TrackerConfig config_;
+  std::map<std::string, Episode> robots_;
+  std::array<std::uint64_t, kDropReasonCount> drops_{};
+  std::set<std::pair<std::string, int>> logged_;  // (robot, reason) already logged
+  std::set<std::string> warned_uncalibrated_;     // "method K sigma" already warned
+  std::uint64_t received_ = 0;
+  std::uint64_t published_ = 0;
+};
+
+}  // namespace qualm::uncertainty

@@ -1,0 +1,14 @@
+# One GoogleTest binary per component; a component's tests are built only when its
+# library exists in this tree.
+qualm_test(uq_test SOURCES uq_test.cpp DEPS qualm::uq)
+qualm_test(dds_test SOURCES dds_test.cpp DEPS qualm::dds qualm::uncertainty_service qualm::uq)
+
+if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim_test.cpp)
+  qualm_test(sim_test SOURCES sim_test.cpp DEPS qualm::sim)
+endif()
+if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/render_test.cpp)
+  qualm_test(render_test SOURCES render_test.cpp DEPS qualm::sim)
+endif()
+if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/model_test.cpp)
+  qualm_test(model_test SOURCES model_test.cpp DEPS qualm::model)
+endif()

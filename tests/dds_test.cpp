@@ -1,0 +1,306 @@
+// Integration tests over Fast DDS: the uncertainty service in a thread with its own
+// participant, a test participant playing two robots' policy services. Each test runs
+// on its own domain id.
+#include "services/common/dds.hpp"
+#include "services/common/dispatcher.hpp"
+#include "services/uncertainty/service.hpp"
+#include "uq/uncertainty.hpp"
+
+#include <gtest/gtest.h>
+
+#include <chrono>
+#include <cmath>
+#include <map>
+#include <random>
+#include <thread>
+
+namespace qualm {
+namespace {
+
+using namespace std::chrono_literals;
+constexpr int H = 8, D = 7, K = 5;
+
+dds::Participant make_participant(int domain, const std::string& name) {
+  dds::ParticipantOptions options;
+  options.domain_id = domain;
+  options.name = name;
+  return dds::Participant(options);
+}
+
+topics::EpisodeEvent start_event(const std::string& robot, const std::string& episode,
+                                 std::uint32_t max_steps) {
+  topics::EpisodeEvent e;
+  e.robot_id(robot);
+  e.version(topics::TOPIC_VERSION);
+  e.episode_id(episode);
+  e.phase(topics::EPISODE_START);
+  e.suite("goal");
+  e.max_steps(max_steps);
+  e.stamp_ns(dds::now_ns());
+  return e;
+}
+
+// Chunks whose spread grows with `scale`, so the episode has a rising score.
+topics::PolicyOutput make_output(const std::string& robot, const std::string& episode,
+                                 std::uint32_t step, float scale, std::mt19937_64& rng) {
+  std::normal_distribution<float> noise(0.f, 1.f);
+  topics::PolicyOutput o;
+  o.robot_id(robot);
+  o.version(topics::TOPIC_VERSION);
+  o.episode_id(episode);
+  o.step(step);
+  o.stamp_ns(dds::now_ns());
+  o.model_id("test");
+  o.head("flow");
+  o.horizon(H);
+  o.action_dim(D);
+  o.samples(K);
+  o.sigma(0.25f);
+  o.nominal().assign(H * D, 0.1f);
+  o.perturbed().resize(K * H * D);
+  for (auto& x : o.perturbed()) x = 0.1f + scale * noise(rng);
+  o.sampled().resize(K * H * D);
+  for (auto& x : o.sampled()) x = 0.1f + 0.5f * scale * noise(rng);
+  return o;
+}
+
+template <typename T>
+bool wait_matched(const dds::Writer<T>& writer, int count = 1) {
+  for (int i = 0; i < 500 && writer.matched_readers() < count; ++i)
+    std::this_thread::sleep_for(10ms);
+  return writer.matched_readers() >= count;
+}
+
+template <typename T>
+bool wait_matched(const dds::Reader<T>& reader, int count = 1) {
+  for (int i = 0; i < 500 && reader.matched_writers() < count; ++i)
+    std::this_thread::sleep_for(10ms);
+  return reader.matched_writers() >= count;
+}
+
+// Collects samples of T until `done(all)` or the deadline.
+template <typename T>
+std::vector<T> collect(dds::Reader<T>& reader,
+                       const std::function<bool(const std::vector<T>&)>& done,
+                       std::chrono::milliseconds deadline = 10s) {
+  std::vector<T> all;
+  const auto end = std::chrono::steady_clock::now() + deadline;
+  while (!done(all) && std::chrono::steady_clock::now() < end) {
+    for (auto& s : reader.take()) all.push_back(std::move(s));
+    std::this_thread::sleep_for(2ms);
+  }
+  return all;
+}
+
+// Runs an UncertaintyService on its own participant and thread for the test's lifetime.
+class ServiceFixture {
+ public:
+  ServiceFixture(int domain, uncertainty::ServiceConfig config)
+      : participant_(make_participant(domain, "uncertainty-under-test")),
+        service_(participant_, std::move(config)),
+        thread_([this] { service_.run(); }) {}
+  ~ServiceFixture() {
+    service_.stop();
+    thread_.join();
+  }
+
+ private:
+  dds::Participant participant_;
+  uncertainty::UncertaintyService service_;
+  std::thread thread_;
+};
+
+struct Peer {
+  explicit Peer(int domain)
+      : participant(make_participant(domain, "test-robots")),
+        events(participant.make_writer<topics::EpisodeEvent>()),
+        outputs(participant.make_writer<topics::PolicyOutput>()),
+        uncertainty(participant.make_reader<topics::Uncertainty>()),
+        alerts(participant.make_reader<topics::FailureAlert>()),
+        status(participant.make_reader<topics::ServiceStatus>()) {}
+  bool ready() {
+    return wait_matched(events) && wait_matched(outputs) && wait_matched(uncertainty) &&
+           wait_matched(alerts);
+  }
+  dds::Participant participant;
+  dds::Writer<topics::EpisodeEvent> events;
+  dds::Writer<topics::PolicyOutput> outputs;
+  dds::Reader<topics::Uncertainty> uncertainty;
+  dds::Reader<topics::FailureAlert> alerts;
+  dds::Reader<topics::ServiceStatus> status;
+};
+
+TEST(UncertaintyServiceDds, TwoRobotsScoresEqualBatchAndAlertAtRightStep) {
+  constexpr int kDomain = 71;
+  constexpr double kThreshold = 0.05;
+  uncertainty::ServiceConfig config;
+  config.tracker.perturbation_threshold = kThreshold;
+  ServiceFixture service(kDomain, config);
+  Peer peer(kDomain);
+  ASSERT_TRUE(peer.ready());
+
+  const std::vector<std::string> robots = {"robot-a", "robot-b"};
+  std::map<std::string, std::vector<topics::PolicyOutput>> sent;
+  for (const auto& r : robots) ASSERT_TRUE(peer.events.write(start_event(r, r + "-ep1", 300)));
+  std::mt19937_64 rng(99);
+  const int queries = 20;
+  for (int q = 0; q < queries; ++q) {
+    for (std::size_t r = 0; r < robots.size(); ++r) {
+      // robot-a's spread rises over the episode; robot-b stays calm.
+      const float scale = r == 0 ? 0.02f * float(q + 1) : 0.01f;
+      auto o = make_output(robots[r], robots[r] + "-ep1", std::uint32_t(4 * q), scale, rng);
+      ASSERT_TRUE(peer.outputs.write(o));
+      sent[robots[r]].push_back(std::move(o));
+    }
+    std::this_thread::sleep_for(1ms);
+  }
+  auto received = collect<topics::Uncertainty>(
+      peer.uncertainty, [&](const auto& all) { return all.size() >= 2 * queries; });
+  ASSERT_EQ(received.size(), 2u * queries);
+
+  // Batch results from qualm::uq on what was sent.
+  for (const auto& r : robots) {
+    std::vector<double> u_pert, u_samp;
+    for (const auto& o : sent[r]) {
+      u_pert.push_back(uq::chunk_disagreement(o.perturbed(), {K, H, D}));
+      u_samp.push_back(uq::chunk_disagreement(o.sampled(), {K, H, D}));
+    }
+    const auto w_pert = uq::windowed_scores(u_pert, 5);
+    const auto w_samp = uq::windowed_scores(u_samp, 5);
+    int q = 0;
+    for (const auto& u : received) {
+      if (u.robot_id() != r) continue;
+      ASSERT_LT(q, queries);
+      EXPECT_EQ(u.step(), std::uint32_t(4 * q));
+      EXPECT_EQ(u.query(), std::uint32_t(q));
+      EXPECT_NEAR(u.perturbation().chunk(), u_pert[q], 1e-9);
+      EXPECT_NEAR(u.perturbation().window(), w_pert[q], 1e-9);
+      EXPECT_NEAR(u.sampling().window(), w_samp[q], 1e-9);
+      EXPECT_NEAR(u.perturbation().running_max(), uq::episode_score(std::span(w_pert).first(q + 1)),
+                  1e-9);
+      EXPECT_TRUE(std::isinf(u.sampling().threshold()));
+      ++q;
+    }
+    EXPECT_EQ(q, queries);
+  }
+
+  // The alert: robot-a only, at the first query whose window exceeds the threshold.
+  std::vector<double> u_a;
+  for (const auto& o : sent["robot-a"])
+    u_a.push_back(uq::chunk_disagreement(o.perturbed(), {K, H, D}));
+  const auto w_a = uq::windowed_scores(u_a, 5);
+  int first = -1;
+  for (int q = 0; q < queries && first < 0; ++q) {
+    if (w_a[q] > kThreshold) first = q;
+  }
+  ASSERT_GE(first, 0) << "test data never crosses the threshold";
+  auto alerts =
+      collect<topics::FailureAlert>(peer.alerts, [](const auto& a) { return !a.empty(); });
+  std::this_thread::sleep_for(100ms);
+  for (auto& a : peer.alerts.take()) alerts.push_back(a);
+  ASSERT_EQ(alerts.size(), 1u);
+  EXPECT_EQ(alerts[0].robot_id(), "robot-a");
+  EXPECT_EQ(alerts[0].method(), "perturbation");
+  EXPECT_EQ(alerts[0].step(), std::uint32_t(4 * first));
+  EXPECT_NEAR(alerts[0].score(), w_a[first], 1e-9);
+  EXPECT_DOUBLE_EQ(alerts[0].threshold(), kThreshold);
+}
+
+TEST(UncertaintyServiceDds, MalformedMessagesAreCountedAndDoNotDisturbTheOtherRobot) {
+  constexpr int kDomain = 72;
+  uncertainty::ServiceConfig config;
+  config.status_period = 100ms;
+  ServiceFixture service(kDomain, config);
+  Peer peer(kDomain);
+  ASSERT_TRUE(peer.ready());
+  ASSERT_TRUE(peer.events.write(start_event("good", "good-ep", 300)));
+  ASSERT_TRUE(peer.events.write(start_event("bad", "bad-ep", 300)));
+  std::mt19937_64 rng(5);
+  int good_sent = 0;
+  auto send_good = [&] {
+    ASSERT_TRUE(peer.outputs.write(make_output("good", "good-ep", 4 * good_sent, 0.05f, rng)));
+    ++good_sent;
+  };
+
+  send_good();
+  auto wrong_size = make_output("bad", "bad-ep", 0, 0.05f, rng);
+  wrong_size.perturbed().pop_back();
+  ASSERT_TRUE(peer.outputs.write(wrong_size));
+  send_good();
+  auto nan = make_output("bad", "bad-ep", 4, 0.05f, rng);
+  nan.sampled()[3] = std::numeric_limits<float>::quiet_NaN();
+  ASSERT_TRUE(peer.outputs.write(nan));
+  send_good();
+  ASSERT_TRUE(peer.outputs.write(make_output("bad", "bad-ep", 40, 0.05f, rng)));  // accepted
+  ASSERT_TRUE(peer.outputs.write(make_output("bad", "bad-ep", 36, 0.05f, rng)));  // backwards
+  send_good();
+  ASSERT_TRUE(peer.outputs.write(make_output("bad", "no-such-episode", 44, 0.05f, rng)));
+  auto old_version = make_output("bad", "bad-ep", 48, 0.05f, rng);
+  old_version.version(topics::TOPIC_VERSION + 1);
+  ASSERT_TRUE(peer.outputs.write(old_version));
+  send_good();
+
+  auto received = collect<topics::Uncertainty>(peer.uncertainty, [&](const auto& all) {
+    return std::count_if(all.begin(), all.end(), [](auto& u) { return u.robot_id() == "good"; }) >=
+           good_sent;
+  });
+  std::vector<std::uint32_t> good_steps, bad_steps;
+  for (const auto& u : received)
+    (u.robot_id() == "good" ? good_steps : bad_steps).push_back(u.step());
+  EXPECT_EQ(good_steps, (std::vector<std::uint32_t>{0, 4, 8, 12, 16}));
+  EXPECT_EQ(bad_steps, (std::vector<std::uint32_t>{40}));
+
+  // The counters, by reason, in the service's status topic.
+  std::map<std::string, std::uint64_t> drops;
+  collect<topics::ServiceStatus>(peer.status, [&](const auto& all) {
+    for (const auto& s : all) {
+      drops.clear();
+      for (const auto& d : s.dropped()) drops[d.reason()] = d.count();
+    }
+    return drops.size() >= 5;
+  });
+  EXPECT_EQ(drops["size_mismatch"], 1u);
+  EXPECT_EQ(drops["non_finite"], 1u);
+  EXPECT_EQ(drops["step_not_increasing"], 1u);
+  EXPECT_EQ(drops["unknown_episode"], 1u);
+  EXPECT_EQ(drops["version_mismatch"], 1u);
+}
+
+TEST(DispatcherTest, StopEndsRunFromAnotherThreadAndPeriodicTasksRun) {
+  dds::Dispatcher dispatcher;
+  std::atomic<int> ticks{0};
+  dispatcher.every(5ms, [&] { ++ticks; });
+  std::thread loop([&] { dispatcher.run(); });
+  for (int i = 0; i < 400 && ticks < 3; ++i) std::this_thread::sleep_for(5ms);
+  dispatcher.stop();
+  loop.join();
+  EXPECT_GE(ticks.load(), 3);
+  EXPECT_TRUE(dispatcher.stopped());
+}
+
+TEST(DdsConfig, DomainIdFromFlagEnvOrDefault) {
+  unsetenv("QUALM_DOMAIN");
+  EXPECT_EQ(dds::resolve_domain_id(), 0);
+  setenv("QUALM_DOMAIN", "17", 1);
+  EXPECT_EQ(dds::resolve_domain_id(), 17);
+  EXPECT_EQ(dds::resolve_domain_id(3), 3);
+  setenv("QUALM_DOMAIN", "seventeen", 1);
+  EXPECT_THROW(dds::resolve_domain_id(), std::runtime_error);
+  unsetenv("QUALM_DOMAIN");
+  EXPECT_THROW(dds::resolve_domain_id(500), std::runtime_error);
+}
+
+TEST(DdsConfig, MissingQosFileIsAClearError) {
+  dds::ParticipantOptions options;
+  options.domain_id = 73;
+  options.qos_file = "/nonexistent/qualm.xml";
+  try {
+    dds::Participant p(options);
+    FAIL() << "expected an error";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("/nonexistent/qualm.xml"), std::string::npos);
+  }
+}
+
+}  // namespace
+}  // namespace qualm

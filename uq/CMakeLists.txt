@@ -1,0 +1,1 @@
+qualm_library(uq SOURCES uncertainty.cpp metrics.cpp DEPS Eigen3::Eigen)
