@@ -97,56 +97,72 @@ int clip_polygon(const ClipVertex* in, int n, ClipVertex* out, unsigned plane, f
 
 // ---- Procedural patterns ------------------------------------------------------------------
 
-inline float fract(float x) { return x - std::floor(x); }
-
-inline std::uint32_t hash2(std::int32_t x, std::int32_t y) {
-  std::uint32_t h =
-      static_cast<std::uint32_t>(x) * 0x8da6b343u ^ static_cast<std::uint32_t>(y) * 0xd8163841u;
-  h ^= h >> 16;
-  h *= 0x7feb352du;
-  h ^= h >> 15;
-  h *= 0x846ca68bu;
-  h ^= h >> 16;
-  return h;
+// floor() for pattern coordinates, which stay far inside int range (object size / scale,
+// with pattern_scale clamped to >= 0.1 mm).
+inline std::int32_t ifloor(float x) {
+  const auto i = static_cast<std::int32_t>(x);
+  return i - (x < static_cast<float>(i));
 }
 
-inline float lattice(std::int32_t x, std::int32_t y) {
-  return static_cast<float>(hash2(x, y) >> 8) * (1.f / 16777216.f);
+inline float fract(float x) { return x - static_cast<float>(ifloor(x)); }
+
+// The value-noise lattice: a fixed table of hashed values in [0, 1), repeating every
+// kLatticeSize cells (many metres at any useful pattern_scale).
+constexpr int kLatticeSize = 128;
+
+struct Lattice {
+  std::array<float, kLatticeSize * kLatticeSize> values;
+  Lattice() {
+    for (std::uint32_t i = 0; i < values.size(); ++i) {
+      std::uint32_t h = i * 0x9e3779b9u + 0x7f4a7c15u;  // integer hash: deterministic
+      h ^= h >> 16;
+      h *= 0x7feb352du;
+      h ^= h >> 15;
+      h *= 0x846ca68bu;
+      h ^= h >> 16;
+      values[i] = static_cast<float>(h >> 8) * (1.f / 16777216.f);
+    }
+  }
+};
+
+const Lattice& lattice() {
+  static const Lattice table;
+  return table;
 }
 
 // Smooth 2-D value noise in [0, 1) with unit feature size.
-inline float value_noise(float x, float y) {
-  const float fx = std::floor(x), fy = std::floor(y);
-  const auto ix = static_cast<std::int32_t>(fx), iy = static_cast<std::int32_t>(fy);
-  float tx = x - fx, ty = y - fy;
+inline float value_noise(const Lattice& lat, float x, float y) {
+  const std::int32_t ix = ifloor(x), iy = ifloor(y);
+  float tx = x - static_cast<float>(ix), ty = y - static_cast<float>(iy);
   tx = tx * tx * (3.f - 2.f * tx);
   ty = ty * ty * (3.f - 2.f * ty);
-  const float a = lattice(ix, iy), b = lattice(ix + 1, iy);
-  const float c = lattice(ix, iy + 1), d = lattice(ix + 1, iy + 1);
+  constexpr std::int32_t kMask = kLatticeSize - 1;
+  const std::int32_t x0 = ix & kMask, x1 = (ix + 1) & kMask;
+  const std::int32_t y0 = (iy & kMask) * kLatticeSize, y1 = ((iy + 1) & kMask) * kLatticeSize;
+  const float a = lat.values[y0 + x0], b = lat.values[y0 + x1];
+  const float c = lat.values[y1 + x0], d = lat.values[y1 + x1];
   const float top = a + tx * (b - a), bottom = c + tx * (d - c);
   return top + ty * (bottom - top);
 }
 
 // The pattern's mix between color (0) and color2 (1) at face coordinates (u, v) and the
 // coordinate w along the face normal, all in units of pattern_scale.
-inline float pattern_mix(Pattern pattern, float u, float v, float w) {
+inline float pattern_mix(const Lattice& lat, Pattern pattern, float u, float v, float w) {
   switch (pattern) {
     case Pattern::Checker:
-      return static_cast<float>(
-          (static_cast<std::int32_t>(std::floor(u)) + static_cast<std::int32_t>(std::floor(v))) &
-          1);
+      return static_cast<float>((ifloor(u) + ifloor(v)) & 1);
     case Pattern::Stripes:
       return fract(u) < 0.5f ? 0.f : 1.f;
     case Pattern::Wood: {
       // Rings across v, warped by low-frequency noise, plus fine streaks along the grain.
-      const float t = v + 0.9f * value_noise(0.35f * u + 3.1f * w, 0.6f * v);
+      const float t = v + 0.9f * value_noise(lat, 0.35f * u + 3.1f * w, 0.6f * v);
       const float ring = std::abs(2.f * fract(t) - 1.f);
-      const float streak = value_noise(1.5f * u, 9.f * v + 5.3f * w);
+      const float streak = value_noise(lat, 1.5f * u, 9.f * v + 5.3f * w);
       return std::clamp(0.75f * ring * ring + 0.35f * streak - 0.1f, 0.f, 1.f);
     }
     case Pattern::Noise:
-      return 0.65f * value_noise(u + 1.7f * w, v - 2.3f * w) +
-             0.35f * value_noise(2.f * u + 5.2f, 2.f * v + 1.3f);
+      return 0.65f * value_noise(lat, u + 1.7f * w, v - 2.3f * w) +
+             0.35f * value_noise(lat, 2.f * u + 5.2f, 2.f * v + 1.3f);
     case Pattern::Solid:
       break;
   }
@@ -209,37 +225,63 @@ void raster_triangle(const ClipVertex& v0, const ClipVertex& v1, const ClipVerte
       obj[k][c] = kTextured ? v[k]->obj[c] * iw[k] : 0.f;
     }
 
-  const Material& m = *surface.material;
-  for (int y = ymin; y <= ymax; ++y) {
-    float b0 = row0, b1 = row1, b2 = row2;
-    float* depth = f.depth + static_cast<std::size_t>(y) * f.width;
-    std::uint8_t* rgb = f.rgb + static_cast<std::size_t>(y) * f.width * 3;
-    for (int x = xmin; x <= xmax; ++x, b0 += dx0, b1 += dx1, b2 += dx2) {
+  // Locals, not references: the byte stores below may alias anything, which would force
+  // the compiler to reload every value reached through a pointer on every pixel.
+  const Lattice& lat = lattice();
+  const Pattern pattern = surface.material->pattern;
+  const float inv_scale = surface.inv_scale;
+  const int au = surface.axis_u, av = surface.axis_v, aw = surface.axis_w;
+  float base[3], delta[3];
+  for (int k = 0; k < 3; ++k) {
+    base[k] = surface.material->color[k];
+    delta[k] = surface.material->color2[k] - base[k];
+  }
+  // Reciprocal edge slopes, for the span of each row inside all three edges.
+  const float dx[3] = {dx0, dx1, dx2};
+  const int last = xmax - xmin;
+  int written = 0;
+  for (int y = ymin; y <= ymax; ++y, row0 += dy0, row1 += dy1, row2 += dy2) {
+    // Columns k (from xmin) with b_i + k * dx_i >= 0 for all i, widened by one pixel on
+    // each side against rounding; the per-pixel test below stays exact.
+    const float row[3] = {row0, row1, row2};
+    float kmin = 0.f, kmax = static_cast<float>(last);
+    for (int i = 0; i < 3; ++i) {
+      if (dx[i] > 0.f)
+        kmin = std::max(kmin, -row[i] / dx[i] - 1.f);
+      else if (dx[i] < 0.f)
+        kmax = std::min(kmax, row[i] / -dx[i] + 1.f);
+      else if (row[i] < 0.f)
+        kmax = -1.f;
+    }
+    if (!(kmin <= kmax)) continue;
+    const int k0 = static_cast<int>(std::ceil(kmin)), k1 = static_cast<int>(kmax);
+    const float kf = static_cast<float>(k0);
+    float b0 = row0 + kf * dx0, b1 = row1 + kf * dx1, b2 = row2 + kf * dx2;
+    float* depth = f.depth + static_cast<std::size_t>(y) * f.width + xmin;
+    std::uint8_t* rgb = f.rgb + (static_cast<std::size_t>(y) * f.width + xmin) * 3;
+    for (int k = k0; k <= k1; ++k, b0 += dx0, b1 += dx1, b2 += dx2) {
       if (b0 < 0.f || b1 < 0.f || b2 < 0.f) continue;
       const float inv_w = b0 * iw0 + b1 * iw1 + b2 * iw2;
-      if (inv_w <= depth[x]) continue;
-      depth[x] = inv_w;
+      if (inv_w <= depth[k]) continue;
+      depth[k] = inv_w;
       const float w = 1.f / inv_w;
       float c[3];
-      for (int k = 0; k < 3; ++k)
-        c[k] = (b0 * light[0][k] + b1 * light[1][k] + b2 * light[2][k]) * w;
+      for (int j = 0; j < 3; ++j)
+        c[j] = (b0 * light[0][j] + b1 * light[1][j] + b2 * light[2][j]) * w;
       if constexpr (kTextured) {
         float p[3];
-        for (int k = 0; k < 3; ++k)
-          p[k] = (b0 * obj[0][k] + b1 * obj[1][k] + b2 * obj[2][k]) * (w * surface.inv_scale);
-        const float t =
-            pattern_mix(m.pattern, p[surface.axis_u], p[surface.axis_v], p[surface.axis_w]);
-        for (int k = 0; k < 3; ++k) c[k] *= m.color[k] + t * (m.color2[k] - m.color[k]);
+        const float ws = w * inv_scale;
+        for (int j = 0; j < 3; ++j) p[j] = (b0 * obj[0][j] + b1 * obj[1][j] + b2 * obj[2][j]) * ws;
+        const float t = pattern_mix(lat, pattern, p[au], p[av], p[aw]);
+        for (int j = 0; j < 3; ++j) c[j] *= base[j] + t * delta[j];
       }
-      rgb[3 * x] = to_u8(c[0]);
-      rgb[3 * x + 1] = to_u8(c[1]);
-      rgb[3 * x + 2] = to_u8(c[2]);
-      ++stats.pixels_written;
+      rgb[3 * k] = to_u8(c[0]);
+      rgb[3 * k + 1] = to_u8(c[1]);
+      rgb[3 * k + 2] = to_u8(c[2]);
+      ++written;
     }
-    row0 += dy0;
-    row1 += dy1;
-    row2 += dy2;
   }
+  stats.pixels_written += written;
 }
 
 struct MeshKey {
