@@ -1,0 +1,200 @@
+// Tests of the uncertainty service's logic without DDS: the tracker (monitors per robot
+// and episode, drops by reason) and the calibration file.
+#include "uq/uncertainty.hpp"
+#include "services/uncertainty/calibration.hpp"
+#include "services/uncertainty/tracker.hpp"
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <filesystem>
+#include <fstream>
+#include <random>
+
+namespace qualm::uncertainty {
+namespace {
+
+constexpr int H = 8, D = 7;
+
+topics::EpisodeEvent event(const std::string& robot, const std::string& episode,
+                           topics::EpisodePhase phase, std::uint32_t max_steps = 220) {
+  topics::EpisodeEvent e;
+  e.robot_id(robot);
+  e.version(topics::TOPIC_VERSION);
+  e.episode_id(episode);
+  e.phase(phase);
+  e.max_steps(max_steps);
+  return e;
+}
+
+topics::PolicyOutput output(const std::string& robot, const std::string& episode,
+                            std::uint32_t step, int k, float spread, bool sampled,
+                            std::mt19937_64& rng) {
+  std::normal_distribution<float> noise(0.f, 1.f);
+  topics::PolicyOutput o;
+  o.robot_id(robot);
+  o.version(topics::TOPIC_VERSION);
+  o.episode_id(episode);
+  o.step(step);
+  o.model_id("m1");
+  o.horizon(H);
+  o.action_dim(D);
+  o.samples(std::uint16_t(k));
+  o.sigma(0.25f);
+  o.nominal().assign(H * D, 0.f);
+  o.perturbed().resize(std::size_t(k) * H * D);
+  for (auto& x : o.perturbed()) x = spread * noise(rng);
+  if (sampled) {
+    o.sampled().resize(std::size_t(k) * H * D);
+    for (auto& x : o.sampled()) x = 0.1f * spread * noise(rng);
+  }
+  return o;
+}
+
+std::string temp_path(const std::string& name) {
+  return (std::filesystem::temp_directory_path() /
+          ("qualm-" + std::to_string(::getpid()) + "-" + name))
+      .string();
+}
+
+TEST(Tracker, EarlyScoreAndFirstAlertStepMatchTheMonitor) {
+  TrackerConfig config;
+  config.perturbation_threshold = 0.5;
+  UncertaintyTracker tracker(config);
+  ASSERT_FALSE(tracker.on_episode_event(event("r", "e", topics::EPISODE_START, 20)));
+  std::mt19937_64 rng(1);
+  uq::EpisodeMonitor reference({5, 20, 0.7, 0.5});
+  int alerts = 0;
+  for (int q = 0; q < 10; ++q) {
+    auto o = output("r", "e", std::uint32_t(2 * q), 5, 0.2f * float(q), true, rng);
+    const auto expected = reference.push(2 * q, o.perturbed(), {5, H, D});
+    const auto out = tracker.on_policy_output(o);
+    ASSERT_TRUE(out.uncertainty);
+    EXPECT_EQ(out.uncertainty->perturbation().window(), expected.window);
+    EXPECT_EQ(out.uncertainty->perturbation().alert(), expected.alert);
+    alerts += int(out.alerts.size());
+    if (!out.alerts.empty()) {
+      EXPECT_EQ(int(out.alerts[0].step()), reference.first_alert_step());
+    }
+  }
+  EXPECT_EQ(alerts, 1);
+}
+
+TEST(Tracker, DeterministicHeadHasNoSamplingScore) {
+  UncertaintyTracker tracker({});
+  tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  std::mt19937_64 rng(2);
+  const auto out = tracker.on_policy_output(output("r", "e", 0, 3, 0.1f, false, rng));
+  ASSERT_TRUE(out.uncertainty);
+  EXPECT_TRUE(out.uncertainty->perturbation().valid());
+  EXPECT_FALSE(out.uncertainty->sampling().valid());
+  EXPECT_FALSE(tracker.has_thresholds());
+}
+
+TEST(Tracker, EndForgetsTheEpisodeAndLateOutputsAreUnknown) {
+  UncertaintyTracker tracker({});
+  std::mt19937_64 rng(3);
+  tracker.on_episode_event(event("r", "e1", topics::EPISODE_START));
+  EXPECT_TRUE(tracker.on_policy_output(output("r", "e1", 0, 2, 0.1f, true, rng)).uncertainty);
+  tracker.on_episode_event(event("r", "e1", topics::EPISODE_END));
+  EXPECT_EQ(tracker.open_episodes(), 0u);
+  const auto late = tracker.on_policy_output(output("r", "e1", 4, 2, 0.1f, true, rng));
+  EXPECT_EQ(late.dropped, DropReason::kUnknownEpisode);
+  // A new episode starts with a fresh window and step counter.
+  tracker.on_episode_event(event("r", "e2", topics::EPISODE_START));
+  const auto first = tracker.on_policy_output(output("r", "e2", 0, 2, 0.1f, true, rng));
+  ASSERT_TRUE(first.uncertainty);
+  EXPECT_EQ(first.uncertainty->query(), 0u);
+  EXPECT_EQ(first.uncertainty->perturbation().window(), first.uncertainty->perturbation().chunk());
+}
+
+TEST(Tracker, DropsAreCountedByReasonAndChangeNothingElse) {
+  UncertaintyTracker tracker({});
+  std::mt19937_64 rng(4);
+  tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  auto ok = tracker.on_policy_output(output("r", "e", 8, 2, 0.1f, true, rng));
+  ASSERT_TRUE(ok.uncertainty);
+  const double window = ok.uncertainty->perturbation().window();
+
+  auto bad_size = output("r", "e", 12, 2, 0.1f, true, rng);
+  bad_size.sampled().resize(3);
+  EXPECT_EQ(tracker.on_policy_output(bad_size).dropped, DropReason::kSizeMismatch);
+  auto inf = output("r", "e", 12, 2, 0.1f, true, rng);
+  inf.perturbed()[0] = INFINITY;
+  EXPECT_EQ(tracker.on_policy_output(inf).dropped, DropReason::kNonFinite);
+  EXPECT_EQ(tracker.on_policy_output(output("r", "e", 8, 2, 0.1f, true, rng)).dropped,
+            DropReason::kStepNotIncreasing);
+  auto zero_k = output("r", "e", 12, 2, 0.1f, true, rng);
+  zero_k.samples(0);
+  EXPECT_EQ(tracker.on_policy_output(zero_k).dropped, DropReason::kSizeMismatch);
+  auto malformed = event("", "e", topics::EPISODE_START);
+  EXPECT_EQ(tracker.on_episode_event(malformed), DropReason::kMalformedEvent);
+  EXPECT_EQ(tracker.dropped_total(), 5u);
+
+  // The episode's state is untouched: the next good query continues the same window.
+  const auto next = tracker.on_policy_output(output("r", "e", 12, 2, 0.0f, true, rng));
+  ASSERT_TRUE(next.uncertainty);
+  EXPECT_EQ(next.uncertainty->query(), 1u);
+  EXPECT_DOUBLE_EQ(next.uncertainty->perturbation().window(), window / 2);
+}
+
+TEST(Calibration, RoundTripsAndSelectsByMethodKSigmaAlpha) {
+  Calibration c;
+  c.model_id = "flow-v1";
+  c.thresholds = {{"perturbation", 5, 0.25, 5, 0.1, 0.02, 100},
+                  {"perturbation", 5, 0.25, 5, 0.05, 0.03, 100},
+                  {"sampling", 5, 0.0, 5, 0.1, 0.01, 100},
+                  {"perturbation", 2, 0.25, 5, 0.1, INFINITY, 3}};
+  const std::string path = temp_path("calibration.json");
+  save_calibration(c, path);
+  const Calibration back = load_calibration(path);
+  std::filesystem::remove(path);
+  ASSERT_EQ(back.thresholds.size(), 4u);
+  EXPECT_EQ(back.model_id, "flow-v1");
+  EXPECT_DOUBLE_EQ(back.find("perturbation", 5, 0.25, 0.05, "flow-v1")->delta, 0.03);
+  EXPECT_DOUBLE_EQ(back.find("sampling", 5, 0.9, 0.1, "")->delta, 0.01);  // sigma ignored
+  EXPECT_TRUE(std::isinf(back.find("perturbation", 2, 0.25, 0.1, "flow-v1")->delta));
+  EXPECT_FALSE(back.find("perturbation", 5, 0.5, 0.1, "flow-v1"));
+  EXPECT_FALSE(back.find("perturbation", 5, 0.25, 0.1, "other-model"));
+
+  // The tracker uses it: a threshold for K=5 sigma=0.25 alpha=0.1, none for K=3.
+  TrackerConfig config;
+  config.calibration = back;
+  UncertaintyTracker tracker(config);
+  tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  std::mt19937_64 rng(5);
+  auto o = output("r", "e", 0, 5, 0.1f, true, rng);
+  o.model_id("flow-v1");
+  const auto out = tracker.on_policy_output(o);
+  EXPECT_DOUBLE_EQ(out.uncertainty->perturbation().threshold(), 0.02);
+  EXPECT_DOUBLE_EQ(out.uncertainty->sampling().threshold(), 0.01);
+}
+
+TEST(Calibration, BadFilesNameTheFieldAndReason) {
+  const std::string path = temp_path("bad.json");
+  auto expect_error = [&](const std::string& text, const std::string& needle) {
+    std::ofstream(path) << text;
+    try {
+      load_calibration(path);
+      ADD_FAILURE() << "accepted: " << text;
+    } catch (const std::runtime_error& e) {
+      EXPECT_NE(std::string(e.what()).find(needle), std::string::npos) << e.what();
+    }
+  };
+  expect_error("{not json", "not valid JSON");
+  expect_error(R"({"format":"x","version":1,"thresholds":[]})", "format");
+  expect_error(R"({"format":"qualm-calibration","version":9,"thresholds":[]})", "version");
+  expect_error(R"({"format":"qualm-calibration","version":1,"thresholds":[{"method":"dropout"}]})",
+               "thresholds[0].method");
+  expect_error(
+      R"({"format":"qualm-calibration","version":1,"thresholds":[{"method":"sampling","K":5,"alpha":2,"delta":1}]})",
+      "thresholds[0].alpha");
+  expect_error(
+      R"({"format":"qualm-calibration","version":1,"thresholds":[{"method":"sampling","K":"five","alpha":0.1,"delta":1}]})",
+      "thresholds[0].K");
+  std::filesystem::remove(path);
+  EXPECT_THROW(load_calibration("/nonexistent/calibration.json"), std::runtime_error);
+}
+
+}  // namespace
+}  // namespace qualm::uncertainty
