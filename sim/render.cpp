@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <bit>
 #include <cmath>
+#include <limits>
 #include <map>
 #include <numbers>
 #include <stdexcept>
@@ -145,19 +146,31 @@ inline float value_noise(const Lattice& lat, float x, float y) {
   return top + ty * (bottom - top);
 }
 
+// Smooth 1-D value noise in [0, 1) with unit feature size (one lattice row).
+inline float smooth_noise_1d(const Lattice& lat, float x) {
+  const std::int32_t ix = ifloor(x);
+  float tx = x - static_cast<float>(ix);
+  tx = tx * tx * (3.f - 2.f * tx);
+  constexpr std::int32_t kMask = kLatticeSize * kLatticeSize - 1;
+  const float a = lat.values[ix & kMask], b = lat.values[(ix + 1) & kMask];
+  return a + tx * (b - a);
+}
+
 // The pattern's mix between color (0) and color2 (1) at face coordinates (u, v) and the
 // coordinate w along the face normal, all in units of pattern_scale.
-inline float pattern_mix(const Lattice& lat, Pattern pattern, float u, float v, float w) {
-  switch (pattern) {
+template <Pattern kPattern>
+inline float pattern_mix(const Lattice& lat, float u, float v, float w) {
+  switch (kPattern) {
     case Pattern::Checker:
       return static_cast<float>((ifloor(u) + ifloor(v)) & 1);
     case Pattern::Stripes:
       return fract(u) < 0.5f ? 0.f : 1.f;
     case Pattern::Wood: {
       // Rings across v, warped by low-frequency noise, plus fine streaks along the grain.
-      const float t = v + 0.9f * value_noise(lat, 0.35f * u + 3.1f * w, 0.6f * v);
+      const float warp = value_noise(lat, 0.35f * u + 3.1f * w, 0.6f * v);
+      const float t = v + 0.9f * warp;
       const float ring = std::abs(2.f * fract(t) - 1.f);
-      const float streak = value_noise(lat, 1.5f * u, 9.f * v + 5.3f * w);
+      const float streak = smooth_noise_1d(lat, 9.f * t + 5.3f * w);
       return std::clamp(0.75f * ring * ring + 0.35f * streak - 0.1f, 0.f, 1.f);
     }
     case Pattern::Noise:
@@ -183,7 +196,7 @@ struct Surface {
 // Rasterizes one triangle whose vertices have W >= near and lie inside the guard band.
 // Front faces (counter-clockwise seen from outside) stay counter-clockwise on screen; others
 // have a non-positive area here and are culled.
-template <bool kTextured>
+template <Pattern kPattern>
 void raster_triangle(const ClipVertex& v0, const ClipVertex& v1, const ClipVertex& v2,
                      const Surface& surface, const Frame& f, RenderStats& stats) {
   const float iw0 = 1.f / v0.W, iw1 = 1.f / v1.W, iw2 = 1.f / v2.W;
@@ -222,13 +235,12 @@ void raster_triangle(const ClipVertex& v0, const ClipVertex& v1, const ClipVerte
   for (int k = 0; k < 3; ++k)
     for (int c = 0; c < 3; ++c) {
       light[k][c] = v[k]->light[c] * iw[k];
-      obj[k][c] = kTextured ? v[k]->obj[c] * iw[k] : 0.f;
+      obj[k][c] = kPattern != Pattern::Solid ? v[k]->obj[c] * iw[k] : 0.f;
     }
 
   // Locals, not references: the byte stores below may alias anything, which would force
   // the compiler to reload every value reached through a pointer on every pixel.
   const Lattice& lat = lattice();
-  const Pattern pattern = surface.material->pattern;
   const float inv_scale = surface.inv_scale;
   const int au = surface.axis_u, av = surface.axis_v, aw = surface.axis_w;
   float base[3], delta[3];
@@ -239,6 +251,13 @@ void raster_triangle(const ClipVertex& v0, const ClipVertex& v1, const ClipVerte
   // Reciprocal edge slopes, for the span of each row inside all three edges.
   const float dx[3] = {dx0, dx1, dx2};
   const int last = xmax - xmin;
+  // Flat-lit triangles (box faces, cylinder caps: one normal) need no light interpolation;
+  // flat-lit solid ones are a single colour.
+  const bool flat =
+      std::equal(v0.light, v0.light + 3, v1.light) && std::equal(v0.light, v0.light + 3, v2.light);
+  const bool flat_solid = flat && kPattern == Pattern::Solid;
+  const float flat_light[3] = {v0.light[0], v0.light[1], v0.light[2]};
+  const std::uint8_t flat_rgb[3] = {to_u8(v0.light[0]), to_u8(v0.light[1]), to_u8(v0.light[2])};
   int written = 0;
   for (int y = ymin; y <= ymax; ++y, row0 += dy0, row1 += dy1, row2 += dy2) {
     // Columns k (from xmin) with b_i + k * dx_i >= 0 for all i, widened by one pixel on
@@ -264,21 +283,31 @@ void raster_triangle(const ClipVertex& v0, const ClipVertex& v1, const ClipVerte
       const float inv_w = b0 * iw0 + b1 * iw1 + b2 * iw2;
       if (inv_w <= depth[k]) continue;
       depth[k] = inv_w;
+      ++written;
+      if (flat_solid) {
+        rgb[3 * k] = flat_rgb[0];
+        rgb[3 * k + 1] = flat_rgb[1];
+        rgb[3 * k + 2] = flat_rgb[2];
+        continue;
+      }
       const float w = 1.f / inv_w;
       float c[3];
-      for (int j = 0; j < 3; ++j)
-        c[j] = (b0 * light[0][j] + b1 * light[1][j] + b2 * light[2][j]) * w;
-      if constexpr (kTextured) {
+      if (flat) {
+        for (int j = 0; j < 3; ++j) c[j] = flat_light[j];
+      } else {
+        for (int j = 0; j < 3; ++j)
+          c[j] = (b0 * light[0][j] + b1 * light[1][j] + b2 * light[2][j]) * w;
+      }
+      if constexpr (kPattern != Pattern::Solid) {
         float p[3];
         const float ws = w * inv_scale;
         for (int j = 0; j < 3; ++j) p[j] = (b0 * obj[0][j] + b1 * obj[1][j] + b2 * obj[2][j]) * ws;
-        const float t = pattern_mix(lat, pattern, p[au], p[av], p[aw]);
+        const float t = pattern_mix<kPattern>(lat, p[au], p[av], p[aw]);
         for (int j = 0; j < 3; ++j) c[j] *= base[j] + t * delta[j];
       }
       rgb[3 * k] = to_u8(c[0]);
       rgb[3 * k + 1] = to_u8(c[1]);
       rgb[3 * k + 2] = to_u8(c[2]);
-      ++written;
     }
   }
   stats.pixels_written += written;
@@ -408,10 +437,12 @@ void Renderer::render(std::span<const RenderItem> items, const Camera& camera,
 
   // Front to back, so the depth test rejects hidden pixels before they are shaded.
   s.order.clear();
-  for (std::size_t i = 0; i < items.size(); ++i)
-    s.order.emplace_back(
-        view_projection.row(2).head<3>().dot(items[i].pose.translation()) + view_projection(2, 3),
-        static_cast<int>(i));
+  for (std::size_t i = 0; i < items.size(); ++i) {
+    float depth =
+        view_projection.row(2).head<3>().dot(items[i].pose.translation()) + view_projection(2, 3);
+    if (!std::isfinite(depth)) depth = std::numeric_limits<float>::max();  // keeps sort valid
+    s.order.emplace_back(depth, static_cast<int>(i));
+  }
   std::sort(s.order.begin(), s.order.end());
 
   for (const auto& [unused_depth, index] : s.order) {
@@ -460,10 +491,18 @@ void Renderer::render(std::span<const RenderItem> items, const Camera& camera,
         surface.axis_v = surface.axis_w == 2 ? 1 : 2;
       }
       const auto draw = [&](const ClipVertex& p, const ClipVertex& q, const ClipVertex& r) {
-        if (textured)
-          raster_triangle<true>(p, q, r, surface, frame, s.stats);
-        else
-          raster_triangle<false>(p, q, r, surface, frame, s.stats);
+        switch (material.pattern) {
+          case Pattern::Solid:
+            return raster_triangle<Pattern::Solid>(p, q, r, surface, frame, s.stats);
+          case Pattern::Checker:
+            return raster_triangle<Pattern::Checker>(p, q, r, surface, frame, s.stats);
+          case Pattern::Wood:
+            return raster_triangle<Pattern::Wood>(p, q, r, surface, frame, s.stats);
+          case Pattern::Stripes:
+            return raster_triangle<Pattern::Stripes>(p, q, r, surface, frame, s.stats);
+          case Pattern::Noise:
+            return raster_triangle<Pattern::Noise>(p, q, r, surface, frame, s.stats);
+        }
       };
       const unsigned crossing =
           s.guard_codes[tri[0]] | s.guard_codes[tri[1]] | s.guard_codes[tri[2]];

@@ -105,7 +105,9 @@ class Renderer {
 
   /// Draws items as seen by camera into out (resized to camera.width x camera.height).
   /// Throws std::invalid_argument if the camera's size is not in [1, 4096], its fov is not
-  /// in (0, 180), near_clip <= 0, or eye == target.
+  /// in (0, 180), near_clip <= 0, or eye == target, and if an item's used size components
+  /// are not positive (a capsule's half height may be 0). Items with non-finite poses draw
+  /// nothing.
   void render(std::span<const RenderItem> items, const Camera& camera, const Lighting& lighting,
               Rgb8Image& out);
 

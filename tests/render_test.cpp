@@ -3,6 +3,7 @@
 
 #include <cmath>
 #include <cstdlib>
+#include <limits>
 #include <map>
 #include <numbers>
 #include <tuple>
@@ -405,7 +406,21 @@ TEST(Render, ImageAxesFollowTheCamera) {
   expect_pixel_near(img, 32, 32 - 17, (light.ambient + light.intensity) * Eigen::Vector3f(0, 0, 1));
 }
 
-TEST(Render, RejectsInvalidCameras) {
+TEST(Render, NonFinitePoseDrawsNothingAndSparesTheRest) {
+  const Eigen::Vector3f red{0.6f, 0.1f, 0.1f};
+  std::vector<RenderItem> items{box({0.1f, 0.1f, 0.1f}, {0.f, 0.f, 0.f}, red)};
+  Renderer renderer;
+  Rgb8Image clean, with_nan;
+  renderer.render(items, front_camera(), head_on_light(), clean);
+  RenderItem broken = box({0.1f, 0.1f, 0.1f}, {0.f, -0.5f, 0.f}, {0.f, 1.f, 0.f});
+  broken.pose.translation().x() = std::numeric_limits<float>::quiet_NaN();
+  items.insert(items.begin(), broken);
+  items.push_back(broken);
+  renderer.render(items, front_camera(), head_on_light(), with_nan);
+  EXPECT_EQ(clean.pixels, with_nan.pixels);
+}
+
+TEST(Render, RejectsInvalidCamerasAndSizes) {
   Renderer renderer;
   Rgb8Image img;
   Camera cam;
@@ -418,6 +433,9 @@ TEST(Render, RejectsInvalidCameras) {
   cam.fov_y_deg = 180.f;
   EXPECT_THROW(renderer.render({}, cam, Lighting{}, img), std::invalid_argument);
   EXPECT_THROW(img.at(-1, 0), std::out_of_range);
+  const RenderItem flat = box({0.1f, 0.f, 0.1f}, {0.f, 0.f, 0.f}, {1.f, 1.f, 1.f});
+  EXPECT_THROW(renderer.render(std::span(&flat, 1), Camera{}, Lighting{}, img),
+               std::invalid_argument);
 }
 
 TEST(Render, NonSquareImagesKeepSquarePixels) {
