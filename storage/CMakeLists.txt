@@ -1,0 +1,3 @@
+find_package(SQLite3 REQUIRED)
+qualm_library(storage SOURCES status.cpp database.cpp writer.cpp query.cpp
+              DEPS SQLite::SQLite3 qualm::uq nlohmann_json::nlohmann_json Threads::Threads)
