@@ -1,0 +1,272 @@
+// Layer forward/backward pairs over Eigen maps (see layers.hpp for the contracts).
+#include "model/eigen.hpp"
+//
+#include "model/layers.hpp"
+
+#include <cmath>
+#include <cstring>
+
+namespace qualm::model {
+
+using detail::CMapR;
+using detail::CMapV;
+using detail::CStrideMap;
+using detail::MapR;
+using detail::MapV;
+using detail::MatR;
+using detail::StrideMap;
+
+// ---- linear ------------------------------------------------------------------------------
+template <class T>
+void linear_forward(T* out, const T* in, const T* W, const T* b, int N, int I, int O) {
+  MapR<T> y(out, N, O);
+  y.noalias() = CMapR<T>(in, N, I) * CMapR<T>(W, I, O);
+  if (b) y.rowwise() += CMapV<T>(b, O);
+}
+
+template <class T>
+void linear_backward(T* din, T* dW, T* db, const T* dout, const T* in, const T* W, int N, int I,
+                     int O) {
+  CMapR<T> dy(dout, N, O);
+  if (din) MapR<T>(din, N, I).noalias() += dy * CMapR<T>(W, I, O).transpose();
+  if (dW) MapR<T>(dW, I, O).noalias() += CMapR<T>(in, N, I).transpose() * dy;
+  if (db) MapV<T>(db, O) += dy.colwise().sum();
+}
+
+// ---- LayerNorm ---------------------------------------------------------------------------
+template <class T>
+void layernorm_forward(T* out, T* mean, T* rstd, const T* in, const T* gamma, const T* beta, int N,
+                       int D) {
+  const T eps = T(1e-5);
+  CMapV<T> g(gamma, D), be(beta, D);
+  for (int n = 0; n < N; ++n) {
+    CMapV<T> x(in + std::int64_t(n) * D, D);
+    const T m = x.mean();
+    const T var = (x.array() - m).square().mean();
+    const T r = T(1) / std::sqrt(var + eps);
+    MapV<T>(out + std::int64_t(n) * D, D) = ((x.array() - m) * r * g.array() + be.array()).matrix();
+    mean[n] = m;
+    rstd[n] = r;
+  }
+}
+
+template <class T>
+void layernorm_backward(T* din, T* dgamma, T* dbeta, const T* dout, const T* in, const T* mean,
+                        const T* rstd, const T* gamma, int N, int D) {
+  CMapV<T> g(gamma, D);
+  for (int n = 0; n < N; ++n) {
+    CMapV<T> x(in + std::int64_t(n) * D, D);
+    CMapV<T> dy(dout + std::int64_t(n) * D, D);
+    const auto norm = ((x.array() - mean[n]) * rstd[n]).eval();
+    const auto dnorm = (dy.array() * g.array()).eval();
+    if (dbeta) MapV<T>(dbeta, D).array() += dy.array();
+    if (dgamma) MapV<T>(dgamma, D).array() += norm * dy.array();
+    if (din) {
+      const T dnorm_mean = dnorm.mean();
+      const T dnorm_norm_mean = (dnorm * norm).mean();
+      MapV<T>(din + std::int64_t(n) * D, D).array() +=
+          (dnorm - dnorm_mean - norm * dnorm_norm_mean) * rstd[n];
+    }
+  }
+}
+
+// ---- GELU (tanh approximation, as GPT-2 and llm.c) ----------------------------------------
+template <class T>
+void gelu_forward(T* out, const T* in, std::int64_t n) {
+  const T s = T(0.7978845608028654);  // sqrt(2/pi)
+  Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>> x(in, n);
+  Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>> y(out, n);
+  y = T(0.5) * x * (T(1) + (s * (x + T(0.044715) * x.cube())).tanh());
+}
+
+template <class T>
+void gelu_backward(T* din, const T* in, const T* dout, std::int64_t n) {
+  const T s = T(0.7978845608028654);
+  Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>> x(in, n), dy(dout, n);
+  Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>> dx(din, n);
+  const auto th = (s * (x + T(0.044715) * x.cube())).tanh().eval();
+  const auto sech2 = (T(1) - th.square()).eval();
+  dx +=
+      dy * (T(0.5) * (T(1) + th) + T(0.5) * x * sech2 * s * (T(1) + T(3 * 0.044715) * x.square()));
+}
+
+// ---- attention ---------------------------------------------------------------------------
+template <class T>
+void attention_forward(T* out, T* att, const T* q, const T* k, const T* v,
+                       const AttentionShape& s) {
+  const int hd = s.D / s.NH;
+  const int ldq = s.ldq ? s.ldq : s.D, ldk = s.ldk ? s.ldk : s.D, ldv = s.ldv ? s.ldv : s.D;
+  const T scale = T(1) / std::sqrt(T(hd));
+  const int pairs = s.B * s.NH;
+#pragma omp parallel for schedule(static) if (std::int64_t(pairs) * s.Tq * s.Tk * hd > 65536)
+  for (int bh = 0; bh < pairs; ++bh) {
+    const int b = bh / s.NH, h = bh % s.NH;
+    const int m = s.kv_map ? s.kv_map[b] : b;
+    CStrideMap<T> Q(q + std::int64_t(b) * s.Tq * ldq + h * hd, s.Tq, hd, Eigen::OuterStride<>(ldq));
+    CStrideMap<T> K(k + std::int64_t(m) * s.Tk * ldk + h * hd, s.Tk, hd, Eigen::OuterStride<>(ldk));
+    CStrideMap<T> V(v + std::int64_t(m) * s.Tk * ldv + h * hd, s.Tk, hd, Eigen::OuterStride<>(ldv));
+    MapR<T> P(att + std::int64_t(bh) * s.Tq * s.Tk, s.Tq, s.Tk);
+    P.noalias() = (Q * K.transpose()) * scale;
+    for (int i = 0; i < s.Tq; ++i) {
+      auto row = P.row(i).array();
+      row = (row - row.maxCoeff()).exp();
+      row /= row.sum();
+    }
+    StrideMap<T> O(out + std::int64_t(b) * s.Tq * s.D + h * hd, s.Tq, hd,
+                   Eigen::OuterStride<>(s.D));
+    O.noalias() = P * V;
+  }
+}
+
+template <class T>
+void attention_backward(T* dq, T* dk, T* dv, const T* dout, const T* att, const T* q, const T* k,
+                        const T* v, const AttentionShape& s) {
+  const int hd = s.D / s.NH;
+  const int ldq = s.ldq ? s.ldq : s.D, ldk = s.ldk ? s.ldk : s.D, ldv = s.ldv ? s.ldv : s.D;
+  const T scale = T(1) / std::sqrt(T(hd));
+  // Heads write disjoint column slices of dq/dk/dv, so they run in parallel; batch
+  // elements may share a memory sequence (kv_map) and therefore run in order.
+#pragma omp parallel for schedule(static) if (std::int64_t(s.B) * s.Tq * s.Tk * s.D > 65536)
+  for (int h = 0; h < s.NH; ++h) {
+    MatR<T> dP(s.Tq, s.Tk);
+    for (int b = 0; b < s.B; ++b) {
+      const int m = s.kv_map ? s.kv_map[b] : b;
+      const int bh = b * s.NH + h;
+      CStrideMap<T> Q(q + std::int64_t(b) * s.Tq * ldq + h * hd, s.Tq, hd,
+                      Eigen::OuterStride<>(ldq));
+      CStrideMap<T> K(k + std::int64_t(m) * s.Tk * ldk + h * hd, s.Tk, hd,
+                      Eigen::OuterStride<>(ldk));
+      CStrideMap<T> V(v + std::int64_t(m) * s.Tk * ldv + h * hd, s.Tk, hd,
+                      Eigen::OuterStride<>(ldv));
+      CMapR<T> P(att + std::int64_t(bh) * s.Tq * s.Tk, s.Tq, s.Tk);
+      CStrideMap<T> dO(dout + std::int64_t(b) * s.Tq * s.D + h * hd, s.Tq, hd,
+                       Eigen::OuterStride<>(s.D));
+      dP.noalias() = dO * V.transpose();
+      if (dv) {
+        StrideMap<T> dV(dv + std::int64_t(m) * s.Tk * ldv + h * hd, s.Tk, hd,
+                        Eigen::OuterStride<>(ldv));
+        dV.noalias() += P.transpose() * dO;
+      }
+      // softmax backward: dS = P ⊙ (dP − rowsum(dP ⊙ P))
+      for (int i = 0; i < s.Tq; ++i) {
+        const T dot = (dP.row(i).array() * P.row(i).array()).sum();
+        dP.row(i).array() = P.row(i).array() * (dP.row(i).array() - dot) * scale;
+      }
+      if (dq) {
+        StrideMap<T> dQ(dq + std::int64_t(b) * s.Tq * ldq + h * hd, s.Tq, hd,
+                        Eigen::OuterStride<>(ldq));
+        dQ.noalias() += dP * K;
+      }
+      if (dk) {
+        StrideMap<T> dK(dk + std::int64_t(m) * s.Tk * ldk + h * hd, s.Tk, hd,
+                        Eigen::OuterStride<>(ldk));
+        dK.noalias() += dP.transpose() * Q;
+      }
+    }
+  }
+}
+
+// ---- embeddings and positions ------------------------------------------------------------
+template <class T>
+void embedding_forward(T* out, const std::int32_t* ids, const T* table, int N, int D) {
+  for (int n = 0; n < N; ++n)
+    std::memcpy(out + std::int64_t(n) * D, table + std::int64_t(ids[n]) * D, sizeof(T) * D);
+}
+
+template <class T>
+void embedding_backward(T* dtable, const std::int32_t* ids, const T* dout, int N, int D) {
+  for (int n = 0; n < N; ++n)
+    MapV<T>(dtable + std::int64_t(ids[n]) * D, D) += CMapV<T>(dout + std::int64_t(n) * D, D);
+}
+
+template <class T>
+void positions_forward(T* x, const T* pos, int B, int Tn, int D) {
+  CMapR<T> P(pos, Tn, D);
+  for (int b = 0; b < B; ++b) MapR<T>(x + std::int64_t(b) * Tn * D, Tn, D) += P;
+}
+
+template <class T>
+void positions_backward(T* dpos, const T* dx, int B, int Tn, int D) {
+  MapR<T> dP(dpos, Tn, D);
+  for (int b = 0; b < B; ++b) dP += CMapR<T>(dx + std::int64_t(b) * Tn * D, Tn, D);
+}
+
+// ---- patch embedding ---------------------------------------------------------------------
+template <class T>
+void patchify(T* patches, const std::uint8_t* image, int H, int W, int p) {
+  const int pw = W / p, ph = H / p, pd = p * p * 3;
+  for (int py = 0; py < ph; ++py)
+    for (int px = 0; px < pw; ++px) {
+      T* dst = patches + std::int64_t(py * pw + px) * pd;
+      for (int y = 0; y < p; ++y) {
+        const std::uint8_t* src = image + (std::int64_t(py * p + y) * W + px * p) * 3;
+        for (int i = 0; i < p * 3; ++i) *dst++ = T(src[i]) * T(2.0 / 255.0) - T(1);
+      }
+    }
+}
+
+template <class T>
+void patch_embed_forward(T* out, const T* patches, const T* W, const T* b, int N, int patch_dim,
+                         int D) {
+  linear_forward(out, patches, W, b, N, patch_dim, D);
+}
+
+template <class T>
+void patch_embed_backward(T* dW, T* db, const T* dout, const T* patches, int N, int patch_dim,
+                          int D) {
+  linear_backward<T>(nullptr, dW, db, dout, patches, nullptr, N, patch_dim, D);
+}
+
+// ---- MLP ---------------------------------------------------------------------------------
+template <class T>
+void mlp_forward(T* out, T* h, T* g, const T* in, const MlpParams<T>& p, int N, int D, int F) {
+  linear_forward(h, in, p.w1, p.b1, N, D, F);
+  gelu_forward(g, h, std::int64_t(N) * F);
+  linear_forward(out, g, p.w2, p.b2, N, F, D);
+}
+
+template <class T>
+void mlp_backward(T* din, const MlpGrads<T>& dp, const T* dout, const T* in, const T* h, const T* g,
+                  const MlpParams<T>& p, T* dscratch, int N, int D, int F) {
+  const std::int64_t n = std::int64_t(N) * F;
+  std::memset(dscratch, 0, sizeof(T) * n);
+  linear_backward(dscratch, dp.w2, dp.b2, dout, g, p.w2, N, F, D);  // dscratch = dg
+  // dh = gelu'(h) ⊙ dg, computed in place: gelu_backward accumulates into its output, so
+  // route through a copy-free trick: dh = dg * gelu'(h) = gelu_backward(0, h, dg).
+  {
+    const T s = T(0.7978845608028654);
+    Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>> x(h, n);
+    Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>> d(dscratch, n);
+    const auto th = (s * (x + T(0.044715) * x.cube())).tanh();
+    d *= T(0.5) * (T(1) + th) +
+         T(0.5) * x * (T(1) - th.square()) * s * (T(1) + T(3 * 0.044715) * x.square());
+  }
+  linear_backward(din, dp.w1, dp.b1, dscratch, in, p.w1, N, D, F);
+}
+
+#define QUALM_INSTANTIATE(T)                                                                       \
+  template void linear_forward<T>(T*, const T*, const T*, const T*, int, int, int);                \
+  template void linear_backward<T>(T*, T*, T*, const T*, const T*, const T*, int, int, int);       \
+  template void layernorm_forward<T>(T*, T*, T*, const T*, const T*, const T*, int, int);          \
+  template void layernorm_backward<T>(T*, T*, T*, const T*, const T*, const T*, const T*,          \
+                                      const T*, int, int);                                         \
+  template void gelu_forward<T>(T*, const T*, std::int64_t);                                       \
+  template void gelu_backward<T>(T*, const T*, const T*, std::int64_t);                            \
+  template void attention_forward<T>(T*, T*, const T*, const T*, const T*, const AttentionShape&); \
+  template void attention_backward<T>(T*, T*, T*, const T*, const T*, const T*, const T*,          \
+                                      const T*, const AttentionShape&);                            \
+  template void embedding_forward<T>(T*, const std::int32_t*, const T*, int, int);                 \
+  template void embedding_backward<T>(T*, const std::int32_t*, const T*, int, int);                \
+  template void positions_forward<T>(T*, const T*, int, int, int);                                 \
+  template void positions_backward<T>(T*, const T*, int, int, int);                                \
+  template void patchify<T>(T*, const std::uint8_t*, int, int, int);                               \
+  template void patch_embed_forward<T>(T*, const T*, const T*, const T*, int, int, int);           \
+  template void patch_embed_backward<T>(T*, T*, const T*, const T*, int, int, int);                \
+  template void mlp_forward<T>(T*, T*, T*, const T*, const MlpParams<T>&, int, int, int);          \
+  template void mlp_backward<T>(T*, const MlpGrads<T>&, const T*, const T*, const T*, const T*,    \
+                                const MlpParams<T>&, T*, int, int, int);
+
+QUALM_INSTANTIATE(float)
+QUALM_INSTANTIATE(double)
+
+}  // namespace qualm::model

@@ -1,0 +1,821 @@
+// The reference VLA's graph: backbone and heads, forward and backward, and the batched
+// uncertainty query. See vla.hpp for the architecture and the randomness contract.
+#include "model/eigen.hpp"
+//
+#include "model/vla.hpp"
+
+#include "model/layers.hpp"
+#include "model/rng.hpp"
+
+#include <cmath>
+#include <cstring>
+#include <map>
+#include <stdexcept>
+
+namespace qualm::model {
+
+Head parse_head(const std::string& name) {
+  if (name == "flow") return Head::flow;
+  if (name == "l1") return Head::l1;
+  throw std::invalid_argument("unknown head '" + name + "' (expected flow or l1)");
+}
+const char* head_name(Head h) { return h == Head::flow ? "flow" : "l1"; }
+
+template <class T>
+void time_features(T* out, T t, int time_dim) {
+  const int half = time_dim / 2;
+  for (int i = 0; i < half; ++i) {
+    const double f = std::exp(std::log(1000.0) * (half > 1 ? double(i) / (half - 1) : 0.0));
+    out[i] = T(std::sin(double(t) * f));
+    out[half + i] = T(std::cos(double(t) * f));
+  }
+}
+template void time_features<float>(float*, float, int);
+template void time_features<double>(double*, double, int);
+
+namespace {
+
+using detail::CMapR;
+using detail::MapR;
+
+// ---- parameter index: offsets of every tensor, resolved once by name ----------------------
+struct Lin {
+  std::int64_t w = -1, b = -1;
+};
+struct Ln {
+  std::int64_t g = -1, b = -1;
+};
+struct BBlock {
+  Ln ln1;
+  Lin qkv, proj;
+  Ln ln2;
+  Lin fc1, fc2;
+};
+struct HBlock {
+  Ln ln1;
+  Lin sa_qkv, sa_proj;
+  Ln ln2;
+  Lin ca_q, ca_kv, ca_proj;
+  Ln ln3;
+  Lin fc1, fc2;
+};
+struct HeadIx {
+  bool present = false, flow = false;
+  Lin action_in, time;       // flow only
+  std::int64_t tokens = -1;  // flow.pos or l1.queries [H, D]
+  std::vector<HBlock> blocks;
+  Ln ln_f;
+  Lin out;
+};
+struct Index {
+  Lin patch, proprio;
+  std::int64_t word = -1, pos = -1;
+  std::vector<BBlock> blocks;
+  Ln ln_f;
+  HeadIx flow, l1;
+};
+
+Index build_index(const ModelConfig& c, const std::vector<TensorInfo>& layout) {
+  std::map<std::string, std::int64_t> off;
+  for (const auto& t : layout) off[t.name] = t.offset;
+  auto at = [&](const std::string& n) {
+    auto it = off.find(n);
+    if (it == off.end()) throw std::runtime_error("parameter layout lacks tensor '" + n + "'");
+    return it->second;
+  };
+  auto lin = [&](const std::string& p) { return Lin{at(p + ".w"), at(p + ".b")}; };
+  auto ln = [&](const std::string& p) { return Ln{at(p + ".g"), at(p + ".b")}; };
+  Index ix;
+  ix.patch = lin("patch");
+  ix.proprio = lin("proprio");
+  ix.word = at("word.emb");
+  ix.pos = at("pos");
+  for (int l = 0; l < c.layers; ++l) {
+    const std::string p = "backbone." + std::to_string(l);
+    ix.blocks.push_back({ln(p + ".ln1"), lin(p + ".attn.qkv"), lin(p + ".attn.proj"),
+                         ln(p + ".ln2"), lin(p + ".mlp.fc1"), lin(p + ".mlp.fc2")});
+  }
+  ix.ln_f = ln("backbone.ln_f");
+  auto head = [&](const std::string& h, bool flow) {
+    HeadIx hx;
+    hx.present = true;
+    hx.flow = flow;
+    if (flow) {
+      hx.action_in = lin(h + ".action_in");
+      hx.time = lin(h + ".time");
+      hx.tokens = at(h + ".pos");
+    } else {
+      hx.tokens = at(h + ".queries");
+    }
+    for (int j = 0; j < c.head_layers; ++j) {
+      const std::string p = h + "." + std::to_string(j);
+      hx.blocks.push_back({ln(p + ".ln1"), lin(p + ".sa.qkv"), lin(p + ".sa.proj"), ln(p + ".ln2"),
+                           lin(p + ".ca.q"), lin(p + ".ca.kv"), lin(p + ".ca.proj"), ln(p + ".ln3"),
+                           lin(p + ".mlp.fc1"), lin(p + ".mlp.fc2")});
+    }
+    hx.ln_f = ln(h + ".ln_f");
+    hx.out = lin(h + ".out");
+    return hx;
+  };
+  if (c.flow_head) ix.flow = head("flow", true);
+  if (c.l1_head) ix.l1 = head("l1", false);
+  return ix;
+}
+
+template <class T>
+using V = AlignedVector<T>;
+
+template <class T>
+void zero(V<T>& v, std::size_t n) {
+  std::memset(v.data(), 0, sizeof(T) * n);
+}
+template <class T>
+void add_to(T* dst, const T* src, std::int64_t n) {
+  Eigen::Map<Eigen::Array<T, Eigen::Dynamic, 1>>(dst, n) +=
+      Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>>(src, n);
+}
+
+// Perturbation of the backbone, per sequence: sample[b] is the perturbation sample k of
+// sequence b, or -1 for an unperturbed sequence.
+struct Perturb {
+  const int* sample = nullptr;
+  int l0 = 0, l1 = 0;            // perturbed layers [l0, l1)
+  const float* eps = nullptr;    // [K, l1-l0, T, F]
+  const float* w2eps = nullptr;  // [K, l1-l0, T, D]
+  bool direct = false;
+};
+
+template <class T>
+struct BlockActs {
+  V<T> ln1, ln1_m, ln1_r, qkv, att, ao, x1, ln2, ln2_m, ln2_r, h, g, out;
+};
+
+template <class T>
+struct HBlockActs {
+  V<T> ln1, ln1_m, ln1_r, qkv, att, ao, z1, ln2, ln2_m, ln2_r, q, kv, catt, cao, z2, ln3, ln3_m,
+      ln3_r, h, g, out;
+};
+
+template <class T>
+struct HeadWs {
+  V<T> tfeat, tpre, temb, z0;
+  std::vector<HBlockActs<T>> blocks;
+  V<T> zf, zf_m, zf_r, out;
+  // backward
+  V<T> dz, dz1, dln, dao, dqkv, dq, dkv, dhid, dtemb, dtpre;
+};
+
+// The network and its activation buffers for up to maxB backbone sequences and maxBh
+// chunks per head. All buffers are allocated here, none in forward passes.
+template <class T>
+struct Net {
+  const ModelConfig c;
+  Index ix;
+  int maxB, maxBh, maxBm;
+  bool train;
+  int D, Tn, CP, Lw, F, NH, H, d, Fh, Dt, pd;
+
+  V<T> patch_out, word_out, prop_out, x0;
+  std::vector<BlockActs<T>> blocks;
+  V<T> mem, mem_m, mem_r;
+  V<T> dmem, dx, dx1, dln, dao, dqkv, dhid, dgather;
+  HeadWs<T> flow_ws, l1_ws;
+  const Observer* cb = nullptr;
+
+  Net(const ModelConfig& cfg, const std::vector<TensorInfo>& layout, int max_b, int max_bh,
+      int max_bm, bool training)
+      : c(cfg),
+        ix(build_index(cfg, layout)),
+        maxB(max_b),
+        maxBh(max_bh),
+        maxBm(max_bm),
+        train(training) {
+    D = c.width, Tn = c.tokens(), CP = c.cameras * c.patches_per_camera(), Lw = c.max_words;
+    F = c.mlp, NH = c.heads, H = c.horizon, d = c.action_dim, Fh = c.head_mlp, Dt = c.time_dim;
+    pd = c.patch_dim();
+    const std::size_t N = std::size_t(maxB) * Tn;
+    patch_out.resize(std::size_t(maxB) * CP * D);
+    word_out.resize(std::size_t(maxB) * Lw * D);
+    prop_out.resize(std::size_t(maxB) * D);
+    x0.resize(N * D);
+    blocks.resize(c.layers);
+    for (auto& a : blocks) {
+      for (V<T>* v : {&a.ln1, &a.ao, &a.x1, &a.ln2, &a.out}) v->resize(N * D);
+      for (V<T>* v : {&a.ln1_m, &a.ln1_r, &a.ln2_m, &a.ln2_r}) v->resize(N);
+      a.qkv.resize(N * 3 * D);
+      a.att.resize(std::size_t(maxB) * NH * Tn * Tn);
+      a.h.resize(N * F);
+      a.g.resize(N * F);
+    }
+    mem.resize(N * D);
+    mem_m.resize(N);
+    mem_r.resize(N);
+    if (train) {
+      for (V<T>* v : {&dmem, &dx, &dx1, &dln, &dao, &dgather}) v->resize(N * D);
+      dqkv.resize(N * 3 * D);
+      dhid.resize(N * F);
+    }
+    if (c.flow_head) alloc_head(flow_ws, true);
+    if (c.l1_head) alloc_head(l1_ws, false);
+  }
+
+  void alloc_head(HeadWs<T>& w, bool flow) {
+    const std::size_t Nh = std::size_t(maxBh) * H, Nm = std::size_t(maxBm) * Tn;
+    if (flow) {
+      w.tfeat.resize(std::size_t(maxBh) * Dt);
+      w.tpre.resize(std::size_t(maxBh) * D);
+      w.temb.resize(std::size_t(maxBh) * D);
+    }
+    w.z0.resize(Nh * D);
+    w.blocks.resize(c.head_layers);
+    for (auto& a : w.blocks) {
+      for (V<T>* v : {&a.ln1, &a.ao, &a.z1, &a.ln2, &a.q, &a.cao, &a.z2, &a.ln3, &a.out})
+        v->resize(Nh * D);
+      for (V<T>* v : {&a.ln1_m, &a.ln1_r, &a.ln2_m, &a.ln2_r, &a.ln3_m, &a.ln3_r}) v->resize(Nh);
+      a.qkv.resize(Nh * 3 * D);
+      a.att.resize(std::size_t(maxBh) * NH * H * H);
+      a.kv.resize(Nm * 2 * D);
+      a.catt.resize(std::size_t(maxBh) * NH * H * Tn);
+      a.h.resize(Nh * Fh);
+      a.g.resize(Nh * Fh);
+    }
+    w.zf.resize(Nh * D);
+    w.zf_m.resize(Nh);
+    w.zf_r.resize(Nh);
+    w.out.resize(Nh * d);
+    if (train) {
+      for (V<T>* v : {&w.dz, &w.dz1, &w.dln, &w.dao, &w.dq}) v->resize(Nh * D);
+      w.dqkv.resize(Nh * 3 * D);
+      w.dkv.resize(Nm * 2 * D);
+      w.dhid.resize(Nh * Fh);
+      w.dtemb.resize(std::size_t(maxBh) * D);
+      w.dtpre.resize(std::size_t(maxBh) * D);
+    }
+  }
+
+  void observe(const char* name, int layer, const T* data, int rows, int cols) const {
+    if constexpr (std::is_same_v<T, float>) {
+      if (cb && *cb) (*cb)(name, layer, data, rows, cols);
+    }
+  }
+
+  // Embeds B observations into x0 [B·Tn, D].
+  void embed(const T* P, int B, const T* patches, const std::int32_t* words, const T* proprio) {
+    patch_embed_forward(patch_out.data(), patches, P + ix.patch.w, P + ix.patch.b, B * CP, pd, D);
+    embedding_forward(word_out.data(), words, P + ix.word, B * Lw, D);
+    linear_forward(prop_out.data(), proprio, P + ix.proprio.w, P + ix.proprio.b, B, c.proprio_dim,
+                   D);
+    for (int b = 0; b < B; ++b) {
+      T* xb = x0.data() + std::size_t(b) * Tn * D;
+      std::memcpy(xb, patch_out.data() + std::size_t(b) * CP * D, sizeof(T) * CP * D);
+      std::memcpy(xb + std::size_t(CP) * D, word_out.data() + std::size_t(b) * Lw * D,
+                  sizeof(T) * Lw * D);
+      std::memcpy(xb + std::size_t(CP + Lw) * D, prop_out.data() + std::size_t(b) * D,
+                  sizeof(T) * D);
+    }
+    positions_forward(x0.data(), P + ix.pos, B, Tn, D);
+  }
+
+  // Backbone over B sequences whose embeddings are in x0. With `replicate` (inference),
+  // x0 holds one observation that all B sequences share: layers below `shared_until` run
+  // for sequence 0 only and are then copied to all B (the sequences differ only from the
+  // first perturbed layer on).
+  void backbone(const T* P, int B, bool replicate, int shared_until, const Perturb* pert) {
+    const std::int64_t rowsz = std::int64_t(Tn) * D;
+    if (!replicate) shared_until = 0;
+    if (replicate && shared_until <= 0)
+      for (int b = 1; b < B; ++b) std::memcpy(x0.data() + b * rowsz, x0.data(), sizeof(T) * rowsz);
+    observe("inp_embd", -1, x0.data(), B * Tn, D);
+    for (int l = 0; l < c.layers; ++l) {
+      const int nb = l < shared_until ? 1 : B;
+      const int N = nb * Tn;
+      const BBlock& w = ix.blocks[l];
+      BlockActs<T>& a = blocks[l];
+      const T* xin = l ? blocks[l - 1].out.data() : x0.data();
+      layernorm_forward(a.ln1.data(), a.ln1_m.data(), a.ln1_r.data(), xin, P + w.ln1.g, P + w.ln1.b,
+                        N, D);
+      linear_forward(a.qkv.data(), a.ln1.data(), P + w.qkv.w, P + w.qkv.b, N, D, 3 * D);
+      AttentionShape s{nb, Tn, Tn, D, NH, 3 * D, 3 * D, 3 * D, nullptr};
+      attention_forward(a.ao.data(), a.att.data(), a.qkv.data(), a.qkv.data() + D,
+                        a.qkv.data() + 2 * D, s);
+      linear_forward(a.x1.data(), a.ao.data(), P + w.proj.w, P + w.proj.b, N, D, D);
+      add_to(a.x1.data(), xin, std::int64_t(N) * D);
+      layernorm_forward(a.ln2.data(), a.ln2_m.data(), a.ln2_r.data(), a.x1.data(), P + w.ln2.g,
+                        P + w.ln2.b, N, D);
+      linear_forward(a.h.data(), a.ln2.data(), P + w.fc1.w, P + w.fc1.b, N, D, F);
+      gelu_forward(a.g.data(), a.h.data(), std::int64_t(N) * F);
+      observe("backbone.mlp.hidden", l, a.g.data(), N, F);
+      const bool site = pert && l >= pert->l0 && l < pert->l1;
+      const int nl = pert ? pert->l1 - pert->l0 : 0;
+      if constexpr (std::is_same_v<T, float>) {
+        if (site && pert->direct)
+          for (int b = 0; b < nb; ++b)
+            if (pert->sample[b] >= 0)
+              add_to(a.g.data() + std::int64_t(b) * Tn * F,
+                     pert->eps + (std::int64_t(pert->sample[b]) * nl + (l - pert->l0)) * Tn * F,
+                     std::int64_t(Tn) * F);
+      }
+      linear_forward(a.out.data(), a.g.data(), P + w.fc2.w, P + w.fc2.b, N, F, D);
+      if constexpr (std::is_same_v<T, float>) {
+        // fc2(g + eps) = fc2(g) + W2·eps: the episode's precomputed term.
+        if (site && !pert->direct)
+          for (int b = 0; b < nb; ++b)
+            if (pert->sample[b] >= 0)
+              add_to(a.out.data() + b * rowsz,
+                     pert->w2eps + (std::int64_t(pert->sample[b]) * nl + (l - pert->l0)) * rowsz,
+                     rowsz);
+      }
+      add_to(a.out.data(), a.x1.data(), std::int64_t(N) * D);
+      if (nb == 1 && l + 1 == shared_until)
+        for (int b = 1; b < B; ++b)
+          std::memcpy(a.out.data() + b * rowsz, a.out.data(), sizeof(T) * rowsz);
+      observe("backbone.out", l, a.out.data(), B * Tn, D);
+    }
+    layernorm_forward(mem.data(), mem_m.data(), mem_r.data(), blocks.back().out.data(),
+                      P + ix.ln_f.g, P + ix.ln_f.b, B * Tn, D);
+    observe("backbone.norm", -1, mem.data(), B * Tn, D);
+  }
+
+  // Backward of backbone() (training: no sharing, no perturbation) given dmem.
+  void backbone_backward(const T* P, T* G, int B, const T* patches, const std::int32_t* words,
+                         const T* proprio) {
+    const int N = B * Tn;
+    const std::size_t ND = std::size_t(N) * D;
+    zero(dx, ND);
+    layernorm_backward(dx.data(), G + ix.ln_f.g, G + ix.ln_f.b, dmem.data(),
+                       blocks.back().out.data(), mem_m.data(), mem_r.data(), P + ix.ln_f.g, N, D);
+    for (int l = c.layers - 1; l >= 0; --l) {
+      const BBlock& w = ix.blocks[l];
+      BlockActs<T>& a = blocks[l];
+      const T* xin = l ? blocks[l - 1].out.data() : x0.data();
+      std::memcpy(dx1.data(), dx.data(), sizeof(T) * ND);
+      zero(dln, ND);
+      mlp_backward(dln.data(), MlpGrads<T>{G + w.fc1.w, G + w.fc1.b, G + w.fc2.w, G + w.fc2.b},
+                   dx.data(), a.ln2.data(), a.h.data(), a.g.data(),
+                   MlpParams<T>{P + w.fc1.w, P + w.fc1.b, P + w.fc2.w, P + w.fc2.b}, dhid.data(), N,
+                   D, F);
+      layernorm_backward(dx1.data(), G + w.ln2.g, G + w.ln2.b, dln.data(), a.x1.data(),
+                         a.ln2_m.data(), a.ln2_r.data(), P + w.ln2.g, N, D);
+      zero(dao, ND);
+      linear_backward(dao.data(), G + w.proj.w, G + w.proj.b, dx1.data(), a.ao.data(), P + w.proj.w,
+                      N, D, D);
+      zero(dqkv, ND * 3);
+      AttentionShape s{B, Tn, Tn, D, NH, 3 * D, 3 * D, 3 * D, nullptr};
+      attention_backward(dqkv.data(), dqkv.data() + D, dqkv.data() + 2 * D, dao.data(),
+                         a.att.data(), a.qkv.data(), a.qkv.data() + D, a.qkv.data() + 2 * D, s);
+      zero(dln, ND);
+      linear_backward(dln.data(), G + w.qkv.w, G + w.qkv.b, dqkv.data(), a.ln1.data(), P + w.qkv.w,
+                      N, D, 3 * D);
+      std::memcpy(dx.data(), dx1.data(), sizeof(T) * ND);
+      layernorm_backward(dx.data(), G + w.ln1.g, G + w.ln1.b, dln.data(), xin, a.ln1_m.data(),
+                         a.ln1_r.data(), P + w.ln1.g, N, D);
+    }
+    // dx = gradient of x0
+    positions_backward(G + ix.pos, dx.data(), B, Tn, D);
+    T* dp = dgather.data();
+    T* dw = dp + std::size_t(B) * CP * D;
+    T* dpr = dw + std::size_t(B) * Lw * D;
+    for (int b = 0; b < B; ++b) {
+      const T* xb = dx.data() + std::size_t(b) * Tn * D;
+      std::memcpy(dp + std::size_t(b) * CP * D, xb, sizeof(T) * CP * D);
+      std::memcpy(dw + std::size_t(b) * Lw * D, xb + std::size_t(CP) * D, sizeof(T) * Lw * D);
+      std::memcpy(dpr + std::size_t(b) * D, xb + std::size_t(CP + Lw) * D, sizeof(T) * D);
+    }
+    patch_embed_backward(G + ix.patch.w, G + ix.patch.b, dp, patches, B * CP, pd, D);
+    embedding_backward(G + ix.word, words, dw, B * Lw, D);
+    linear_backward<T>(nullptr, G + ix.proprio.w, G + ix.proprio.b, dpr, proprio, P + ix.proprio.w,
+                       B, c.proprio_dim, D);
+  }
+
+  // Cross-attention keys and values of each head block over Bm memory sequences.
+  void head_memory(const T* P, const HeadIx& hx, HeadWs<T>& w, const T* memory, int Bm) {
+    for (int j = 0; j < c.head_layers; ++j)
+      linear_forward(w.blocks[j].kv.data(), memory, P + hx.blocks[j].ca_kv.w,
+                     P + hx.blocks[j].ca_kv.b, Bm * Tn, D, 2 * D);
+  }
+
+  // One head pass over Bh chunks. xt [Bh·H, d] and t [Bh] for the flow head (unused for
+  // L1); chunk b attends to memory sequence kv_map[b] (identity if null). Output in w.out.
+  void head(const T* P, const HeadIx& hx, HeadWs<T>& w, int Bh, const int* kv_map, const T* xt,
+            const T* t) {
+    const int Nh = Bh * H;
+    if (hx.flow) {
+      for (int b = 0; b < Bh; ++b) time_features(w.tfeat.data() + std::size_t(b) * Dt, t[b], Dt);
+      linear_forward(w.tpre.data(), w.tfeat.data(), P + hx.time.w, P + hx.time.b, Bh, Dt, D);
+      gelu_forward(w.temb.data(), w.tpre.data(), std::int64_t(Bh) * D);
+      linear_forward(w.z0.data(), xt, P + hx.action_in.w, P + hx.action_in.b, Nh, d, D);
+      for (int b = 0; b < Bh; ++b)
+        MapR<T>(w.z0.data() + std::size_t(b) * H * D, H, D).rowwise() +=
+            detail::CMapV<T>(w.temb.data() + std::size_t(b) * D, D);
+      positions_forward(w.z0.data(), P + hx.tokens, Bh, H, D);
+    } else {
+      for (int b = 0; b < Bh; ++b)
+        std::memcpy(w.z0.data() + std::size_t(b) * H * D, P + hx.tokens, sizeof(T) * H * D);
+    }
+    const std::int64_t ND = std::int64_t(Nh) * D;
+    for (int j = 0; j < c.head_layers; ++j) {
+      const HBlock& p = hx.blocks[j];
+      HBlockActs<T>& a = w.blocks[j];
+      const T* zin = j ? w.blocks[j - 1].out.data() : w.z0.data();
+      layernorm_forward(a.ln1.data(), a.ln1_m.data(), a.ln1_r.data(), zin, P + p.ln1.g, P + p.ln1.b,
+                        Nh, D);
+      linear_forward(a.qkv.data(), a.ln1.data(), P + p.sa_qkv.w, P + p.sa_qkv.b, Nh, D, 3 * D);
+      AttentionShape ss{Bh, H, H, D, NH, 3 * D, 3 * D, 3 * D, nullptr};
+      attention_forward(a.ao.data(), a.att.data(), a.qkv.data(), a.qkv.data() + D,
+                        a.qkv.data() + 2 * D, ss);
+      linear_forward(a.z1.data(), a.ao.data(), P + p.sa_proj.w, P + p.sa_proj.b, Nh, D, D);
+      add_to(a.z1.data(), zin, ND);
+      layernorm_forward(a.ln2.data(), a.ln2_m.data(), a.ln2_r.data(), a.z1.data(), P + p.ln2.g,
+                        P + p.ln2.b, Nh, D);
+      linear_forward(a.q.data(), a.ln2.data(), P + p.ca_q.w, P + p.ca_q.b, Nh, D, D);
+      AttentionShape cs{Bh, H, Tn, D, NH, D, 2 * D, 2 * D, kv_map};
+      attention_forward(a.cao.data(), a.catt.data(), a.q.data(), a.kv.data(), a.kv.data() + D, cs);
+      linear_forward(a.z2.data(), a.cao.data(), P + p.ca_proj.w, P + p.ca_proj.b, Nh, D, D);
+      add_to(a.z2.data(), a.z1.data(), ND);
+      layernorm_forward(a.ln3.data(), a.ln3_m.data(), a.ln3_r.data(), a.z2.data(), P + p.ln3.g,
+                        P + p.ln3.b, Nh, D);
+      mlp_forward(a.out.data(), a.h.data(), a.g.data(), a.ln3.data(),
+                  MlpParams<T>{P + p.fc1.w, P + p.fc1.b, P + p.fc2.w, P + p.fc2.b}, Nh, D, Fh);
+      add_to(a.out.data(), a.z2.data(), ND);
+    }
+    layernorm_forward(w.zf.data(), w.zf_m.data(), w.zf_r.data(), w.blocks.back().out.data(),
+                      P + hx.ln_f.g, P + hx.ln_f.b, Nh, D);
+    linear_forward(w.out.data(), w.zf.data(), P + hx.out.w, P + hx.out.b, Nh, D, d);
+  }
+
+  // Backward of head() (training: kv_map identity, Bm = Bh) given dout [Bh·H, d];
+  // accumulates into G and into dmem.
+  void head_backward(const T* P, T* G, const HeadIx& hx, HeadWs<T>& w, int Bh, const T* xt,
+                     const T* dout) {
+    const int Nh = Bh * H, Nm = Bh * Tn;
+    const std::size_t ND = std::size_t(Nh) * D;
+    zero(w.dln, ND);
+    linear_backward(w.dln.data(), G + hx.out.w, G + hx.out.b, dout, w.zf.data(), P + hx.out.w, Nh,
+                    D, d);
+    zero(w.dz, ND);
+    layernorm_backward(w.dz.data(), G + hx.ln_f.g, G + hx.ln_f.b, w.dln.data(),
+                       w.blocks.back().out.data(), w.zf_m.data(), w.zf_r.data(), P + hx.ln_f.g, Nh,
+                       D);
+    for (int j = c.head_layers - 1; j >= 0; --j) {
+      const HBlock& p = hx.blocks[j];
+      HBlockActs<T>& a = w.blocks[j];
+      const T* zin = j ? w.blocks[j - 1].out.data() : w.z0.data();
+      // out = z2 + mlp(ln3(z2))
+      std::memcpy(w.dz1.data(), w.dz.data(), sizeof(T) * ND);
+      zero(w.dln, ND);
+      mlp_backward(w.dln.data(), MlpGrads<T>{G + p.fc1.w, G + p.fc1.b, G + p.fc2.w, G + p.fc2.b},
+                   w.dz.data(), a.ln3.data(), a.h.data(), a.g.data(),
+                   MlpParams<T>{P + p.fc1.w, P + p.fc1.b, P + p.fc2.w, P + p.fc2.b}, w.dhid.data(),
+                   Nh, D, Fh);
+      layernorm_backward(w.dz1.data(), G + p.ln3.g, G + p.ln3.b, w.dln.data(), a.z2.data(),
+                         a.ln3_m.data(), a.ln3_r.data(), P + p.ln3.g, Nh, D);
+      // z2 = z1 + proj(cross(q(ln2(z1)), kv(mem)))
+      zero(w.dao, ND);
+      linear_backward(w.dao.data(), G + p.ca_proj.w, G + p.ca_proj.b, w.dz1.data(), a.cao.data(),
+                      P + p.ca_proj.w, Nh, D, D);
+      zero(w.dq, ND);
+      zero(w.dkv, std::size_t(Nm) * 2 * D);
+      AttentionShape cs{Bh, H, Tn, D, NH, D, 2 * D, 2 * D, nullptr};
+      attention_backward(w.dq.data(), w.dkv.data(), w.dkv.data() + D, w.dao.data(), a.catt.data(),
+                         a.q.data(), a.kv.data(), a.kv.data() + D, cs);
+      linear_backward(dmem.data(), G + p.ca_kv.w, G + p.ca_kv.b, w.dkv.data(), mem.data(),
+                      P + p.ca_kv.w, Nm, D, 2 * D);
+      zero(w.dln, ND);
+      linear_backward(w.dln.data(), G + p.ca_q.w, G + p.ca_q.b, w.dq.data(), a.ln2.data(),
+                      P + p.ca_q.w, Nh, D, D);
+      layernorm_backward(w.dz1.data(), G + p.ln2.g, G + p.ln2.b, w.dln.data(), a.z1.data(),
+                         a.ln2_m.data(), a.ln2_r.data(), P + p.ln2.g, Nh, D);
+      // z1 = zin + proj(self(ln1(zin)))
+      zero(w.dao, ND);
+      linear_backward(w.dao.data(), G + p.sa_proj.w, G + p.sa_proj.b, w.dz1.data(), a.ao.data(),
+                      P + p.sa_proj.w, Nh, D, D);
+      zero(w.dqkv, ND * 3);
+      AttentionShape ss{Bh, H, H, D, NH, 3 * D, 3 * D, 3 * D, nullptr};
+      attention_backward(w.dqkv.data(), w.dqkv.data() + D, w.dqkv.data() + 2 * D, w.dao.data(),
+                         a.att.data(), a.qkv.data(), a.qkv.data() + D, a.qkv.data() + 2 * D, ss);
+      zero(w.dln, ND);
+      linear_backward(w.dln.data(), G + p.sa_qkv.w, G + p.sa_qkv.b, w.dqkv.data(), a.ln1.data(),
+                      P + p.sa_qkv.w, Nh, D, 3 * D);
+      std::memcpy(w.dz.data(), w.dz1.data(), sizeof(T) * ND);
+      layernorm_backward(w.dz.data(), G + p.ln1.g, G + p.ln1.b, w.dln.data(), zin, a.ln1_m.data(),
+                         a.ln1_r.data(), P + p.ln1.g, Nh, D);
+    }
+    // dz = gradient of z0
+    positions_backward(G + hx.tokens, w.dz.data(), Bh, H, D);  // flow.pos, or l1.queries
+    if (hx.flow) {
+      linear_backward<T>(nullptr, G + hx.action_in.w, G + hx.action_in.b, w.dz.data(), xt,
+                         P + hx.action_in.w, Nh, d, D);
+      zero(w.dtemb, std::size_t(Bh) * D);
+      for (int b = 0; b < Bh; ++b)
+        detail::MapV<T>(w.dtemb.data() + std::size_t(b) * D, D) +=
+            CMapR<T>(w.dz.data() + std::size_t(b) * H * D, H, D).colwise().sum();
+      zero(w.dtpre, std::size_t(Bh) * D);
+      gelu_backward(w.dtpre.data(), w.tpre.data(), w.dtemb.data(), std::int64_t(Bh) * D);
+      linear_backward<T>(nullptr, G + hx.time.w, G + hx.time.b, w.dtpre.data(), w.tfeat.data(),
+                         P + hx.time.w, Bh, Dt, D);
+    }
+  }
+};
+
+}  // namespace
+
+// ---- training graph ----------------------------------------------------------------------
+template <class T>
+struct Graph<T>::Impl {
+  Net<T> net;
+  V<T> xt, target, dout;
+  Impl(const ModelConfig& c, const std::vector<TensorInfo>& layout, int max_batch)
+      : net(c, layout, max_batch, max_batch, max_batch, true) {
+    const std::size_t n = std::size_t(max_batch) * c.horizon * c.action_dim;
+    xt.resize(n);
+    target.resize(n);
+    dout.resize(n);
+  }
+};
+
+template <class T>
+Graph<T>::Graph(const ModelConfig& config, const std::vector<TensorInfo>& layout, int max_batch)
+    : impl_(std::make_unique<Impl>(config, layout, max_batch)) {}
+template <class T>
+Graph<T>::~Graph() = default;
+
+template <class T>
+const T* Graph<T>::flow_output() const {
+  return impl_->net.flow_ws.out.data();
+}
+template <class T>
+const T* Graph<T>::l1_output() const {
+  return impl_->net.l1_ws.out.data();
+}
+
+template <class T>
+Losses Graph<T>::run(const T* P, T* G, const Batch<T>& batch) {
+  Net<T>& net = impl_->net;
+  const ModelConfig& c = net.c;
+  const int B = batch.B;
+  if (B < 1 || B > net.maxB) throw std::invalid_argument("batch size out of range");
+  const int Hd = c.horizon * c.action_dim;
+  const std::size_t n = std::size_t(B) * Hd;
+  net.embed(P, B, batch.patches.data(), batch.words.data(), batch.proprio.data());
+  net.backbone(P, B, false, 0, nullptr);
+  if (G) zero(net.dmem, std::size_t(B) * net.Tn * net.D);
+  Losses L;
+  if (c.flow_head) {
+    // Rectified flow: x_t = (1 − t)·x0 + t·a, target velocity a − x0.
+    for (int b = 0; b < B; ++b) {
+      const T t = batch.time[b];
+      for (int i = 0; i < Hd; ++i) {
+        const std::size_t k = std::size_t(b) * Hd + i;
+        impl_->xt[k] = (T(1) - t) * batch.noise[k] + t * batch.actions[k];
+        impl_->target[k] = batch.actions[k] - batch.noise[k];
+      }
+    }
+    net.head_memory(P, net.ix.flow, net.flow_ws, net.mem.data(), B);
+    net.head(P, net.ix.flow, net.flow_ws, B, nullptr, impl_->xt.data(), batch.time.data());
+    double sum = 0;
+    const T* v = net.flow_ws.out.data();
+    for (std::size_t k = 0; k < n; ++k) {
+      const T e = v[k] - impl_->target[k];
+      sum += double(e) * double(e);
+      impl_->dout[k] = T(2) * e / T(n);
+    }
+    L.flow = sum / double(n);
+    if (G)
+      net.head_backward(P, G, net.ix.flow, net.flow_ws, B, impl_->xt.data(), impl_->dout.data());
+  }
+  if (c.l1_head) {
+    net.head_memory(P, net.ix.l1, net.l1_ws, net.mem.data(), B);
+    net.head(P, net.ix.l1, net.l1_ws, B, nullptr, nullptr, nullptr);
+    double sum = 0;
+    const T* y = net.l1_ws.out.data();
+    for (std::size_t k = 0; k < n; ++k) {
+      const T e = y[k] - batch.actions[k];
+      sum += std::abs(double(e));
+      impl_->dout[k] = (e > 0 ? T(1) : e < 0 ? T(-1) : T(0)) / T(n);
+    }
+    L.l1 = sum / double(n);
+    if (G) net.head_backward(P, G, net.ix.l1, net.l1_ws, B, nullptr, impl_->dout.data());
+  }
+  L.total = L.flow + L.l1;
+  if (G)
+    net.backbone_backward(P, G, B, batch.patches.data(), batch.words.data(), batch.proprio.data());
+  return L;
+}
+
+template class Graph<float>;
+template class Graph<double>;
+
+// ---- inference ---------------------------------------------------------------------------
+struct InferenceState::Impl {
+  const Weights* weights;
+  QueryConfig q;
+  int l0 = 0, l1 = 0;
+  int Bm = 0, Bh = 0;
+  std::uint64_t seed = 0;
+  int step = 0;
+  bool direct = false;
+  bool unbatched = false;
+  Rng rng;
+  Net<float> net;
+  V<float> eps, w2eps;        // [K, l1-l0, T, F], [K, l1-l0, T, D]
+  V<float> patches, proprio;  // [1, CP, pd], [1, 8]
+  AlignedVector<std::int32_t> words;
+  V<float> x, t, start;  // [Bh, H, d], [Bh], [H, d]
+  std::vector<int> kv_map, sample;
+
+  static int chunks(const QueryConfig& q) {
+    return q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
+  }
+  Impl(const Weights& w, const QueryConfig& cfg)
+      : weights(&w), q(cfg), net(w.config, w.tensors, 1 + cfg.K, chunks(cfg), 1 + cfg.K, false) {
+    const ModelConfig& c = w.config;
+    l0 = q.site_begin;
+    l1 = q.site_end < 0 ? c.layers : q.site_end;
+    Bm = 1 + q.K;
+    Bh = chunks(q);
+    const std::size_t nl = std::size_t(l1 - l0);
+    eps.resize(std::size_t(q.K) * nl * c.tokens() * c.mlp);
+    w2eps.resize(std::size_t(q.K) * nl * c.tokens() * c.width);
+    patches.resize(std::size_t(c.cameras) * c.patches_per_camera() * c.patch_dim());
+    proprio.resize(c.proprio_dim);
+    words.resize(c.max_words);
+    x.resize(std::size_t(Bh) * c.horizon * c.action_dim);
+    t.resize(Bh);
+    start.resize(std::size_t(c.horizon) * c.action_dim);
+    kv_map.resize(Bh);
+    for (int j = 0; j < Bh; ++j) kv_map[j] = j <= q.K ? j : 0;  // sampled chunks read the nominal
+    sample.resize(Bm);
+    for (int b = 0; b < Bm; ++b) sample[b] = b - 1;  // sequence 0 nominal, b → sample b − 1
+  }
+
+  void reset(std::uint64_t s) {
+    seed = s;
+    step = 0;
+    rng.reseed(s);
+    const ModelConfig& c = weights->config;
+    const int Tn = c.tokens(), F = c.mlp, D = c.width, nl = l1 - l0;
+    for (auto& e : eps) e = float(q.sigma * rng.normal());
+    for (int k = 0; k < q.K; ++k)
+      for (int l = 0; l < nl; ++l) {
+        const std::size_t i = std::size_t(k) * nl + l;
+        MapR<float>(w2eps.data() + i * Tn * D, Tn, D).noalias() =
+            CMapR<float>(eps.data() + i * Tn * F, Tn, F) *
+            CMapR<float>(weights->data.data() + net.ix.blocks[l0 + l].fc2.w, F, D);
+      }
+  }
+};
+
+InferenceState::InferenceState(const Weights& weights, const QueryConfig& config,
+                               std::uint64_t episode_seed) {
+  const ModelConfig& c = weights.config;
+  const int end = config.site_end < 0 ? c.layers : config.site_end;
+  if (config.K < 1 || config.K > 64) throw std::invalid_argument("K must be 1..64");
+  if (!(config.sigma >= 0)) throw std::invalid_argument("sigma must be >= 0");
+  if (config.site_begin < 0 || end > c.layers || config.site_begin >= end)
+    throw std::invalid_argument("perturbation layers [" + std::to_string(config.site_begin) + ", " +
+                                std::to_string(end) + ") outside the backbone's 0.." +
+                                std::to_string(c.layers));
+  if (config.head == Head::flow && !c.flow_head)
+    throw std::invalid_argument("these weights have no flow head");
+  if (config.head == Head::l1 && !c.l1_head)
+    throw std::invalid_argument("these weights have no l1 head");
+  impl_ = std::make_unique<Impl>(weights, config);
+  impl_->reset(episode_seed);
+}
+InferenceState::~InferenceState() = default;
+InferenceState::InferenceState(InferenceState&&) noexcept = default;
+InferenceState& InferenceState::operator=(InferenceState&&) noexcept = default;
+void InferenceState::reset(std::uint64_t episode_seed) { impl_->reset(episode_seed); }
+const QueryConfig& InferenceState::config() const { return impl_->q; }
+int InferenceState::step() const { return impl_->step; }
+void InferenceState::set_direct_perturbation(bool direct) { impl_->direct = direct; }
+void InferenceState::set_unbatched(bool unbatched) { impl_->unbatched = unbatched; }
+const float* InferenceState::site_noise(int k, int layer) const {
+  const auto& s = *impl_;
+  if (k < 0 || k >= s.q.K || layer < s.l0 || layer >= s.l1) return nullptr;
+  const ModelConfig& c = s.weights->config;
+  return s.eps.data() + (std::size_t(k) * (s.l1 - s.l0) + (layer - s.l0)) * c.tokens() * c.mlp;
+}
+
+void query(const Weights& weights, InferenceState& state, const Observation& obs, QueryResult& out,
+           const Observer& observer) {
+  InferenceState::Impl& s = *state.impl_;
+  if (s.weights != &weights)
+    throw std::invalid_argument("InferenceState was made for other weights");
+  const ModelConfig& c = weights.config;
+  if (obs.image_size != c.image_size || !obs.agentview || !obs.wrist)
+    throw std::invalid_argument("observation images must be " + std::to_string(c.image_size) + "x" +
+                                std::to_string(c.image_size) + " RGB");
+  Net<float>& net = s.net;
+  net.cb = &observer;
+  const float* P = weights.data.data();
+  const int ppc = c.patches_per_camera(), pd = c.patch_dim(), H = c.horizon, d = c.action_dim;
+  const int Hd = H * d, K = s.q.K, Tn = c.tokens();
+
+  // Inputs (one observation, shared by all sequences).
+  patchify(s.patches.data(), obs.agentview, c.image_size, c.image_size, c.patch);
+  if (c.cameras > 1)
+    patchify(s.patches.data() + std::size_t(ppc) * pd, obs.wrist, c.image_size, c.image_size,
+             c.patch);
+  {
+    const auto ids = weights.vocab.encode(obs.instruction, c.max_words);
+    std::copy(ids.begin(), ids.end(), s.words.begin());
+  }
+  for (int i = 0; i < c.proprio_dim; ++i)
+    s.proprio[i] = (obs.proprio[i] - c.proprio_mean[i]) / c.proprio_std[i];
+
+  Perturb pert{s.sample.data(), s.l0, s.l1, s.eps.data(), s.w2eps.data(), s.direct};
+  const HeadIx& hx = s.q.head == Head::flow ? net.ix.flow : net.ix.l1;
+  HeadWs<float>& hw = s.q.head == Head::flow ? net.flow_ws : net.l1_ws;
+
+  // Backbone for 1 + K sequences; then the head's cross-attention K/V, once per query.
+  if (!s.unbatched) {
+    net.embed(P, 1, s.patches.data(), s.words.data(), s.proprio.data());
+    net.backbone(P, s.Bm, true, s.l0, &pert);
+    net.head_memory(P, hx, hw, net.mem.data(), s.Bm);
+  } else {
+    // Reference path for tests: one sequence at a time, then K/V from the stacked outputs.
+    static thread_local V<float> mem_all;
+    mem_all.resize(std::size_t(s.Bm) * Tn * c.width);
+    for (int b = 0; b < s.Bm; ++b) {
+      Perturb one = pert;
+      one.sample = &s.sample[b];
+      net.embed(P, 1, s.patches.data(), s.words.data(), s.proprio.data());
+      net.backbone(P, 1, true, 0, &one);
+      std::memcpy(mem_all.data() + std::size_t(b) * Tn * c.width, net.mem.data(),
+                  sizeof(float) * Tn * c.width);
+    }
+    net.head_memory(P, hx, hw, mem_all.data(), s.Bm);
+  }
+
+  out.K = K, out.H = H, out.d = d;
+  out.nominal.resize(Hd);
+  out.perturbed.resize(std::size_t(K) * Hd);
+  const bool sampled = s.q.head == Head::flow && s.q.sampling;
+  out.sampled.resize(sampled ? std::size_t(K) * Hd : 0);
+
+  auto run_head = [&](const float* xt, const float* t) {
+    if (!s.unbatched) {
+      net.head(P, hx, hw, s.Bh, s.kv_map.data(), xt, t);
+      return;
+    }
+    static thread_local V<float> outs;
+    outs.resize(std::size_t(s.Bh) * Hd);
+    for (int j = 0; j < s.Bh; ++j) {
+      net.head(P, hx, hw, 1, &s.kv_map[j], xt ? xt + std::size_t(j) * Hd : nullptr,
+               t ? t + j : nullptr);
+      std::memcpy(outs.data() + std::size_t(j) * Hd, hw.out.data(), sizeof(float) * Hd);
+    }
+    std::memcpy(hw.out.data(), outs.data(), sizeof(float) * s.Bh * Hd);
+  };
+
+  if (s.q.head == Head::flow) {
+    // Start noise: one x0 for the nominal and the K perturbed chunks, then K more for the
+    // sampled chunks, drawn from the episode's stream in that order.
+    for (auto& v : s.start) v = float(s.rng.normal());
+    for (int j = 0; j <= K; ++j)
+      std::memcpy(s.x.data() + std::size_t(j) * Hd, s.start.data(), sizeof(float) * Hd);
+    for (int j = K + 1; j < s.Bh; ++j)
+      for (int i = 0; i < Hd; ++i) s.x[std::size_t(j) * Hd + i] = float(s.rng.normal());
+    const int steps = c.flow_steps;
+    const float dt = 1.0f / float(steps);
+    for (int st = 0; st < steps; ++st) {
+      std::fill(s.t.begin(), s.t.end(), float(st) * dt);
+      run_head(s.x.data(), s.t.data());
+      MapR<float>(s.x.data(), s.Bh, Hd) += dt * CMapR<float>(hw.out.data(), s.Bh, Hd);
+      net.observe("head.out", st, s.x.data(), s.Bh, Hd);
+    }
+    std::memcpy(out.nominal.data(), s.x.data(), sizeof(float) * Hd);
+    std::memcpy(out.perturbed.data(), s.x.data() + Hd, sizeof(float) * K * Hd);
+    if (sampled)
+      std::memcpy(out.sampled.data(), s.x.data() + std::size_t(1 + K) * Hd, sizeof(float) * K * Hd);
+  } else {
+    run_head(nullptr, nullptr);
+    net.observe("head.out", 0, hw.out.data(), s.Bh, Hd);
+    std::memcpy(out.nominal.data(), hw.out.data(), sizeof(float) * Hd);
+    std::memcpy(out.perturbed.data(), hw.out.data() + Hd, sizeof(float) * K * Hd);
+  }
+  net.cb = nullptr;
+  ++s.step;
+}
+
+double query_flops(const ModelConfig& c, const QueryConfig& q) {
+  const double D = c.width, Tn = c.tokens(), F = c.mlp, H = c.horizon, Fh = c.head_mlp;
+  const int end = q.site_end < 0 ? c.layers : q.site_end;
+  const int Bm = 1 + q.K;
+  const int Bh = q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
+  const double embed = 2.0 * c.cameras * c.patches_per_camera() * c.patch_dim() * D;
+  const double layer =
+      2.0 * Tn * D * 3 * D + 4.0 * Tn * Tn * D + 2.0 * Tn * D * D + 4.0 * Tn * D * F;
+  double f = embed;
+  for (int l = 0; l < c.layers; ++l) f += layer * (l < q.site_begin ? 1 : Bm);
+  (void)end;
+  const double kv = 2.0 * Tn * D * 2 * D * c.head_layers * Bm;
+  const double block = 2.0 * H * D * 3 * D + 4.0 * H * H * D + 2.0 * H * D * D * 3 +
+                       4.0 * H * Tn * D + 4.0 * H * D * Fh;
+  const double pass = (block * c.head_layers + 2.0 * H * D * c.action_dim) * Bh;
+  const int passes = q.head == Head::flow ? c.flow_steps : 1;
+  return f + kv + pass * passes;
+}
+
+}  // namespace qualm::model

@@ -1,0 +1,166 @@
+// The reference VLA: backbone (patch / word / proprio tokens → pre-LN transformer), a
+// flow-matching action expert and an L1-regression head; the uncertainty query.
+//
+// Split as MuJoCo splits mjModel / mjData: `Weights` (model/weights.hpp) is constant,
+// `InferenceState` holds one episode's perturbation noise, random stream and scratch
+// buffers. `query()` reads a Weights and writes only its InferenceState, so one loaded
+// model can serve many robots from many threads (one state per robot).
+//
+// Backbone tokens, per sequence (T = cameras·P + max_words + 1):
+//   [agentview patches P][wrist patches P][instruction words max_words][proprio 1]
+// Each block:  x += proj(attn(LN1(x)));  x += fc2(gelu(fc1(LN2(x))) + eps)
+// where eps is the perturbation at site `backbone.<l>.mlp.hidden` (zero for the nominal).
+//
+// Heads (H action tokens of width D, head_layers blocks of self-attention among the
+// action tokens, cross-attention to the backbone tokens, MLP; then LN and a linear to d):
+//   flow: token h = action_in(x_t[h]) + gelu(time(sin/cos features of t)) + pos[h];
+//         predicts the velocity v(x_t, t) of the rectified flow x_t = (1−t)·x0 + t·a,
+//         trained on |v − (a − x0)|²; inference integrates 10 Euler steps from x0 ~ N(0, I).
+//   l1:   token h = queries[h]; predicts the chunk directly; trained on |â − a|₁.
+#pragma once
+
+#include "model/aligned.hpp"
+#include "model/config.hpp"
+#include "model/weights.hpp"
+
+#include <array>
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+namespace qualm::model {
+
+enum class Head { flow, l1 };
+Head parse_head(const std::string& name);  // "flow" | "l1"; throws std::invalid_argument
+const char* head_name(Head h);
+
+/// One control query's input (DESIGN.md §3 Observation, images already decoded).
+struct Observation {
+  const std::uint8_t* agentview = nullptr;  // U8 [S, S, 3], S = config.image_size
+  const std::uint8_t* wrist = nullptr;      // U8 [S, S, 3]
+  int image_size = 64;
+  std::array<float, 8> proprio{};  // raw; normalised with the config's mean / std
+  std::string instruction;
+};
+
+/// What one query computes.
+struct QueryConfig {
+  Head head = Head::flow;
+  int K = 5;             // perturbed chunks (and sampled chunks)
+  float sigma = 0.25f;   // std of the activation noise
+  int site_begin = 0;    // perturbed layers: [site_begin, site_end) of the backbone
+  int site_end = -1;     // -1: through the last layer
+  bool sampling = true;  // also compute K sampled chunks (flow head only)
+};
+
+/// Named intermediate tensors, as llama.cpp's cb(cur, name, il): "inp_embd",
+/// "backbone.mlp.hidden" (GELU output before fc2, unperturbed: the noise enters as the
+/// precomputed W2·eps after fc2), "backbone.out" (per layer), "backbone.norm",
+/// "head.out" (per Euler step for the flow head, layer = step). Rows cover all 1 + K
+/// sequences (row block k·T.. belongs to perturbed sample k, block 0 to the nominal).
+using Observer =
+    std::function<void(const char* name, int layer, const float* data, int rows, int cols)>;
+
+struct QueryResult {
+  std::vector<float> nominal;    // F32 [H, d]
+  std::vector<float> perturbed;  // F32 [K, H, d]
+  std::vector<float> sampled;    // F32 [K, H, d]; empty for the L1 head or sampling off
+  int K = 0, H = 0, d = 0;
+};
+
+/// One episode's state. Not thread-safe; use one per robot.
+///
+/// Randomness, all from one stream seeded by the episode seed:
+///  - at reset: eps[k, l] ~ N(0, sigma²), F32 [T, F] for k < K and perturbed layers l,
+///    drawn once and reused every step; W2·eps [T, D] precomputed from it;
+///  - per query (flow head): one start noise x0 [H, d] shared by the nominal and all K
+///    perturbed chunks, then K start noises for the sampled chunks, in that order.
+/// The same seed and the same sequence of queries give the same outputs, bit for bit
+/// (for a fixed OpenMP thread count).
+class InferenceState {
+ public:
+  /// Throws std::invalid_argument for a bad QueryConfig (K < 1, sigma < 0, bad range,
+  /// a head the weights do not have).
+  InferenceState(const Weights& weights, const QueryConfig& config, std::uint64_t episode_seed);
+  ~InferenceState();
+  InferenceState(InferenceState&&) noexcept;
+  InferenceState& operator=(InferenceState&&) noexcept;
+
+  /// Starts a new episode: reseeds and redraws the perturbation noise.
+  void reset(std::uint64_t episode_seed);
+  const QueryConfig& config() const;
+  int step() const;  // queries since reset
+  /// eps[k, layer], F32 [T, F]; nullptr when `layer` is not perturbed.
+  const float* site_noise(int k, int layer) const;
+  /// Test hook: add eps to the MLP hidden before fc2 instead of the precomputed W2·eps
+  /// (the two agree to float rounding).
+  void set_direct_perturbation(bool direct);
+  /// Test hook: run the backbone one sequence at a time and the head one chunk at a time
+  /// (the reference for the batched path; equal to float rounding).
+  void set_unbatched(bool unbatched);
+
+  struct Impl;
+
+ private:
+  friend void query(const Weights&, InferenceState&, const Observation&, QueryResult&,
+                    const Observer&);
+  std::unique_ptr<Impl> impl_;
+};
+
+/// One uncertainty query: nominal, K perturbed and (flow) K sampled chunks, batched.
+/// Throws std::invalid_argument when the observation's images have the wrong size or the
+/// state was made for other weights.
+void query(const Weights& weights, InferenceState& state, const Observation& obs, QueryResult& out,
+           const Observer& observer = {});
+
+/// Floating-point operations of one query (for GFLOP/s figures), counting multiply-adds
+/// as two.
+double query_flops(const ModelConfig& config, const QueryConfig& q);
+
+// ---- training graph ------------------------------------------------------------------
+
+/// A training batch of B samples. T is float for training, double for gradient checks.
+template <class T>
+struct Batch {
+  int B = 0;
+  AlignedVector<T> patches;           // [B, cameras·P, patch_dim] (see patchify)
+  AlignedVector<std::int32_t> words;  // [B, max_words]
+  AlignedVector<T> proprio;           // [B, 8], normalised
+  AlignedVector<T> actions;           // [B, H, d] target chunk
+  AlignedVector<T> noise;             // [B, H, d] flow start noise x0
+  AlignedVector<T> time;              // [B] flow time t in [0, 1]
+};
+
+struct Losses {
+  double flow = 0;   // mean squared velocity error
+  double l1 = 0;     // mean absolute chunk error
+  double total = 0;  // flow + l1 (the heads present)
+};
+
+/// Forward and backward over a batch: the training graph with its activation buffers,
+/// sized for up to `max_batch` samples. Not thread-safe.
+template <class T>
+class Graph {
+ public:
+  Graph(const ModelConfig& config, const std::vector<TensorInfo>& layout, int max_batch);
+  ~Graph();
+  /// Losses of `batch` under `params` [n_params]; if `grads` [n_params] is given, ADDS the
+  /// gradient of `total` to it.
+  Losses run(const T* params, T* grads, const Batch<T>& batch);
+  /// Head outputs of the last run(), F32 [B, H, d] (flow: velocity, l1: chunk).
+  const T* flow_output() const;
+  const T* l1_output() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+/// Sinusoidal features of the flow time t: [sin(t·f_i), cos(t·f_i)], f_i geometric from
+/// 1 to 1000, out [time_dim].
+template <class T>
+void time_features(T* out, T t, int time_dim);
+
+}  // namespace qualm::model

@@ -1,0 +1,742 @@
+// Tests of qualm::model: layer and whole-model gradients against central finite
+// differences (float64), the weights file's strict loader, the uncertainty query's
+// randomness contract and batching, and that training overfits a tiny dataset.
+#include "model/layers.hpp"
+#include "model/rng.hpp"
+#include "model/trainer.hpp"
+#include "model/vla.hpp"
+#include "model/weights.hpp"
+
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <functional>
+#include <string>
+#include <vector>
+
+namespace qm = qualm::model;
+
+namespace {
+
+std::vector<double> randn(std::size_t n, qm::Rng& rng, double scale = 1.0) {
+  std::vector<double> v(n);
+  for (auto& x : v) x = scale * rng.normal();
+  return v;
+}
+
+// Checks d(loss)/d(x[i]) == analytic[i] by central differences (float64): relative error
+// |a − n| / max(|a| + |n|, 1e-6) ≤ rel_tol, or absolute error ≤ 1e-7.
+void expect_gradient(const char* what, std::vector<double>& x, const std::vector<double>& analytic,
+                     const std::function<double()>& loss, double rel_tol = 1e-4,
+                     std::size_t stride = 1) {
+  ASSERT_EQ(x.size(), analytic.size()) << what;
+  const double h = 1e-5;
+  double worst = 0;
+  std::size_t worst_i = 0;
+  for (std::size_t i = 0; i < x.size(); i += stride) {
+    const double keep = x[i];
+    x[i] = keep + h;
+    const double lp = loss();
+    x[i] = keep - h;
+    const double lm = loss();
+    x[i] = keep;
+    const double num = (lp - lm) / (2 * h);
+    const double abs_err = std::abs(num - analytic[i]);
+    const double rel = abs_err / std::max(std::abs(num) + std::abs(analytic[i]), 1e-6);
+    const double err = abs_err <= 1e-7 ? 0.0 : rel;
+    if (err > worst) worst = err, worst_i = i;
+    if (err > rel_tol && std::getenv("QUALM_GRAD_VERBOSE"))
+      std::fprintf(stderr, "%s[%zu]: analytic %.9g numeric %.9g\n", what, i, analytic[i], num);
+  }
+  EXPECT_LE(worst, rel_tol) << what << ": worst relative error at element " << worst_i;
+}
+
+double dot(const std::vector<double>& a, const std::vector<double>& b) {
+  double s = 0;
+  for (std::size_t i = 0; i < a.size(); ++i) s += a[i] * b[i];
+  return s;
+}
+
+}  // namespace
+
+// ---- layer gradient checks (loss = <out, R> for a fixed random R) -------------------------
+
+TEST(LayerGradient, Linear) {
+  qm::Rng rng(1);
+  const int N = 5, I = 4, O = 3;
+  auto x = randn(N * I, rng), W = randn(I * O, rng), b = randn(O, rng), R = randn(N * O, rng);
+  std::vector<double> out(N * O);
+  auto loss = [&] {
+    qm::linear_forward(out.data(), x.data(), W.data(), b.data(), N, I, O);
+    return dot(out, R);
+  };
+  std::vector<double> dx(x.size()), dW(W.size()), db(b.size());
+  qm::linear_backward(dx.data(), dW.data(), db.data(), R.data(), x.data(), W.data(), N, I, O);
+  expect_gradient("linear dx", x, dx, loss);
+  expect_gradient("linear dW", W, dW, loss);
+  expect_gradient("linear db", b, db, loss);
+}
+
+TEST(LayerGradient, LayerNorm) {
+  qm::Rng rng(2);
+  const int N = 4, D = 6;
+  auto x = randn(N * D, rng), g = randn(D, rng), be = randn(D, rng), R = randn(N * D, rng);
+  std::vector<double> out(N * D), m(N), r(N);
+  auto loss = [&] {
+    qm::layernorm_forward(out.data(), m.data(), r.data(), x.data(), g.data(), be.data(), N, D);
+    return dot(out, R);
+  };
+  loss();
+  std::vector<double> dx(x.size()), dg(D), db(D);
+  qm::layernorm_backward(dx.data(), dg.data(), db.data(), R.data(), x.data(), m.data(), r.data(),
+                         g.data(), N, D);
+  expect_gradient("layernorm dx", x, dx, loss);
+  expect_gradient("layernorm dgamma", g, dg, loss);
+  expect_gradient("layernorm dbeta", be, db, loss);
+}
+
+TEST(LayerGradient, Gelu) {
+  qm::Rng rng(3);
+  auto x = randn(50, rng, 2.0), R = randn(50, rng);
+  std::vector<double> out(50);
+  auto loss = [&] {
+    qm::gelu_forward(out.data(), x.data(), 50);
+    return dot(out, R);
+  };
+  std::vector<double> dx(50);
+  qm::gelu_backward(dx.data(), x.data(), R.data(), 50);
+  expect_gradient("gelu", x, dx, loss);
+}
+
+TEST(LayerGradient, SelfAttention) {
+  qm::Rng rng(4);
+  const int B = 2, Tn = 5, D = 8, NH = 2;
+  auto qkv = randn(B * Tn * 3 * D, rng), R = randn(B * Tn * D, rng);
+  std::vector<double> out(B * Tn * D), att(B * NH * Tn * Tn);
+  qm::AttentionShape s{B, Tn, Tn, D, NH, 3 * D, 3 * D, 3 * D, nullptr};
+  auto loss = [&] {
+    qm::attention_forward(out.data(), att.data(), qkv.data(), qkv.data() + D, qkv.data() + 2 * D,
+                          s);
+    return dot(out, R);
+  };
+  loss();
+  std::vector<double> d(qkv.size());
+  qm::attention_backward(d.data(), d.data() + D, d.data() + 2 * D, R.data(), att.data(), qkv.data(),
+                         qkv.data() + D, qkv.data() + 2 * D, s);
+  expect_gradient("self-attention dqkv", qkv, d, loss);
+}
+
+TEST(LayerGradient, CrossAttentionWithSharedMemory) {
+  qm::Rng rng(5);
+  // 3 query sequences; sequences 0 and 2 attend to memory 0, sequence 1 to memory 1.
+  const int B = 3, Tq = 3, Tk = 4, D = 6, NH = 3, Bm = 2;
+  const int kv_map[3] = {0, 1, 0};
+  auto q = randn(B * Tq * D, rng), kv = randn(Bm * Tk * 2 * D, rng), R = randn(B * Tq * D, rng);
+  std::vector<double> out(B * Tq * D), att(B * NH * Tq * Tk);
+  qm::AttentionShape s{B, Tq, Tk, D, NH, D, 2 * D, 2 * D, kv_map};
+  auto loss = [&] {
+    qm::attention_forward(out.data(), att.data(), q.data(), kv.data(), kv.data() + D, s);
+    return dot(out, R);
+  };
+  loss();
+  std::vector<double> dq(q.size()), dkv(kv.size());
+  qm::attention_backward(dq.data(), dkv.data(), dkv.data() + D, R.data(), att.data(), q.data(),
+                         kv.data(), kv.data() + D, s);
+  expect_gradient("cross-attention dq", q, dq, loss);
+  expect_gradient("cross-attention dkv", kv, dkv, loss);
+}
+
+TEST(LayerGradient, EmbeddingPositionsPatch) {
+  qm::Rng rng(6);
+  const int V = 5, D = 4, N = 6;
+  const std::int32_t ids[N] = {0, 3, 3, 1, 4, 2};
+  auto table = randn(V * D, rng), R = randn(N * D, rng);
+  std::vector<double> out(N * D);
+  auto loss = [&] {
+    qm::embedding_forward(out.data(), ids, table.data(), N, D);
+    return dot(out, R);
+  };
+  std::vector<double> dt(table.size());
+  qm::embedding_backward(dt.data(), ids, R.data(), N, D);
+  expect_gradient("embedding", table, dt, loss);
+
+  const int B = 3, Tn = 2;
+  auto pos = randn(Tn * D, rng), base = randn(B * Tn * D, rng);
+  auto loss_pos = [&] {
+    std::vector<double> x = base;
+    qm::positions_forward(x.data(), pos.data(), B, Tn, D);
+    return dot(x, R);
+  };
+  std::vector<double> dpos(pos.size());
+  qm::positions_backward(dpos.data(), R.data(), B, Tn, D);
+  expect_gradient("positions", pos, dpos, loss_pos);
+
+  // patch embedding over a real patchified 8x8 image, patch 4
+  std::vector<std::uint8_t> img(8 * 8 * 3);
+  for (std::size_t i = 0; i < img.size(); ++i) img[i] = static_cast<std::uint8_t>(i * 37 % 256);
+  std::vector<double> patches(4 * 48);
+  qm::patchify(patches.data(), img.data(), 8, 8, 4);
+  EXPECT_NEAR(patches[0], img[0] * 2.0 / 255 - 1, 1e-12);
+  EXPECT_NEAR(patches[48 + 1], img[4 * 3 + 1] * 2.0 / 255 - 1, 1e-12);  // 2nd patch, pixel (0,4)
+  auto W = randn(48 * D, rng), b = randn(D, rng), Rp = randn(4 * D, rng);
+  std::vector<double> po(4 * D);
+  auto loss_patch = [&] {
+    qm::patch_embed_forward(po.data(), patches.data(), W.data(), b.data(), 4, 48, D);
+    return dot(po, Rp);
+  };
+  std::vector<double> dW(W.size()), db(D);
+  qm::patch_embed_backward(dW.data(), db.data(), Rp.data(), patches.data(), 4, 48, D);
+  expect_gradient("patch embed dW", W, dW, loss_patch);
+  expect_gradient("patch embed db", b, db, loss_patch);
+}
+
+TEST(LayerGradient, MlpBlock) {
+  qm::Rng rng(7);
+  const int N = 3, D = 4, F = 8;
+  auto x = randn(N * D, rng), w1 = randn(D * F, rng), b1 = randn(F, rng), w2 = randn(F * D, rng),
+       b2 = randn(D, rng), R = randn(N * D, rng);
+  std::vector<double> out(N * D), h(N * F), g(N * F), scratch(N * F);
+  auto loss = [&] {
+    qm::mlp_forward(out.data(), h.data(), g.data(), x.data(),
+                    qm::MlpParams<double>{w1.data(), b1.data(), w2.data(), b2.data()}, N, D, F);
+    return dot(out, R);
+  };
+  loss();
+  std::vector<double> dx(x.size()), dw1(w1.size()), db1(F), dw2(w2.size()), db2(D);
+  qm::mlp_backward(dx.data(), qm::MlpGrads<double>{dw1.data(), db1.data(), dw2.data(), db2.data()},
+                   R.data(), x.data(), h.data(), g.data(),
+                   qm::MlpParams<double>{w1.data(), b1.data(), w2.data(), b2.data()},
+                   scratch.data(), N, D, F);
+  expect_gradient("mlp dx", x, dx, loss);
+  expect_gradient("mlp dw1", w1, dw1, loss);
+  expect_gradient("mlp db1", b1, db1, loss);
+  expect_gradient("mlp dw2", w2, dw2, loss);
+  expect_gradient("mlp db2", b2, db2, loss);
+}
+
+// ---- fixtures for whole-model tests -------------------------------------------------------
+
+namespace {
+
+qm::ModelConfig tiny_config() {
+  qm::ModelConfig c;
+  c.image_size = 16;
+  c.patch = 8;  // 4 patches per camera
+  c.width = 8;
+  c.layers = 2;
+  c.heads = 2;
+  c.mlp = 16;
+  c.max_words = 4;
+  c.horizon = 3;
+  c.head_layers = 1;
+  c.head_mlp = 8;
+  c.time_dim = 4;
+  c.flow_steps = 3;
+  return c;
+}
+
+qm::Vocabulary tiny_vocab() {
+  return qm::Vocabulary::build({"pick up the red block", "put the bowl on the plate"});
+}
+
+std::vector<std::uint8_t> test_image(int size, int salt) {
+  std::vector<std::uint8_t> img(std::size_t(size) * size * 3);
+  for (std::size_t i = 0; i < img.size(); ++i)
+    img[i] = static_cast<std::uint8_t>((i * 131 + salt * 977 + (i / 7) * 3) % 256);
+  return img;
+}
+
+template <class T>
+qm::Batch<T> random_batch(const qm::ModelConfig& c, int B, int V, qm::Rng& rng) {
+  qm::Batch<T> b;
+  b.B = B;
+  const int CP = c.cameras * c.patches_per_camera();
+  b.patches.resize(std::size_t(B) * CP * c.patch_dim());
+  for (auto& x : b.patches) x = T(2 * rng.uniform() - 1);
+  b.words.resize(std::size_t(B) * c.max_words);
+  for (auto& w : b.words) w = std::int32_t(rng.below(V));
+  b.proprio.resize(std::size_t(B) * 8);
+  for (auto& x : b.proprio) x = T(rng.normal());
+  const std::size_t n = std::size_t(B) * c.horizon * c.action_dim;
+  b.actions.resize(n);
+  b.noise.resize(n);
+  for (auto& x : b.actions) x = T(2 * rng.uniform() - 1);
+  for (auto& x : b.noise) x = T(rng.normal());
+  b.time.resize(B);
+  for (auto& t : b.time) t = T(rng.uniform());
+  return b;
+}
+
+std::string temp_path(const std::string& name) {
+  return (std::filesystem::temp_directory_path() / ("qualm_model_test_" + name)).string();
+}
+
+}  // namespace
+
+namespace {
+// Whole-model check: the gradient of the total loss w.r.t. every parameter tensor (up to
+// 40 elements of each, evenly spaced) against central differences, in float64.
+void check_whole_model(const qm::ModelConfig& c) {
+  const auto vocab = tiny_vocab();
+  const auto w = qm::Weights::init(c, vocab, 11);
+  std::vector<double> P(w.data.begin(), w.data.end());
+  // Larger output weights than the init's near-zero ones, so every path carries gradient.
+  qm::Rng rng(12);
+  for (const auto& t : w.tensors)
+    if (t.name.find(".out.w") != std::string::npos)
+      for (std::int64_t i = 0; i < t.size(); ++i) P[t.offset + i] = 0.3 * rng.normal();
+  const auto batch = random_batch<double>(c, 2, vocab.size(), rng);
+  qm::Graph<double> graph(c, w.tensors, 2);
+  std::vector<double> G(P.size(), 0.0);
+  graph.run(P.data(), G.data(), batch);
+  const double h = 1e-5;
+  for (const auto& t : w.tensors) {
+    const std::int64_t step = std::max<std::int64_t>(1, t.size() / 40);
+    double worst = 0, sum_abs = 0;
+    for (std::int64_t i = 0; i < t.size(); i += step) {
+      double& x = P[t.offset + i];
+      const double keep = x;
+      x = keep + h;
+      const double lp = graph.run(P.data(), nullptr, batch).total;
+      x = keep - h;
+      const double lm = graph.run(P.data(), nullptr, batch).total;
+      x = keep;
+      const double num = (lp - lm) / (2 * h), a = G[t.offset + i];
+      const double abs_err = std::abs(num - a);
+      if (abs_err > 1e-7)
+        worst = std::max(worst, abs_err / std::max(std::abs(num) + std::abs(a), 1e-6));
+      sum_abs += std::abs(a);
+    }
+    EXPECT_LE(worst, 1e-3) << t.name;
+    if (t.name != "word.emb") {
+      EXPECT_GT(sum_abs, 0.0) << t.name << " receives no gradient";
+    }
+  }
+}
+}  // namespace
+
+TEST(ModelGradient, WholeModelBothHeads) { check_whole_model(tiny_config()); }
+
+TEST(ModelGradient, WholeModelFlowOnlyThreeHeadLayers) {
+  auto c = tiny_config();
+  c.l1_head = false;
+  c.head_layers = 3;
+  c.cameras = 1;
+  check_whole_model(c);
+}
+
+// ---- vocabulary ---------------------------------------------------------------------------
+
+TEST(Vocabulary, UnknownWordsAndPadding) {
+  const auto v = tiny_vocab();
+  const auto ids = v.encode("Pick up the GREEN block!", 7);
+  ASSERT_EQ(ids.size(), 7u);
+  EXPECT_EQ(ids[0], v.id("pick"));
+  EXPECT_EQ(ids[3], qm::Vocabulary::kUnk);  // "green" never seen
+  EXPECT_EQ(ids[4], v.id("block"));
+  EXPECT_EQ(ids[5], qm::Vocabulary::kPad);
+  EXPECT_EQ(v.encode("pick up the red block", 2).size(), 2u);
+  EXPECT_THROW(qm::Vocabulary::from_words({"a", "b"}), std::runtime_error);
+}
+
+// ---- weights file -------------------------------------------------------------------------
+
+namespace {
+std::string read_bytes(const std::string& p) {
+  std::ifstream f(p, std::ios::binary);
+  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
+void write_bytes(const std::string& p, const std::string& s) {
+  std::ofstream f(p, std::ios::binary | std::ios::trunc);
+  f.write(s.data(), static_cast<std::streamsize>(s.size()));
+}
+std::string load_error(const std::string& p) {
+  try {
+    qm::Weights::load(p);
+  } catch (const std::runtime_error& e) {
+    return e.what();
+  }
+  return "";
+}
+}  // namespace
+
+TEST(WeightsFile, RoundTrip) {
+  const auto w = qm::Weights::init(tiny_config(), tiny_vocab(), 3);
+  const auto p = temp_path("roundtrip.qvla");
+  w.save(p, {{"note", "test"}});
+  nlohmann::json meta;
+  const auto r = qm::Weights::load(p, &meta);
+  EXPECT_EQ(r.data, w.data);
+  EXPECT_EQ(r.vocab.words(), w.vocab.words());
+  EXPECT_EQ(meta.at("note"), "test");
+  EXPECT_EQ(nlohmann::json(r.config), nlohmann::json(w.config));
+  std::filesystem::remove(p);
+}
+
+TEST(WeightsFile, RejectsEachKindOfCorruption) {
+  const auto w = qm::Weights::init(tiny_config(), tiny_vocab(), 3);
+  const auto p = temp_path("good.qvla"), bad = temp_path("bad.qvla");
+  w.save(p);
+  const std::string good = read_bytes(p);
+
+  std::string s = good;
+  s[0] = 'X';
+  write_bytes(bad, s);
+  EXPECT_NE(load_error(bad).find("bad magic"), std::string::npos) << load_error(bad);
+
+  s = good;
+  s[8] = 9;  // version
+  write_bytes(bad, s);
+  EXPECT_NE(load_error(bad).find("version 9"), std::string::npos) << load_error(bad);
+
+  s = good;
+  s[s.size() - 100] ^= 0x40;  // a data byte
+  write_bytes(bad, s);
+  EXPECT_NE(load_error(bad).find("checksum"), std::string::npos) << load_error(bad);
+
+  // A tensor with a different shape (valid file, wrong for its config): the loader names it.
+  auto tensors = w.tensors;
+  auto& t = tensors[3];  // proprio.w [8, D]
+  ASSERT_EQ(t.name, "proprio.w");
+  t.shape = {4, 16};  // same element count, wrong shape
+  nlohmann::json h;
+  h["kind"] = "qualm-vla-weights";
+  h["config"] = w.config;
+  h["vocab"] = w.vocab.words();
+  qm::write_tensor_file(bad, h, tensors, w.data.data());
+  EXPECT_NE(load_error(bad).find("'proprio.w' has shape [4,16]"), std::string::npos)
+      << load_error(bad);
+  tensors = w.tensors;
+  tensors[3].shape = {9, 8};
+  qm::write_tensor_file(bad, h, tensors, w.data.data());
+  EXPECT_NE(load_error(bad).find("proprio.w"), std::string::npos) << load_error(bad);
+
+  // Truncated anywhere: an error, never a crash.
+  for (std::size_t cut : {std::size_t(0), std::size_t(5), std::size_t(15), std::size_t(30),
+                          good.size() / 2, good.size() - 9, good.size() - 1}) {
+    write_bytes(bad, good.substr(0, cut));
+    const auto e = load_error(bad);
+    EXPECT_FALSE(e.empty()) << "cut at " << cut;
+  }
+  write_bytes(bad, good.substr(0, good.size() - 1));
+  EXPECT_NE(load_error(bad).find("truncated"), std::string::npos) << load_error(bad);
+  // Garbage in the JSON header.
+  s = good;
+  s[24] = '\x01';
+  write_bytes(bad, s);
+  EXPECT_FALSE(load_error(bad).empty());
+  EXPECT_THROW(qm::Weights::load(temp_path("does_not_exist")), std::runtime_error);
+  std::filesystem::remove(p);
+  std::filesystem::remove(bad);
+}
+
+// ---- uncertainty query --------------------------------------------------------------------
+
+namespace {
+struct QueryFixture {
+  qm::Weights w;
+  std::vector<std::uint8_t> a, b;
+  qm::Observation obs;
+  explicit QueryFixture(std::uint64_t seed = 21)
+      : w(qm::Weights::init(tiny_config(), tiny_vocab(), seed)) {
+    // Non-trivial heads (init has near-zero outputs).
+    qm::Rng rng(seed + 1);
+    for (const auto& t : w.tensors)
+      if (t.name.find(".out.w") != std::string::npos)
+        for (std::int64_t i = 0; i < t.size(); ++i)
+          w.data[t.offset + i] = float(0.3 * rng.normal());
+    a = test_image(16, 1);
+    b = test_image(16, 2);
+    obs.agentview = a.data();
+    obs.wrist = b.data();
+    obs.image_size = 16;
+    obs.proprio = {0.1f, -0.2f, 0.3f, 0, 0, 0.5f, 0.01f, 0.01f};
+    obs.instruction = "pick up the red block";
+  }
+};
+
+float max_abs_diff(const std::vector<float>& x, const std::vector<float>& y) {
+  float m = 0;
+  for (std::size_t i = 0; i < x.size(); ++i) m = std::max(m, std::abs(x[i] - y[i]));
+  return m;
+}
+}  // namespace
+
+TEST(Query, ShapesAndPerturbationChangesOutputs) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 3;
+  q.sigma = 0.5f;
+  qm::InferenceState st(f.w, q, 7);
+  qm::QueryResult r;
+  qm::query(f.w, st, f.obs, r);
+  const int Hd = 3 * 7;
+  ASSERT_EQ(r.nominal.size(), std::size_t(Hd));
+  ASSERT_EQ(r.perturbed.size(), std::size_t(3 * Hd));
+  ASSERT_EQ(r.sampled.size(), std::size_t(3 * Hd));
+  for (int k = 0; k < 3; ++k) {
+    std::vector<float> pk(r.perturbed.begin() + k * Hd, r.perturbed.begin() + (k + 1) * Hd);
+    std::vector<float> sk(r.sampled.begin() + k * Hd, r.sampled.begin() + (k + 1) * Hd);
+    EXPECT_GT(max_abs_diff(pk, r.nominal), 1e-4f) << "perturbed " << k;
+    EXPECT_GT(max_abs_diff(sk, r.nominal), 1e-4f) << "sampled " << k;
+  }
+  for (float v : r.nominal) EXPECT_TRUE(std::isfinite(v));
+}
+
+TEST(Query, SigmaZeroEqualsNominal) {
+  QueryFixture f;
+  for (auto head : {qm::Head::flow, qm::Head::l1}) {
+    qm::QueryConfig q;
+    q.head = head;
+    q.K = 4;
+    q.sigma = 0.0f;
+    qm::InferenceState st(f.w, q, 5);
+    qm::QueryResult r;
+    qm::query(f.w, st, f.obs, r);
+    for (int k = 0; k < 4; ++k)
+      for (std::size_t i = 0; i < r.nominal.size(); ++i)
+        EXPECT_NEAR(r.perturbed[k * r.nominal.size() + i], r.nominal[i], 1e-6f)
+            << qm::head_name(head) << " k=" << k;
+    EXPECT_EQ(r.sampled.empty(), head == qm::Head::l1);
+  }
+}
+
+TEST(Query, NoiseReusedWithinEpisodeAndRedrawnAcrossEpisodes) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.head = qm::Head::l1;  // deterministic head: outputs depend on the noise only
+  q.K = 3;
+  q.sigma = 0.3f;
+  q.site_begin = 1;
+  qm::InferenceState st(f.w, q, 100);
+  EXPECT_EQ(st.site_noise(0, 0), nullptr);  // layer 0 is not a site
+  ASSERT_NE(st.site_noise(2, 1), nullptr);
+  const auto Tn = f.w.config.tokens(), F = f.w.config.mlp;
+  std::vector<float> eps0(st.site_noise(1, 1), st.site_noise(1, 1) + Tn * F);
+  qm::QueryResult r1, r2, r3, r4;
+  qm::query(f.w, st, f.obs, r1);
+  qm::query(f.w, st, f.obs, r2);
+  EXPECT_EQ(r1.perturbed, r2.perturbed);  // same noise at step 2 as at step 1
+  EXPECT_TRUE(std::equal(eps0.begin(), eps0.end(), st.site_noise(1, 1)));
+  st.reset(101);
+  qm::query(f.w, st, f.obs, r3);
+  EXPECT_GT(max_abs_diff(r3.perturbed, r1.perturbed), 1e-5f);  // new episode, new noise
+  EXPECT_FALSE(std::equal(eps0.begin(), eps0.end(), st.site_noise(1, 1)));
+  EXPECT_EQ(r3.nominal, r1.nominal);
+  st.reset(100);
+  qm::query(f.w, st, f.obs, r4);
+  EXPECT_EQ(r4.perturbed, r1.perturbed);  // same episode seed, same noise
+  // Noise statistics: std ≈ sigma.
+  double s2 = 0;
+  for (int i = 0; i < Tn * F; ++i) s2 += double(st.site_noise(0, 1)[i]) * st.site_noise(0, 1)[i];
+  EXPECT_NEAR(std::sqrt(s2 / (Tn * F)), 0.3, 0.05);
+}
+
+TEST(Query, SameSeedSameOutputsBitForBit) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 5;
+  qm::InferenceState s1(f.w, q, 42), s2(f.w, q, 42);
+  for (int step = 0; step < 3; ++step) {
+    qm::QueryResult a, b;
+    qm::query(f.w, s1, f.obs, a);
+    qm::query(f.w, s2, f.obs, b);
+    EXPECT_EQ(a.nominal, b.nominal);
+    EXPECT_EQ(a.perturbed, b.perturbed);
+    EXPECT_EQ(a.sampled, b.sampled);
+  }
+  // The flow start noise is drawn per query: consecutive queries differ.
+  qm::QueryResult a, b;
+  qm::query(f.w, s1, f.obs, a);
+  qm::query(f.w, s1, f.obs, b);
+  EXPECT_GT(max_abs_diff(a.nominal, b.nominal), 1e-5f);
+}
+
+TEST(Query, BatchOfOnePlusKEqualsSeparateCalls) {
+  QueryFixture f;
+  for (auto head : {qm::Head::flow, qm::Head::l1}) {
+    for (int begin : {0, 1}) {
+      qm::QueryConfig q;
+      q.head = head;
+      q.K = 4;
+      q.sigma = 0.4f;
+      q.site_begin = begin;
+      qm::InferenceState batched(f.w, q, 9), single(f.w, q, 9);
+      single.set_unbatched(true);
+      for (int step = 0; step < 2; ++step) {
+        qm::QueryResult a, b;
+        qm::query(f.w, batched, f.obs, a);
+        qm::query(f.w, single, f.obs, b);
+        EXPECT_LE(max_abs_diff(a.nominal, b.nominal), 1e-5f);
+        EXPECT_LE(max_abs_diff(a.perturbed, b.perturbed), 1e-5f);
+        EXPECT_LE(max_abs_diff(a.sampled, b.sampled), 1e-5f);
+      }
+    }
+  }
+}
+
+TEST(Query, PrecomputedW2EpsEqualsNoiseBeforeFc2) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 3;
+  q.sigma = 0.5f;
+  qm::InferenceState fast(f.w, q, 3), direct(f.w, q, 3);
+  direct.set_direct_perturbation(true);
+  qm::QueryResult a, b;
+  qm::query(f.w, fast, f.obs, a);
+  qm::query(f.w, direct, f.obs, b);
+  EXPECT_LE(max_abs_diff(a.perturbed, b.perturbed), 1e-5f);
+  EXPECT_GT(max_abs_diff(a.perturbed, std::vector<float>(a.perturbed.size(), 0.0f)), 0.0f);
+}
+
+TEST(Query, ObserverSeesNamedSites) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 2;
+  qm::InferenceState st(f.w, q, 1);
+  std::vector<std::string> names;
+  int hidden_cols = 0;
+  qm::QueryResult r;
+  qm::query(f.w, st, f.obs, r, [&](const char* name, int layer, const float*, int rows, int cols) {
+    names.push_back(std::string(name) + "/" + std::to_string(layer));
+    if (std::string(name) == "backbone.mlp.hidden") {
+      hidden_cols = cols;
+      EXPECT_EQ(rows, 3 * f.w.config.tokens());
+    }
+  });
+  EXPECT_NE(std::find(names.begin(), names.end(), "backbone.mlp.hidden/1"), names.end());
+  EXPECT_NE(std::find(names.begin(), names.end(), "head.out/2"), names.end());
+  EXPECT_EQ(hidden_cols, f.w.config.mlp);
+}
+
+TEST(Query, RejectsBadConfigAndInput) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.site_end = 5;
+  EXPECT_THROW(qm::InferenceState(f.w, q, 1), std::invalid_argument);
+  q = {};
+  q.K = 0;
+  EXPECT_THROW(qm::InferenceState(f.w, q, 1), std::invalid_argument);
+  q = {};
+  qm::InferenceState st(f.w, q, 1);
+  auto obs = f.obs;
+  obs.image_size = 32;
+  qm::QueryResult r;
+  EXPECT_THROW(qm::query(f.w, st, obs, r), std::invalid_argument);
+}
+
+// ---- training -----------------------------------------------------------------------------
+
+namespace {
+// A tiny dataset: 2 tasks with distinct images, instructions and action patterns.
+std::vector<qualm::sim::Demo> tiny_demos(int per_task, int steps) {
+  std::vector<qualm::sim::Demo> demos;
+  for (int task = 0; task < 2; ++task)
+    for (int e = 0; e < per_task; ++e) {
+      qualm::sim::Demo d;
+      d.suite = "goal";
+      d.task = task;
+      d.seed = std::uint64_t(task * 100 + e);
+      d.instruction = task ? "put the bowl on the plate" : "pick up the red block";
+      d.image_width = d.image_height = 16;
+      d.success = true;
+      for (int s = 0; s < steps; ++s) {
+        qualm::sim::DemoStep st;
+        st.agentview = test_image(16, task * 10 + s);
+        st.wrist = test_image(16, task * 10 + s + 5);
+        for (int i = 0; i < 8; ++i) st.proprio[i] = 0.1f * float(s) + 0.05f * float(i * (task + 1));
+        for (int i = 0; i < 7; ++i)
+          st.action[i] = 0.6f * std::sin(0.7f * float(s) + float(i) + 2.0f * float(task));
+        d.steps.push_back(std::move(st));
+      }
+      demos.push_back(std::move(d));
+    }
+  return demos;
+}
+}  // namespace
+
+TEST(Training, ChunkTargetsRepeatTheLastAction) {
+  const auto demos = tiny_demos(1, 4);
+  std::array<float, 7 * 3> chunk{};
+  qm::action_chunk(demos[0], 2, 3, chunk.data());
+  for (int i = 0; i < 7; ++i) {
+    EXPECT_EQ(chunk[i], demos[0].steps[2].action[i]);
+    EXPECT_EQ(chunk[7 + i], demos[0].steps[3].action[i]);
+    EXPECT_EQ(chunk[14 + i], demos[0].steps[3].action[i]);  // past the end: last action
+  }
+}
+
+TEST(Training, TinyModelOverfitsTinyDataset) {
+  const auto demos = tiny_demos(2, 6);
+  auto c = tiny_config();
+  c.width = 16;
+  c.mlp = 32;
+  c.head_mlp = 32;
+  qm::TrainConfig t;
+  t.steps = 300;
+  t.batch = 8;
+  t.lr = 3e-3;
+  t.warmup = 20;
+  t.weight_decay = 0.0;
+  t.val_demos = 0;
+  t.seed = 1;
+  t.log_every = 0;
+  auto result = qm::train(demos, c, t);
+  ASSERT_GE(result.history.size(), 2u);
+  const double first = result.history.front().l1, last = result.history.back().l1;
+  EXPECT_LT(last, first / 10) << "L1 loss " << first << " -> " << last;
+  const double ffirst = result.history.front().flow, flast = result.history.back().flow;
+  EXPECT_LT(flast, ffirst / 3) << "flow loss " << ffirst << " -> " << flast;
+  // The trained L1 head reproduces a training chunk.
+  qm::QueryConfig q;
+  q.head = qm::Head::l1;
+  q.K = 1;
+  q.sigma = 0;
+  qm::InferenceState st(result.weights, q, 1);
+  const auto& s0 = demos[0].steps[1];
+  qm::Observation obs{s0.agentview.data(), s0.wrist.data(), 16, s0.proprio, demos[0].instruction};
+  qm::QueryResult r;
+  qm::query(result.weights, st, obs, r);
+  std::array<float, 21> want{};
+  qm::action_chunk(demos[0], 1, 3, want.data());
+  double err = 0;
+  for (int i = 0; i < 21; ++i) err += std::abs(r.nominal[i] - want[i]) / 21;
+  EXPECT_LT(err, 0.1);
+}
+
+TEST(Training, CheckpointResumeContinuesTheSameRun) {
+  const auto demos = tiny_demos(2, 4);
+  const auto c = tiny_config();
+  qm::TrainConfig t;
+  t.steps = 20;
+  t.batch = 4;
+  t.val_demos = 1;
+  t.log_every = 0;
+  t.seed = 3;
+  const auto full = qm::train(demos, c, t);
+  const auto ckpt = temp_path("ckpt");
+  qm::TrainConfig a = t;
+  a.stop_after = 10;
+  a.checkpoint = ckpt;
+  qm::train(demos, c, a);
+  qm::TrainConfig b = t;
+  b.checkpoint = ckpt;
+  b.resume = true;
+  const auto resumed = qm::train(demos, c, b);
+  float md = 0;
+  std::size_t mi = 0;
+  for (std::size_t i = 0; i < full.weights.data.size(); ++i)
+    if (std::abs(resumed.weights.data[i] - full.weights.data[i]) > md)
+      md = std::abs(resumed.weights.data[i] - full.weights.data[i]), mi = i;
+  EXPECT_EQ(md, 0.0f) << "at " << mi << " full " << full.weights.data[mi] << " resumed "
+                      << resumed.weights.data[mi];
+  EXPECT_EQ(resumed.weights.data, full.weights.data);
+  EXPECT_GE(full.val_loss, 0.0);
+  std::filesystem::remove(ckpt);
+  std::filesystem::remove(ckpt + ".opt");
+}
