@@ -1,0 +1,67 @@
+// qualm-storage: records every Qualm topic of a domain into the SQLite episode database.
+#include "services/storage/storage_service.hpp"
+
+#include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
+
+#include <atomic>
+#include <cstdio>
+#include <cstdlib>
+
+int main(int argc, char** argv) {
+  std::atomic<qualm::storage_service::StorageService*> service{nullptr};
+  qualm::dds::StopOnSignals signals([&] {
+    if (auto* s = service.load()) s->stop();
+  });
+
+  CLI::App app{
+      "qualm-storage: subscribes every Qualm topic and writes the SQLite episode database\n"
+      "(episodes, steps with u_t/U_t per method, chunks, alerts, frames as PNG)."};
+  qualm::storage_service::StorageConfig config;
+  if (const char* env = std::getenv("QUALM_DB"); env && *env) config.db_path = env;
+  std::optional<int> domain;
+  std::string qos_file, log_level = "info";
+  double status_seconds = 10.0;
+  int batch_ms = 100;
+  app.add_option("--db", config.db_path, "database file (default: $QUALM_DB, else data/qualm.db)")
+      ->capture_default_str();
+  app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
+  app.add_option("--frame-every", config.frame_every,
+                 "store camera frames of every n-th observation of an episode (thinning)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_flag("!--no-chunks", config.store_chunks,
+               "do not store the K perturbed/sampled chunks (replay re-scoring needs them)");
+  app.add_option("--batch-ms", batch_ms, "longest a sample waits before its transaction commits")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 10000));
+  app.add_option("--status-period", status_seconds, "seconds between counter log lines")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  try {
+    spdlog::set_level(spdlog::level::from_str(log_level));
+    config.writer.max_delay = std::chrono::milliseconds(batch_ms);
+    config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
+    qualm::dds::ParticipantOptions options;
+    options.domain_id = qualm::dds::resolve_domain_id(domain);
+    options.qos_file = qos_file;
+    options.name = "qualm-storage";
+    qualm::dds::Participant participant(options);
+    qualm::storage_service::StorageService s(participant, config);
+    service = &s;
+    if (signals.received()) s.stop();
+    spdlog::info("qualm-storage: recording domain {} into {} (Ctrl-C to stop)", options.domain_id,
+                 config.db_path);
+    s.run();
+    service = nullptr;
+    spdlog::info("qualm-storage: stopped; database consistent");
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "qualm-storage: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}
