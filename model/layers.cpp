@@ -3,10 +3,32 @@
 //
 #include "model/layers.hpp"
 
+#include <atomic>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 
 namespace qualm::model {
+
+namespace {
+std::atomic<int> g_threads{0};
+}
+
+void set_threads(int n) {
+  n = n < 1 ? 1 : n;
+  g_threads.store(n);
+  Eigen::setNbThreads(n);
+}
+
+int threads() {
+  int t = g_threads.load();
+  if (t <= 0) {
+    const char* e = std::getenv("QUALM_MODEL_THREADS");
+    set_threads(e ? std::atoi(e) : 1);
+    t = g_threads.load();
+  }
+  return t;
+}
 
 using detail::CMapR;
 using detail::CMapV;
@@ -98,7 +120,7 @@ void attention_forward(T* out, T* att, const T* q, const T* k, const T* v,
   const int ldq = s.ldq ? s.ldq : s.D, ldk = s.ldk ? s.ldk : s.D, ldv = s.ldv ? s.ldv : s.D;
   const T scale = T(1) / std::sqrt(T(hd));
   const int pairs = s.B * s.NH;
-#pragma omp parallel for schedule(static) if (std::int64_t(pairs) * s.Tq * s.Tk * hd > 65536)
+#pragma omp parallel for schedule(static) num_threads(threads()) if (std::int64_t(pairs) * s.Tq * s.Tk * hd > 65536)
   for (int bh = 0; bh < pairs; ++bh) {
     const int b = bh / s.NH, h = bh % s.NH;
     const int m = s.kv_map ? s.kv_map[b] : b;
@@ -126,7 +148,7 @@ void attention_backward(T* dq, T* dk, T* dv, const T* dout, const T* att, const 
   const T scale = T(1) / std::sqrt(T(hd));
   // Heads write disjoint column slices of dq/dk/dv, so they run in parallel; batch
   // elements may share a memory sequence (kv_map) and therefore run in order.
-#pragma omp parallel for schedule(static) if (std::int64_t(s.B) * s.Tq * s.Tk * s.D > 65536)
+#pragma omp parallel for schedule(static) num_threads(threads()) if (std::int64_t(s.B) * s.Tq * s.Tk * s.D > 65536)
   for (int h = 0; h < s.NH; ++h) {
     MatR<T> dP(s.Tq, s.Tk);
     for (int b = 0; b < s.B; ++b) {

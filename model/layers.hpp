@@ -11,6 +11,14 @@
 
 namespace qualm::model {
 
+/// Threads the model uses (Eigen GEMM and its own OpenMP loops), process-wide. Default 1,
+/// or the QUALM_MODEL_THREADS environment variable: on a machine shared with other busy
+/// processes, OpenMP threads that wait on each other run many times slower than one
+/// thread (see docs/model.md), so more threads are opt-in. Results are bit-for-bit
+/// deterministic for a given thread count.
+int threads();
+void set_threads(int n);
+
 // ---- linear: out[N,O] = in[N,I] · W[I,O] + b[O] -------------------------------------
 template <class T>
 void linear_forward(T* out, const T* in, const T* W, const T* b, int N, int I, int O);

@@ -187,6 +187,7 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
     write_tensor_file(opt_path, {{"kind", "qualm-adamw"}, {"step", step}}, ts, opt.data());
   };
 
+  threads();  // applies QUALM_MODEL_THREADS / set_threads to Eigen
   const int B = t.batch;
   Graph<float> graph(config, w.tensors, B);
   Batch<float> batch;
@@ -249,7 +250,7 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
                 c2 = float(1.0 / (1.0 - std::pow(t.beta2, ts)));
     const float flr = float(lr), fwd = float(t.weight_decay), feps = float(t.adam_eps);
     float* p = w.data.data();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) num_threads(threads())
     for (std::int64_t i = 0; i < std::int64_t(n); ++i) {
       const float g = grad[i] * scale;
       m[i] = b1 * m[i] + (1 - b1) * g;

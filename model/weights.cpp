@@ -182,6 +182,24 @@ const float* Weights::tensor(const std::string& name) const {
 }
 float* Weights::tensor(const std::string& name) { return data.data() + info(name).offset; }
 
+Weights Weights::with_heads(bool flow, bool l1) const {
+  if ((flow && !config.flow_head) || (l1 && !config.l1_head))
+    throw std::invalid_argument("with_heads: the weights lack a requested head");
+  Weights w;
+  w.config = config;
+  w.config.flow_head = flow;
+  w.config.l1_head = l1;
+  w.vocab = vocab;
+  w.tensors = parameter_layout(w.config, vocab.size());
+  const auto& last = w.tensors.back();
+  w.data.resize(std::size_t(last.offset + last.size()));
+  for (const auto& t : w.tensors) {
+    const float* src = tensor(t.name);
+    std::copy(src, src + t.size(), w.data.data() + t.offset);
+  }
+  return w;
+}
+
 void Weights::save(const std::string& path, const nlohmann::json& meta) const {
   nlohmann::json h;
   h["kind"] = "qualm-vla-weights";

@@ -39,6 +39,10 @@ struct Weights {
   float* tensor(const std::string& name);
   const TensorInfo& info(const std::string& name) const;
   std::int64_t parameter_count() const { return static_cast<std::int64_t>(data.size()); }
+  /// The same model with only the chosen heads (e.g. the `flow` or `l1` variant of a
+  /// jointly trained model): shared tensors are copied by name. Throws
+  /// std::invalid_argument when asking for a head these weights lack.
+  Weights with_heads(bool flow, bool l1) const;
 
   /// Writes the weights file (atomically: to path + ".tmp", then renamed).
   void save(const std::string& path, const nlohmann::json& meta = {}) const;
