@@ -1,0 +1,379 @@
+#include "sim/expert.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <numbers>
+#include <random>
+#include <string>
+#include <vector>
+
+namespace qualm::sim {
+namespace {
+
+constexpr float kPi = std::numbers::pi_v<float>;
+constexpr float kCarryZ = 0.2f;
+
+float wrap(float a) {
+  while (a > kPi) a -= 2.f * kPi;
+  while (a <= -kPi) a += 2.f * kPi;
+  return a;
+}
+
+// The yaw equivalent to `a` modulo pi closest to `current` (the gripper is symmetric).
+float nearest_mod_pi(float a, float current) {
+  float d = wrap(a - current);
+  while (d > kPi / 2) d -= kPi;
+  while (d < -kPi / 2) d += kPi;
+  return wrap(current + d);
+}
+
+enum class Kind { PickPlace, OpenDrawer, CloseDrawer };
+
+struct Stage {
+  Kind kind = Kind::PickPlace;
+  Predicate goal;    // what this stage achieves (checked at its end)
+  int object = -1;   // PickPlace: index into Scene::objects
+  int fixture = -1;  // cabinet for drawers; destination fixture for PickPlace (or -1)
+};
+
+}  // namespace
+
+struct Expert::Impl {
+  std::mt19937_64 rng;
+  std::normal_distribution<float> normal{0.f, 1.f};
+  ExpertConfig config;
+  bool planned = false;
+  std::vector<Stage> stages;
+  std::size_t stage = 0;
+  int phase = 0;
+  int phase_steps = 0;
+  int retries = 0;
+  float grasp_yaw = 0.f;
+
+  void plan(const World& w) {
+    const Scene& s = w.scene();
+    auto fixture_index = [&](const std::string& n) {
+      for (std::size_t i = 0; i < s.fixtures.size(); ++i)
+        if (s.fixtures[i].name == n) return static_cast<int>(i);
+      return -1;
+    };
+    auto object_index = [&](const std::string& n) {
+      for (std::size_t i = 0; i < s.objects.size(); ++i)
+        if (s.objects[i].name == n) return static_cast<int>(i);
+      return -1;
+    };
+    WorldState st = w.state();
+    bool opened = false;
+    for (const auto& p : s.goal) {
+      Stage g;
+      g.goal = p;
+      switch (p.type) {
+        case PredicateType::DrawerOpen:
+          if (opened) continue;
+          g.kind = Kind::OpenDrawer;
+          g.fixture = fixture_index(p.a);
+          opened = true;
+          break;
+        case PredicateType::DrawerClosed:
+          g.kind = Kind::CloseDrawer;
+          g.fixture = fixture_index(p.a);
+          break;
+        default: {
+          g.object = object_index(p.a);
+          if (p.type != PredicateType::Near) g.fixture = fixture_index(p.b);
+          if (p.type == PredicateType::In && s.fixtures[g.fixture].type == FixtureType::Cabinet &&
+              st.drawer[g.fixture] < 0.09f && !opened) {
+            Stage o;
+            o.kind = Kind::OpenDrawer;
+            o.fixture = g.fixture;
+            o.goal = {PredicateType::DrawerOpen, p.b, ""};
+            stages.push_back(o);
+            opened = true;
+          }
+        }
+      }
+      stages.push_back(g);
+    }
+  }
+
+  void next_phase(int p) {
+    phase = p;
+    phase_steps = 0;
+  }
+
+  // Drives the TCP toward target (and yaw toward target yaw); returns the action.
+  Action drive(const WorldState& st, const Eigen::Vector3f& target, float yaw, bool close,
+               float speed, bool fine) {
+    Action a{};
+    Eigen::Vector3f d = (target - st.tcp) / Control::kPositionScale;
+    float n = d.norm();
+    if (n > speed) d *= speed / n;
+    float sigma = fine ? config.fine_noise : config.noise;
+    for (int i = 0; i < 3; ++i) a[i] = d[i] + sigma * normal(rng);
+    a[5] = std::clamp(wrap(yaw - st.yaw) / Control::kYawScale, -1.f, 1.f) + sigma * normal(rng);
+    a[6] = close ? 1.f : -1.f;
+    for (auto& x : a) x = std::clamp(x, -1.f, 1.f);
+    return a;
+  }
+
+  static bool reached(const WorldState& st, const Eigen::Vector3f& t, float tol) {
+    return (st.tcp - t).norm() < tol;
+  }
+
+  float object_grasp_yaw(const World& w, const WorldState& st, int oi) {
+    const ObjectSpec& o = w.scene().objects[oi];
+    if (o.shape != Shape::Box) return nearest_mod_pi(0.f, st.yaw);
+    Eigen::Vector3f ax = st.objects[oi].orientation * Eigen::Vector3f::UnitX();
+    float theta = std::atan2(ax.y(), ax.x());
+    float yaw = o.size.y() <= o.size.x() ? theta : theta + kPi / 2;
+    return nearest_mod_pi(yaw, st.yaw);
+  }
+
+  float grasp_z(const World& w, const WorldState& st, int oi) {
+    const ObjectState& o = st.objects[oi];
+    float top = 2.f * o.position.z() - o.bottom_z;
+    (void)w;
+    return std::max({o.position.z(), top - 0.045f, o.bottom_z + 0.012f});
+  }
+
+  // Where the held object's bottom should be when it is released.
+  float release_bottom(const World& w, const Stage& g) {
+    if (g.goal.type == PredicateType::Near) return 0.006f;
+    const FixtureSpec& f = w.scene().fixtures[g.fixture];
+    switch (f.type) {
+      case FixtureType::Plate:
+        return w.surface_height(f.name) + 0.003f;
+      case FixtureType::Bowl:
+        return w.surface_height(f.name) + 0.012f;
+      case FixtureType::Basket:
+        return w.surface_height(f.name) + 0.015f;
+      case FixtureType::Cabinet:
+        return g.goal.type == PredicateType::On ? w.surface_height(f.name) + 0.008f
+                                                : w.rim_height(f.name) + 0.005f;
+      default:
+        return 0.01f;
+    }
+  }
+
+  Eigen::Vector2f destination(const World& w, const Stage& g) {
+    const Scene& s = w.scene();
+    if (g.goal.type == PredicateType::Near) return s.region_center(*s.region(g.goal.b));
+    const FixtureSpec& f = s.fixtures[g.fixture];
+    if (f.type == FixtureType::Cabinet && g.goal.type == PredicateType::On) return f.pos;
+    if (f.type == FixtureType::Basket) {
+      // Several objects may go into the basket: drop where nothing is yet.
+      WorldState st = w.state();
+      Eigen::Vector2f best = f.pos;
+      float best_d = -1.f;
+      for (float dy : {0.f, 0.05f, -0.05f}) {
+        Eigen::Vector2f c = f.pos + Eigen::Vector2f(0.f, dy);
+        float d = 1.f;
+        for (std::size_t i = 0; i < st.objects.size(); ++i)
+          if (static_cast<int>(i) != g.object)
+            d = std::min(d, (st.objects[i].position.head<2>() - c).norm());
+        if (d > best_d + 0.03f) best = c, best_d = d;
+      }
+      return best;
+    }
+    return w.drop_point(f.name);
+  }
+
+  void retry(int restart_phase = 0) {
+    ++retries;
+    next_phase(restart_phase);
+  }
+
+  Action pick_place(const World& w, const WorldState& st, const Stage& g) {
+    const ObjectState& o = st.objects[g.object];
+    const std::string& name = w.scene().objects[g.object].name;
+    bool held = st.grasped == name;
+    Eigen::Vector2f oxy = o.position.head<2>();
+    switch (phase) {
+      case 0: {  // approach above the object, open
+        grasp_yaw = object_grasp_yaw(w, st, g.object);
+        float hover = std::max(kCarryZ, 2.f * o.position.z() - o.bottom_z + 0.06f);
+        Eigen::Vector3f t{oxy.x(), oxy.y(), hover};
+        if (reached(st, t, 0.012f) && std::abs(wrap(grasp_yaw - st.yaw)) < 0.06f &&
+            st.finger[0] > Control::kFingerOpen - 0.002f && st.grasped.empty())
+          next_phase(1);
+        return drive(st, t, grasp_yaw, false, 1.f, false);
+      }
+      case 1: {  // descend
+        Eigen::Vector3f t{oxy.x(), oxy.y(), grasp_z(w, st, g.object)};
+        if (reached(st, t, 0.005f)) next_phase(2);
+        if (phase_steps > 40) retry();
+        return drive(st, t, grasp_yaw, false, 0.7f, true);
+      }
+      case 2: {  // close
+        Eigen::Vector3f t = st.tcp;
+        if (held)
+          next_phase(3);
+        else if (phase_steps > 14)
+          retry();
+        return drive(st, t, grasp_yaw, true, 0.3f, true);
+      }
+      case 3: {  // lift
+        Eigen::Vector3f t{st.tcp.x(), st.tcp.y(), kCarryZ};
+        if (!held)
+          retry();
+        else if (reached(st, t, 0.01f))
+          next_phase(4);
+        return drive(st, t, grasp_yaw, true, 0.8f, false);
+      }
+      case 4: {  // carry above the destination (object centre over the drop point)
+        Eigen::Vector2f dest = destination(w, g);
+        Eigen::Vector2f off = st.tcp.head<2>() - oxy;
+        Eigen::Vector3f t{dest.x() + off.x(), dest.y() + off.y(), kCarryZ};
+        if (!held)
+          retry();
+        else if ((oxy - dest).norm() < 0.008f && std::abs(st.tcp.z() - kCarryZ) < 0.015f)
+          next_phase(5);
+        return drive(st, t, grasp_yaw, true, 0.8f, false);
+      }
+      case 5: {  // descend to the release height
+        Eigen::Vector2f dest = destination(w, g);
+        Eigen::Vector2f off = st.tcp.head<2>() - oxy;
+        float z = st.tcp.z() + (release_bottom(w, g) - o.bottom_z);
+        Eigen::Vector3f t{dest.x() + off.x(), dest.y() + off.y(), z};
+        if (!held)
+          next_phase(6);  // released early (touched down): just open
+        else if (reached(st, t, 0.005f) || phase_steps > 40)
+          next_phase(6);
+        return drive(st, t, grasp_yaw, true, 0.6f, true);
+      }
+      case 6: {  // open
+        if (phase_steps >= 6) next_phase(7);
+        return drive(st, st.tcp, grasp_yaw, false, 0.2f, true);
+      }
+      default: {  // retreat upward, then check
+        Eigen::Vector3f t{st.tcp.x(), st.tcp.y(), kCarryZ};
+        if (reached(st, t, 0.015f) || phase_steps > 20) {
+          if (w.holds(g.goal) || o.velocity.norm() > 0.02f) {
+            if (w.holds(g.goal)) ++stage, next_phase(0);
+          } else {
+            retry();
+          }
+        }
+        return drive(st, t, grasp_yaw, false, 0.8f, false);
+      }
+    }
+  }
+
+  Action drawer(const World& w, const WorldState& st, const Stage& g, bool open) {
+    const FixtureSpec& f = w.scene().fixtures[g.fixture];
+    Eigen::Vector3f knob = st.knob[g.fixture];
+    bool held = st.grasped == f.name;
+    float yaw = nearest_mod_pi(0.f, st.yaw);
+    switch (phase) {
+      case 0: {
+        Eigen::Vector3f t = knob + Eigen::Vector3f(0, 0, 0.09f);
+        if (reached(st, t, 0.01f) && std::abs(wrap(yaw - st.yaw)) < 0.05f &&
+            st.finger[0] > Control::kFingerOpen - 0.002f && st.grasped.empty())
+          next_phase(1);
+        return drive(st, t, yaw, false, 1.f, false);
+      }
+      case 1: {
+        if (reached(st, knob, 0.004f)) next_phase(2);
+        if (phase_steps > 40) retry();
+        return drive(st, knob, yaw, false, 0.6f, true);
+      }
+      case 2: {
+        if (held)
+          next_phase(3);
+        else if (phase_steps > 14)
+          retry();
+        return drive(st, knob, yaw, true, 0.3f, true);
+      }
+      case 3: {
+        float q_target = open ? Control::kDrawerMax - 0.005f : 0.f;
+        float q = st.drawer[g.fixture];
+        Eigen::Vector3f t = knob + Eigen::Vector3f(q_target - q, 0, 0);
+        if (!held)
+          retry();
+        else if (open ? q > Control::kDrawerMax - 0.012f : q < 0.006f)
+          next_phase(4);
+        else if (phase_steps > 60)
+          next_phase(4);
+        return drive(st, t, yaw, true, 0.5f, true);
+      }
+      case 4: {
+        if (phase_steps >= 5) next_phase(5);
+        return drive(st, st.tcp, yaw, false, 0.2f, true);
+      }
+      default: {
+        Eigen::Vector3f t{st.tcp.x(), st.tcp.y(), knob.z() + 0.1f};
+        if (reached(st, t, 0.015f) || phase_steps > 20) {
+          if (w.holds(g.goal))
+            ++stage, next_phase(0);
+          else
+            retry();
+        }
+        return drive(st, t, yaw, false, 0.8f, false);
+      }
+    }
+  }
+
+  Action act(const World& w) {
+    if (!planned) {
+      plan(w);
+      planned = true;
+    }
+    WorldState st = w.state();
+    ++phase_steps;
+    // Skip stages that already hold (e.g. a drawer that is already open).
+    while (stage < stages.size() && phase == 0 && phase_steps <= 1 && w.holds(stages[stage].goal) &&
+           stages[stage].kind != Kind::PickPlace)
+      ++stage;
+    // All stages done but the task is not solved (an earlier stage was undone): redo it.
+    if (stage >= stages.size() && retries <= 8 && !w.success()) {
+      for (std::size_t i = 0; i < stages.size(); ++i)
+        if (!w.holds(stages[i].goal)) {
+          stage = i;
+          retry();
+          break;
+        }
+    }
+    if (stage >= stages.size() || retries > 8) {
+      Eigen::Vector3f t{st.tcp.x(), st.tcp.y(), kCarryZ};
+      return drive(st, t, st.yaw, false, 0.5f, false);
+    }
+    const Stage& g = stages[stage];
+    if (std::getenv("QUALM_EXPERT_DEBUG")) {
+      std::fprintf(
+          stderr, "step %d stage %zu phase %d tcp %.3f %.3f %.3f yaw %.2f f %.3f %.3f grasped '%s'",
+          st.step, stage, phase, st.tcp.x(), st.tcp.y(), st.tcp.z(), st.yaw, st.finger[0],
+          st.finger[1], st.grasped.c_str());
+      for (const auto& ob : st.objects) {
+        Eigen::Vector3f zz = ob.orientation * Eigen::Vector3f::UnitZ();
+        std::fprintf(stderr, " | %.3f %.3f %.3f up %.2f", ob.position.x(), ob.position.y(),
+                     ob.position.z(), zz.z());
+      }
+      std::fprintf(stderr, "\n");
+    }
+    switch (g.kind) {
+      case Kind::PickPlace:
+        return pick_place(w, st, g);
+      case Kind::OpenDrawer:
+        return drawer(w, st, g, true);
+      case Kind::CloseDrawer:
+        return drawer(w, st, g, false);
+    }
+    return {};
+  }
+};
+
+Expert::Expert(std::uint64_t seed, ExpertConfig config) : impl_(std::make_unique<Impl>()) {
+  std::seed_seq seq{static_cast<std::uint32_t>(seed), static_cast<std::uint32_t>(seed >> 32),
+                    0xe7u};
+  impl_->rng.seed(seq);
+  impl_->config = config;
+}
+Expert::~Expert() = default;
+Expert::Expert(Expert&&) noexcept = default;
+Expert& Expert::operator=(Expert&&) noexcept = default;
+
+Action Expert::act(const World& world) { return impl_->act(world); }
+
+}  // namespace qualm::sim

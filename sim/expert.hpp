@@ -1,0 +1,35 @@
+// The scripted expert: solves any task from the true world state with waypoints
+// (approach above, descend, close, lift, move, descend, open, retreat; drawers: grasp the
+// knob, pull or push), retrying when an object slips or a stage's predicate fails. Small
+// seeded Gaussian noise is added to its actions so demonstrations show recoveries.
+// Deterministic for a given seed. Not thread-safe (one per episode).
+#pragma once
+
+#include <cstdint>
+#include <memory>
+
+#include "sim/world.hpp"
+
+namespace qualm::sim {
+
+struct ExpertConfig {
+  float noise = 0.1f;        // std of the action noise while moving (position and yaw dims)
+  float fine_noise = 0.03f;  // std while descending / grasping
+};
+
+class Expert {
+ public:
+  explicit Expert(std::uint64_t seed, ExpertConfig config = {});
+  ~Expert();
+  Expert(Expert&&) noexcept;
+  Expert& operator=(Expert&&) noexcept;
+
+  /// The next action for this world (plans on the first call).
+  Action act(const World& world);
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace qualm::sim

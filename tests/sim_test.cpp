@@ -1,0 +1,388 @@
+// Simulator tests: scene files, determinism, predicates, the expert, shifts, datasets.
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <random>
+#include <string>
+
+#include <gtest/gtest.h>
+
+#include "sim/dataset.hpp"
+#include "sim/episode.hpp"
+#include "sim/expert.hpp"
+#include "sim/scene.hpp"
+#include "sim/world.hpp"
+
+namespace qualm::sim {
+namespace {
+
+namespace fs = std::filesystem;
+
+const SceneLibrary& library() {
+  static SceneLibrary lib(default_scene_directory());
+  return lib;
+}
+
+// A fresh temporary directory, removed at the end of the test.
+struct TempDir {
+  fs::path path;
+  TempDir() {
+    std::random_device rd;
+    path = fs::temp_directory_path() / ("qualm_sim_test_" + std::to_string(rd()));
+    fs::create_directories(path);
+  }
+  ~TempDir() { fs::remove_all(path); }
+};
+
+// Runs the expert without rendering; returns whether the task was solved.
+bool expert_solves(const Scene& scene, std::uint64_t seed, int* steps = nullptr) {
+  World world(scene, seed);
+  Expert expert(seed);
+  for (int n = 1; n <= scene.max_steps; ++n) {
+    world.step(expert.act(world));
+    if (world.success()) {
+      if (steps) *steps = n;
+      return true;
+    }
+  }
+  return false;
+}
+
+TEST(SuiteName, ParsesBaseAndComposedShifts) {
+  SuiteName a = parse_suite_name("goal");
+  EXPECT_EQ(a.base, "goal");
+  EXPECT_TRUE(a.shifts.empty());
+  SuiteName b = parse_suite_name("goal-pos+env");
+  EXPECT_EQ(b.base, "goal");
+  ASSERT_EQ(b.shifts.size(), 2u);
+  EXPECT_EQ(b.shifts[0], "pos");
+  EXPECT_EQ(b.shifts[1], "env");
+  EXPECT_THROW(parse_suite_name("goal-pos+"), std::invalid_argument);
+  EXPECT_THROW(parse_suite_name("-env"), std::invalid_argument);
+}
+
+TEST(SceneFiles, EverySuiteShiftAndTaskLoadsAndBuilds) {
+  const SceneLibrary& lib = library();
+  std::vector<std::string> suites = lib.suites();
+  EXPECT_EQ(suites, (std::vector<std::string>{"goal", "long", "object", "spatial"}));
+  EXPECT_EQ(lib.shifts(), (std::vector<std::string>{"env", "lang", "obj", "pos"}));
+  for (const auto& suite : suites) {
+    EXPECT_GE(lib.num_tasks(suite), 6) << suite;
+    for (const std::string shift : {"", "-pos", "-env", "-obj", "-lang", "-pos+env"}) {
+      for (int t = 0; t < lib.num_tasks(suite); ++t) {
+        Scene s = lib.scene(suite + shift, t);
+        EXPECT_FALSE(s.instructions.empty());
+        World w(s, 1);
+        EXPECT_FALSE(w.success()) << suite + shift << " task " << t << " is solved at the start";
+      }
+    }
+  }
+  EXPECT_EQ(lib.scene("spatial", 0).max_steps, 220);
+  EXPECT_EQ(lib.scene("object", 0).max_steps, 280);
+  EXPECT_EQ(lib.scene("goal", 0).max_steps, 300);
+  EXPECT_EQ(lib.scene("long", 0).max_steps, 520);
+  EXPECT_THROW(lib.scene("goal-nosuchshift", 0), std::invalid_argument);
+  EXPECT_THROW(lib.scene("nosuchsuite", 0), std::invalid_argument);
+  EXPECT_THROW(lib.scene("goal", 99), std::invalid_argument);
+}
+
+// Copies the real catalog next to a hand-written suite file and expects the loader's
+// message to name the file, the field and the reason.
+void expect_load_error(const std::string& suite_json, const std::string& field,
+                       const std::string& reason) {
+  TempDir dir;
+  fs::copy_file(fs::path(default_scene_directory()) / "catalog.json", dir.path / "catalog.json");
+  std::ofstream(dir.path / "suite_bad.json") << suite_json;
+  try {
+    SceneLibrary lib(dir.path.string());
+    FAIL() << "loaded a bad scene file";
+  } catch (const std::runtime_error& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("suite_bad.json"), std::string::npos) << msg;
+    EXPECT_NE(msg.find(field), std::string::npos) << msg;
+    EXPECT_NE(msg.find(reason), std::string::npos) << msg;
+  }
+}
+
+TEST(SceneFiles, BadFileFailsNamingFileFieldAndReason) {
+  const std::string head = R"({"suite": "bad", "max_steps": 100,
+    "fixtures": [{"name": "plate", "type": "plate", "pos": [0.1, 0.0]}],
+    "objects": [{"name": "cube", "kind": "red_cube"}],
+    "tasks": [{"name": "t", "instruction": "put the cube on the plate",
+               "unseen_instructions": ["place the block onto the plate"],
+               "placements": {"cube": {"x": [0, 0.02], "y": [0, 0.02]}},)";
+  expect_load_error(head + R"("goal": [["on", "cubee", "plate"]]}]})", "tasks[0].goal[0][1]",
+                    "unknown object 'cubee'");
+  expect_load_error(head + R"("goal": [["inside", "cube", "plate"]]}]})", "tasks[0].goal[0][0]",
+                    "unknown predicate");
+  expect_load_error(head + R"("goal": [["on", "cube", "plate"]], "colour": 1}]})",
+                    "tasks[0].colour", "unknown field");
+  expect_load_error(
+      R"({"suite": "bad", "max_steps": 100, "fixtures": [], "objects": [{"name": "c", "kind": "nope"}], "tasks": []})",
+      "objects[0].kind", "unknown object kind 'nope'");
+  expect_load_error(R"({"suite": "bad", "fixtures": []})", "max_steps", "missing required field");
+  expect_load_error("{not json", "suite_bad.json", "invalid JSON");
+}
+
+TEST(Episode, SameSeedGivesIdenticalObservationsAndOutcome) {
+  auto run = [](std::uint64_t seed, std::vector<std::uint8_t>& pixels,
+                std::vector<float>& proprio) {
+    Episode ep(library(), "goal-env", 2, seed, {32, 32});
+    Expert expert(seed);
+    while (!ep.done()) {
+      if (ep.steps() % 10 == 0) {
+        const Observation& o = ep.observation();
+        pixels.insert(pixels.end(), o.agentview.pixels.begin(), o.agentview.pixels.end());
+        pixels.insert(pixels.end(), o.wrist.pixels.begin(), o.wrist.pixels.end());
+        proprio.insert(proprio.end(), o.proprio.begin(), o.proprio.end());
+      }
+      ep.step(expert.act(ep.world()));
+    }
+    return std::make_pair(ep.success(), ep.steps());
+  };
+  std::vector<std::uint8_t> p1, p2, p3;
+  std::vector<float> q1, q2, q3;
+  auto r1 = run(7, p1, q1);
+  auto r2 = run(7, p2, q2);
+  run(8, p3, q3);
+  EXPECT_TRUE(r1.first);
+  EXPECT_EQ(r1, r2);
+  EXPECT_EQ(p1, p2);
+  EXPECT_EQ(q1, q2);  // bit for bit
+  EXPECT_NE(q1, q3);  // another seed is another episode
+}
+
+TEST(Episode, StepsStopAtMaxStepsAndClipActions) {
+  Episode ep(library(), "spatial", 0, 1, {16, 16});
+  EXPECT_EQ(ep.max_steps(), 220);
+  StepResult r;
+  while (!ep.done()) r = ep.step({5.f, 0.f, 0.f, 0.f, 0.f, 0.f, -1.f});  // clipped to 1
+  EXPECT_FALSE(r.success);
+  EXPECT_EQ(r.step, 220);
+  EXPECT_EQ(ep.step({}).step, 220);               // no-op once done
+  EXPECT_LE(ep.observation().proprio[0], 0.33f);  // stays in the workspace
+  EXPECT_THROW(Episode(library(), "goal", 0, 1, {300, 64}), std::invalid_argument);
+}
+
+// Inline scene fixtures: one object, placed so that a predicate holds (or not) at the start.
+Scene one_object_scene(FixtureType type, const std::string& support, Eigen::Vector2f lo,
+                       Eigen::Vector2f hi) {
+  Scene s = library().scene("goal", 0);
+  s.objects.resize(1);
+  s.objects[0].region = {};
+  s.objects[0].region.relative_to = support.empty() ? "plate" : support;
+  s.objects[0].region.support = support;
+  s.objects[0].region.lo = lo;
+  s.objects[0].region.hi = hi;
+  (void)type;
+  s.goal.clear();
+  return s;
+}
+
+bool holds_after_settling(const Scene& s, const Predicate& p) {
+  World w(s, 3);
+  for (int i = 0; i < 5; ++i) w.step({0, 0, 0, 0, 0, 0, -1});
+  return w.holds(p);
+}
+
+TEST(Predicates, OnHoldsOnlyForAnObjectRestingOnTheSurface) {
+  const std::string cube = library().scene("goal", 0).objects[0].name;
+  Predicate on{PredicateType::On, cube, "plate"};
+  EXPECT_TRUE(holds_after_settling(
+      one_object_scene(FixtureType::Plate, "plate", {0, 0}, {0.01f, 0.01f}), on));
+  EXPECT_FALSE(holds_after_settling(
+      one_object_scene(FixtureType::Plate, "", {0.12f, 0}, {0.13f, 0.01f}), on));
+  Predicate on_cab{PredicateType::On, cube, "cabinet"};
+  EXPECT_TRUE(holds_after_settling(
+      one_object_scene(FixtureType::Cabinet, "cabinet", {0, 0}, {0.01f, 0.01f}), on_cab));
+}
+
+TEST(Predicates, InHoldsInsideBowlBasketAndDrawer) {
+  const std::string cube = library().scene("goal", 0).objects[0].name;
+  EXPECT_TRUE(
+      holds_after_settling(one_object_scene(FixtureType::Bowl, "bowl", {0, 0}, {0.01f, 0.01f}),
+                           {PredicateType::In, cube, "bowl"}));
+  EXPECT_FALSE(
+      holds_after_settling(one_object_scene(FixtureType::Bowl, "bowl", {0, 0}, {0.01f, 0.01f}),
+                           {PredicateType::In, cube, "basket"}));
+  // Starting in a basket is refused by the loader but fine for an inline scene.
+  EXPECT_TRUE(
+      holds_after_settling(one_object_scene(FixtureType::Basket, "basket", {0, 0}, {0.01f, 0.01f}),
+                           {PredicateType::In, cube, "basket"}));
+  EXPECT_FALSE(
+      holds_after_settling(one_object_scene(FixtureType::Plate, "", {0.12f, 0}, {0.13f, 0.01f}),
+                           {PredicateType::In, cube, "cabinet"}));
+}
+
+TEST(Predicates, NearHoldsInsideTheRegion) {
+  const std::string cube = library().scene("goal", 0).objects[0].name;
+  Predicate near{PredicateType::Near, cube, "plate_front"};
+  // plate_front is 0.1 m in front (+x) of the plate, +-0.04 x +-0.05.
+  EXPECT_TRUE(holds_after_settling(
+      one_object_scene(FixtureType::Plate, "", {0.1f, 0}, {0.11f, 0.01f}), near));
+  EXPECT_FALSE(holds_after_settling(
+      one_object_scene(FixtureType::Plate, "", {0.0f, 0.12f}, {0.01f, 0.13f}), near));
+}
+
+TEST(Predicates, DrawerOpenAndClosedFollowTheDrawer) {
+  Scene s = library().scene("goal", 0);
+  Predicate open{PredicateType::DrawerOpen, "cabinet", ""};
+  Predicate closed{PredicateType::DrawerClosed, "cabinet", ""};
+  {
+    World w(s, 1);
+    EXPECT_FALSE(w.holds(open));
+    EXPECT_TRUE(w.holds(closed));
+  }
+  for (auto& f : s.fixtures)
+    if (f.name == "cabinet") f.drawer_open = 0.13f;
+  World w(s, 1);
+  EXPECT_TRUE(w.holds(open));
+  EXPECT_FALSE(w.holds(closed));
+}
+
+TEST(Grasp, ObjectIsHeldOnlyWhileClosedAndDropsWhenOpened) {
+  Scene s = library().scene("goal", 1);  // red cube on the plate
+  World w(s, 5);
+  Expert expert(5);
+  int n = 0;
+  while (w.state().grasped.empty() && n++ < 100) w.step(expert.act(w));
+  ASSERT_EQ(w.state().grasped, "red_cube");
+  for (int i = 0; i < 5; ++i) w.step({0, 0, 1, 0, 0, 0, 1});  // lift
+  float z_held = w.state().objects[0].position.z();
+  EXPECT_GT(z_held, 0.08f);
+  w.step({0, 0, 0, 0, 0, 0, -1});  // open
+  EXPECT_EQ(w.state().grasped, "");
+  for (int i = 0; i < 20; ++i) w.step({0, 0, 0, 0, 0, 0, -1});
+  EXPECT_LT(w.state().objects[0].position.z(), 0.05f);  // it fell
+}
+
+class ExpertPerSuite : public ::testing::TestWithParam<std::string> {};
+
+TEST_P(ExpertPerSuite, SolvesOneTaskOfEveryShift) {
+  const std::string base = GetParam();
+  int ntasks = library().num_tasks(base);
+  int k = 0;
+  for (const std::string shift : {"", "-pos", "-env", "-obj", "-lang"}) {
+    int task = (k++ * 2 + 1) % ntasks;
+    Scene s = library().scene(base + shift, task);
+    EXPECT_TRUE(expert_solves(s, 11)) << base + shift << " task " << task;
+  }
+}
+
+INSTANTIATE_TEST_SUITE_P(AllSuites, ExpertPerSuite,
+                         ::testing::Values("spatial", "object", "goal", "long"));
+
+TEST(Shifts, EnvChangesTheImageLangDoesNot) {
+  auto first = [](const std::string& suite) {
+    Episode ep(library(), suite, 1, 4, {48, 48});
+    return std::make_pair(ep.observation().agentview.pixels, ep.instruction());
+  };
+  auto nominal = first("goal");
+  auto env = first("goal-env");
+  auto lang = first("goal-lang");
+  auto obj = first("goal-obj");
+  EXPECT_NE(nominal.first, env.first);
+  EXPECT_EQ(nominal.first, lang.first);
+  EXPECT_NE(nominal.first, obj.first);
+  EXPECT_NE(nominal.second, lang.second);
+  EXPECT_EQ(nominal.second, env.second);
+  // Fraction of pixels the env shift changes: the table and background, not a few pixels.
+  int changed = 0;
+  for (std::size_t i = 0; i < nominal.first.size(); i += 3)
+    changed += nominal.first[i] != env.first[i] || nominal.first[i + 1] != env.first[i + 1];
+  EXPECT_GT(changed, static_cast<int>(nominal.first.size() / 3 / 2));
+}
+
+TEST(Shifts, PosMovesObjectsOutOfTheirTrainingRegion) {
+  Scene nominal = library().scene("object", 0);
+  Scene shifted = library().scene("object-pos", 0);
+  World a(nominal, 2), b(shifted, 2);
+  Eigen::Vector3f pa = a.state().objects[0].position, pb = b.state().objects[0].position;
+  EXPECT_GT((pa - pb).head<2>().norm(), 0.1f);
+}
+
+TEST(Shifts, LangUsesOnlyUnseenInstructions) {
+  for (const auto& suite : library().suites())
+    for (int t = 0; t < library().num_tasks(suite); ++t) {
+      std::string train = library().scene(suite, t).instructions.at(0);
+      for (const auto& u : library().scene(suite + "-lang", t).instructions) EXPECT_NE(u, train);
+    }
+}
+
+Demo small_demo(int steps) {
+  Demo d;
+  d.suite = "goal";
+  d.task = 3;
+  d.seed = 42;
+  d.instruction = "put the green block in the basket";
+  d.image_width = 8;
+  d.image_height = 6;
+  d.success = true;
+  std::mt19937 rng(1);
+  for (int s = 0; s < steps; ++s) {
+    DemoStep st;
+    st.agentview.resize(8 * 6 * 3);
+    st.wrist.resize(8 * 6 * 3);
+    for (auto& p : st.agentview) p = static_cast<std::uint8_t>(rng());
+    for (auto& p : st.wrist) p = static_cast<std::uint8_t>(rng());
+    for (int i = 0; i < 8; ++i) st.proprio[i] = 0.1f * i + s;
+    for (int i = 0; i < 7; ++i) st.action[i] = -0.5f + 0.1f * i;
+    d.steps.push_back(st);
+  }
+  return d;
+}
+
+TEST(Dataset, RoundTripsResumesAndReportsCorruption) {
+  TempDir dir;
+  std::string path = (dir.path / "demos.qds").string();
+  Demo d = small_demo(5);
+  {
+    DatasetWriter w(path, 8, 6);
+    w.append(d);
+    Demo d2 = d;
+    d2.seed = 43;
+    w.append(d2);
+    EXPECT_EQ(w.size(), 2);
+  }
+  {
+    DatasetWriter w(path, 8, 6);  // reopen: resumable
+    EXPECT_EQ(w.size(), 2);
+    EXPECT_TRUE(w.contains("goal", 3, 42));
+    EXPECT_TRUE(w.contains("goal", 3, 43));
+    EXPECT_FALSE(w.contains("goal", 3, 44));
+  }
+  EXPECT_THROW(DatasetWriter(path, 16, 16), std::runtime_error);  // other image size
+  std::vector<Demo> back = read_dataset(path);
+  ASSERT_EQ(back.size(), 2u);
+  EXPECT_EQ(back[0].instruction, d.instruction);
+  EXPECT_EQ(back[1].seed, 43u);
+  ASSERT_EQ(back[0].steps.size(), 5u);
+  for (int s = 0; s < 5; ++s) {
+    EXPECT_EQ(back[0].steps[s].agentview, d.steps[s].agentview);
+    EXPECT_EQ(back[0].steps[s].wrist, d.steps[s].wrist);
+    EXPECT_EQ(back[0].steps[s].proprio, d.steps[s].proprio);
+    EXPECT_EQ(back[0].steps[s].action, d.steps[s].action);
+  }
+  // Cut the file inside the second demo: the reader names demo 1 and an offset; a writer
+  // reopening it drops the partial demo and keeps the first.
+  auto full = fs::file_size(path);
+  fs::resize_file(path, full - 10);
+  try {
+    read_dataset(path);
+    FAIL() << "read a truncated dataset";
+  } catch (const std::runtime_error& e) {
+    std::string msg = e.what();
+    EXPECT_NE(msg.find("demo 1"), std::string::npos) << msg;
+    EXPECT_NE(msg.find("offset"), std::string::npos) << msg;
+  }
+  {
+    DatasetWriter w(path, 8, 6);
+    EXPECT_EQ(w.size(), 1);
+  }
+  EXPECT_EQ(read_dataset(path).size(), 1u);
+  std::ofstream(dir.path / "junk.qds") << "not a dataset at all";
+  EXPECT_THROW(read_dataset((dir.path / "junk.qds").string()), std::runtime_error);
+}
+
+}  // namespace
+}  // namespace qualm::sim

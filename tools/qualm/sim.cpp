@@ -1,0 +1,190 @@
+// `qualm sim`: run simulated episodes (one with a video, or many with a success summary),
+// or list suites, tasks and shifts.
+#include <chrono>
+#include <cstdio>
+#include <memory>
+#include <random>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "sim/episode.hpp"
+#include "sim/expert.hpp"
+#include "sim/media.hpp"
+#include "sim/scene.hpp"
+#include "tools/qualm/verbs.hpp"
+
+namespace {
+
+using namespace qualm::sim;
+
+struct SimOptions {
+  std::string scenes;
+  std::string suite = "goal";
+  int task = 0;
+  std::uint64_t seed = 0;
+  std::string policy = "expert";
+  std::string video;
+  std::string strip;
+  int size = 128;
+  int episodes = 0;
+  bool summary = false;
+  bool list = false;
+  int only_task = -1;
+};
+
+std::vector<std::string> split(const std::string& s, char sep) {
+  std::vector<std::string> out;
+  std::stringstream ss(s);
+  std::string item;
+  while (std::getline(ss, item, sep))
+    if (!item.empty()) out.push_back(item);
+  return out;
+}
+
+Action policy_action(const std::string& policy, Expert& expert, Episode& ep, std::mt19937_64& rng) {
+  if (policy == "expert") return expert.act(ep.world());
+  if (policy == "zero") return Action{0, 0, 0, 0, 0, 0, -1};
+  std::uniform_real_distribution<float> u(-1.f, 1.f);
+  Action a;
+  for (auto& x : a) x = u(rng);
+  return a;
+}
+
+void list(const SceneLibrary& lib) {
+  std::printf("shifts:");
+  for (const auto& s : lib.shifts()) std::printf(" %s", s.c_str());
+  std::printf("   (compose as suite-shift[+shift], e.g. goal-pos+env)\n");
+  for (const auto& suite : lib.suites()) {
+    Scene s0 = lib.scene(suite, 0);
+    std::printf("\nsuite %s (%d tasks, max %d steps)\n", suite.c_str(), lib.num_tasks(suite),
+                s0.max_steps);
+    for (int t = 0; t < lib.num_tasks(suite); ++t) {
+      Scene s = lib.scene(suite, t);
+      std::printf("  %d  %-26s %s\n", t, s.task_name.c_str(), s.instructions[0].c_str());
+    }
+  }
+}
+
+void run_one(const SceneLibrary& lib, const SimOptions& o) {
+  ObsConfig cfg{o.size, o.size};
+  Episode ep(lib, o.suite, o.task, o.seed, cfg);
+  Expert expert(o.seed);
+  std::mt19937_64 rng(o.seed);
+  bool need_frames = !o.video.empty() || !o.strip.empty();
+  std::vector<Rgb8Image> frames;
+  if (need_frames) frames.push_back(compose_frame(ep.observation()));
+  while (!ep.done()) {
+    ep.step(policy_action(o.policy, expert, ep, rng));
+    if (need_frames) frames.push_back(compose_frame(ep.observation()));
+  }
+  std::printf("%s task %d (%s) seed %llu: %s after %d steps\n  \"%s\"\n", o.suite.c_str(), o.task,
+              ep.scene().task_name.c_str(), static_cast<unsigned long long>(o.seed),
+              ep.success() ? "SUCCESS" : "failure", ep.steps(), ep.instruction().c_str());
+  if (!o.video.empty()) {
+    write_video(o.video, frames);
+    std::printf("  wrote %s (%zu frames)\n", o.video.c_str(), frames.size());
+  }
+  if (!o.strip.empty()) {
+    // Four moments of the episode, stacked vertically: start, 1/3, 2/3, end.
+    std::vector<Rgb8Image> picks;
+    for (int k = 0; k < 4; ++k) picks.push_back(frames[(frames.size() - 1) * k / 3]);
+    write_png_strip(o.strip, picks);
+    std::printf("  wrote %s\n", o.strip.c_str());
+  }
+}
+
+void run_summary(const SceneLibrary& lib, const SimOptions& o) {
+  int episodes = o.episodes > 0 ? o.episodes : 100;
+  std::printf("%-18s %8s %8s %8s %10s %9s\n", "suite", "episodes", "success", "rate", "mean_steps",
+              "seconds");
+  for (const auto& suite : split(o.suite, ',')) {
+    int ntasks = lib.num_tasks(suite);
+    int ok = 0;
+    long steps = 0;
+    auto t0 = std::chrono::steady_clock::now();
+    std::vector<int> fails(ntasks, 0);
+    for (int i = 0; i < episodes; ++i) {
+      int task = o.only_task >= 0 ? o.only_task : i % ntasks;
+      std::uint64_t seed = o.seed + static_cast<std::uint64_t>(i / ntasks);
+      Scene scene = lib.scene(suite, task);
+      World world(scene, seed);
+      Expert expert(seed);
+      std::mt19937_64 rng(seed);
+      int n = 0;
+      bool success = false;
+      // No rendering: the expert sees the state; a learned policy would use Episode.
+      while (n < scene.max_steps) {
+        Action a;
+        if (o.policy == "expert")
+          a = expert.act(world);
+        else if (o.policy == "zero")
+          a = Action{0, 0, 0, 0, 0, 0, -1};
+        else {
+          std::uniform_real_distribution<float> u(-1.f, 1.f);
+          for (auto& x : a) x = u(rng);
+        }
+        world.step(a);
+        ++n;
+        if (world.success()) {
+          success = true;
+          break;
+        }
+      }
+      ok += success;
+      if (!success) ++fails[task];
+      steps += n;
+    }
+    double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+    std::printf("%-18s %8d %8d %7.1f%% %10.1f %9.2f", suite.c_str(), episodes, ok,
+                100.0 * ok / episodes, static_cast<double>(steps) / episodes, secs);
+    std::string f;
+    for (int t = 0; t < ntasks; ++t)
+      if (fails[t]) f += " t" + std::to_string(t) + ":" + std::to_string(fails[t]);
+    std::printf("%s%s\n", f.empty() ? "" : "   failures", f.c_str());
+    std::fflush(stdout);
+  }
+}
+
+void add_sim(CLI::App& app) {
+  auto o = std::make_shared<SimOptions>();
+  app.add_option("--scenes", o->scenes,
+                 "Scene directory (default $QUALM_SOURCE_DIR/scenes or ./scenes)");
+  app.add_option("--suite", o->suite,
+                 "Suite name, e.g. goal, goal-env, goal-pos+env (comma list with --summary)");
+  app.add_option("--task", o->task, "Task index within the suite");
+  app.add_option("--seed", o->seed, "Episode seed (with --summary: the first seed)");
+  app.add_option("--policy", o->policy, "expert | zero | random")
+      ->check(CLI::IsMember({"expert", "zero", "random"}));
+  app.add_option("--video", o->video,
+                 "Write the episode as an MP4 (*.mp4) or PNG frames (a directory)");
+  app.add_option("--strip", o->strip, "Write a PNG strip of 4 moments of the episode");
+  app.add_option("--size", o->size, "Image size for --video/--strip (pixels, both cameras)")
+      ->check(CLI::Range(16, 256));
+  app.add_option("--episodes", o->episodes,
+                 "With --summary: episodes per suite (tasks round-robin)");
+  app.add_flag("--summary", o->summary, "Run many episodes per suite and print success rates");
+  app.add_flag("--list", o->list, "List suites, tasks and shifts");
+  app.add_option("--only-task", o->only_task, "With --summary: run only this task");
+  app.callback([o] {
+    std::string dir = o->scenes.empty() ? default_scene_directory() : o->scenes;
+    std::unique_ptr<SceneLibrary> lib;
+    try {
+      lib = std::make_unique<SceneLibrary>(dir);
+    } catch (const std::runtime_error& e) {
+      throw qualm::tools::UsageError(e.what());
+    }
+    try {
+      if (o->list) return list(*lib);
+      if (o->summary) return run_summary(*lib, *o);
+      run_one(*lib, *o);
+    } catch (const std::invalid_argument& e) {
+      throw qualm::tools::UsageError(e.what());
+    }
+  });
+}
+
+qualm::tools::VerbRegistrar reg{"sim", "Run simulated episodes, write videos, list suites",
+                                add_sim};
+
+}  // namespace
