@@ -740,3 +740,24 @@ TEST(Training, CheckpointResumeContinuesTheSameRun) {
   std::filesystem::remove(ckpt);
   std::filesystem::remove(ckpt + ".opt");
 }
+
+TEST(WeightsFile, HeadVariantsKeepTheSharedBackbone) {
+  QueryFixture f;
+  const auto flow = f.w.with_heads(true, false), l1 = f.w.with_heads(false, true);
+  EXPECT_FALSE(flow.config.l1_head);
+  EXPECT_LT(flow.parameter_count(), f.w.parameter_count());
+  for (const auto& t : flow.tensors) EXPECT_EQ(t.name.rfind("l1.", 0), std::string::npos) << t.name;
+  EXPECT_THROW(flow.with_heads(false, true), std::invalid_argument);
+  // The variant answers exactly as the joint model does with that head.
+  for (const auto* v : {&flow, &l1}) {
+    qm::QueryConfig q;
+    q.head = v == &flow ? qm::Head::flow : qm::Head::l1;
+    q.K = 2;
+    qm::InferenceState a(f.w, q, 4), b(*v, q, 4);
+    qm::QueryResult ra, rb;
+    qm::query(f.w, a, f.obs, ra);
+    qm::query(*v, b, f.obs, rb);
+    EXPECT_EQ(ra.nominal, rb.nominal);
+    EXPECT_EQ(ra.perturbed, rb.perturbed);
+  }
+}
