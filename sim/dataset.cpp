@@ -2,7 +2,8 @@
 //   file header: "QUALMDS1" (8 bytes) | u32 version = 1 | u32 image_width | u32 image_height
 //   demo record: u32 'DEMO' | u32 meta_len | meta JSON | u64 body_len | body | u32 fnv1a(body)
 //   body, per step: f32 proprio[8] | f32 action[7] | u32 n | PNG agentview | u32 n | PNG wrist
-// All integers and floats little-endian. PNG images are ordinary RGB PNGs.
+// All integers and floats little-endian. PNGs are RGB; the agent view PNG of step s > 0 holds
+// (image[s] - image[s-1]) mod 256 per byte (step 0 holds the image itself).
 #include "sim/dataset.hpp"
 
 #include <cstring>
@@ -38,15 +39,26 @@ void put(std::vector<std::uint8_t>& out, T v) {
   out.insert(out.end(), b, b + sizeof(T));
 }
 
-void put_png(std::vector<std::uint8_t>& out, const std::vector<std::uint8_t>& rgb, int w, int h) {
+// prev != nullptr: store (rgb - prev) mod 256 (the agent view barely changes between steps,
+// so the difference is mostly zeros and compresses well).
+void put_png(std::vector<std::uint8_t>& out, const std::vector<std::uint8_t>& rgb, int w, int h,
+             const std::vector<std::uint8_t>* prev) {
   if (rgb.size() != static_cast<std::size_t>(w) * h * 3)
     throw std::invalid_argument("dataset: image has " + std::to_string(rgb.size()) +
                                 " bytes, expected " + std::to_string(w * h * 3));
-  cv::Mat src(h, w, CV_8UC3, const_cast<std::uint8_t*>(rgb.data()));
+  std::vector<std::uint8_t> delta;
+  const std::uint8_t* data = rgb.data();
+  if (prev) {
+    delta.resize(rgb.size());
+    for (std::size_t i = 0; i < rgb.size(); ++i)
+      delta[i] = static_cast<std::uint8_t>(rgb[i] - (*prev)[i]);
+    data = delta.data();
+  }
+  cv::Mat src(h, w, CV_8UC3, const_cast<std::uint8_t*>(data));
   cv::Mat bgr;
   cv::cvtColor(src, bgr, cv::COLOR_RGB2BGR);
   std::vector<std::uint8_t> png;
-  cv::imencode(".png", bgr, png, {cv::IMWRITE_PNG_COMPRESSION, 9});
+  cv::imencode(".png", bgr, png, {cv::IMWRITE_PNG_COMPRESSION, 6});
   put<std::uint32_t>(out, static_cast<std::uint32_t>(png.size()));
   out.insert(out.end(), png.begin(), png.end());
 }
@@ -149,6 +161,10 @@ Demo parse_demo(Reader& r, int w, int h, bool decode_images) {
         cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
         auto& dst = cam == 0 ? st->agentview : st->wrist;
         dst.assign(rgb.data, rgb.data + static_cast<std::size_t>(w) * h * 3);
+        if (cam == 0 && s > 0) {  // agent view: difference to the previous step
+          const auto& prev = d.steps[s - 1].agentview;
+          for (std::size_t i = 0; i < dst.size(); ++i) dst[i] = static_cast<std::uint8_t>(dst[i] + prev[i]);
+        }
       }
       r.pos += n;
     }
@@ -222,15 +238,20 @@ void DatasetWriter::append(const Demo& demo) {
                                 std::to_string(m.width) + "x" + std::to_string(m.height));
   nlohmann::json meta = {{"suite", demo.suite},     {"task", demo.task},
                          {"seed", demo.seed},       {"instruction", demo.instruction},
-                         {"success", demo.success}, {"steps", demo.steps.size()}};
+                         {"success", demo.success},
+                         {"agentview", "png-delta"},
+                         {"wrist", "png"}, {"steps", demo.steps.size()}};
   std::string meta_s = meta.dump();
   std::vector<std::uint8_t> body;
   body.reserve(demo.steps.size() * 8000);
+  std::vector<std::uint8_t> zeros(static_cast<std::size_t>(m.width) * m.height * 3, 0);
+  const std::vector<std::uint8_t>* prev = &zeros;
   for (const auto& s : demo.steps) {
     for (float v : s.proprio) put(body, v);
     for (float v : s.action) put(body, v);
-    put_png(body, s.agentview, m.width, m.height);
-    put_png(body, s.wrist, m.width, m.height);
+    put_png(body, s.agentview, m.width, m.height, prev);
+    put_png(body, s.wrist, m.width, m.height, nullptr);
+    prev = &s.agentview;
   }
   std::vector<std::uint8_t> rec;
   put<std::uint32_t>(rec, kDemoMagic);

@@ -94,6 +94,19 @@ void run_one(const SceneLibrary& lib, const SimOptions& o) {
   }
 }
 
+// First frames of the same (task, seed) in several suites, stacked: what the shifts change.
+void compare_suites(const SceneLibrary& lib, const SimOptions& o) {
+  std::vector<Rgb8Image> rows;
+  for (const auto& suite : split(o.suite, ',')) {
+    Episode ep(lib, suite, o.task, o.seed, {o.size, o.size});
+    Observation obs = ep.observation();
+    obs.instruction = suite + ": " + obs.instruction;
+    rows.push_back(compose_frame(obs));
+  }
+  write_png_strip(o.strip, rows);
+  std::printf("wrote %s (%zu suites)\n", o.strip.c_str(), rows.size());
+}
+
 void run_summary(const SceneLibrary& lib, const SimOptions& o) {
   int episodes = o.episodes > 0 ? o.episodes : 100;
   std::printf("%-18s %8s %8s %8s %10s %9s\n", "suite", "episodes", "success", "rate", "mean_steps",
@@ -158,7 +171,9 @@ void add_sim(CLI::App& app) {
       ->check(CLI::IsMember({"expert", "zero", "random"}));
   app.add_option("--video", o->video,
                  "Write the episode as an MP4 (*.mp4) or PNG frames (a directory)");
-  app.add_option("--strip", o->strip, "Write a PNG strip of 4 moments of the episode");
+  app.add_option(
+      "--strip", o->strip,
+      "Write a PNG strip of 4 moments of the episode (several suites: their first frames)");
   app.add_option("--size", o->size, "Image size for --video/--strip (pixels, both cameras)")
       ->check(CLI::Range(16, 256));
   app.add_option("--episodes", o->episodes,
@@ -177,6 +192,11 @@ void add_sim(CLI::App& app) {
     try {
       if (o->list) return list(*lib);
       if (o->summary) return run_summary(*lib, *o);
+      if (o->suite.find(',') != std::string::npos) {
+        if (o->strip.empty())
+          throw qualm::tools::UsageError("several suites need --summary or --strip");
+        return compare_suites(*lib, *o);
+      }
       run_one(*lib, *o);
     } catch (const std::invalid_argument& e) {
       throw qualm::tools::UsageError(e.what());

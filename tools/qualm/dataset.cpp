@@ -1,0 +1,136 @@
+// `qualm dataset`: expert demonstrations on nominal scenes with training instructions,
+// written to a dataset file (docs/dataset.md). Resumable: demos already in the file are
+// skipped, so rerunning the same command after an interruption completes it.
+#include <chrono>
+#include <cstdio>
+#include <memory>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "sim/dataset.hpp"
+#include "sim/episode.hpp"
+#include "sim/expert.hpp"
+#include "sim/scene.hpp"
+#include "tools/qualm/verbs.hpp"
+
+namespace {
+
+using namespace qualm::sim;
+
+struct DatasetOptions {
+  std::string scenes;
+  std::string suites = "spatial,object,goal,long";
+  int episodes_per_task = 50;
+  std::string out = "data/demos.qds";
+  int size = 64;
+  std::uint64_t first_seed = 0;
+  float noise = 0.1f;
+};
+
+std::vector<std::string> split(const std::string& s) {
+  std::vector<std::string> out;
+  std::stringstream ss(s);
+  std::string item;
+  while (std::getline(ss, item, ','))
+    if (!item.empty()) out.push_back(item);
+  return out;
+}
+
+void progress(int done, int total, int failed, double secs) {
+  int width = 40;
+  int filled = total > 0 ? width * done / total : width;
+  std::fprintf(stderr, "\r[%s%s] %d/%d demos, %d expert failures skipped, %.0f s",
+               std::string(filled, '#').c_str(), std::string(width - filled, '.').c_str(), done,
+               total, failed, secs);
+  std::fflush(stderr);
+}
+
+void run(const DatasetOptions& o) {
+  SceneLibrary lib(o.scenes.empty() ? default_scene_directory() : o.scenes);
+  std::vector<std::string> suites = split(o.suites);
+  for (const auto& s : suites)
+    if (!parse_suite_name(s).shifts.empty())
+      throw qualm::tools::UsageError("datasets hold nominal suites only, got '" + s + "'");
+  DatasetWriter writer(o.out, o.size, o.size);
+  int total = 0;
+  for (const auto& s : suites) total += lib.num_tasks(s) * o.episodes_per_task;
+  int done = 0, failed = 0, skipped = 0;
+  auto t0 = std::chrono::steady_clock::now();
+  auto secs = [&] {
+    return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  };
+  for (const auto& suite : suites) {
+    for (int task = 0; task < lib.num_tasks(suite); ++task) {
+      Scene scene = lib.scene(suite, task);
+      int kept = 0;
+      // Seeds first_seed, first_seed+1, ... until episodes_per_task successes (at most
+      // 3x attempts); a failed seed is deterministic, so resuming skips the same ones.
+      for (std::uint64_t seed = o.first_seed;
+           kept < o.episodes_per_task && seed < o.first_seed + 3ull * o.episodes_per_task; ++seed) {
+        if (writer.contains(suite, task, seed)) {
+          ++kept, ++done, ++skipped;
+          continue;
+        }
+        Episode ep(scene, seed, {o.size, o.size});
+        Expert expert(seed, {o.noise, o.noise * 0.3f});
+        Demo demo;
+        demo.suite = suite;
+        demo.task = task;
+        demo.seed = seed;
+        demo.instruction = ep.instruction();
+        demo.image_width = o.size;
+        demo.image_height = o.size;
+        while (!ep.done()) {
+          const Observation& obs = ep.observation();
+          DemoStep st;
+          st.agentview = obs.agentview.pixels;
+          st.wrist = obs.wrist.pixels;
+          st.proprio = obs.proprio;
+          st.action = expert.act(ep.world());
+          ep.step(st.action);
+          demo.steps.push_back(std::move(st));
+        }
+        demo.success = ep.success();
+        if (!demo.success) {
+          ++failed;
+          continue;
+        }
+        writer.append(demo);
+        ++kept, ++done;
+        progress(done, total, failed, secs());
+      }
+    }
+  }
+  progress(done, total, failed, secs());
+  std::fprintf(stderr, "\n");
+  std::printf("%s: %d demos (%d were already there), %d expert failures skipped\n", o.out.c_str(),
+              writer.size(), skipped, failed);
+}
+
+void add_dataset(CLI::App& app) {
+  auto o = std::make_shared<DatasetOptions>();
+  app.add_option("--scenes", o->scenes,
+                 "Scene directory (default $QUALM_SOURCE_DIR/scenes or ./scenes)");
+  app.add_option("--suite", o->suites, "Comma-separated nominal suites");
+  app.add_option("--episodes-per-task", o->episodes_per_task, "Successful demos per task")
+      ->check(CLI::Range(1, 100000));
+  app.add_option("--out", o->out, "Dataset file (appended to and resumed if it exists)");
+  app.add_option("--size", o->size, "Image width and height")->check(CLI::Range(8, 256));
+  app.add_option("--first-seed", o->first_seed, "First episode seed");
+  app.add_option("--noise", o->noise, "Expert action noise (std)")->check(CLI::Range(0.0, 1.0));
+  app.callback([o] {
+    try {
+      run(*o);
+    } catch (const std::invalid_argument& e) {
+      throw qualm::tools::UsageError(e.what());
+    } catch (const std::runtime_error& e) {
+      throw qualm::tools::UsageError(e.what());
+    }
+  });
+}
+
+qualm::tools::VerbRegistrar reg{"dataset", "Write expert demonstrations for behaviour cloning",
+                                add_dataset};
+
+}  // namespace
