@@ -1,0 +1,480 @@
+#include "services/dashboard/api.hpp"
+
+#include <algorithm>
+#include <charconv>
+#include <cmath>
+
+namespace qualm::dashboard {
+namespace {
+
+using nlohmann::json;
+using storage::EpisodeReader;
+
+json number_or_null(double v) { return std::isfinite(v) ? json(v) : json(); }
+
+// A parameter's value; nullopt when absent or empty (a form's blank field means "any").
+std::optional<std::string> get(const Params& params, const std::string& name) {
+  const auto n = params.count(name);
+  if (n == 0) return std::nullopt;
+  if (n > 1) throw ApiError(400, "parameter '" + name + "' is given more than once");
+  const std::string& v = params.find(name)->second;
+  if (v.empty()) return std::nullopt;
+  return v;
+}
+
+template <typename Int>
+Int parse_int(const std::string& name, const std::string& text, Int lo, Int hi) {
+  Int value{};
+  const auto [end, ec] = std::from_chars(text.data(), text.data() + text.size(), value);
+  if (ec != std::errc() || end != text.data() + text.size() || value < lo || value > hi) {
+    throw ApiError(400, "parameter '" + name + "' must be an integer in " + std::to_string(lo) +
+                            ".." + std::to_string(hi) + ", not '" + text + "'");
+  }
+  return value;
+}
+
+double parse_double(const std::string& name, const std::string& text) {
+  double value = 0;
+  const auto [end, ec] = std::from_chars(text.data(), text.data() + text.size(), value);
+  if (ec != std::errc() || end != text.data() + text.size() || !std::isfinite(value)) {
+    throw ApiError(400, "parameter '" + name + "' must be a finite number, not '" + text + "'");
+  }
+  return value;
+}
+
+bool parse_bool(const std::string& name, const std::string& text) {
+  if (text == "true" || text == "1" || text == "yes") return true;
+  if (text == "false" || text == "0" || text == "no") return false;
+  throw ApiError(400, "parameter '" + name + "' must be true or false, not '" + text + "'");
+}
+
+// Rounds float32 actions for JSON: 1e-5 is far below anything a plot shows, and
+// float-to-double conversion would otherwise print 17 digits per value.
+json rounded(const json& values) {
+  json out = json::array();
+  for (const auto& v : values) {
+    out.push_back(v.is_number() ? json(std::round(v.get<double>() * 1e5) / 1e5) : v);
+  }
+  return out;
+}
+
+std::string url_encode(const std::string& s) {
+  static const char* hex = "0123456789ABCDEF";
+  std::string out;
+  for (unsigned char c : s) {
+    if (std::isalnum(c) || c == '-' || c == '_' || c == '.' || c == '~') {
+      out += char(c);
+    } else {
+      out += '%';
+      out += hex[c >> 4];
+      out += hex[c & 15];
+    }
+  }
+  return out;
+}
+
+json parse_json_column(const storage::Statement& st, int column) {
+  if (st.is_null(column)) return json();
+  json j = json::parse(st.text(column), nullptr, /*allow_exceptions=*/false);
+  return j.is_discarded() ? json() : j;
+}
+
+bool exists(EpisodeReader& db, const char* sql, const std::string& id) {
+  auto st = db.database().prepare(sql);
+  st.bind(1, id);
+  return st.step();
+}
+
+void check_camera(const std::string& camera) {
+  const bool ok = !camera.empty() && camera.size() <= 32 &&
+                  std::all_of(camera.begin(), camera.end(), [](unsigned char c) {
+                    return std::isalnum(c) || c == '_' || c == '-';
+                  });
+  if (!ok) throw ApiError(400, "camera must be 1..32 letters, digits, '_' or '-'");
+}
+
+std::pair<int, int> paging(const Params& params, int default_limit, int max_limit) {
+  const auto limit = get(params, "limit");
+  const auto offset = get(params, "offset");
+  return {limit ? parse_int<int>("limit", *limit, 1, max_limit) : default_limit,
+          offset ? parse_int<int>("offset", *offset, 0, 10'000'000) : 0};
+}
+
+}  // namespace
+
+std::shared_ptr<EpisodeReader> ReaderPool::acquire() {
+  std::unique_ptr<EpisodeReader> reader;
+  {
+    std::lock_guard lock(mutex_);
+    if (!idle_.empty()) {
+      reader = std::move(idle_.back());
+      idle_.pop_back();
+    }
+  }
+  if (!reader) {
+    auto opened = EpisodeReader::open(path_);
+    if (!opened.ok()) throw ApiError(503, "database unavailable: " + opened.status().message());
+    reader = std::move(opened).value();
+  }
+  return std::shared_ptr<EpisodeReader>(reader.release(), [this](EpisodeReader* r) {
+    std::lock_guard lock(mutex_);
+    idle_.emplace_back(r);
+  });
+}
+
+void check_params(const Params& params, const std::vector<std::string>& known) {
+  if (params.size() > kMaxParams) {
+    throw ApiError(400, "too many parameters (at most " + std::to_string(kMaxParams) + ")");
+  }
+  for (const auto& [name, value] : params) {
+    if (std::find(known.begin(), known.end(), name) == known.end()) {
+      std::string list;
+      for (const auto& k : known) list += (list.empty() ? "" : ", ") + k;
+      throw ApiError(
+          400, "unknown parameter '" + name.substr(0, 64) + "'" +
+                   (known.empty() ? " (this endpoint takes none)" : " (known: " + list + ")"));
+    }
+    if (value.size() > kMaxParamLength) {
+      throw ApiError(400, "parameter '" + name + "' is longer than " +
+                              std::to_string(kMaxParamLength) + " characters");
+    }
+  }
+}
+
+void check_id(const std::string& id, const char* what) {
+  const bool ok = !id.empty() && id.size() <= 200 &&
+                  std::all_of(id.begin(), id.end(), [](unsigned char c) { return c >= 0x20; });
+  if (!ok) throw ApiError(400, std::string(what) + " must be 1..200 printable characters");
+}
+
+json list_episodes(EpisodeReader& db, const Params& params) {
+  check_params(params,
+               {"robot", "suite", "shift", "task", "outcome", "model", "score_method", "min_score",
+                "max_score", "alerted", "since", "until", "sort", "order", "limit", "offset"});
+  storage::EpisodeFilter f;
+  f.robot = get(params, "robot");
+  f.suite = get(params, "suite");
+  f.shift = get(params, "shift");
+  f.model = get(params, "model");
+  f.outcome = get(params, "outcome");
+  if (f.outcome && !storage::is_known_outcome(*f.outcome)) {
+    throw ApiError(400, "parameter 'outcome' must be running, success, failure or aborted, not '" +
+                            *f.outcome + "'");
+  }
+  if (auto v = get(params, "task")) f.task = parse_int<int>("task", *v, 0, 1'000'000);
+  if (auto v = get(params, "score_method")) {
+    if (*v != "perturbation" && *v != "sampling") {
+      throw ApiError(400,
+                     "parameter 'score_method' must be perturbation or sampling, not '" + *v + "'");
+    }
+    f.score_method = *v;
+  }
+  if (auto v = get(params, "min_score")) f.min_score = parse_double("min_score", *v);
+  if (auto v = get(params, "max_score")) f.max_score = parse_double("max_score", *v);
+  if (f.min_score && f.max_score && *f.min_score > *f.max_score) {
+    throw ApiError(400, "min_score is greater than max_score");
+  }
+  if (auto v = get(params, "alerted")) f.alerted = parse_bool("alerted", *v);
+  constexpr std::uint64_t kMaxNs = std::uint64_t(INT64_MAX);
+  if (auto v = get(params, "since")) f.since_ns = parse_int<std::uint64_t>("since", *v, 0, kMaxNs);
+  if (auto v = get(params, "until")) f.until_ns = parse_int<std::uint64_t>("until", *v, 0, kMaxNs);
+  if (auto v = get(params, "sort")) {
+    const auto& columns = storage::sortable_columns();
+    if (std::find(columns.begin(), columns.end(), *v) == columns.end()) {
+      std::string list;
+      for (const auto& c : columns) list += (list.empty() ? "" : ", ") + c;
+      throw ApiError(400, "cannot sort by '" + *v + "' (sortable: " + list + ")");
+    }
+    f.sort = *v;
+  }
+  if (auto v = get(params, "order")) {
+    if (*v != "asc" && *v != "desc") {
+      throw ApiError(400, "parameter 'order' must be asc or desc, not '" + *v + "'");
+    }
+    f.descending = *v == "desc";
+  }
+  std::tie(f.limit, f.offset) = paging(params, 50, 500);
+
+  auto total = db.count_episodes(f);
+  if (!total.ok()) throw ApiError(500, total.status().message());
+  auto rows = db.episodes(f);
+  if (!rows.ok()) throw ApiError(500, rows.status().message());
+  json episodes = json::array();
+  for (const auto& r : rows.value()) {
+    json e = storage::to_json(r);
+    e.erase("seed");
+    episodes.push_back(std::move(e));
+  }
+  return {{"total", total.value()},
+          {"limit", f.limit},
+          {"offset", f.offset},
+          {"sort", f.sort},
+          {"order", f.descending ? "desc" : "asc"},
+          {"episodes", std::move(episodes)}};
+}
+
+json episode_detail(EpisodeReader& db, const std::string& id) {
+  check_id(id, "episode id");
+  if (!exists(db, "SELECT 1 FROM episodes WHERE episode_id = ?1", id)) {
+    throw ApiError(404, "no episode '" + id + "'");
+  }
+  auto detail = db.episode(id);
+  if (!detail.ok()) throw ApiError(500, detail.status().message());
+  json j = storage::to_json(detail.value());
+  for (auto& step : j["steps"]) step["nominal"] = rounded(step["nominal"]);
+  j["frames"] = {{"cameras", j["cameras"]},
+                 {"steps", j["frame_steps"]},
+                 {"url", "/api/episodes/" + url_encode(id) + "/frames/{step}/{camera}"}};
+  j.erase("cameras");
+  j.erase("frame_steps");
+  // The model's chunk geometry, from the models table (null if unknown).
+  auto st = db.database().prepare(
+      "SELECT head, horizon, action_dim, samples, sigma FROM models WHERE model_id = ?1");
+  st.bind(1, detail.value().episode.model_id);
+  j["model"] = st.step() ? json{{"model_id", detail.value().episode.model_id},
+                                {"head", st.text(0)},
+                                {"horizon", st.int64(1)},
+                                {"action_dim", st.int64(2)},
+                                {"samples", st.int64(3)},
+                                {"sigma", number_or_null(st.real(4))}}
+                         : json();
+  return j;
+}
+
+std::vector<std::uint8_t> episode_frame(EpisodeReader& db, const std::string& id,
+                                        const std::string& step_text, const std::string& camera) {
+  check_id(id, "episode id");
+  const int step = parse_int<int>("step", step_text, 0, 100'000'000);
+  std::string cam = camera;
+  if (cam.size() > 4 && cam.ends_with(".png")) cam.resize(cam.size() - 4);
+  check_camera(cam);
+  auto png = db.frame(id, step, cam);
+  if (!png.ok()) throw ApiError(404, png.status().message());
+  return std::move(png).value();
+}
+
+json list_alerts(EpisodeReader& db, const Params& params) {
+  check_params(params, {"robot", "method", "since", "limit", "offset"});
+  const auto robot = get(params, "robot");
+  const auto method = get(params, "method");
+  if (method && *method != "perturbation" && *method != "sampling") {
+    throw ApiError(400,
+                   "parameter 'method' must be perturbation or sampling, not '" + *method + "'");
+  }
+  const auto since = get(params, "since");
+  const std::int64_t since_ns = since ? parse_int<std::int64_t>("since", *since, 0, INT64_MAX) : 0;
+  const auto [limit, offset] = paging(params, 100, 500);
+  const std::string where =
+      " WHERE a.stamp_ns >= ?1 AND (?2 IS NULL OR a.robot_id = ?2) AND (?3 IS NULL OR a.method = "
+      "?3)";
+  auto bind = [&](storage::Statement& st) {
+    st.bind(1, since_ns);
+    robot ? void(st.bind(2, *robot)) : void(st.bind_null(2));
+    method ? void(st.bind(3, *method)) : void(st.bind_null(3));
+  };
+  auto count = db.database().prepare("SELECT count(*) FROM alerts a" + where);
+  bind(count);
+  const std::int64_t total = count.step() ? count.int64(0) : 0;
+  auto st = db.database().prepare(
+      "SELECT a.episode_id, a.robot_id, a.method, a.step, a.score, a.threshold, a.alpha, "
+      "a.stamp_ns, e.suite, e.shift, e.task, e.outcome, e.max_steps, e.length, e.instruction "
+      "FROM alerts a LEFT JOIN episodes e ON e.episode_id = a.episode_id" +
+      where + " ORDER BY a.stamp_ns DESC, a.episode_id, a.method LIMIT ?4 OFFSET ?5");
+  bind(st);
+  st.bind(4, limit).bind(5, offset);
+  json alerts = json::array();
+  while (st.step()) {
+    alerts.push_back({{"episode_id", st.text(0)},
+                      {"robot_id", st.text(1)},
+                      {"method", st.text(2)},
+                      {"step", st.int64(3)},
+                      {"score", number_or_null(st.real(4))},
+                      {"threshold", number_or_null(st.real(5))},
+                      {"alpha", number_or_null(st.real(6))},
+                      {"stamp_ns", st.int64(7)},
+                      {"suite", st.text(8)},
+                      {"shift", st.text(9)},
+                      {"task", st.int64(10)},
+                      {"outcome", st.text(11)},
+                      {"max_steps", st.int64(12)},
+                      {"length", st.int64(13)},
+                      {"instruction", st.text(14)}});
+  }
+  return {{"total", total}, {"limit", limit}, {"offset", offset}, {"alerts", std::move(alerts)}};
+}
+
+json list_robots(EpisodeReader* db, const std::map<std::string, json>& live) {
+  std::map<std::string, json> robots;
+  if (db) {
+    auto& d = db->database();
+    auto st = d.prepare("SELECT robot_id, first_seen_ns, last_seen_ns FROM robots");
+    while (st.step()) {
+      robots[st.text(0)] = {
+          {"robot_id", st.text(0)}, {"first_seen_ns", st.int64(1)}, {"last_seen_ns", st.int64(2)}};
+    }
+    auto counts = d.prepare(
+        "SELECT robot_id, count(*), sum(outcome = 'success'), sum(outcome = 'failure'), "
+        "sum(outcome = 'aborted'), sum(outcome = 'running'), sum(alerted) FROM episodes "
+        "GROUP BY robot_id");
+    while (counts.step()) {
+      json& r = robots[counts.text(0)];
+      r["robot_id"] = counts.text(0);
+      r["counts"] = {{"episodes", counts.int64(1)}, {"success", counts.int64(2)},
+                     {"failure", counts.int64(3)},  {"aborted", counts.int64(4)},
+                     {"running", counts.int64(5)},  {"alerted", counts.int64(6)}};
+    }
+    auto recent = d.prepare(
+        "SELECT episode_id, suite, shift, task, outcome, score_perturbation, alerted, started_ns, "
+        "length, max_steps, instruction, model_id FROM episodes WHERE robot_id = ?1 "
+        "ORDER BY started_ns DESC, episode_id DESC LIMIT 12");
+    auto curve = d.prepare(
+        "SELECT step, window_perturbation, window_sampling, threshold_perturbation FROM steps "
+        "WHERE episode_id = ?1 ORDER BY step");
+    for (auto& [id, r] : robots) {
+      recent.reset();
+      recent.bind(1, id);
+      json list = json::array();
+      while (recent.step()) {
+        list.push_back({{"episode_id", recent.text(0)},
+                        {"suite", recent.text(1)},
+                        {"shift", recent.text(2)},
+                        {"task", recent.int64(3)},
+                        {"outcome", recent.text(4)},
+                        {"score_perturbation", number_or_null(recent.real(5))},
+                        {"alerted", recent.int64(6) != 0},
+                        {"started_ns", recent.int64(7)},
+                        {"length", recent.int64(8)},
+                        {"max_steps", recent.int64(9)},
+                        {"instruction", recent.text(10)},
+                        {"model_id", recent.text(11)}});
+      }
+      r["recent"] = list;
+      if (!list.empty()) {
+        curve.reset();
+        curve.bind(1, list[0]["episode_id"].get<std::string>());
+        json history = json::array();
+        while (curve.step()) {
+          history.push_back({curve.int64(0), number_or_null(curve.real(1)),
+                             number_or_null(curve.real(2)), number_or_null(curve.real(3))});
+        }
+        r["latest_history"] = std::move(history);
+      }
+    }
+  }
+  for (const auto& [id, l] : live) {
+    json& r = robots[id];
+    r["robot_id"] = id;
+    r["live"] = l;
+  }
+  json out = json::array();
+  for (auto& [id, r] : robots) {
+    for (const char* key : {"counts", "live", "latest_history"}) {
+      if (!r.contains(key)) r[key] = nullptr;
+    }
+    if (!r.contains("recent")) r["recent"] = json::array();
+    out.push_back(std::move(r));
+  }
+  return {{"robots", std::move(out)}};
+}
+
+json facets(EpisodeReader& db) {
+  auto column = [&](const char* sql) {
+    json values = json::array();
+    auto st = db.database().prepare(sql);
+    while (st.step()) {
+      if (st.column_type(0) == 1) {
+        values.push_back(st.int64(0));
+      } else {
+        values.push_back(st.text(0));
+      }
+    }
+    return values;
+  };
+  return {{"robots", column("SELECT DISTINCT robot_id FROM episodes ORDER BY 1")},
+          {"suites", column("SELECT DISTINCT suite FROM episodes ORDER BY 1")},
+          {"shifts", column("SELECT DISTINCT shift FROM episodes ORDER BY 1")},
+          {"tasks", column("SELECT DISTINCT task FROM episodes WHERE task IS NOT NULL ORDER BY 1")},
+          {"models", column("SELECT DISTINCT model_id FROM episodes WHERE model_id IS NOT NULL "
+                            "ORDER BY 1")},
+          {"outcomes", {"running", "success", "failure", "aborted"}},
+          {"sortable", storage::sortable_columns()}};
+}
+
+json database_stats(EpisodeReader& db) {
+  auto stats = db.stats();
+  if (!stats.ok()) throw ApiError(500, stats.status().message());
+  return storage::to_json(stats.value());
+}
+
+json list_eval_runs(EpisodeReader& db, const Params& params) {
+  check_params(params, {"limit", "offset"});
+  const auto [limit, offset] = paging(params, 100, 500);
+  auto st = db.database().prepare(
+      "SELECT r.run_id, r.created_ns, r.command, r.config, "
+      "(SELECT count(DISTINCT episode_id) FROM eval_episodes e WHERE e.run_id = r.run_id) "
+      "FROM eval_runs r ORDER BY r.created_ns DESC, r.run_id LIMIT ?1 OFFSET ?2");
+  st.bind(1, limit).bind(2, offset);
+  json runs = json::array();
+  while (st.step()) {
+    runs.push_back({{"run_id", st.text(0)},
+                    {"created_ns", st.int64(1)},
+                    {"command", st.text(2)},
+                    {"config", parse_json_column(st, 3)},
+                    {"episodes", st.int64(4)}});
+  }
+  return {{"runs", std::move(runs)}};
+}
+
+json eval_run(EpisodeReader& db, const std::string& id) {
+  check_id(id, "run id");
+  auto st = db.database().prepare(
+      "SELECT run_id, created_ns, command, config, results FROM eval_runs WHERE run_id = ?1");
+  st.bind(1, id);
+  if (!st.step()) throw ApiError(404, "no eval run '" + id + "'");
+  json run = {{"run_id", st.text(0)},
+              {"created_ns", st.int64(1)},
+              {"command", st.text(2)},
+              {"config", parse_json_column(st, 3)},
+              {"results", parse_json_column(st, 4)}};
+  if (run["results"].is_null() && !st.is_null(4)) {
+    run["results_error"] = "the results column is not valid JSON";
+  }
+  auto n = db.database().prepare(
+      "SELECT count(DISTINCT episode_id) FROM eval_episodes WHERE run_id = ?1");
+  n.bind(1, id);
+  run["episodes"] = n.step() ? n.int64(0) : 0;
+  return run;
+}
+
+json list_replay_reports(EpisodeReader& db, const Params& params) {
+  check_params(params, {"limit", "offset"});
+  const auto [limit, offset] = paging(params, 100, 500);
+  auto st = db.database().prepare(
+      "SELECT report_id, created_ns, config FROM replay_reports ORDER BY created_ns DESC, "
+      "report_id LIMIT ?1 OFFSET ?2");
+  st.bind(1, limit).bind(2, offset);
+  json reports = json::array();
+  while (st.step()) {
+    reports.push_back({{"report_id", st.text(0)},
+                       {"created_ns", st.int64(1)},
+                       {"config", parse_json_column(st, 2)}});
+  }
+  return {{"reports", std::move(reports)}};
+}
+
+json replay_report(EpisodeReader& db, const std::string& id) {
+  check_id(id, "report id");
+  auto st = db.database().prepare(
+      "SELECT report_id, created_ns, config, report FROM replay_reports WHERE report_id = ?1");
+  st.bind(1, id);
+  if (!st.step()) throw ApiError(404, "no replay report '" + id + "'");
+  json r = {{"report_id", st.text(0)},
+            {"created_ns", st.int64(1)},
+            {"config", parse_json_column(st, 2)},
+            {"report", parse_json_column(st, 3)}};
+  if (r["report"].is_null() && !st.is_null(3))
+    r["report_error"] = "the report column is not valid JSON";
+  return r;
+}
+
+}  // namespace qualm::dashboard

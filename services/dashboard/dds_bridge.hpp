@@ -1,0 +1,39 @@
+// Subscribes the topics the dashboard shows live (EpisodeEvent, Uncertainty,
+// FailureAlert) and feeds them, as JSON, to a FleetState and a LiveHub. Runs a
+// Dispatcher on its own thread. The JSON forms are in docs/api.md ("Live events").
+//
+// Ownership: owns its Participant. Thread-safety: construct and destroy on one thread;
+// the hub and the fleet state are called from the bridge's thread.
+#pragma once
+
+#include "services/dashboard/live.hpp"
+
+#include <memory>
+#include <optional>
+#include <string>
+
+namespace qualm::dashboard {
+
+struct BridgeOptions {
+  std::optional<int> domain;  // nullopt: $QUALM_DOMAIN, else 0
+  std::string qos_file;       // empty: the source tree's QoS profiles
+};
+
+class DdsBridge {
+ public:
+  /// Joins the domain and starts listening; throws std::runtime_error if DDS fails.
+  DdsBridge(const BridgeOptions& options, LiveHub& hub, FleetState& fleet);
+  ~DdsBridge();
+  DdsBridge(const DdsBridge&) = delete;
+  DdsBridge& operator=(const DdsBridge&) = delete;
+
+  int domain_id() const;
+  /// Samples received per topic so far.
+  std::uint64_t received() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace qualm::dashboard

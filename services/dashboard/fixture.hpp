@@ -1,0 +1,38 @@
+// Synthetic episode databases for the dashboard's tests, benchmark and demos, written
+// through the storage library (EpisodeWriter): robots running episodes of the four
+// suites and their shifts, per-query scores of both methods with the paper's Fig. 2
+// pattern (perturbation rises before a failure, sampling barely), nominal chunks,
+// stored frames of both cameras, alerts, one eval run and one replay report in the
+// JSON shapes docs/api.md defines. Not a simulation: a fixture.
+#pragma once
+
+#include "storage/status.hpp"
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace qualm::dashboard {
+
+struct FixtureOptions {
+  int robots = 3;
+  int episodes = 24;     // in all, dealt to the robots in turn
+  int running = 0;       // per robot, its last episodes are left running (no end)
+  int min_queries = 30;  // policy queries per episode (4 control steps each)
+  int max_queries = 75;
+  int frame_every = 4;   // store frames every this many queries; 0: no frames
+  int frame_size = 96;   // square frames, pixels
+  bool eval_run = true;  // add an eval run and a replay report
+  std::uint64_t seed = 1;
+  std::uint64_t t0_ns = 0;                // first episode's start; 0: so the last starts about now
+  double threshold_perturbation = 0.012;  // the calibrated delta the fixture alerts at
+  double threshold_sampling = 0.02;
+};
+
+/// Writes a new database at `path` (which must not exist yet).
+storage::Status write_fixture(const std::string& path, const FixtureOptions& options);
+
+/// An 8-bit RGB image ([height, width, 3], row-major) as PNG bytes.
+std::vector<std::uint8_t> encode_png(int width, int height, const std::vector<std::uint8_t>& rgb);
+
+}  // namespace qualm::dashboard

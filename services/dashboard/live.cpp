@@ -1,0 +1,132 @@
+#include "services/dashboard/live.hpp"
+
+#include <array>
+#include <cmath>
+
+namespace qualm::dashboard {
+
+void LiveHub::publish(const std::string& type, const nlohmann::json& data) {
+  std::string line = data.dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
+  {
+    std::lock_guard lock(mutex_);
+    if (closed_) return;
+    events_.push_back({next_id_++, type, std::move(line)});
+    while (events_.size() > capacity_) events_.pop_front();
+  }
+  changed_.notify_all();
+}
+
+std::vector<LiveEvent> LiveHub::wait_after(std::uint64_t after, std::chrono::milliseconds timeout) {
+  std::unique_lock lock(mutex_);
+  changed_.wait_for(lock, timeout, [&] { return closed_ || next_id_ - 1 > after; });
+  std::vector<LiveEvent> out;
+  if (closed_) return out;
+  for (const auto& e : events_) {
+    if (e.id > after) out.push_back(e);
+  }
+  return out;
+}
+
+void LiveHub::close() {
+  {
+    std::lock_guard lock(mutex_);
+    closed_ = true;
+  }
+  changed_.notify_all();
+}
+
+bool LiveHub::closed() const {
+  std::lock_guard lock(mutex_);
+  return closed_;
+}
+
+std::uint64_t LiveHub::last_id() const {
+  std::lock_guard lock(mutex_);
+  return next_id_ - 1;
+}
+
+FleetState::Robot& FleetState::robot(const std::string& id) {
+  Robot& r = robots_[id];
+  r.heard = std::chrono::steady_clock::now();
+  return r;
+}
+
+void FleetState::on_episode(const nlohmann::json& e) {
+  std::lock_guard lock(mutex_);
+  Robot& r = robot(e.value("robot_id", ""));
+  if (e.value("phase", "") == "start") {
+    r.episode = e;
+    r.running = true;
+    r.step = 0;
+    r.history.clear();
+    r.alert = nullptr;
+    r.last = nullptr;
+  } else {
+    // An end for another episode than the one shown (a missed start) still ends it.
+    if (r.episode.is_null() || r.episode.value("episode_id", "") != e.value("episode_id", "")) {
+      r.episode = e;
+      r.history.clear();
+      r.alert = nullptr;
+    }
+    r.running = false;
+    r.outcome = e.value("outcome", "");
+  }
+}
+
+void FleetState::on_uncertainty(const nlohmann::json& u) {
+  std::lock_guard lock(mutex_);
+  Robot& r = robot(u.value("robot_id", ""));
+  const std::string episode = u.value("episode_id", "");
+  if (r.episode.is_null() || r.episode.value("episode_id", "") != episode) {
+    // Scores of an episode whose start we did not hear (the dashboard started later).
+    r.episode = {{"robot_id", u.value("robot_id", "")}, {"episode_id", episode}};
+    r.running = true;
+    r.history.clear();
+    r.alert = nullptr;
+  }
+  r.step = u.value("step", 0);
+  r.last = u;
+  auto value = [](const nlohmann::json& m, const char* key) {
+    return m.is_object() && m.contains(key) && m[key].is_number() ? m[key].get<double>() : NAN;
+  };
+  const auto& p = u.contains("perturbation") ? u["perturbation"] : nlohmann::json();
+  const auto& s = u.contains("sampling") ? u["sampling"] : nlohmann::json();
+  r.history.push_back({double(r.step), value(p, "U"), value(s, "U"), value(p, "threshold")});
+  while (r.history.size() > kHistory) r.history.pop_front();
+}
+
+void FleetState::on_alert(const nlohmann::json& a) {
+  std::lock_guard lock(mutex_);
+  Robot& r = robot(a.value("robot_id", ""));
+  if (r.alert.is_null() &&
+      (r.episode.is_null() || r.episode.value("episode_id", "") == a.value("episode_id", ""))) {
+    r.alert = a;
+  }
+}
+
+std::map<std::string, nlohmann::json> FleetState::snapshot() const {
+  std::lock_guard lock(mutex_);
+  std::map<std::string, nlohmann::json> out;
+  const auto now = std::chrono::steady_clock::now();
+  for (const auto& [id, r] : robots_) {
+    nlohmann::json history = nlohmann::json::array();
+    for (const auto& h : r.history) {
+      nlohmann::json point = nlohmann::json::array();
+      for (double v : h) point.push_back(std::isfinite(v) ? nlohmann::json(v) : nlohmann::json());
+      history.push_back(std::move(point));
+    }
+    out[id] = {
+        {"episode", r.episode},
+        {"running", r.running},
+        {"outcome", r.outcome.empty() ? nlohmann::json() : nlohmann::json(r.outcome)},
+        {"step", r.step},
+        {"last", r.last},
+        {"history", std::move(history)},
+        {"alert", r.alert},
+        {"seconds_since_heard", std::chrono::duration<double>(now - r.heard).count()},
+    };
+  }
+  return out;
+}
+
+}  // namespace qualm::dashboard

@@ -1,0 +1,78 @@
+// qualm-dashboard: the fleet dashboard (HTTP + JSON API + live updates + web pages).
+#include "services/common/dispatcher.hpp"
+#include "services/dashboard/server.hpp"
+
+#include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
+
+#include <atomic>
+#include <cstdio>
+#include <filesystem>
+
+int main(int argc, char** argv) {
+  // First, before any thread exists, so every thread inherits the blocked signals.
+  std::atomic<qualm::dashboard::DashboardServer*> server{nullptr};
+  qualm::dds::StopOnSignals signals([&] {
+    if (auto* s = server.load()) s->stop();
+  });
+
+  CLI::App app{
+      "qualm-dashboard: the fleet dashboard. Serves the web pages (web/), a JSON API over the\n"
+      "episode database (read-only; see docs/api.md) and live updates by server-sent events\n"
+      "from DDS (EpisodeEvent, Uncertainty, FailureAlert)."};
+  qualm::dashboard::DashboardConfig config;
+  std::string log_level = "info";
+  bool no_dds = false;
+  app.add_option("--db", config.db_path,
+                 "episode database (SQLite, opened read-only; it may appear later, written by "
+                 "qualm-storage)")
+      ->required();
+  app.add_option("--host", config.host,
+                 "address to listen on; 127.0.0.1 keeps the dashboard local, 0.0.0.0 shares it")
+      ->capture_default_str();
+  app.add_option("--port", config.port, "TCP port (0: any free port, printed at start)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 65535));
+  app.add_option(
+         "--web-root", config.web_root,
+         "folder of the static pages (default: " + qualm::dashboard::default_web_root() + ")")
+      ->check(CLI::ExistingDirectory);
+  app.add_option("--domain", config.domain,
+                 "DDS domain id for live updates (default: $QUALM_DOMAIN, else 0)");
+  app.add_option("--qos-file", config.qos_file,
+                 "QoS profile XML (default: $QUALM_QOS_FILE, else services/qos/qualm.xml)");
+  app.add_flag("--no-dds", no_dds, "serve the database only, without live updates");
+  app.add_option("--max-sse-clients", config.max_sse_clients,
+                 "live (server-sent events) clients at once; more get 503")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1024));
+  app.add_option("--api-threads", config.api_threads,
+                 "HTTP worker threads besides those the live clients hold")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 256));
+  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  try {
+    spdlog::set_level(spdlog::level::from_str(log_level));
+    config.live = !no_dds;
+    if (!std::filesystem::exists(config.db_path)) {
+      spdlog::warn("qualm-dashboard: {} does not exist yet; the API answers 503 until it does",
+                   config.db_path);
+    }
+    qualm::dashboard::DashboardServer s(config);
+    server = &s;
+    if (signals.received()) s.stop();
+    spdlog::info("qualm-dashboard: http://{}:{}/ (database {}, live updates {})", config.host,
+                 s.port(), config.db_path, config.live ? "on" : "off");
+    std::fflush(stdout);
+    s.run();
+    server = nullptr;
+    s.stop();
+    spdlog::info("qualm-dashboard: stopped");
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "qualm-dashboard: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}

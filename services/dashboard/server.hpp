@@ -1,0 +1,61 @@
+// qualm-dashboard as a class: an HTTP server (cpp-httplib) with the JSON API of
+// docs/api.md over a read-only episode database, server-sent events fed from DDS, and
+// the static pages of web/. Tests start it in-process on an ephemeral port.
+//
+// Ownership: owns its HTTP server, reader pool and (unless `live` is off) a DDS
+// participant. Thread-safety: start()/stop() from one thread; stop() is idempotent and
+// also runs in the destructor.
+#pragma once
+
+#include "services/dashboard/live.hpp"
+
+#include <chrono>
+#include <memory>
+#include <optional>
+#include <string>
+
+namespace qualm::dashboard {
+
+struct DashboardConfig {
+  std::string db_path;                        // the episode database (opened read-only)
+  std::string host = "127.0.0.1";             // loopback unless told otherwise
+  int port = 8080;                            // 0: any free port (see port())
+  std::string web_root;                       // empty: the source tree's web/
+  bool live = true;                           // subscribe to DDS for live updates
+  std::optional<int> domain;                  // nullopt: $QUALM_DOMAIN, else 0
+  std::string qos_file;                       // empty: the source tree's QoS profiles
+  int max_sse_clients = 16;                   // beyond: 503
+  int api_threads = 8;                        // HTTP workers besides those SSE streams hold
+  std::chrono::milliseconds heartbeat{2000};  // SSE comment lines keep proxies and us honest
+};
+
+/// The web/ folder of the source tree this was built from.
+std::string default_web_root();
+
+class DashboardServer {
+ public:
+  /// Binds the socket (so port() is known) and joins DDS; throws std::runtime_error
+  /// with what failed (port in use, web root missing, DDS).
+  explicit DashboardServer(DashboardConfig config);
+  ~DashboardServer();
+  DashboardServer(const DashboardServer&) = delete;
+  DashboardServer& operator=(const DashboardServer&) = delete;
+
+  int port() const;
+  /// Serves on a background thread; returns at once (requests queue until accepted).
+  void start();
+  /// Serves on the calling thread until stop().
+  void run();
+  /// Ends SSE streams, stops accepting, joins the workers.
+  void stop();
+
+  LiveHub& hub();
+  FleetState& fleet();
+  int sse_clients() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace qualm::dashboard

@@ -1,0 +1,503 @@
+// Tests of the fleet dashboard: the HTTP server on an ephemeral port over a generated
+// episode database (filters, pagination, errors, static files and their safety, headers)
+// and live updates: a FailureAlert published on DDS reaches an SSE client. DDS tests use
+// their own domain ids.
+#include "services/common/dds.hpp"
+#include "services/dashboard/fixture.hpp"
+#include "services/dashboard/server.hpp"
+
+#include <gtest/gtest.h>
+#include <httplib.h>
+#include <nlohmann/json.hpp>
+
+#include <atomic>
+#include <chrono>
+#include <filesystem>
+#include <fstream>
+#include <mutex>
+#include <thread>
+
+namespace qualm::dashboard {
+namespace {
+
+using nlohmann::json;
+using namespace std::chrono_literals;
+
+constexpr int kRobots = 3, kEpisodes = 30;
+
+// One database for the whole suite (writing it takes about a second).
+class DashboardEnv : public ::testing::Environment {
+ public:
+  void SetUp() override {
+    dir =
+        std::filesystem::temp_directory_path() / ("qualm-dashboard-" + std::to_string(::getpid()));
+    std::filesystem::remove_all(dir);
+    std::filesystem::create_directories(dir);
+    db = (dir / "episodes.db").string();
+    FixtureOptions o;
+    o.robots = kRobots;
+    o.episodes = kEpisodes;
+    o.running = 1;
+    o.seed = 5;
+    const auto s = write_fixture(db, o);
+    ASSERT_TRUE(s.ok()) << s.message();
+  }
+  void TearDown() override { std::filesystem::remove_all(dir); }
+  static inline std::filesystem::path dir;
+  static inline std::string db;
+};
+
+const auto* const env = ::testing::AddGlobalTestEnvironment(new DashboardEnv);
+
+// A server over the suite's database on an ephemeral port, stopped when the test ends.
+class DashboardTest : public ::testing::Test {
+ protected:
+  void SetUp() override { start({}); }
+  void start(DashboardConfig c) {
+    server_.reset();
+    c.db_path = c.db_path.empty() ? DashboardEnv::db : c.db_path;
+    c.port = 0;
+    c.live = c.live && c.domain.has_value();
+    c.heartbeat = 200ms;
+    server_ = std::make_unique<DashboardServer>(c);
+    server_->start();
+    client_ = std::make_unique<httplib::Client>("127.0.0.1", server_->port());
+    client_->set_read_timeout(10, 0);
+  }
+  json get_json(const std::string& path, int expected_status = 200) {
+    auto res = client_->Get(path.c_str());
+    EXPECT_TRUE(res) << path;
+    if (!res) return {};
+    EXPECT_EQ(res->status, expected_status) << path << ": " << res->body;
+    EXPECT_EQ(res->get_header_value("Content-Type"), "application/json; charset=utf-8") << path;
+    return json::parse(res->body);
+  }
+  void expect_error(const std::string& path, int status, const std::string& words) {
+    const json j = get_json(path, status);
+    ASSERT_TRUE(j.contains("error")) << path;
+    EXPECT_NE(j["error"].get<std::string>().find(words), std::string::npos)
+        << path << ": " << j["error"];
+  }
+  std::unique_ptr<DashboardServer> server_;
+  std::unique_ptr<httplib::Client> client_;
+};
+
+TEST_F(DashboardTest, StatusReportsTheDatabase) {
+  const json j = get_json("/api/status");
+  EXPECT_TRUE(j["database"]["ok"].get<bool>());
+  EXPECT_EQ(j["database"]["stats"]["episodes"], kEpisodes);
+  EXPECT_EQ(j["database"]["stats"]["robots"], kRobots);
+  EXPECT_FALSE(j["live"]["enabled"].get<bool>());
+}
+
+TEST_F(DashboardTest, EpisodeListIsPaginatedAndCountsTheTotal) {
+  const json page1 = get_json("/api/episodes?limit=7&sort=episode_id&order=asc");
+  EXPECT_EQ(page1["total"], kEpisodes);
+  ASSERT_EQ(page1["episodes"].size(), 7u);
+  const json page2 = get_json("/api/episodes?limit=7&offset=7&sort=episode_id&order=asc");
+  ASSERT_EQ(page2["episodes"].size(), 7u);
+  EXPECT_LT(page1["episodes"][6]["episode_id"].get<std::string>(),
+            page2["episodes"][0]["episode_id"].get<std::string>());
+  const json last = get_json("/api/episodes?limit=7&offset=28");
+  EXPECT_EQ(last["episodes"].size(), 2u);
+  const json beyond = get_json("/api/episodes?offset=1000");
+  EXPECT_EQ(beyond["episodes"].size(), 0u);
+  EXPECT_EQ(beyond["total"], kEpisodes);
+}
+
+TEST_F(DashboardTest, EpisodeListSortsByScore) {
+  const json j = get_json("/api/episodes?sort=score_perturbation&order=desc&limit=500");
+  double previous = 1e9;
+  for (const auto& e : j["episodes"]) {
+    const double s = e["score_perturbation"];
+    EXPECT_LE(s, previous);
+    previous = s;
+  }
+}
+
+TEST_F(DashboardTest, EpisodeFiltersSelectMatchingEpisodes) {
+  const json robot = get_json("/api/episodes?robot=robot-2&limit=500");
+  EXPECT_EQ(robot["total"], kEpisodes / kRobots);
+  for (const auto& e : robot["episodes"]) EXPECT_EQ(e["robot_id"], "robot-2");
+
+  const json failed = get_json("/api/episodes?outcome=failure&alerted=true&limit=500");
+  EXPECT_GT(failed["total"].get<int>(), 0);
+  for (const auto& e : failed["episodes"]) {
+    EXPECT_EQ(e["outcome"], "failure");
+    EXPECT_TRUE(e["alerted"].get<bool>());
+  }
+  const json scored = get_json("/api/episodes?min_score=0.01&max_score=0.03&limit=500");
+  for (const auto& e : scored["episodes"]) {
+    EXPECT_GE(e["score_perturbation"].get<double>(), 0.01);
+    EXPECT_LE(e["score_perturbation"].get<double>(), 0.03);
+  }
+  const json all = get_json("/api/episodes?limit=500");
+  const std::string suite = all["episodes"][0]["suite"];
+  const json by_suite = get_json("/api/episodes?limit=500&suite=" + suite);
+  EXPECT_GT(by_suite["total"].get<int>(), 0);
+  for (const auto& e : by_suite["episodes"]) EXPECT_EQ(e["suite"], suite);
+  const std::uint64_t t = all["episodes"][5]["started_ns"];
+  const json since = get_json("/api/episodes?limit=500&since=" + std::to_string(t));
+  EXPECT_EQ(since["total"], 6);  // newest first: the five before it and itself
+  const json empty = get_json("/api/episodes?robot=nobody");
+  EXPECT_EQ(empty["total"], 0);
+  // A blank form field means "any".
+  EXPECT_EQ(get_json("/api/episodes?robot=&suite=")["total"], kEpisodes);
+}
+
+TEST_F(DashboardTest, BadParametersAre400WithAMessage) {
+  expect_error("/api/episodes?limit=0", 400, "limit");
+  expect_error("/api/episodes?limit=abc", 400, "limit");
+  expect_error("/api/episodes?offset=-1", 400, "offset");
+  expect_error("/api/episodes?sort=robot_id;DROP%20TABLE%20episodes", 400, "cannot sort");
+  expect_error("/api/episodes?order=sideways", 400, "order");
+  expect_error("/api/episodes?outcome=maybe", 400, "outcome");
+  expect_error("/api/episodes?min_score=nan", 400, "min_score");
+  expect_error("/api/episodes?min_score=0.5&max_score=0.1", 400, "greater");
+  expect_error("/api/episodes?alerted=perhaps", 400, "alerted");
+  expect_error("/api/episodes?task=1x", 400, "task");
+  expect_error("/api/episodes?colour=red", 400, "unknown parameter 'colour'");
+  expect_error("/api/episodes?limit=5&limit=6", 400, "more than once");
+  expect_error("/api/alerts?method=magic", 400, "method");
+  expect_error("/api/episodes/robot-1-001000/frames/x/agentview", 400, "step");
+  expect_error("/api/episodes/robot-1-001000/frames/0/..", 400, "camera");
+  expect_error("/api/events?topics=everything", 400, "topics");
+  // The table is still there after the attempted injection.
+  EXPECT_EQ(get_json("/api/episodes")["total"], kEpisodes);
+}
+
+TEST_F(DashboardTest, UnknownIdsAre404) {
+  expect_error("/api/episodes/no-such-episode", 404, "no episode");
+  expect_error("/api/episodes/robot-1-001000/frames/1/agentview", 404, "no frame");
+  expect_error("/api/episodes/robot-1-001000/frames/0/thermal", 404, "no frame");
+  expect_error("/api/eval-runs/nope", 404, "no eval run");
+  expect_error("/api/replay-reports/nope", 404, "no replay report");
+  expect_error("/api/no-such-endpoint", 404, "no API endpoint");
+}
+
+TEST_F(DashboardTest, EpisodeDetailHasStepsOfBothMethodsAndFrameUrls) {
+  const json list = get_json("/api/episodes?alerted=true&limit=1");
+  ASSERT_EQ(list["episodes"].size(), 1u);
+  const std::string id = list["episodes"][0]["episode_id"];
+  const json d = get_json("/api/episodes/" + id);
+  EXPECT_EQ(d["episode"]["episode_id"], id);
+  ASSERT_FALSE(d["steps"].empty());
+  const json& s = d["steps"][0];
+  for (const char* m : {"perturbation", "sampling"}) {
+    ASSERT_TRUE(s[m].is_object()) << m;
+    for (const char* k : {"u", "U", "max", "threshold"}) EXPECT_TRUE(s[m][k].is_number()) << m << k;
+  }
+  EXPECT_EQ(s["nominal"].size(), std::size_t(s["horizon"].get<int>() * s["action_dim"].get<int>()));
+  ASSERT_FALSE(d["alerts"].empty());
+  EXPECT_EQ(d["alerts"][0]["step"], d["episode"]["first_alert_step"]);
+  EXPECT_EQ(d["frames"]["cameras"], json({"agentview", "wrist"}));
+  ASSERT_FALSE(d["frames"]["steps"].empty());
+  std::string url = d["frames"]["url"];
+  url.replace(url.find("{step}"), 6, std::to_string(d["frames"]["steps"][0].get<int>()));
+  url.replace(url.find("{camera}"), 8, "wrist");
+  auto png = client_->Get(url.c_str());
+  ASSERT_TRUE(png);
+  EXPECT_EQ(png->status, 200);
+  EXPECT_EQ(png->get_header_value("Content-Type"), "image/png");
+  EXPECT_EQ(png->body.substr(1, 3), "PNG");
+  EXPECT_NE(png->get_header_value("Cache-Control").find("max-age"), std::string::npos);
+}
+
+TEST_F(DashboardTest, AlertsRobotsFacetsEvalAndReplay) {
+  const json alerts = get_json("/api/alerts?limit=5");
+  EXPECT_GT(alerts["total"].get<int>(), 0);
+  EXPECT_LE(alerts["alerts"].size(), 5u);
+  for (std::size_t i = 1; i < alerts["alerts"].size(); ++i) {
+    EXPECT_GE(alerts["alerts"][i - 1]["stamp_ns"].get<std::uint64_t>(),
+              alerts["alerts"][i]["stamp_ns"].get<std::uint64_t>());  // newest first
+  }
+  const json robots = get_json("/api/robots");
+  ASSERT_EQ(robots["robots"].size(), std::size_t(kRobots));
+  EXPECT_EQ(robots["robots"][0]["counts"]["episodes"], kEpisodes / kRobots);
+  EXPECT_EQ(robots["robots"][0]["recent"][0]["outcome"], "running");
+  EXPECT_FALSE(robots["robots"][0]["latest_history"].empty());
+  const json f = get_json("/api/facets");
+  EXPECT_EQ(f["robots"].size(), std::size_t(kRobots));
+  const json runs = get_json("/api/eval-runs");
+  ASSERT_EQ(runs["runs"].size(), 1u);
+  const json run = get_json("/api/eval-runs/" + runs["runs"][0]["run_id"].get<std::string>());
+  EXPECT_TRUE(run["results"]["table1"].is_array());
+  EXPECT_TRUE(run["results"]["roc"].is_object());
+  const json reports = get_json("/api/replay-reports");
+  ASSERT_EQ(reports["reports"].size(), 1u);
+  const json rep =
+      get_json("/api/replay-reports/" + reports["reports"][0]["report_id"].get<std::string>());
+  EXPECT_TRUE(rep["report"]["episodes"].is_array());
+}
+
+TEST_F(DashboardTest, StaticFilesHaveContentTypesAndCacheHeaders) {
+  struct Case {
+    const char* path;
+    const char* type;
+  };
+  for (const Case& c :
+       {Case{"/", "text/html; charset=utf-8"}, Case{"/episodes.html", "text/html; charset=utf-8"},
+        Case{"/js/common.js", "text/javascript; charset=utf-8"},
+        Case{"/css/app.css", "text/css; charset=utf-8"}}) {
+    auto res = client_->Get(c.path);
+    ASSERT_TRUE(res) << c.path;
+    EXPECT_EQ(res->status, 200) << c.path;
+    EXPECT_EQ(res->get_header_value("Content-Type"), c.type) << c.path;
+    EXPECT_EQ(res->get_header_value("Cache-Control"), "no-cache") << c.path;
+    EXPECT_EQ(res->get_header_value("X-Content-Type-Options"), "nosniff") << c.path;
+    const std::string etag = res->get_header_value("ETag");
+    ASSERT_FALSE(etag.empty());
+    auto again = client_->Get(c.path, {{"If-None-Match", etag}});
+    ASSERT_TRUE(again);
+    EXPECT_EQ(again->status, 304) << c.path;
+  }
+  auto api = client_->Get("/api/episodes");
+  ASSERT_TRUE(api);
+  EXPECT_EQ(api->get_header_value("Cache-Control"), "no-store");
+  auto missing = client_->Get("/no-such-page.html");
+  ASSERT_TRUE(missing);
+  EXPECT_EQ(missing->status, 404);
+}
+
+TEST_F(DashboardTest, PathTraversalAndAbsolutePathsAreRefused) {
+  // A secret next to the web root that traversal would reach.
+  const auto web = DashboardEnv::dir / "web";
+  std::filesystem::create_directories(web / "sub");
+  std::ofstream(web / "index.html") << "<!doctype html><title>t</title>";
+  std::ofstream(DashboardEnv::dir / "secret.txt") << "SECRET";
+  std::ofstream(web / ".hidden") << "SECRET";
+  DashboardConfig c;
+  c.web_root = web.string();
+  start(c);
+  for (const char* path :
+       {"/../secret.txt", "/sub/../../secret.txt", "/%2e%2e/secret.txt", "/%2E%2E/secret.txt",
+        "/sub/%2e%2e/%2e%2e/secret.txt", "/..%2fsecret.txt", "/..%5csecret.txt", "//etc/passwd",
+        "/%2Fetc%2Fpasswd", "/.hidden", "/sub/./../index.html", "/%00index.html"}) {
+    auto res = client_->Get(path);
+    ASSERT_TRUE(res) << path;
+    EXPECT_TRUE(res->status == 400 || res->status == 404) << path << " -> " << res->status;
+    EXPECT_EQ(res->body.find("SECRET"), std::string::npos) << path;
+    EXPECT_EQ(res->body.find("root:"), std::string::npos) << path;
+  }
+  auto ok = client_->Get("/index.html");
+  ASSERT_TRUE(ok);
+  EXPECT_EQ(ok->status, 200);
+}
+
+TEST_F(DashboardTest, OversizedQueriesAreRefused) {
+  const std::string long_value(300, 'a');
+  expect_error("/api/episodes?robot=" + long_value, 400, "longer than");
+  std::string many = "/api/episodes?";
+  for (int i = 0; i < 40; ++i) {
+    many += 'p';
+    many += std::to_string(i);
+    many += "=x&";
+  }
+  expect_error(many, 400, "too many parameters");
+  auto huge = client_->Get(("/api/episodes?robot=" + std::string(5000, 'b')).c_str());
+  ASSERT_TRUE(huge);
+  EXPECT_EQ(huge->status, 414);
+  auto giant = client_->Get(("/api/episodes?robot=" + std::string(20000, 'c')).c_str());
+  if (giant) {
+    EXPECT_GE(giant->status, 400);  // httplib's own limit (it may just close)
+  }
+  EXPECT_EQ(get_json("/api/status")["database"]["ok"], true);  // and the server lives on
+}
+
+TEST_F(DashboardTest, MissingDatabaseIs503NotACrash) {
+  DashboardConfig c;
+  c.db_path = (DashboardEnv::dir / "not-yet.db").string();
+  start(c);
+  expect_error("/api/episodes", 503, "database unavailable");
+  const json status = get_json("/api/status");
+  EXPECT_FALSE(status["database"]["ok"].get<bool>());
+  EXPECT_TRUE(get_json("/api/robots")["robots"].empty());
+}
+
+// Reads an SSE stream on its own thread, collecting `event:` / `data:` pairs.
+class SseReader {
+ public:
+  SseReader(int port, const std::string& path) : client_("127.0.0.1", port) {
+    client_.set_read_timeout(20, 0);
+    thread_ = std::thread([this, path] {
+      auto res = client_.Get(path.c_str(), [this](const char* data, std::size_t n) {
+        std::lock_guard lock(mutex_);
+        buffer_.append(data, n);
+        return !stop_;
+      });
+      std::lock_guard lock(mutex_);
+      status_ = res ? res->status : -1;
+      finished_ = true;
+    });
+  }
+  ~SseReader() {
+    stop_ = true;
+    client_.stop();
+    thread_.join();
+  }
+  bool wait_for(const std::string& text, std::chrono::milliseconds timeout) {
+    const auto end = std::chrono::steady_clock::now() + timeout;
+    while (std::chrono::steady_clock::now() < end) {
+      {
+        std::lock_guard lock(mutex_);
+        if (buffer_.find(text) != std::string::npos) return true;
+        if (finished_) return false;
+      }
+      std::this_thread::sleep_for(5ms);
+    }
+    return false;
+  }
+  std::string text() {
+    std::lock_guard lock(mutex_);
+    return buffer_;
+  }
+
+ private:
+  httplib::Client client_;
+  std::thread thread_;
+  std::mutex mutex_;
+  std::string buffer_;
+  std::atomic<bool> stop_{false};
+  bool finished_ = false;
+  int status_ = 0;
+};
+
+TEST_F(DashboardTest, SseDeliversAFailureAlertPublishedOnDds) {
+  constexpr int kDomain = 81;
+  DashboardConfig c;
+  c.domain = kDomain;
+  c.live = true;
+  start(c);
+  SseReader sse(server_->port(), "/api/events");
+  ASSERT_TRUE(sse.wait_for("event: hello", 5s)) << sse.text();
+
+  dds::ParticipantOptions options;
+  options.domain_id = kDomain;
+  options.name = "dashboard-test-robot";
+  dds::Participant robot(options);
+  auto alerts = robot.make_writer<topics::FailureAlert>();
+  for (int i = 0; i < 500 && alerts.matched_readers() < 1; ++i) std::this_thread::sleep_for(10ms);
+  ASSERT_GE(alerts.matched_readers(), 1);
+  topics::FailureAlert a;
+  a.robot_id("robot-9");
+  a.version(topics::TOPIC_VERSION);
+  a.episode_id("robot-9-live-1");
+  a.step(124);
+  a.stamp_ns(dds::now_ns());
+  a.method("perturbation");
+  a.score(0.031);
+  a.threshold(0.012);
+  a.alpha(0.1);
+  a.max_steps(300);
+  const auto sent = std::chrono::steady_clock::now();
+  ASSERT_TRUE(alerts.write(a));
+  ASSERT_TRUE(sse.wait_for("robot-9-live-1", 5s)) << sse.text();
+  // Not a timing assertion (tests never assert wall-clock time); printed for the record.
+  std::printf(
+      "alert on DDS -> SSE client: %.1f ms\n",
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - sent).count());
+  const std::string text = sse.text();
+  const auto at = text.find("event: alert");
+  ASSERT_NE(at, std::string::npos) << text;
+  const auto data = text.find("data: ", at);
+  const json alert = json::parse(text.substr(data + 6, text.find('\n', data) - data - 6));
+  EXPECT_EQ(alert["robot_id"], "robot-9");
+  EXPECT_EQ(alert["step"], 124);
+  EXPECT_EQ(alert["method"], "perturbation");
+  EXPECT_DOUBLE_EQ(alert["score"].get<double>(), 0.031);
+  // The fleet view knows the robot now, though the database has never heard of it.
+  const json robots = get_json("/api/robots");
+  bool found = false;
+  for (const auto& r : robots["robots"]) {
+    if (r["robot_id"] == "robot-9") {
+      found = true;
+      EXPECT_EQ(r["live"]["alert"]["step"], 124);
+    }
+  }
+  EXPECT_TRUE(found);
+}
+
+TEST_F(DashboardTest, SseClientsBeyondTheBoundGet503AndTheApiStillAnswers) {
+  DashboardConfig c;
+  c.max_sse_clients = 2;
+  start(c);
+  SseReader a(server_->port(), "/api/events"), b(server_->port(), "/api/events");
+  ASSERT_TRUE(a.wait_for("event: hello", 5s));
+  ASSERT_TRUE(b.wait_for("event: hello", 5s));
+  expect_error("/api/events", 503, "too many live clients");
+  EXPECT_EQ(get_json("/api/episodes?limit=1")["total"], kEpisodes);
+  // Events published on the hub reach both streams.
+  server_->hub().publish("alert", {{"robot_id", "robot-x"}, {"episode_id", "hub-direct"}});
+  EXPECT_TRUE(a.wait_for("hub-direct", 5s));
+  EXPECT_TRUE(b.wait_for("hub-direct", 5s));
+}
+
+TEST_F(DashboardTest, SseTopicFilterAndStopEndsStreams) {
+  SseReader only_alerts(server_->port(), "/api/events?topics=alert");
+  ASSERT_TRUE(only_alerts.wait_for("event: hello", 5s));
+  server_->hub().publish("uncertainty", {{"episode_id", "score-only"}});
+  server_->hub().publish("alert", {{"episode_id", "the-alert"}});
+  ASSERT_TRUE(only_alerts.wait_for("the-alert", 5s));
+  EXPECT_EQ(only_alerts.text().find("score-only"), std::string::npos);
+  const auto t0 = std::chrono::steady_clock::now();
+  server_->stop();  // must not hang on the open stream
+  EXPECT_LT(std::chrono::steady_clock::now() - t0, 10s);
+}
+
+TEST(LiveHub, NumbersEventsAndWaitsForNewOnes) {
+  LiveHub hub(3);
+  EXPECT_TRUE(hub.wait_after(0, 10ms).empty());
+  for (int i = 0; i < 5; ++i) hub.publish("alert", {{"i", i}});
+  const auto events = hub.wait_after(0, 10ms);
+  ASSERT_EQ(events.size(), 3u);  // the buffer keeps the last three
+  EXPECT_EQ(events.front().id, 3u);
+  EXPECT_EQ(events.back().id, 5u);
+  EXPECT_EQ(events.back().data, R"({"i":4})");
+  std::thread later([&] {
+    std::this_thread::sleep_for(20ms);
+    hub.publish("episode", {{"x", 1}});
+  });
+  const auto next = hub.wait_after(5, 5s);
+  later.join();
+  ASSERT_EQ(next.size(), 1u);
+  EXPECT_EQ(next[0].type, "episode");
+  hub.close();
+  EXPECT_TRUE(hub.wait_after(0, 5s).empty());
+}
+
+TEST(FleetState, FollowsEpisodesScoresAndAlerts) {
+  FleetState fleet;
+  fleet.on_episode({{"robot_id", "r"}, {"episode_id", "e1"}, {"phase", "start"}});
+  fleet.on_uncertainty({{"robot_id", "r"},
+                        {"episode_id", "e1"},
+                        {"step", 4},
+                        {"perturbation", {{"U", 0.01}, {"threshold", 0.02}}},
+                        {"sampling", nullptr}});
+  fleet.on_alert({{"robot_id", "r"}, {"episode_id", "e1"}, {"step", 4}});
+  auto s = fleet.snapshot().at("r");
+  EXPECT_TRUE(s["running"].get<bool>());
+  ASSERT_EQ(s["history"].size(), 1u);
+  EXPECT_EQ(s["history"][0], json({4, 0.01, nullptr, 0.02}));
+  EXPECT_EQ(s["alert"]["step"], 4);
+  fleet.on_episode(
+      {{"robot_id", "r"}, {"episode_id", "e1"}, {"phase", "end"}, {"outcome", "failure"}});
+  s = fleet.snapshot().at("r");
+  EXPECT_FALSE(s["running"].get<bool>());
+  EXPECT_EQ(s["outcome"], "failure");
+  fleet.on_episode({{"robot_id", "r"}, {"episode_id", "e2"}, {"phase", "start"}});
+  s = fleet.snapshot().at("r");
+  EXPECT_TRUE(s["history"].empty());
+  EXPECT_TRUE(s["alert"].is_null());
+}
+
+TEST(Png, EncodesAValidSignatureAndSize) {
+  const std::vector<std::uint8_t> rgb(4 * 2 * 3, 128);
+  const auto png = encode_png(4, 2, rgb);
+  ASSERT_GT(png.size(), 33u);
+  EXPECT_EQ(std::string(png.begin() + 1, png.begin() + 4), "PNG");
+  EXPECT_EQ(png[19], 4);  // IHDR width, big-endian
+  EXPECT_EQ(png[23], 2);  // IHDR height
+}
+
+}  // namespace
+}  // namespace qualm::dashboard

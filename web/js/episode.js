@@ -1,0 +1,173 @@
+import { header, api, esc, fmtScore, fmtTime, suiteTags, outcomeBadge, color, showError } from './common.js';
+import { uPlot, baseOptions, markerPlugin } from './charts.js';
+
+header('episodes.html');
+const q = new URLSearchParams(location.search);
+const id = q.get('id');
+const content = document.getElementById('content');
+const ACTION_NAMES = ['dx', 'dy', 'dz', 'rx', 'ry', 'rz', 'gripper'];
+const ACTION_COLORS = ['#ff6b6b', '#51cf66', '#4dabf7', '#f783ac', '#94d82d', '#66d9e8', '#ffd43b'];
+
+let detail = null, steps = [], playhead = null, charts = [], frameSteps = [], images = {};
+
+function facts(d) {
+  const e = d.episode, m = d.model || {};
+  const rows = [
+    ['Robot', esc(e.robot_id)], ['Suite', suiteTags(e.suite, e.shift) + ` <span class="muted">${esc(e.suite)}</span>`],
+    ['Task', e.task], ['Outcome', outcomeBadge(e.outcome) + (e.reason ? ` <span class="muted">${esc(e.reason)}</span>` : '')],
+    ['Length', `${e.length || '—'} / ${e.max_steps} steps · ${e.queries} queries${e.missing_queries ? ` · <span class="error">${e.missing_queries} missing</span>` : ''}`],
+    ['Model', `${esc(e.model_id)}${m.head ? ` <span class="muted">${esc(m.head)} head · K=${m.samples} · σ=${m.sigma}</span>` : ''}`],
+    ['Score (Eq. 7)', `<span style="color:var(--pert)">pert. ${fmtScore(e.score_perturbation)}</span> · <span style="color:var(--samp)">samp. ${fmtScore(e.score_sampling)}</span>`],
+    ['Early score', `<span style="color:var(--pert)">pert. ${fmtScore(e.early_perturbation)}</span> · <span style="color:var(--samp)">samp. ${fmtScore(e.early_sampling)}</span>`],
+    ['Alerts', d.alerts.length ? d.alerts.map((a) => `${esc(a.method)} at step ${a.step} (U ${fmtScore(a.score)} &gt; δ ${fmtScore(a.threshold)})`).join('<br>') : '<span class="muted">none</span>'],
+    ['Started', esc(fmtTime(e.started_ns))], ['Seed', e.seed ?? '—'],
+  ];
+  document.getElementById('facts').innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd>${v}</dd>`).join('');
+}
+
+function title(d) {
+  const e = d.episode;
+  document.title = `${e.episode_id} · Qualm`;
+  document.getElementById('title').innerHTML = `<h1><span class="mono" style="font-size:18px">${esc(e.episode_id)}</span>
+    ${outcomeBadge(e.outcome)} ${e.alerted ? `<span class="badge alert">alert at step ${e.first_alert_step}</span>` : ''}</h1>
+    <p class="muted" style="margin:-8px 0 16px">“${esc(e.instruction)}”</p>`;
+}
+
+function chartWidth(el) { return Math.max(320, el.clientWidth || el.parentElement.clientWidth - 32); }
+
+function markers() {
+  const out = [];
+  for (const a of detail.alerts) out.push({ x: a.step, color: a.method === 'sampling' ? color('samp') : color('thr'), width: 1.5, label: `alert (${a.method})` });
+  if (playhead !== null) out.push({ x: playhead, color: 'rgba(255,255,255,0.85)', width: 1 });
+  return out;
+}
+
+function clickToSeek(u) {
+  u.over.addEventListener('click', () => {
+    const idx = u.cursor.idx;
+    if (idx === null || idx === undefined) return;
+    seek(u.data[0][idx]);
+  });
+}
+
+function uncertaintyChart() {
+  const el = document.getElementById('chart-u');
+  const xs = steps.map((s) => s.step);
+  const get = (m, k) => steps.map((s) => (s[m] && s[m][k] !== undefined ? s[m][k] : null));
+  const data = [xs, get('perturbation', 'U'), get('sampling', 'U'), get('perturbation', 'threshold'),
+    get('sampling', 'threshold'), get('perturbation', 'u'), get('sampling', 'u')];
+  const opts = baseOptions(chartWidth(el), 300, {
+    cursor: { sync: { key: 'episode' }, drag: { x: true, y: false } },
+    scales: { x: { time: false } },
+    series: [
+      { label: 'step' },
+      { label: 'U perturbation', stroke: color('pert'), width: 2, fill: 'rgba(255,159,67,0.08)', value: (u, v) => fmtScore(v) },
+      { label: 'U sampling', stroke: color('samp'), width: 2, value: (u, v) => fmtScore(v) },
+      { label: 'δ perturbation', stroke: color('pert'), dash: [6, 4], width: 1, points: { show: false }, value: (u, v) => fmtScore(v) },
+      { label: 'δ sampling', stroke: color('samp'), dash: [6, 4], width: 1, points: { show: false }, value: (u, v) => fmtScore(v) },
+      { label: 'u perturbation', stroke: 'rgba(255,159,67,0.45)', width: 1, show: false, value: (u, v) => fmtScore(v) },
+      { label: 'u sampling', stroke: 'rgba(79,195,247,0.45)', width: 1, show: false, value: (u, v) => fmtScore(v) },
+    ],
+    axes: [{ ...baseOptions(0, 0).axes[0], label: 'step' }, { ...baseOptions(0, 0).axes[1], size: 60, values: (u, vals) => vals.map((v) => fmtScore(v, 3)) }],
+    plugins: [markerPlugin(markers)],
+  });
+  const u = new uPlot(opts, data, el);
+  clickToSeek(u);
+  return u;
+}
+
+function actionsChart() {
+  const el = document.getElementById('chart-a');
+  const withChunk = steps.filter((s) => s.nominal && s.nominal.length >= s.action_dim && s.action_dim > 0);
+  if (!withChunk.length) { el.innerHTML = '<div class="empty">No stored action chunks.</div>'; return null; }
+  const d = withChunk[0].action_dim;
+  const data = [withChunk.map((s) => s.step)];
+  for (let i = 0; i < d; i++) data.push(withChunk.map((s) => s.nominal[i]));
+  const opts = baseOptions(chartWidth(el), 220, {
+    cursor: { sync: { key: 'episode' }, drag: { x: true, y: false } },
+    scales: { x: { time: false }, y: { range: [-1.05, 1.05] } },
+    series: [{ label: 'step' }, ...Array.from({ length: d }, (_, i) => ({
+      label: ACTION_NAMES[i] || `a${i}`, stroke: ACTION_COLORS[i % ACTION_COLORS.length], width: 1.5,
+      value: (u, v) => (v === null ? '—' : v.toFixed(3)),
+    }))],
+    plugins: [markerPlugin(() => (playhead === null ? [] : [{ x: playhead, color: 'rgba(255,255,255,0.85)', width: 1 }]))],
+  });
+  const u = new uPlot(opts, data, el);
+  clickToSeek(u);
+  return u;
+}
+
+function frameUrl(step, camera) {
+  return detail.frames.url.replace('{step}', step).replace('{camera}', encodeURIComponent(camera));
+}
+
+function framesPanel() {
+  const el = document.getElementById('frames');
+  const cams = detail.frames.cameras;
+  frameSteps = detail.frames.steps;
+  if (!cams.length || !frameSteps.length) {
+    el.innerHTML = '<div class="empty" style="grid-column: span 2">No stored frames for this episode.</div>';
+  } else {
+    el.innerHTML = cams.map((c) => `<figure><img data-camera="${esc(c)}" alt="${esc(c)} camera"><figcaption>${esc(c)}</figcaption></figure>`).join('');
+    // Preload, so playing does not flicker.
+    for (const c of cams) for (const s of frameSteps) { const img = new Image(); img.src = frameUrl(s, c); images[c + s] = img; }
+  }
+  const scrub = document.getElementById('scrub');
+  const positions = frameSteps.length ? frameSteps : steps.map((s) => s.step);
+  scrub.max = Math.max(0, positions.length - 1);
+  scrub.oninput = () => seek(positions[Number(scrub.value)], false);
+  let timer = null;
+  const play = document.getElementById('play');
+  const toggle = () => {
+    if (timer) { clearInterval(timer); timer = null; play.textContent = '▶'; return; }
+    if (Number(scrub.value) >= positions.length - 1) scrub.value = 0;
+    play.textContent = '❚❚';
+    timer = setInterval(() => {
+      const i = Number(scrub.value) + 1;
+      if (i >= positions.length) { toggle(); return; }
+      scrub.value = i;
+      seek(positions[i], false);
+    }, 250);
+  };
+  play.onclick = toggle;
+  document.addEventListener('keydown', (e) => { if (e.code === 'Space' && e.target === document.body) { e.preventDefault(); toggle(); } });
+  return positions;
+}
+
+function seek(step, moveSlider = true) {
+  const positions = frameSteps.length ? frameSteps : steps.map((s) => s.step);
+  if (!positions.length) return;
+  // The stored frame at or before `step` (frames are thinned).
+  let i = 0;
+  while (i + 1 < positions.length && positions[i + 1] <= step) i++;
+  playhead = step;
+  if (moveSlider) document.getElementById('scrub').value = i;
+  const fs = frameSteps.length ? positions[i] : null;
+  for (const img of document.querySelectorAll('#frames img')) img.src = frameUrl(fs, img.dataset.camera);
+  const s = steps.reduce((best, x) => (x.step <= step ? x : best), steps[0]);
+  document.getElementById('step-label').textContent = `step ${step}` + (s && s.perturbation ? ` · U ${fmtScore(s.perturbation.U, 3)}` : '');
+  for (const c of charts) if (c) c.redraw(false, false);
+}
+
+async function main() {
+  if (!id) { showError(content, new Error('no episode id in the address (episode.html?id=...)')); return; }
+  try {
+    detail = await api('episodes/' + encodeURIComponent(id));
+  } catch (err) {
+    showError(content, err);
+    return;
+  }
+  steps = detail.steps;
+  title(detail);
+  facts(detail);
+  const positions = framesPanel();
+  charts = [uncertaintyChart(), actionsChart()];
+  const want = q.has('step') ? Number(q.get('step')) : (detail.alerts[0] ? detail.alerts[0].step : positions[0]);
+  seek(want ?? 0);
+  window.addEventListener('resize', () => {
+    for (const [c, el] of [[charts[0], 'chart-u'], [charts[1], 'chart-a']]) if (c) c.setSize({ width: chartWidth(document.getElementById(el)), height: c.height });
+  });
+  document.body.dataset.ready = '1';
+}
+
+main();

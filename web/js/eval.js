@@ -1,0 +1,140 @@
+import { header, api, esc, fmtScore, fmtTime, episodeLink, outcomeBadge, color, showError } from './common.js';
+import { uPlot, baseOptions } from './charts.js';
+
+header('eval.html');
+const runSel = document.getElementById('run');
+const runBody = document.getElementById('run-body');
+const reportSel = document.getElementById('report');
+const reportBody = document.getElementById('report-body');
+const f3 = (v) => (v === null || v === undefined ? '—' : Number(v).toFixed(3));
+const ci = (c) => (Array.isArray(c) ? `<span class="muted">[${f3(c[0])}, ${f3(c[1])}]</span>` : '');
+const mean = (xs) => { const v = xs.filter((x) => Number.isFinite(x)); return v.length ? v.reduce((a, b) => a + b, 0) / v.length : null; };
+
+function table1(rows) {
+  if (!rows || !rows.length) return '';
+  const best = (a, b) => (a !== null && b !== null && a > b ? ' style="color:var(--text);font-weight:600"' : '');
+  const body = rows.map((r) => {
+    const s = r.sampling || {}, p = r.perturbation || {}, d = r.paired || {};
+    return `<tr><td>${esc(r.suite)}</td><td class="num">${r.episodes ?? r.n ?? '—'}</td><td class="num">${f3(r.success_rate)}</td>
+      <td class="num">${f3(s.auc_full)} ${ci(s.ci_full)}</td><td class="num"${best(p.auc_full, s.auc_full)}>${f3(p.auc_full)} ${ci(p.ci_full)}</td>
+      <td class="num">${f3(s.auc_early)} ${ci(s.ci_early)}</td><td class="num"${best(p.auc_early, s.auc_early)}>${f3(p.auc_early)} ${ci(p.ci_early)}</td>
+      <td class="num">${d.diff !== undefined ? (d.diff >= 0 ? '+' : '') + f3(d.diff) : '—'} ${ci(d.ci)}</td><td class="num">${d.p !== undefined ? Number(d.p).toPrecision(2) : '—'}</td></tr>`;
+  }).join('');
+  const m = (k, j) => f3(mean(rows.map((r) => (r[k] || {})[j])));
+  return `<div class="panel" style="padding:0"><table class="grid" id="table1">
+    <thead><tr><th>Suite</th><th class="num">Episodes</th><th class="num">Success</th>
+      <th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th><th class="num">Sampling early</th><th class="num">Perturbation early</th>
+      <th class="num">Δ (paired)</th><th class="num">p</th></tr></thead>
+    <tbody>${body}<tr style="font-weight:600"><td>mean</td><td></td><td></td><td class="num">${m('sampling', 'auc_full')}</td><td class="num">${m('perturbation', 'auc_full')}</td>
+      <td class="num">${m('sampling', 'auc_early')}</td><td class="num">${m('perturbation', 'auc_early')}</td><td></td><td></td></tr></tbody></table></div>`;
+}
+
+function table2(rows) {
+  if (!rows || !rows.length) return '';
+  return `<div class="panel" style="padding:0;flex:1;min-width:280px"><table class="grid"><thead><tr><th class="num">K</th><th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th></tr></thead>
+    <tbody>${rows.map((r) => `<tr><td class="num">${r.K}</td><td class="num">${f3(r.sampling_auc)}</td><td class="num">${f3(r.perturbation_auc)}</td></tr>`).join('')}</tbody></table></div>`;
+}
+
+function conformalTable(rows) {
+  if (!rows || !rows.length) return '';
+  return `<div class="panel" style="padding:0"><table class="grid"><thead><tr><th>Method</th><th class="num">α</th><th class="num">δ</th><th class="num">Calibration eps.</th>
+    <th class="num">TPR</th><th class="num">TNR</th><th class="num">Balanced acc.</th><th class="num">Detection time</th></tr></thead>
+    <tbody>${rows.map((r) => `<tr><td>${esc(r.method)}</td><td class="num">${r.alpha}</td><td class="num">${fmtScore(r.threshold)}</td><td class="num">${r.calibration_episodes ?? '—'}</td>
+      <td class="num">${f3(r.tpr)}</td><td class="num">${f3(r.tnr)}</td><td class="num">${f3(r.balanced_accuracy)}</td><td class="num">${f3(r.detection_time)}</td></tr>`).join('')}</tbody></table></div>`;
+}
+
+function rocChart(el, name, curves) {
+  const pts = (c) => (c || []).slice().sort((a, b) => a[0] - b[0] || a[1] - b[1]);
+  const s = pts(curves.sampling), p = pts(curves.perturbation);
+  // uPlot needs one x array: merge both curves' fpr values (mode 2 would too, but this is simpler).
+  const xs = [...new Set([...s.map((q) => q[0]), ...p.map((q) => q[0])])].sort((a, b) => a - b);
+  const at = (c) => xs.map((x) => { const m = c.filter((q) => q[0] === x); return m.length ? Math.max(...m.map((q) => q[1])) : null; });
+  const opts = baseOptions(el.clientWidth || 260, 230, {
+    title: name,
+    scales: { x: { time: false, range: [0, 1] }, y: { range: [0, 1] } },
+    legend: { show: false },
+    series: [{ label: 'FPR' },
+      { label: 'sampling', stroke: color('samp'), width: 2, spanGaps: true },
+      { label: 'perturbation', stroke: color('pert'), width: 2, spanGaps: true },
+      { label: 'chance', stroke: 'rgba(255,255,255,0.2)', dash: [4, 4], width: 1 }],
+    axes: [{ ...baseOptions(0, 0).axes[0], size: 30 }, { ...baseOptions(0, 0).axes[1], size: 36 }],
+  });
+  return new uPlot(opts, [xs, at(s), at(p), xs], el);
+}
+
+function sweepChart(el, rows) {
+  const heads = [...new Set(rows.map((r) => r.head))];
+  const sigmas = [...new Set(rows.map((r) => r.sigma))].sort((a, b) => a - b);
+  const palette = [color('pert'), color('accent'), color('ok'), color('warn')];
+  const data = [sigmas, ...heads.map((h) => sigmas.map((s) => { const r = rows.find((x) => x.head === h && x.sigma === s); return r ? r.auc : null; }))];
+  const opts = baseOptions(el.clientWidth || 400, 230, {
+    scales: { x: { time: false, distr: 3 } },
+    series: [{ label: 'σ' }, ...heads.map((h, i) => ({ label: `${h} head`, stroke: palette[i % palette.length], width: 2, points: { show: true, size: 6 }, value: (u, v) => f3(v) }))],
+    axes: [{ ...baseOptions(0, 0).axes[0], label: 'σ (log)' }, { ...baseOptions(0, 0).axes[1], label: 'AUC', size: 50 }],
+  });
+  return new uPlot(opts, data, el);
+}
+
+async function showRun(id) {
+  try {
+    const run = await api('eval-runs/' + encodeURIComponent(id));
+    document.getElementById('run-command').textContent = run.command ? '$ ' + run.command : '';
+    const r = run.results || {};
+    if (!run.results) { runBody.innerHTML = `<div class="empty error">${esc(run.results_error || 'this run has no results')}</div>`; return; }
+    const cfg = [r.model_id && `model ${r.model_id}`, r.head && `${r.head} head`, r.K && `K = ${r.K}`, r.sigma && `σ = ${r.sigma}`, r.window && `T_w = ${r.window}`, `created ${fmtTime(run.created_ns)}`].filter(Boolean).join(' · ');
+    runBody.innerHTML = `<p class="muted" style="margin:0">${esc(cfg)}</p>
+      <h2>Table I — failure detection AUC per shifted suite (full and early)</h2>${table1(r.table1)}
+      <h2>ROC curves</h2><div class="small-multiples" id="rocs"></div>
+      <p class="legend-note"><span style="color:var(--pert)">perturbation</span> · <span style="color:var(--samp)">sampling</span> · chance dashed</p>
+      <div class="row"><div style="flex:1;min-width:280px"><h2>Table II — AUC against K</h2>${table2(r.table2)}</div>
+        <div class="panel" style="flex:2;min-width:360px"><h2>σ sweep</h2><div id="sweep"></div></div></div>
+      ${r.conformal ? `<h2>Conformal thresholds (deployment)</h2>${conformalTable(r.conformal)}` : ''}`;
+    const rocs = document.getElementById('rocs');
+    for (const [name, curves] of Object.entries(r.roc || {})) {
+      const div = document.createElement('div');
+      div.className = 'panel';
+      rocs.appendChild(div);
+      rocChart(div, name, curves);
+    }
+    if (r.sigma_sweep && r.sigma_sweep.length) sweepChart(document.getElementById('sweep'), r.sigma_sweep);
+  } catch (err) {
+    showError(runBody, err);
+  }
+}
+
+async function showReport(id) {
+  try {
+    const rep = await api('replay-reports/' + encodeURIComponent(id));
+    const r = rep.report || {};
+    const s = r.summary || {}, b = r.baseline || {}, c = r.candidate || {};
+    const eps = r.episodes || [];
+    reportBody.innerHTML = `<div class="tiles">
+        <div class="tile"><div class="label">Episodes</div><div class="value">${s.episodes ?? eps.length}</div></div>
+        <div class="tile"><div class="label">AUC ${esc(b.label || 'baseline')}</div><div class="value">${f3(s.auc && s.auc.baseline)}</div></div>
+        <div class="tile"><div class="label">AUC ${esc(c.label || 'candidate')}</div><div class="value">${f3(s.auc && s.auc.candidate)}</div></div>
+        <div class="tile"><div class="label">Alert agreement</div><div class="value">${s.alert_agreement !== undefined ? Math.round(100 * s.alert_agreement) + ' %' : '—'}</div></div></div>
+      <p class="muted">${esc(b.label || 'baseline')}: ${esc(b.model_id || '')} K=${b.K ?? '?'} σ=${b.sigma ?? '?'} → ${esc(c.label || 'candidate')}: ${esc(c.model_id || '')} K=${c.K ?? '?'} σ=${c.sigma ?? '?'} · created ${esc(fmtTime(rep.created_ns))}</p>
+      <div class="panel" style="padding:0"><table class="grid"><thead><tr><th>Episode</th><th>Suite</th><th>Outcome</th><th class="num">Score ${esc(b.label || 'baseline')}</th><th class="num">Score ${esc(c.label || 'candidate')}</th><th class="num">Δ</th></tr></thead>
+      <tbody>${eps.map((e) => { const x = (e.baseline || {}).score, y = (e.candidate || {}).score; return `<tr><td>${episodeLink(e.episode_id)}</td><td>${esc(e.suite)}</td><td>${outcomeBadge(e.outcome)}</td>
+        <td class="num">${fmtScore(x)}</td><td class="num">${fmtScore(y)}</td><td class="num">${Number.isFinite(x) && Number.isFinite(y) ? fmtScore(y - x) : '—'}</td></tr>`; }).join('')}</tbody></table></div>`;
+  } catch (err) {
+    showError(reportBody, err);
+  }
+}
+
+async function main() {
+  try {
+    const [runs, reports] = await Promise.all([api('eval-runs'), api('replay-reports')]);
+    for (const r of runs.runs) runSel.add(new Option(`${r.run_id} (${fmtTime(r.created_ns)})`, r.run_id));
+    for (const r of reports.reports) reportSel.add(new Option(`${r.report_id} (${fmtTime(r.created_ns)})`, r.report_id));
+    if (runs.runs.length) await showRun(runs.runs[0].run_id); else runBody.innerHTML = '<div class="empty">No eval runs yet (qualm eval writes them).</div>';
+    if (reports.reports.length) await showReport(reports.reports[0].report_id); else reportBody.innerHTML = '<div class="empty">No replay reports yet (qualm replay writes them).</div>';
+  } catch (err) {
+    showError(runBody, err);
+  }
+  runSel.onchange = () => showRun(runSel.value);
+  reportSel.onchange = () => showReport(reportSel.value);
+  document.body.dataset.ready = '1';
+}
+
+main();

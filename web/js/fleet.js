@@ -1,0 +1,150 @@
+import { header, api, live, esc, fmtScore, ago, suiteTags, episodeLink, showError } from './common.js';
+import { sparkline } from './charts.js';
+
+header('index.html');
+const robots = new Map();  // robot_id -> the /api/robots entry, updated live
+const cardsEl = document.getElementById('cards');
+const ONLINE_SECONDS = 15;
+
+function view(r) {
+  const l = r.live;
+  const online = l && l.seconds_since_heard < ONLINE_SECONDS;
+  const dbCurrent = r.recent && r.recent[0] && r.recent[0].outcome === 'running' ? r.recent[0] : null;
+  let episode = null, running = false, history = r.latest_history || [], alert = null, step = null;
+  if (l && l.episode && l.episode.episode_id) {
+    episode = l.episode; running = l.running; history = l.history.length ? l.history : history;
+    alert = l.alert; step = l.step;
+  } else if (r.recent && r.recent[0]) {
+    episode = r.recent[0]; running = !!dbCurrent;
+    if (r.recent[0].alerted) alert = { step: null };
+  }
+  let state = 'idle', label = 'idle';
+  if (alert && running) { state = 'alert'; label = 'alert'; }
+  else if (running) { state = 'running'; label = 'running'; }
+  if (!online && l) { if (!running) { state = 'offline'; label = 'offline'; } }
+  if (!l && running) label = 'running (db)';
+  return { online, episode, running, history, alert, step, state, label };
+}
+
+function card(r) {
+  const v = view(r);
+  const e = v.episode || {};
+  const maxSteps = e.max_steps || 0;
+  const step = v.step ?? (v.history.length ? v.history[v.history.length - 1][0] : 0);
+  const pct = maxSteps ? Math.min(100, (100 * step) / maxSteps) : 0;
+  const last = v.history.length ? v.history[v.history.length - 1] : null;
+  const recent = (r.recent || []).slice(0, 12).reverse();
+  const counts = r.counts || {};
+  return `
+    <div class="head">
+      <span class="name">${esc(r.robot_id)}</span>
+      <span class="badge ${v.state === 'alert' ? 'alert' : v.state}" data-role="state">${esc(v.label)}</span>
+      <span class="muted" style="margin-left:auto;font-size:12px">${v.online ? 'heard now' : r.last_seen_ns ? 'seen ' + ago(r.last_seen_ns) : ''}</span>
+    </div>
+    <div class="episode">${e.episode_id ? episodeLink(e.episode_id) : '<span class="muted">no episode</span>'}
+      ${e.suite !== undefined ? suiteTags(e.suite, e.shift) : ''}</div>
+    <div class="instr" title="${esc(e.instruction || '')}">${esc(e.instruction || '')}</div>
+    <canvas class="spark" data-robot="${esc(r.robot_id)}"></canvas>
+    <div class="progress" title="step ${step} of ${maxSteps || '?'}"><div style="width:${pct}%"></div></div>
+    <div class="foot">
+      <span>step ${step}${maxSteps ? ' / ' + maxSteps : ''} · U ${fmtScore(last && last[1])}${last && last[3] !== null ? ' / δ ' + fmtScore(last[3]) : ''}</span>
+      <span class="outcomes" title="last outcomes, oldest first">${recent.map((o) =>
+        `<a class="o-${esc(o.outcome)}" href="episode.html?id=${encodeURIComponent(o.episode_id)}" title="${esc(o.episode_id)}: ${esc(o.outcome)}"></a>`).join('')}</span>
+    </div>
+    <div class="foot"><span>${counts.episodes ?? 0} episodes · ${counts.success ?? 0} ok · ${counts.failure ?? 0} failed · ${counts.alerted ?? 0} alerted</span></div>`;
+}
+
+function render() {
+  if (robots.size === 0) {
+    cardsEl.innerHTML = '<div class="empty">No robots yet: nothing in the database and nothing heard on DDS.</div>';
+    return;
+  }
+  const ids = [...robots.keys()].sort();
+  for (const el of [...cardsEl.children]) if (!el.dataset.robot || !robots.has(el.dataset.robot)) el.remove();
+  for (const id of ids) {
+    let el = cardsEl.querySelector(`.card[data-robot="${CSS.escape(id)}"]`);
+    if (!el) { el = document.createElement('div'); el.className = 'card'; el.dataset.robot = id; cardsEl.appendChild(el); }
+    drawCard(el, robots.get(id));
+  }
+}
+
+function drawCard(el, r) {
+  const v = view(r);
+  el.innerHTML = card(r);
+  el.classList.toggle('alerting', v.state === 'alert');
+  sparkline(el.querySelector('canvas'), v.history, v.alert ? v.alert.step : null);
+}
+
+let pending = new Set();
+function redraw(id) {
+  if (pending.size === 0) requestAnimationFrame(() => {
+    for (const rid of pending) {
+      const el = cardsEl.querySelector(`.card[data-robot="${CSS.escape(rid)}"]`);
+      if (el && robots.has(rid)) drawCard(el, robots.get(rid)); else render();
+    }
+    pending = new Set();
+  });
+  pending.add(id);
+}
+
+function ensure(id) {
+  if (!robots.has(id)) robots.set(id, { robot_id: id, recent: [], counts: null, latest_history: null, live: null });
+  const r = robots.get(id);
+  if (!r.live) r.live = { episode: null, running: false, history: [], alert: null, step: 0, seconds_since_heard: 0 };
+  r.live.seconds_since_heard = 0;
+  return r;
+}
+
+async function refresh() {
+  try {
+    const [data, status] = await Promise.all([api('robots'), api('status')]);
+    robots.clear();
+    for (const r of data.robots) robots.set(r.robot_id, r);
+    render();
+    tiles(status, data.robots);
+  } catch (err) {
+    if (robots.size === 0) showError(cardsEl, err);
+  }
+}
+
+function tiles(status, list) {
+  const s = (status.database && status.database.stats) || {};
+  const onlineCount = list.filter((r) => r.live && r.live.seconds_since_heard < ONLINE_SECONDS).length;
+  const done = (s.successes || 0) + (s.failures || 0);
+  const items = [
+    ['Robots', list.length], ['Live on DDS', onlineCount], ['Episodes', s.episodes ?? '—'],
+    ['Running', s.running ?? '—'], ['Success rate', done ? Math.round((100 * s.successes) / done) + ' %' : '—'],
+    ['Alerts', s.alerts ?? '—'],
+  ];
+  document.getElementById('tiles').innerHTML = items.map(([k, v]) =>
+    `<div class="tile"><div class="label">${k}</div><div class="value">${esc(v)}</div></div>`).join('');
+}
+
+live({
+  uncertainty: (u) => {
+    const r = ensure(u.robot_id);
+    if (!r.live.episode || r.live.episode.episode_id !== u.episode_id) {
+      r.live.episode = { episode_id: u.episode_id, robot_id: u.robot_id };
+      r.live.history = []; r.live.alert = null;
+    }
+    r.live.running = true; r.live.step = u.step;
+    const p = u.perturbation || {}, s = u.sampling || {};
+    r.live.history.push([u.step, p.U ?? null, s.U ?? null, p.threshold ?? null]);
+    if (r.live.history.length > 240) r.live.history.shift();
+    redraw(u.robot_id);
+  },
+  alert: (a) => {
+    const r = ensure(a.robot_id);
+    if (!r.live.alert) r.live.alert = a;
+    redraw(a.robot_id);
+  },
+  episode: (e) => {
+    const r = ensure(e.robot_id);
+    if (e.phase === 'start') { r.live.episode = e; r.live.running = true; r.live.history = []; r.live.alert = null; r.live.step = 0; }
+    else { r.live.running = false; r.live.outcome = e.outcome; setTimeout(refresh, 1500); }
+    redraw(e.robot_id);
+  },
+});
+
+refresh();
+setInterval(refresh, 10000);
