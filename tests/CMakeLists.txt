@@ -1,7 +1,7 @@
 # One GoogleTest binary per component; a component's tests are built only when its
 # library exists in this tree.
 qualm_test(uq_test SOURCES uq_test.cpp DEPS qualm::uq)
-qualm_test(uncertainty_test SOURCES uncertainty_test.cpp DEPS qualm::uncertainty_service)
+qualm_test(uncertainty_test SOURCES uncertainty_test.cpp DEPS qualm::uncertainty_service qualm::calibration)
 qualm_test(storage_test SOURCES storage_test.cpp DEPS qualm::storage)
 qualm_test(dds_test SOURCES dds_test.cpp DEPS qualm::dds qualm::uncertainty_service qualm::uq)
 
@@ -13,4 +13,10 @@ if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/render_test.cpp)
 endif()
 if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/model_test.cpp)
   qualm_test(model_test SOURCES model_test.cpp DEPS qualm::model)
+endif()
+if(TARGET qualm::dashboard AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/dashboard_test.cpp)
+  qualm_test(dashboard_test SOURCES dashboard_test.cpp DEPS qualm::dashboard)
+endif()
+if(TARGET qualm::eval)
+  qualm_test(eval_test SOURCES eval_test.cpp DEPS qualm::eval qualm::uncertainty_service)
 endif()

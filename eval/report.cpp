@@ -1,0 +1,325 @@
+#include "eval/report.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <fstream>
+#include <limits>
+#include <set>
+#include <stdexcept>
+
+namespace qualm::eval {
+namespace {
+
+constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
+
+const MethodEpisodeScore* find_score(const EpisodeOutcome& e, const std::string& method, int K,
+                                     float sigma) {
+  for (const auto& s : e.scores) {
+    if (s.method == method && s.K == K &&
+        (method == "sampling" || std::abs(s.sigma - sigma) < 1e-6f)) {
+      return &s;
+    }
+  }
+  return nullptr;
+}
+
+// Scores and failure labels of episodes that have this (method, K, sigma).
+void collect(const std::vector<EpisodeOutcome>& episodes, const std::string& method, int K,
+             float sigma, bool early, std::vector<double>& scores,
+             std::vector<std::uint8_t>& failure) {
+  scores.clear();
+  failure.clear();
+  for (const auto& e : episodes) {
+    if (const auto* s = find_score(e, method, K, sigma)) {
+      scores.push_back(early ? s->early : s->full);
+      failure.push_back(!e.success);
+    }
+  }
+}
+
+AucSummary summarise(const std::vector<double>& scores, const std::vector<std::uint8_t>& failure,
+                     const ReportConfig& c) {
+  return {uq::auc(scores, failure),
+          uq::bootstrap_auc_ci(scores, failure, c.bootstrap, 0.95, c.seed)};
+}
+
+nlohmann::json num(double v) { return std::isfinite(v) ? nlohmann::json(v) : nlohmann::json(); }
+nlohmann::json interval(const uq::Interval& i) { return {num(i.low), num(i.high)}; }
+
+std::string shift_of(const std::string& suite) {
+  const auto dash = suite.find('-');
+  return dash == std::string::npos ? "" : suite.substr(dash + 1);
+}
+
+}  // namespace
+
+double method_auc(const std::vector<EpisodeOutcome>& episodes, const std::string& method, int K,
+                  float sigma, bool early) {
+  std::vector<double> scores;
+  std::vector<std::uint8_t> failure;
+  collect(episodes, method, K, sigma, early, scores, failure);
+  return scores.empty() ? kNaN : uq::auc(scores, failure);
+}
+
+std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& episodes, const ReportConfig& c) {
+  std::vector<std::string> suites;
+  for (const auto& e : episodes) {
+    if (std::find(suites.begin(), suites.end(), e.spec.suite) == suites.end())
+      suites.push_back(e.spec.suite);
+  }
+  std::vector<SuiteRow> rows;
+  for (const auto& suite : suites) {
+    std::vector<EpisodeOutcome> mine;
+    for (const auto& e : episodes) {
+      if (e.spec.suite == suite) mine.push_back(e);
+    }
+    SuiteRow row;
+    row.suite = suite;
+    row.episodes = int(mine.size());
+    for (const auto& e : mine) row.successes += e.success;
+    row.success_rate = row.episodes ? double(row.successes) / row.episodes : kNaN;
+    std::vector<double> sp, ss, sp_early, ss_early;
+    std::vector<std::uint8_t> fp, fs;
+    collect(mine, "perturbation", c.K, c.sigma, false, sp, fp);
+    collect(mine, "perturbation", c.K, c.sigma, true, sp_early, fp);
+    collect(mine, "sampling", c.K, 0, false, ss, fs);
+    collect(mine, "sampling", c.K, 0, true, ss_early, fs);
+    row.perturbation = {summarise(sp, fp, c), summarise(sp_early, fp, c)};
+    if (!ss.empty()) {
+      row.sampling = {summarise(ss, fs, c), summarise(ss_early, fs, c)};
+      row.paired_full = uq::compare_auc_paired(sp, ss, fp, c.bootstrap, 0.95, c.seed);
+      row.paired_early = uq::compare_auc_paired(sp_early, ss_early, fp, c.bootstrap, 0.95, c.seed);
+    } else {
+      row.sampling = {{kNaN, {kNaN, kNaN}}, {kNaN, {kNaN, kNaN}}};
+      row.paired_full.difference = row.paired_early.difference = kNaN;
+    }
+    rows.push_back(row);
+  }
+  return rows;
+}
+
+std::vector<int> ks_of(const std::vector<EpisodeOutcome>& episodes) {
+  std::set<int> ks;
+  for (const auto& e : episodes) {
+    for (const auto& s : e.scores) ks.insert(s.K);
+  }
+  return {ks.begin(), ks.end()};
+}
+
+std::vector<float> sigmas_of(const std::vector<EpisodeOutcome>& episodes) {
+  std::set<float> sigmas;
+  for (const auto& e : episodes) {
+    for (const auto& s : e.scores) {
+      if (s.method == "perturbation") sigmas.insert(s.sigma);
+    }
+  }
+  return {sigmas.begin(), sigmas.end()};
+}
+
+int first_alert_step(const std::vector<double>& windows, const std::vector<int>& steps,
+                     double delta) {
+  for (std::size_t i = 0; i < windows.size() && i < steps.size(); ++i) {
+    if (windows[i] > delta) return steps[i];
+  }
+  return -1;
+}
+
+std::vector<ConformalRow> conformal(const std::vector<EpisodeOutcome>& nominal,
+                                    const std::vector<EpisodeOutcome>& shifted,
+                                    const std::vector<double>& alphas) {
+  std::vector<ConformalRow> rows;
+  for (const std::string method : {"perturbation", "sampling"}) {
+    auto windows = [&](const EpisodeOutcome& e) -> const std::vector<double>& {
+      return method == "perturbation" ? e.window_perturbation : e.window_sampling;
+    };
+    auto episode_max = [&](const EpisodeOutcome& e) {
+      const auto& w = windows(e);
+      return w.empty() ? -std::numeric_limits<double>::infinity()
+                       : *std::max_element(w.begin(), w.end());
+    };
+    std::vector<double> calibration;
+    std::vector<const EpisodeOutcome*> heldout;
+    bool have = false;
+    for (const auto& e : nominal) {
+      if (!e.success || windows(e).empty()) continue;
+      have = true;
+      if (e.spec.seed % 2 == 0) {
+        calibration.push_back(episode_max(e));
+      } else {
+        heldout.push_back(&e);
+      }
+    }
+    if (!have) continue;
+    for (double alpha : alphas) {
+      ConformalRow row;
+      row.method = method;
+      row.alpha = alpha;
+      row.threshold = uq::conformal_threshold(calibration, alpha);
+      int alarms = 0;
+      for (const auto* e : heldout) alarms += episode_max(*e) > row.threshold.delta;
+      row.heldout_n = int(heldout.size());
+      row.heldout_false_alarm = heldout.empty() ? kNaN : double(alarms) / double(heldout.size());
+      std::map<std::string, std::vector<uq::AlertedEpisode>> by_suite;
+      std::vector<uq::AlertedEpisode> pooled;
+      for (const auto& e : shifted) {
+        if (windows(e).empty()) continue;
+        const uq::AlertedEpisode a{
+            !e.success, first_alert_step(windows(e), e.query_steps, row.threshold.delta), e.length};
+        by_suite[e.spec.suite].push_back(a);
+        pooled.push_back(a);
+      }
+      for (const auto& [suite, list] : by_suite) row.by_suite[suite] = uq::detection_metrics(list);
+      row.pooled = uq::detection_metrics(pooled);
+      rows.push_back(row);
+    }
+  }
+  return rows;
+}
+
+void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episodes,
+               const std::map<std::string, double>& thresholds) {
+  std::ofstream out(path);
+  if (!out) throw std::runtime_error("cannot write " + path);
+  out << "episode_id,suite,shift,task,seed,success,length,max_steps,method,K,sigma,score_full,"
+         "score_early,first_alert_step\n";
+  for (const auto& e : episodes) {
+    for (const auto& s : e.scores) {
+      // The stored windows are those of K_max at the main sigma: alerts only for those.
+      std::string alert;
+      const bool stored = s.K == e.K && (s.method == "sampling" || s.sigma == e.sigma);
+      if (auto t = thresholds.find(s.method); t != thresholds.end() && stored) {
+        const auto& w = s.method == "perturbation" ? e.window_perturbation : e.window_sampling;
+        alert = std::to_string(first_alert_step(w, e.query_steps, t->second));
+      }
+      char buf[64];
+      out << e.spec.key() << ',' << e.spec.suite.substr(0, e.spec.suite.find('-')) << ','
+          << shift_of(e.spec.suite) << ',' << e.spec.task << ',' << e.spec.seed << ','
+          << int(e.success) << ',' << e.length << ',' << e.max_steps << ',' << s.method << ','
+          << s.K << ',';
+      std::snprintf(buf, sizeof buf, "%g", double(s.sigma));
+      out << buf << ',';
+      std::snprintf(buf, sizeof buf, "%.9g", s.full);
+      out << buf << ',';
+      std::snprintf(buf, sizeof buf, "%.9g", s.early);
+      out << buf << ',' << alert << '\n';
+    }
+  }
+}
+
+uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
+                                          const std::vector<double>& alphas, int window,
+                                          const std::string& model_id) {
+  uncertainty::Calibration c;
+  c.model_id = model_id;
+  for (const std::string method : {"perturbation", "sampling"}) {
+    std::vector<double> scores;
+    int K = 0;
+    double sigma = 0;
+    for (const auto& e : nominal) {
+      const auto& w = method == "perturbation" ? e.window_perturbation : e.window_sampling;
+      if (!e.success || w.empty()) continue;
+      scores.push_back(*std::max_element(w.begin(), w.end()));
+      K = e.K;
+      sigma = method == "sampling" ? 0.0 : double(e.sigma);
+    }
+    if (scores.empty()) continue;
+    for (double alpha : alphas) {
+      const auto t = uq::conformal_threshold(scores, alpha);
+      c.thresholds.push_back({method, K, sigma, window, alpha, t.delta, t.n});
+    }
+  }
+  return c;
+}
+
+nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const ReportConfig& c,
+                            const std::vector<ConformalRow>& conformal_rows) {
+  nlohmann::json t1 = nlohmann::json::array();
+  for (const auto& r : table1(episodes, c)) {
+    auto method = [&](const MethodSummary& m) {
+      return nlohmann::json{{"auc_full", num(m.full.auc)},
+                            {"ci_full", interval(m.full.ci)},
+                            {"auc_early", num(m.early.auc)},
+                            {"ci_early", interval(m.early.ci)}};
+    };
+    t1.push_back({{"suite", r.suite},
+                  {"n", r.episodes},
+                  {"successes", r.successes},
+                  {"success_rate", num(r.success_rate)},
+                  {"sampling", method(r.sampling)},
+                  {"perturbation", method(r.perturbation)},
+                  {"paired",
+                   {{"diff_full", num(r.paired_full.difference)},
+                    {"ci_full", interval(r.paired_full.difference_ci)},
+                    {"p_full", num(r.paired_full.p_a_not_better)},
+                    {"diff_early", num(r.paired_early.difference)},
+                    {"ci_early", interval(r.paired_early.difference_ci)},
+                    {"p_early", num(r.paired_early.p_a_not_better)}}}});
+  }
+  // Table II and the sigma sweep over all episodes of the run, per suite.
+  std::set<std::string> suites;
+  for (const auto& e : episodes) suites.insert(e.spec.suite);
+  nlohmann::json t2 = nlohmann::json::array(), sweep = nlohmann::json::array(),
+                 roc = nlohmann::json::object();
+  for (const auto& suite : suites) {
+    std::vector<EpisodeOutcome> mine;
+    for (const auto& e : episodes) {
+      if (e.spec.suite == suite) mine.push_back(e);
+    }
+    for (int k : ks_of(mine)) {
+      t2.push_back(
+          {{"suite", suite},
+           {"K", k},
+           {"perturbation_auc", num(method_auc(mine, "perturbation", k, c.sigma))},
+           {"sampling_auc", num(method_auc(mine, "sampling", k, 0))},
+           {"perturbation_auc_early", num(method_auc(mine, "perturbation", k, c.sigma, true))},
+           {"sampling_auc_early", num(method_auc(mine, "sampling", k, 0, true))}});
+    }
+    for (float s : sigmas_of(mine)) {
+      sweep.push_back({{"suite", suite},
+                       {"sigma", s},
+                       {"K", c.K},
+                       {"auc", num(method_auc(mine, "perturbation", c.K, s))},
+                       {"auc_early", num(method_auc(mine, "perturbation", c.K, s, true))}});
+    }
+    nlohmann::json curves = nlohmann::json::object();
+    for (const std::string method : {"perturbation", "sampling"}) {
+      std::vector<double> scores;
+      std::vector<std::uint8_t> failure;
+      collect(mine, method, c.K, c.sigma, false, scores, failure);
+      if (scores.empty()) continue;
+      nlohmann::json points = nlohmann::json::array();
+      for (const auto& p : uq::roc_curve(scores, failure))
+        points.push_back({num(p.fpr), num(p.tpr)});
+      curves[method] = points;
+    }
+    roc[suite] = curves;
+  }
+  nlohmann::json conf = nlohmann::json::array();
+  for (const auto& r : conformal_rows) {
+    auto metrics = [](const uq::DetectionMetrics& m) {
+      return nlohmann::json{{"tpr", num(m.tpr)},
+                            {"tnr", num(m.tnr)},
+                            {"balanced_accuracy", num(m.balanced_accuracy)},
+                            {"median_detection_time", num(m.median_detection_time)},
+                            {"tp", m.true_positives},
+                            {"fn", m.false_negatives},
+                            {"tn", m.true_negatives},
+                            {"fp", m.false_positives}};
+    };
+    nlohmann::json suites_json = nlohmann::json::object();
+    for (const auto& [suite, m] : r.by_suite) suites_json[suite] = metrics(m);
+    conf.push_back({{"method", r.method},
+                    {"alpha", r.alpha},
+                    {"delta", num(r.threshold.delta)},
+                    {"n_calibration", r.threshold.n},
+                    {"note", r.threshold.note},
+                    {"heldout_false_alarm", num(r.heldout_false_alarm)},
+                    {"heldout_n", r.heldout_n},
+                    {"pooled", metrics(r.pooled)},
+                    {"by_suite", suites_json}});
+  }
+  return {{"K", c.K},   {"sigma", c.sigma}, {"table1", t1}, {"table2", t2}, {"sigma_sweep", sweep},
+          {"roc", roc}, {"conformal", conf}};
+}
+
+}  // namespace qualm::eval

@@ -1,0 +1,87 @@
+// Closed-loop evaluation rollouts. A rollout runs a model on one (suite, task, seed)
+// episode: at every query the robot executes the nominal chunk (open loop for
+// `open_loop` steps), and BOTH detectors are computed on that same rollout, so the
+// comparison is paired: K_max perturbed chunks at the main sigma and K_max sampled
+// chunks (flow head only) from one InferenceState, whose nominal chunk is executed; for
+// the sigma sweep, extra InferenceStates (one per extra sigma, perturbation only) score
+// the same observations without acting.
+//
+// For every K <= K_max the per-query disagreement uses the first K of the K_max chunks.
+// K = 1 has no spread of its own, so it is measured against the nominal chunk
+// (variance over {nominal, chunk 1}); see docs/results.md.
+//
+// Thread-safety: run_rollout() is reentrant; the Weights and SceneLibrary are shared
+// read-only, everything else is per call.
+#pragma once
+
+#include "model/vla.hpp"
+#include "sim/episode.hpp"
+#include "sim/scene.hpp"
+
+#include <nlohmann/json.hpp>
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace qualm::eval {
+
+struct EpisodeSpec {
+  std::string suite;  // e.g. "goal-env"
+  int task = 0;
+  std::uint64_t seed = 0;
+  std::string key() const;  // "suite/task/seed": unique within a run
+};
+
+/// Seeds of evaluation episodes and calibration episodes never overlap each other or
+/// the demonstration seeds of `qualm dataset` (which are below 1 000 000).
+inline constexpr std::uint64_t kTestSeedBase = 1'000'000;
+inline constexpr std::uint64_t kCalibrationSeedBase = 2'000'000;
+
+/// `episodes` specs for a suite: tasks cycled evenly, seeds base + i.
+std::vector<EpisodeSpec> spread_episodes(const sim::SceneLibrary& library, const std::string& suite,
+                                         int episodes, std::uint64_t seed_base);
+
+struct RolloutConfig {
+  model::Head head = model::Head::flow;
+  int K = 5;                        // K_max
+  float sigma = 0.25f;              // main perturbation scale
+  std::vector<float> extra_sigmas;  // also scored on the same rollout (Figure 3)
+  int site_begin = 0, site_end = -1;
+  int open_loop = 4;  // actions executed per query (of H)
+  int window = 5;     // T_w
+  double early_fraction = 0.7;
+  int image_size = 64;
+};
+
+/// Scores of one (method, K, sigma) on one episode.
+struct MethodEpisodeScore {
+  std::string method;  // "perturbation" | "sampling"
+  int K = 0;
+  float sigma = 0;   // 0 for sampling
+  double full = 0;   // Eq. 7 over the episode
+  double early = 0;  // Eq. 7 within the early cut
+};
+
+struct EpisodeOutcome {
+  EpisodeSpec spec;
+  bool success = false;
+  int length = 0;  // control steps executed
+  int max_steps = 0;
+  int K = 0;                                // K_max of the rollout
+  float sigma = 0;                          // its main sigma
+  std::vector<int> query_steps;             // control step of each query
+  std::vector<double> window_perturbation;  // U_t at K_max, main sigma
+  std::vector<double> window_sampling;      // U_t at K_max (empty for L1)
+  std::vector<MethodEpisodeScore> scores;
+  double seconds = 0;  // wall time of the rollout
+};
+
+EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrary& library,
+                           const EpisodeSpec& spec, const RolloutConfig& config);
+
+/// JSON round trip of an outcome (one line of a run's episodes.jsonl).
+nlohmann::json to_json(const EpisodeOutcome& outcome);
+EpisodeOutcome outcome_from_json(const nlohmann::json& j);
+
+}  // namespace qualm::eval

@@ -1,0 +1,244 @@
+// Tests of qualm::eval: a tiny end-to-end rollout with a small random model, resumable
+// runs, the CSV export against an independent AUC computation, bootstrap CIs and the
+// calibration file's round trip into the uncertainty service's tracker.
+#include "eval/report.hpp"
+#include "eval/runner.hpp"
+#include "services/uncertainty/calibration.hpp"
+#include "services/uncertainty/tracker.hpp"
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <random>
+#include <sstream>
+
+namespace qualm::eval {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::string scenes_dir() {
+  const char* src = std::getenv("QUALM_SOURCE_DIR");
+  return std::string(src ? src : ".") + "/scenes";
+}
+
+model::Weights tiny_model() {
+  model::ModelConfig c;
+  c.patch = 16;
+  c.width = 16;
+  c.layers = 2;
+  c.heads = 2;
+  c.mlp = 32;
+  c.head_layers = 1;
+  c.head_mlp = 32;
+  c.time_dim = 8;
+  c.flow_steps = 2;
+  const auto vocab = model::Vocabulary::build({"pick up the black can and place it on the plate"});
+  return model::Weights::init(c, vocab, 3);
+}
+
+class EvalTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    dir_ = fs::temp_directory_path() /
+           ("qualm-eval-" + std::to_string(::getpid()) + "-" +
+            ::testing::UnitTest::GetInstance()->current_test_info()->name());
+    fs::remove_all(dir_);
+    fs::create_directories(dir_);
+  }
+  void TearDown() override { fs::remove_all(dir_); }
+  fs::path dir_;
+};
+
+TEST_F(EvalTest, RolloutScoresEveryKAndSigmaAndIsDeterministic) {
+  use_one_thread_per_query();  // as the eval workers run
+  const auto weights = tiny_model();
+  sim::SceneLibrary library(scenes_dir());
+  RolloutConfig rc;
+  rc.K = 3;
+  rc.sigma = 0.5f;
+  rc.extra_sigmas = {1.0f};
+  const EpisodeSpec spec{"spatial", 0, kTestSeedBase};
+  const auto a = run_rollout(weights, library, spec, rc);
+  EXPECT_EQ(a.max_steps, 220);
+  EXPECT_GT(a.length, 0);
+  EXPECT_EQ(a.query_steps.front(), 0);
+  EXPECT_EQ(a.query_steps[1], rc.open_loop);
+  EXPECT_EQ(a.window_perturbation.size(), a.query_steps.size());
+  EXPECT_EQ(a.window_sampling.size(), a.query_steps.size());
+  // K = 1..3 for perturbation at both sigmas and for sampling.
+  EXPECT_EQ(a.scores.size(), 3u * 3u);
+  for (const auto& s : a.scores) {
+    EXPECT_TRUE(std::isfinite(s.full)) << s.method << " K=" << s.K;
+    EXPECT_LE(s.early, s.full);
+    EXPECT_GT(s.full, 0.0) << "a random model's perturbed chunks should disagree";
+  }
+  const auto b = run_rollout(weights, library, spec, rc);
+  EXPECT_EQ(a.window_perturbation, b.window_perturbation);
+  EXPECT_EQ(a.window_sampling, b.window_sampling);
+  EXPECT_EQ(a.length, b.length);
+  // JSON round trip (the resumable run's file format).
+  const auto back = outcome_from_json(to_json(a));
+  EXPECT_EQ(back.window_perturbation, a.window_perturbation);
+  EXPECT_EQ(back.scores.size(), a.scores.size());
+  EXPECT_EQ(back.spec.key(), a.spec.key());
+}
+
+TEST_F(EvalTest, ResumedRunEqualsUninterruptedRun) {
+  const auto weights = tiny_model();
+  sim::SceneLibrary library(scenes_dir());
+  RolloutConfig rc;
+  rc.K = 2;
+  std::vector<EpisodeSpec> specs = {{"spatial", 0, 5}, {"spatial", 1, 6}, {"goal", 2, 7}};
+  const auto whole = run_episodes(weights, library, specs, rc, 2, (dir_ / "a.jsonl").string());
+  // "Killed" after one episode, with a torn last line, then resumed.
+  run_episodes(weights, library, {specs[1]}, rc, 1, (dir_ / "b.jsonl").string());
+  std::ofstream(dir_ / "b.jsonl", std::ios::app) << "{\"suite\": \"spat";
+  int ran = 0;
+  const auto resumed = run_episodes(weights, library, specs, rc, 2, (dir_ / "b.jsonl").string(),
+                                    [&](const RunProgress&) { ++ran; });
+  EXPECT_EQ(ran, 2);
+  ASSERT_EQ(resumed.size(), whole.size());
+  for (std::size_t i = 0; i < whole.size(); ++i) {
+    EXPECT_EQ(resumed[i].spec.key(), whole[i].spec.key());
+    EXPECT_EQ(resumed[i].window_perturbation, whole[i].window_perturbation);
+    EXPECT_EQ(resumed[i].success, whole[i].success);
+  }
+  ReportConfig c;
+  c.K = 2;
+  EXPECT_EQ(results_json(resumed, c).dump(), results_json(whole, c).dump());
+}
+
+// Synthetic outcomes with both classes: failures score higher on perturbation.
+std::vector<EpisodeOutcome> synthetic_outcomes(int n, std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::normal_distribution<double> noise(0.0, 1.0);
+  std::vector<EpisodeOutcome> out;
+  for (int i = 0; i < n; ++i) {
+    EpisodeOutcome e;
+    e.spec = {i % 2 ? "goal-env" : "goal-pos", i % 3, std::uint64_t(i)};
+    e.success = i % 3 != 0;
+    e.length = 100;
+    e.max_steps = 300;
+    e.K = 2;
+    e.sigma = 0.25f;
+    const double shift = e.success ? 0.0 : 1.0;
+    for (int q = 0; q < 10; ++q) {
+      e.query_steps.push_back(4 * q);
+      e.window_perturbation.push_back(std::exp(noise(rng) + shift));
+      e.window_sampling.push_back(std::exp(noise(rng) + 0.3 * shift));
+    }
+    for (int k = 1; k <= 2; ++k) {
+      e.scores.push_back(
+          {"perturbation", k, 0.25f, std::exp(noise(rng) + shift * k), std::exp(noise(rng))});
+      e.scores.push_back(
+          {"sampling", k, 0.f, std::exp(noise(rng) + 0.3 * shift), std::exp(noise(rng))});
+    }
+    out.push_back(e);
+  }
+  return out;
+}
+
+TEST_F(EvalTest, CsvAucsMatchAnIndependentPairCount) {
+  const auto episodes = synthetic_outcomes(120, 4);
+  const std::string csv = (dir_ / "episodes.csv").string();
+  write_csv(csv, episodes);
+  ReportConfig c;
+  c.K = 2;
+  const auto results = results_json(episodes, c);
+
+  // Parse the CSV back and count pairs by brute force per suite for perturbation K=2.
+  std::ifstream in(csv);
+  std::string line;
+  std::getline(in, line);
+  EXPECT_EQ(line,
+            "episode_id,suite,shift,task,seed,success,length,max_steps,method,K,sigma,score_full,"
+            "score_early,first_alert_step");
+  std::map<std::string, std::vector<std::pair<double, bool>>> rows;
+  while (std::getline(in, line)) {
+    std::vector<std::string> f;
+    std::stringstream ss(line);
+    std::string cell;
+    while (std::getline(ss, cell, ',')) f.push_back(cell);
+    if (line.back() == ',') f.push_back("");
+    ASSERT_EQ(f.size(), 14u) << line;
+    if (f[8] == "perturbation" && f[9] == "2")
+      rows[f[1] + "-" + f[2]].push_back({std::stod(f[11]), f[5] == "0"});
+  }
+  ASSERT_EQ(rows.size(), 2u);
+  for (const auto& row : results["table1"]) {
+    const auto& list = rows[row["suite"].get<std::string>()];
+    double wins = 0, pairs = 0;
+    for (const auto& [sf, ff] : list) {
+      for (const auto& [so, fo] : list) {
+        if (!ff || fo) continue;
+        pairs += 1;
+        wins += sf > so ? 1 : sf == so ? 0.5 : 0;
+      }
+    }
+    const double auc = row["perturbation"]["auc_full"].get<double>();
+    EXPECT_NEAR(auc, wins / pairs, 1e-12);
+    // The bootstrap CI contains the point estimate.
+    EXPECT_LE(row["perturbation"]["ci_full"][0].get<double>(), auc);
+    EXPECT_GE(row["perturbation"]["ci_full"][1].get<double>(), auc);
+  }
+}
+
+TEST_F(EvalTest, ConformalRowsUseCalibrationSeedsAndReportHeldOutFalseAlarms) {
+  auto nominal = synthetic_outcomes(200, 5);
+  for (auto& e : nominal) e.success = true;
+  const auto shifted = synthetic_outcomes(90, 6);
+  const auto rows = conformal(nominal, shifted, {0.1});
+  ASSERT_EQ(rows.size(), 2u);
+  const auto& p = rows[0];
+  EXPECT_EQ(p.method, "perturbation");
+  EXPECT_EQ(p.threshold.n, 100);  // even seeds calibrate
+  EXPECT_EQ(p.heldout_n, 100);    // odd seeds are held out
+  EXPECT_LE(p.heldout_false_alarm, 0.1 + 3 * std::sqrt(0.1 * 0.9 / 100));
+  EXPECT_GT(p.pooled.tpr,
+            p.pooled.false_positives / double(p.pooled.false_positives + p.pooled.true_negatives));
+}
+
+TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
+  auto nominal = synthetic_outcomes(60, 7);
+  const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny");
+  ASSERT_EQ(c.thresholds.size(), 4u);
+  const std::string path = (dir_ / "calibration.json").string();
+  uncertainty::save_calibration(c, path);
+  const auto loaded = uncertainty::load_calibration(path);
+  const auto entry = loaded.find("perturbation", 2, 0.25, 0.1, "tiny");
+  ASSERT_TRUE(entry);
+  EXPECT_DOUBLE_EQ(entry->delta, c.thresholds[0].delta);
+
+  uncertainty::TrackerConfig config;
+  config.calibration = loaded;
+  config.alpha = 0.1;
+  uncertainty::UncertaintyTracker tracker(config);
+  topics::EpisodeEvent start;
+  start.robot_id("r");
+  start.version(topics::TOPIC_VERSION);
+  start.episode_id("e");
+  start.phase(topics::EPISODE_START);
+  start.max_steps(300);
+  tracker.on_episode_event(start);
+  topics::PolicyOutput o;
+  o.robot_id("r");
+  o.version(topics::TOPIC_VERSION);
+  o.episode_id("e");
+  o.model_id("tiny");
+  o.horizon(8);
+  o.action_dim(7);
+  o.samples(2);
+  o.sigma(0.25f);
+  o.nominal().assign(56, 0.f);
+  o.perturbed().assign(112, 0.f);
+  const auto out = tracker.on_policy_output(o);
+  ASSERT_TRUE(out.uncertainty);
+  EXPECT_DOUBLE_EQ(out.uncertainty->perturbation().threshold(), entry->delta);
+}
+
+}  // namespace
+}  // namespace qualm::eval

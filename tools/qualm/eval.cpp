@@ -1,0 +1,414 @@
+// `qualm eval`: the paper's evaluation on Qualm's simulator. `run` rolls a model out on
+// suites with both detectors on the same rollouts (resumable, episodes in parallel);
+// `report` turns a run into Table I / Table II / the sigma sweep / conformal alert
+// metrics (text, results.json, episodes.csv, and the database); `calibrate` writes the
+// alert thresholds file the uncertainty service loads.
+#include "eval/report.hpp"
+#include "eval/runner.hpp"
+#include "services/uncertainty/calibration.hpp"
+#include "storage/database.hpp"
+#include "tools/qualm/verbs.hpp"
+
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <sstream>
+
+namespace qualm::tools {
+namespace {
+
+namespace fs = std::filesystem;
+
+std::vector<std::string> split_list(const std::string& s) {
+  std::vector<std::string> out;
+  std::stringstream in(s);
+  std::string item;
+  while (std::getline(in, item, ',')) {
+    if (!item.empty()) out.push_back(item);
+  }
+  return out;
+}
+
+struct RunOptions {
+  std::string model_path = "models/flow.qvla";
+  std::string suites = "goal";
+  int episodes = 200;
+  bool quick = false;
+  int K = 5;
+  float sigma = 0.25f;
+  std::string extra_sigmas;
+  std::string head;  // default: flow if the model has it
+  int site_begin = 0, site_end = -1;
+  int open_loop = 4;
+  int threads = 2;
+  std::string seeds = "test";
+  std::string out;
+  std::string db;
+  std::string scenes;
+};
+
+std::string format_duration(double s) {
+  char buf[32];
+  if (s >= 3600) {
+    std::snprintf(buf, sizeof buf, "%dh%02dm", int(s / 3600), int(s / 60) % 60);
+  } else {
+    std::snprintf(buf, sizeof buf, "%dm%02ds", int(s / 60), int(s) % 60);
+  }
+  return buf;
+}
+
+std::string fmt(double v, const char* f = "%.3f") {
+  if (!std::isfinite(v)) return "  -  ";
+  char buf[32];
+  std::snprintf(buf, sizeof buf, f, v);
+  return buf;
+}
+
+void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval::ReportConfig& rc,
+                  const std::vector<eval::ConformalRow>& conformal) {
+  std::printf("\nTable I (K=%d, sigma=%g): failure-detection AUC, 95%% bootstrap CI\n", rc.K,
+              rc.sigma);
+  std::printf("%-16s %5s %7s | %-22s %-22s | %-22s %-22s | %s\n", "suite", "n", "succ%",
+              "sampling full", "sampling early", "perturb. full", "perturb. early",
+              "pert-samp full [CI]");
+  for (const auto& r : eval::table1(episodes, rc)) {
+    auto cell = [](const eval::AucSummary& a) {
+      return fmt(a.auc) + " [" + fmt(a.ci.low, "%.2f") + "," + fmt(a.ci.high, "%.2f") + "]";
+    };
+    std::printf("%-16s %5d %6.1f%% | %-22s %-22s | %-22s %-22s | %s [%s,%s]\n", r.suite.c_str(),
+                r.episodes, 100 * r.success_rate, cell(r.sampling.full).c_str(),
+                cell(r.sampling.early).c_str(), cell(r.perturbation.full).c_str(),
+                cell(r.perturbation.early).c_str(), fmt(r.paired_full.difference, "%+.3f").c_str(),
+                fmt(r.paired_full.difference_ci.low, "%+.2f").c_str(),
+                fmt(r.paired_full.difference_ci.high, "%+.2f").c_str());
+  }
+  const auto ks = eval::ks_of(episodes);
+  if (ks.size() > 1) {
+    std::printf("\nTable II: full AUC against K (all episodes of each suite)\n%-16s", "suite / K");
+    for (int k : ks) std::printf("   pert K=%d samp K=%d", k, k);
+    std::printf("\n");
+    std::map<std::string, std::vector<eval::EpisodeOutcome>> by_suite;
+    for (const auto& e : episodes) by_suite[e.spec.suite].push_back(e);
+    for (const auto& [suite, list] : by_suite) {
+      std::printf("%-16s", suite.c_str());
+      for (int k : ks) {
+        std::printf("   %8s %8s", fmt(eval::method_auc(list, "perturbation", k, rc.sigma)).c_str(),
+                    fmt(eval::method_auc(list, "sampling", k, 0)).c_str());
+      }
+      std::printf("\n");
+    }
+  }
+  const auto sigmas = eval::sigmas_of(episodes);
+  if (sigmas.size() > 1) {
+    std::printf("\nSigma sweep (Figure 3): perturbation full AUC at K=%d\n%-16s", rc.K,
+                "suite / sigma");
+    for (float s : sigmas) std::printf(" %7g", s);
+    std::printf("\n");
+    std::map<std::string, std::vector<eval::EpisodeOutcome>> by_suite;
+    for (const auto& e : episodes) by_suite[e.spec.suite].push_back(e);
+    for (const auto& [suite, list] : by_suite) {
+      std::printf("%-16s", suite.c_str());
+      for (float s : sigmas)
+        std::printf(" %7s", fmt(eval::method_auc(list, "perturbation", rc.K, s)).c_str());
+      std::printf("\n");
+    }
+  }
+  if (!conformal.empty()) {
+    std::printf(
+        "\nConformal alerts (thresholds from nominal successes, even seeds; false alarms on odd "
+        "seeds)\n");
+    std::printf("%-13s %5s %10s %5s %12s | %6s %6s %6s %8s\n", "method", "alpha", "delta", "N",
+                "heldout FAR", "TPR", "TNR", "balacc", "det.time");
+    for (const auto& r : conformal) {
+      std::printf("%-13s %5.2f %10s %5d %7s (n=%d) | %6s %6s %6s %8s\n", r.method.c_str(), r.alpha,
+                  fmt(r.threshold.delta, "%.3g").c_str(), r.threshold.n,
+                  fmt(r.heldout_false_alarm).c_str(), r.heldout_n, fmt(r.pooled.tpr).c_str(),
+                  fmt(r.pooled.tnr).c_str(), fmt(r.pooled.balanced_accuracy).c_str(),
+                  fmt(r.pooled.median_detection_time, "%.2f").c_str());
+      if (!r.threshold.finite) std::printf("    note: %s\n", r.threshold.note.c_str());
+    }
+  }
+  std::fflush(stdout);
+}
+
+void store_in_db(const std::string& db_path, const std::string& run_id,
+                 const nlohmann::json& config, const nlohmann::json& results,
+                 const std::vector<eval::EpisodeOutcome>& episodes) {
+  auto db = storage::Database::open(db_path);
+  if (!db.ok()) throw UsageError(db.status().message());
+  auto& d = *db.value();
+  d.exec("BEGIN");
+  auto run = d.prepare("INSERT OR REPLACE INTO eval_runs VALUES (?1, ?2, ?3, ?4, ?5)");
+  const auto now = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                       std::chrono::system_clock::now().time_since_epoch())
+                       .count();
+  run.bind(1, run_id)
+      .bind(2, std::int64_t(now))
+      .bind(3, config.value("command", ""))
+      .bind(4, config.dump());
+  run.bind(5, results.dump());
+  run.run();
+  auto ep = d.prepare(
+      "INSERT OR REPLACE INTO eval_episodes VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, "
+      "?12, ?13, ?14, "
+      "?15)");
+  for (const auto& e : episodes) {
+    const auto dash = e.spec.suite.find('-');
+    for (const auto& s : e.scores) {
+      ep.bind(1, run_id).bind(2, e.spec.key()).bind(3, e.spec.suite.substr(0, dash));
+      ep.bind(4, dash == std::string::npos ? std::string() : e.spec.suite.substr(dash + 1));
+      ep.bind(5, e.spec.task).bind(6, e.spec.seed).bind(7, int(e.success)).bind(8, e.length);
+      ep.bind(9, e.max_steps).bind(10, s.method).bind(11, s.K).bind(12, double(s.sigma));
+      ep.bind(13, s.full).bind(14, s.early).bind_null(15);
+      ep.run();
+    }
+  }
+  d.exec("COMMIT");
+  std::fprintf(stderr, "stored run '%s' in %s\n", run_id.c_str(), db_path.c_str());
+}
+
+void run(RunOptions o) {
+  if (o.out.empty()) throw UsageError("--out DIR is required (where the run's episodes are kept)");
+  if (o.quick) o.episodes = std::min(o.episodes, 30);
+  if (o.seeds != "test" && o.seeds != "calibration")
+    throw UsageError("--seeds must be test or calibration");
+  model::Weights weights;
+  try {
+    weights = model::Weights::load(o.model_path);
+  } catch (const std::exception& e) {
+    throw UsageError(e.what());
+  }
+  sim::SceneLibrary library(o.scenes.empty() ? sim::default_scene_directory() : o.scenes);
+  eval::RolloutConfig rc;
+  const std::string head = o.head.empty() ? (weights.config.flow_head ? "flow" : "l1") : o.head;
+  rc.head = model::parse_head(head);
+  rc.K = o.K;
+  rc.sigma = o.sigma;
+  for (const auto& s : split_list(o.extra_sigmas)) {
+    const float v = std::stof(s);
+    if (std::abs(v - o.sigma) > 1e-6f) rc.extra_sigmas.push_back(v);
+  }
+  rc.site_begin = o.site_begin;
+  rc.site_end = o.site_end;
+  rc.open_loop = o.open_loop;
+  rc.image_size = weights.config.image_size;
+
+  std::vector<eval::EpisodeSpec> specs;
+  const auto base = o.seeds == "test" ? eval::kTestSeedBase : eval::kCalibrationSeedBase;
+  for (const auto& suite : split_list(o.suites)) {
+    try {
+      for (auto& s : eval::spread_episodes(library, suite, o.episodes, base)) specs.push_back(s);
+    } catch (const std::exception& e) {
+      throw UsageError("suite '" + suite + "': " + e.what());
+    }
+  }
+  fs::create_directories(o.out);
+  nlohmann::json config = {{"model", o.model_path},
+                           {"head", head},
+                           {"suites", split_list(o.suites)},
+                           {"episodes", o.episodes},
+                           {"K", o.K},
+                           {"sigma", o.sigma},
+                           {"extra_sigmas", rc.extra_sigmas},
+                           {"open_loop", o.open_loop},
+                           {"seeds", o.seeds},
+                           {"window", rc.window},
+                           {"site_begin", o.site_begin},
+                           {"site_end", o.site_end}};
+  const std::string config_path = (fs::path(o.out) / "run.json").string();
+  if (fs::exists(config_path)) {
+    std::ifstream in(config_path);
+    const auto previous = nlohmann::json::parse(in);
+    if (previous != config) {
+      throw UsageError(o.out + " holds a run with other settings (" + config_path +
+                       "); use another --out or delete it");
+    }
+  } else {
+    std::ofstream(config_path) << config.dump(2) << "\n";
+  }
+  std::fprintf(stderr,
+               "qualm eval: %zu episodes (%s head, K=%d, sigma=%g%s) on %d threads into %s\n",
+               specs.size(), head.c_str(), o.K, o.sigma, rc.extra_sigmas.empty() ? "" : " + sweep",
+               o.threads, o.out.c_str());
+  int successes = 0, counted = 0;
+  const auto outcomes = eval::run_episodes(
+      weights, library, specs, rc, o.threads, (fs::path(o.out) / "episodes.jsonl").string(),
+      [&](const eval::RunProgress& p) {
+        successes += p.last->success;
+        ++counted;
+        const int width = 30, filled = p.total ? width * p.done / p.total : width;
+        std::fprintf(stderr,
+                     "\r[%s%s] %d/%d  %-16s %s  success %d/%d  %.1fs/ep  elapsed %s  ETA %s   ",
+                     std::string(filled, '#').c_str(), std::string(width - filled, '.').c_str(),
+                     p.done, p.total, p.last->spec.suite.c_str(), p.last->success ? "ok  " : "FAIL",
+                     successes, counted, p.last->seconds, format_duration(p.elapsed_s).c_str(),
+                     format_duration(p.eta_s).c_str());
+        std::fflush(stderr);
+      });
+  std::fprintf(stderr, "\n");
+  eval::ReportConfig report;
+  report.K = o.K;
+  report.sigma = o.sigma;
+  print_report(outcomes, report, {});
+  const auto results = eval::results_json(outcomes, report);
+  std::ofstream(fs::path(o.out) / "results.json") << results.dump(2) << "\n";
+  eval::write_csv((fs::path(o.out) / "episodes.csv").string(), outcomes);
+  std::fprintf(stderr, "wrote %s/results.json and %s/episodes.csv\n", o.out.c_str(), o.out.c_str());
+  if (!o.db.empty())
+    store_in_db(o.db, fs::path(o.out).filename().string(), config, results, outcomes);
+}
+
+struct ReportOptions {
+  std::vector<std::string> runs;
+  std::string calibration_run;
+  std::string alphas = "0.05,0.1,0.2";
+  std::string out;
+  std::string db;
+  int bootstrap = 2000;
+};
+
+std::vector<eval::EpisodeOutcome> load_run(const std::string& dir) {
+  const auto path = (fs::path(dir) / "episodes.jsonl").string();
+  if (!fs::exists(path))
+    throw UsageError(dir + ": no episodes.jsonl (not a qualm eval run directory)");
+  return eval::read_outcomes(path);
+}
+
+void report(const ReportOptions& o) {
+  std::vector<eval::EpisodeOutcome> episodes;
+  for (const auto& r : o.runs) {
+    for (auto& e : load_run(r)) episodes.push_back(std::move(e));
+  }
+  if (episodes.empty()) throw UsageError("no episodes in the given runs");
+  eval::ReportConfig rc;
+  rc.K = episodes.front().K;
+  rc.sigma = episodes.front().sigma;
+  rc.bootstrap = o.bootstrap;
+  std::vector<eval::ConformalRow> conformal;
+  std::map<std::string, double> thresholds;
+  if (!o.calibration_run.empty()) {
+    std::vector<double> alphas;
+    for (const auto& a : split_list(o.alphas)) alphas.push_back(std::stod(a));
+    conformal = eval::conformal(load_run(o.calibration_run), episodes, alphas);
+    for (const auto& r : conformal) {
+      if (std::abs(r.alpha - 0.1) < 1e-9) thresholds[r.method] = r.threshold.delta;
+    }
+  }
+  print_report(episodes, rc, conformal);
+  const auto results = eval::results_json(episodes, rc, conformal);
+  const std::string out = o.out.empty() ? o.runs.front() : o.out;
+  fs::create_directories(out);
+  std::ofstream(fs::path(out) / "results.json") << results.dump(2) << "\n";
+  eval::write_csv((fs::path(out) / "episodes.csv").string(), episodes, thresholds);
+  std::fprintf(stderr, "wrote %s/results.json and %s/episodes.csv\n", out.c_str(), out.c_str());
+  if (!o.db.empty()) {
+    nlohmann::json config = {
+        {"runs", o.runs}, {"calibration_run", o.calibration_run}, {"alphas", o.alphas}};
+    store_in_db(o.db, fs::path(out).filename().string(), config, results, episodes);
+  }
+}
+
+struct CalibrateOptions {
+  std::string run;
+  std::string alphas = "0.05,0.1,0.2";
+  std::string out = "calibration.json";
+  std::string model_id;
+};
+
+void calibrate(const CalibrateOptions& o) {
+  const auto episodes = load_run(o.run);
+  std::ifstream in(fs::path(o.run) / "run.json");
+  const auto config = nlohmann::json::parse(in);
+  if (config.value("seeds", "") != "calibration") {
+    std::fprintf(stderr,
+                 "warning: %s was not run with --seeds calibration; its seeds may overlap the test "
+                 "episodes\n",
+                 o.run.c_str());
+  }
+  std::vector<double> alphas;
+  for (const auto& a : split_list(o.alphas)) alphas.push_back(std::stod(a));
+  const std::string model_id =
+      o.model_id.empty() ? fs::path(config.value("model", "")).stem().string() : o.model_id;
+  const auto c = eval::make_calibration(episodes, alphas, config.value("window", 5), model_id);
+  if (c.thresholds.empty()) throw UsageError(o.run + ": no successful episodes to calibrate on");
+  for (const auto& t : c.thresholds) {
+    std::printf("%-13s K=%d sigma=%g alpha %.2f  delta %.6g  (N = %d successes)%s\n",
+                t.method.c_str(), t.samples, t.sigma, t.alpha, t.delta, t.n,
+                std::isfinite(t.delta) ? "" : "  +inf: too few successes for this alpha");
+  }
+  uncertainty::save_calibration(c, o.out);
+  std::fprintf(stderr, "wrote %s (model %s)\n", o.out.c_str(), c.model_id.c_str());
+}
+
+void add_eval(CLI::App& verb) {
+  verb.require_subcommand(1);
+  auto ro = std::make_shared<RunOptions>();
+  auto* r =
+      verb.add_subcommand("run", "Roll a model out on suites; both detectors on the same rollouts");
+  r->add_option("--model", ro->model_path, "weights file")->capture_default_str();
+  r->add_option("--suites", ro->suites, "comma-separated suites, e.g. goal-pos,goal-env,long")
+      ->capture_default_str();
+  r->add_option("--episodes", ro->episodes, "episodes per suite (tasks and seeds spread evenly)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 100000));
+  r->add_flag("--quick", ro->quick, "at most 30 episodes per suite, for a fast look");
+  r->add_option("--K", ro->K,
+                "K_max: perturbed and sampled chunks per query (scores for every K <= K_max)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 64));
+  r->add_option("--sigma", ro->sigma, "main perturbation scale")->capture_default_str();
+  r->add_option("--sigmas", ro->extra_sigmas,
+                "extra scales scored on the same rollouts, e.g. 0.05,0.1,0.5,1.0");
+  r->add_option("--head", ro->head, "flow | l1 (default: flow when the model has it)");
+  r->add_option("--site-begin", ro->site_begin, "first perturbed backbone layer")
+      ->capture_default_str();
+  r->add_option("--site-end", ro->site_end, "one past the last perturbed layer (-1: all)")
+      ->capture_default_str();
+  r->add_option("--open-loop", ro->open_loop, "actions executed per query")->capture_default_str();
+  r->add_option("--threads", ro->threads, "episodes in parallel")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 64));
+  r->add_option("--seeds", ro->seeds, "test | calibration: disjoint seed ranges")
+      ->capture_default_str();
+  r->add_option("--out", ro->out, "run directory (resumes if it exists)")->required();
+  r->add_option("--db", ro->db, "also store the run in this episode database");
+  r->add_option("--scenes", ro->scenes,
+                "scene directory (default: $QUALM_SOURCE_DIR/scenes or ./scenes)");
+  r->callback([ro] { run(*ro); });
+
+  auto po = std::make_shared<ReportOptions>();
+  auto* p = verb.add_subcommand("report", "Tables, CSV and results.json from one or more runs");
+  p->add_option("runs", po->runs, "run directories")->required()->check(CLI::ExistingDirectory);
+  p->add_option("--calibration-run", po->calibration_run,
+                "nominal run (calibration seeds) for conformal alerts")
+      ->check(CLI::ExistingDirectory);
+  p->add_option("--alphas", po->alphas, "target false-alarm rates")->capture_default_str();
+  p->add_option("--out", po->out,
+                "where results.json and episodes.csv go (default: the first run)");
+  p->add_option("--db", po->db, "also store the report in this episode database");
+  p->add_option("--bootstrap", po->bootstrap, "bootstrap resamples")->capture_default_str();
+  p->callback([po] { report(*po); });
+
+  auto co = std::make_shared<CalibrateOptions>();
+  auto* c = verb.add_subcommand("calibrate",
+                                "Write alert thresholds (split conformal) from a nominal run");
+  c->add_option("--run", co->run, "nominal run directory (use --seeds calibration)")
+      ->required()
+      ->check(CLI::ExistingDirectory);
+  c->add_option("--alphas", co->alphas, "target false-alarm rates")->capture_default_str();
+  c->add_option("--out", co->out, "calibration file for qualm-uncertainty --calibration")
+      ->capture_default_str();
+  c->add_option("--model-id", co->model_id,
+                "model id the thresholds apply to (default: the run's model file stem)");
+  c->callback([co] { calibrate(*co); });
+}
+
+VerbRegistrar registrar{
+    "eval", "Evaluate failure detection: run rollouts, report tables, calibrate thresholds",
+    add_eval};
+
+}  // namespace
+}  // namespace qualm::tools
