@@ -3,6 +3,7 @@
 // skipped, so rerunning the same command after an interruption completes it.
 #include <chrono>
 #include <cstdio>
+#include <filesystem>
 #include <memory>
 #include <sstream>
 #include <string>
@@ -26,7 +27,22 @@ struct DatasetOptions {
   int size = 64;
   std::uint64_t first_seed = 0;
   float noise = 0.1f;
+  bool check = false;
 };
+
+// Reads the whole file back (as the trainer does) and prints what is in it.
+void check(const std::string& path) {
+  auto t0 = std::chrono::steady_clock::now();
+  std::vector<Demo> demos = read_dataset(path);
+  double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  long steps = 0;
+  for (const auto& d : demos) steps += static_cast<long>(d.steps.size());
+  double bytes = static_cast<double>(std::filesystem::file_size(path));
+  std::printf("%s: %zu demos, %ld steps, %.1f MB (%.1f KB/demo, %.2f KB/step), read in %.2f s\n",
+              path.c_str(), demos.size(), steps, bytes / 1e6,
+              demos.empty() ? 0.0 : bytes / 1e3 / demos.size(), steps ? bytes / 1e3 / steps : 0.0,
+              secs);
+}
 
 std::vector<std::string> split(const std::string& s) {
   std::vector<std::string> out;
@@ -119,8 +135,10 @@ void add_dataset(CLI::App& app) {
   app.add_option("--size", o->size, "Image width and height")->check(CLI::Range(8, 256));
   app.add_option("--first-seed", o->first_seed, "First episode seed");
   app.add_option("--noise", o->noise, "Expert action noise (std)")->check(CLI::Range(0.0, 1.0));
+  app.add_flag("--check", o->check, "Only read --out back and print its size and read time");
   app.callback([o] {
     try {
+      if (o->check) return check(o->out);
       run(*o);
     } catch (const std::invalid_argument& e) {
       throw qualm::tools::UsageError(e.what());
