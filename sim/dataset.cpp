@@ -163,7 +163,8 @@ Demo parse_demo(Reader& r, int w, int h, bool decode_images) {
         dst.assign(rgb.data, rgb.data + static_cast<std::size_t>(w) * h * 3);
         if (cam == 0 && s > 0) {  // agent view: difference to the previous step
           const auto& prev = d.steps[s - 1].agentview;
-          for (std::size_t i = 0; i < dst.size(); ++i) dst[i] = static_cast<std::uint8_t>(dst[i] + prev[i]);
+          for (std::size_t i = 0; i < dst.size(); ++i)
+            dst[i] = static_cast<std::uint8_t>(dst[i] + prev[i]);
         }
       }
       r.pos += n;
@@ -238,9 +239,8 @@ void DatasetWriter::append(const Demo& demo) {
                                 std::to_string(m.width) + "x" + std::to_string(m.height));
   nlohmann::json meta = {{"suite", demo.suite},     {"task", demo.task},
                          {"seed", demo.seed},       {"instruction", demo.instruction},
-                         {"success", demo.success},
-                         {"agentview", "png-delta"},
-                         {"wrist", "png"}, {"steps", demo.steps.size()}};
+                         {"success", demo.success}, {"agentview", "png-delta"},
+                         {"wrist", "png"},          {"steps", demo.steps.size()}};
   std::string meta_s = meta.dump();
   std::vector<std::uint8_t> body;
   body.reserve(demo.steps.size() * 8000);

@@ -309,6 +309,10 @@ struct World::Impl {
 
     add_body({box({0.33f, 0.45f, 0.02f}, {0, 0, -0.02f}, scene.env.table)},
              Eigen::Isometry3f::Identity(), 0.f, false, 0.6f);
+    // An undrawn floor 0.75 m below the table catches whatever falls off it.
+    Part floor = box({2.f, 2.f, 0.05f}, {0, 0, -0.8f}, scene.env.table);
+    floor.drawn = false;
+    add_body({floor}, Eigen::Isometry3f::Identity(), 0.f, false, 0.6f);
     fixture_bodies.assign(scene.fixtures.size(), nullptr);
     drawers.assign(scene.fixtures.size(), nullptr);
     for (std::size_t i = 0; i < scene.fixtures.size(); ++i) build_fixture(scene.fixtures[i], i);
