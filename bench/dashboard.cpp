@@ -84,6 +84,7 @@ int main(int argc, char** argv) {
   server.start();
   httplib::Client client("127.0.0.1", server.port());
   client.set_keep_alive(true);
+  client.set_tcp_nodelay(true);
 
   auto total = client.Get("/api/status");
   if (!total || total->status != 200) {

@@ -363,6 +363,9 @@ DashboardServer::DashboardServer(DashboardConfig config)
   }
   const std::size_t threads = std::size_t(s.config.api_threads + s.config.max_sse_clients);
   s.http.new_task_queue = [threads] { return new httplib::ThreadPool(threads); };
+  // Headers and body go out in separate writes: without TCP_NODELAY, Nagle's algorithm
+  // and the client's delayed ACK add ~40 ms to every keep-alive response.
+  s.http.set_tcp_nodelay(true);
   s.http.set_keep_alive_timeout(2);
   s.http.set_read_timeout(5);
   s.http.set_write_timeout(5);

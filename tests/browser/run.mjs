@@ -169,7 +169,7 @@ test('the evaluation page shows Table I, ROC curves and the replay report', asyn
   assert((await page.locator('#rocs canvas').count()) > 4, 'no ROC charts');
   assert((await pixelsNear(page, '#rocs canvas', ORANGE)) > 200, 'ROC curves are blank');
   assert((await page.locator('#report-body tbody tr').count()) > 3, 'no replay rows');
-  await page.screenshot({ path: path.join(shots, 'eval.png'), fullPage: true });
+  await page.screenshot({ path: path.join(shots, 'eval.png') });
   await page.close();
 });
 

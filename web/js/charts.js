@@ -35,7 +35,7 @@ export function markerPlugin(getMarkers) {
           ctx.save();
           ctx.strokeStyle = m.color;
           ctx.lineWidth = (m.width || 1.5) * devicePixelRatio;
-          if (m.dash) ctx.setLineDash(m.dash.map((d) => d * devicePixelRatio));
+          ctx.setLineDash(m.dash ? m.dash.map((d) => d * devicePixelRatio) : []);
           ctx.beginPath();
           ctx.moveTo(x, u.bbox.top);
           ctx.lineTo(x, u.bbox.top + u.bbox.height);

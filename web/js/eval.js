@@ -37,7 +37,7 @@ function table2(rows) {
 
 function conformalTable(rows) {
   if (!rows || !rows.length) return '';
-  return `<div class="panel" style="padding:0"><table class="grid"><thead><tr><th>Method</th><th class="num">α</th><th class="num">δ</th><th class="num">Calibration eps.</th>
+  return `<div class="panel" style="padding:0"><table class="grid"><thead><tr><th>Method</th><th class="num nocase">α</th><th class="num nocase">δ</th><th class="num">Calibration eps.</th>
     <th class="num">TPR</th><th class="num">TNR</th><th class="num">Balanced acc.</th><th class="num">Detection time</th></tr></thead>
     <tbody>${rows.map((r) => `<tr><td>${esc(r.method)}</td><td class="num">${r.alpha}</td><td class="num">${fmtScore(r.threshold)}</td><td class="num">${r.calibration_episodes ?? '—'}</td>
       <td class="num">${f3(r.tpr)}</td><td class="num">${f3(r.tnr)}</td><td class="num">${f3(r.balanced_accuracy)}</td><td class="num">${f3(r.detection_time)}</td></tr>`).join('')}</tbody></table></div>`;

@@ -21,7 +21,8 @@ function view(r) {
   let state = 'idle', label = 'idle';
   if (alert && running) { state = 'alert'; label = 'alert'; }
   else if (running) { state = 'running'; label = 'running'; }
-  if (!online && l) { if (!running) { state = 'offline'; label = 'offline'; } }
+  if (l && !running && l.outcome) { state = l.outcome; label = 'ended: ' + l.outcome; }
+  if (!online && l && !running) { state = 'offline'; label = 'offline'; }
   if (!l && running) label = 'running (db)';
   return { online, episode, running, history, alert, step, state, label };
 }
@@ -82,6 +83,7 @@ function redraw(id) {
       const el = cardsEl.querySelector(`.card[data-robot="${CSS.escape(rid)}"]`);
       if (el && robots.has(rid)) drawCard(el, robots.get(rid)); else render();
     }
+    tiles();
     pending = new Set();
   });
   pending.add(id);
@@ -101,20 +103,25 @@ async function refresh() {
     robots.clear();
     for (const r of data.robots) robots.set(r.robot_id, r);
     render();
-    tiles(status, data.robots);
+    lastStatus = status;
+    tiles();
   } catch (err) {
     if (robots.size === 0) showError(cardsEl, err);
   }
 }
 
-function tiles(status, list) {
-  const s = (status.database && status.database.stats) || {};
+let lastStatus = null;
+function tiles() {
+  if (!lastStatus) return;
+  const list = [...robots.values()];
+  const s = (lastStatus.database && lastStatus.database.stats) || {};
   const onlineCount = list.filter((r) => r.live && r.live.seconds_since_heard < ONLINE_SECONDS).length;
+  const liveAlerts = list.filter((r) => r.live && r.live.alert && r.live.running).length;
   const done = (s.successes || 0) + (s.failures || 0);
   const items = [
     ['Robots', list.length], ['Live on DDS', onlineCount], ['Episodes', s.episodes ?? '—'],
-    ['Running', s.running ?? '—'], ['Success rate', done ? Math.round((100 * s.successes) / done) + ' %' : '—'],
-    ['Alerts', s.alerts ?? '—'],
+    ['Running now', list.filter((r) => view(r).running).length], ['Success rate', done ? Math.round((100 * s.successes) / done) + ' %' : '—'],
+    ['Alerting now', liveAlerts], ['Alerts stored', s.alerts ?? '—'],
   ];
   document.getElementById('tiles').innerHTML = items.map(([k, v]) =>
     `<div class="tile"><div class="label">${k}</div><div class="value">${esc(v)}</div></div>`).join('');
@@ -141,7 +148,7 @@ live({
   episode: (e) => {
     const r = ensure(e.robot_id);
     if (e.phase === 'start') { r.live.episode = e; r.live.running = true; r.live.history = []; r.live.alert = null; r.live.step = 0; }
-    else { r.live.running = false; r.live.outcome = e.outcome; setTimeout(refresh, 1500); }
+    else { r.live.running = false; r.live.outcome = e.outcome; }
     redraw(e.robot_id);
   },
 });
