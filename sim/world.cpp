@@ -359,7 +359,7 @@ struct World::Impl {
     }
 
     // Gripper: kinematic palm and fingers.
-    Material dark = solid(0.25f, 0.25f, 0.28f), light = solid(0.62f, 0.62f, 0.66f);
+    Material dark = solid(0.42f, 0.45f, 0.52f), light = solid(0.70f, 0.70f, 0.74f);
     palm =
         add_body({box(kPalmHalf, {0, 0, 0}, dark)}, Eigen::Isometry3f::Identity(), 0.f, true, 1.f);
     palm->visual.push_back({Shape::Cylinder, {0.018f, 0.04f, 0}, at({0, 0, 0.05f}), dark});
