@@ -174,9 +174,11 @@ json roc_points(double auc) {
 
 double r3(double v) { return std::round(v * 1000) / 1000; }
 
+// eval_runs.results in the shape `qualm eval` writes (eval/report.cpp, docs/api.md).
 json eval_results(std::mt19937_64& rng) {
   std::normal_distribution<double> n01(0, 1);
-  json table1 = json::array(), roc = json::object();
+  auto ci = [](double v, double w) { return json{r3(v - w), r3(std::min(1.0, v + w))}; };
+  json table1 = json::array(), table2 = json::array(), sweep = json::array(), roc = json::object();
   for (const char* suite : kSuites) {
     for (const char* shift : {"pos", "env", "obj", "lang"}) {
       if ((std::string(shift) == "obj" || std::string(shift) == "lang") &&
@@ -187,61 +189,69 @@ json eval_results(std::mt19937_64& rng) {
       const double sf = std::clamp(0.79 + 0.05 * n01(rng), 0.55, pf - 0.01);
       const double pe = std::clamp(pf - 0.07 + 0.03 * n01(rng), 0.55, 0.95);
       const double se = std::clamp(sf - 0.06 + 0.03 * n01(rng), 0.5, 0.9);
-      const int episodes = 100;
+      const int n = 100;
+      const int successes = int(std::clamp(55 + 10 * n01(rng), 20.0, 90.0));
       auto method = [&](double full, double early) {
         return json{{"auc_full", r3(full)},
-                    {"ci_full", {r3(full - 0.05), r3(std::min(1.0, full + 0.045))}},
+                    {"ci_full", ci(full, 0.05)},
                     {"auc_early", r3(early)},
-                    {"ci_early", {r3(early - 0.055), r3(std::min(1.0, early + 0.05))}}};
+                    {"ci_early", ci(early, 0.055)}};
       };
-      table1.push_back({{"suite", name},
-                        {"episodes", episodes},
-                        {"success_rate", r3(std::clamp(0.55 + 0.1 * n01(rng), 0.2, 0.9))},
-                        {"sampling", method(sf, se)},
-                        {"perturbation", method(pf, pe)},
-                        {"paired",
-                         {{"diff", r3(pf - sf)},
-                          {"ci", {r3(pf - sf - 0.04), r3(pf - sf + 0.04)}},
-                          {"p", r3(std::clamp(0.02 * std::exp(-10 * (pf - sf)), 0.0001, 1.0))}}}});
-      roc[name] = {{"sampling", roc_points(sf)}, {"perturbation", roc_points(pf)}};
-    }
-  }
-  json table2 = json::array();
-  for (int k : {1, 2, 3, 5, 8}) {
-    table2.push_back({{"K", k},
-                      {"sampling_auc", k == 1 ? json() : json(r3(0.74 + 0.01 * std::log(k)))},
-                      {"perturbation_auc", k == 1 ? json() : json(r3(0.85 + 0.004 * k))}});
-  }
-  json sweep = json::array();
-  for (const char* head : {"flow", "l1"}) {
-    for (double sigma : {0.05, 0.1, 0.25, 0.5, 1.0}) {
-      const double peak = std::string(head) == "flow" ? 0.86 : 0.82;
-      sweep.push_back({{"head", head},
-                       {"sigma", sigma},
-                       {"auc", r3(peak - 0.12 * std::pow(std::log(sigma / 0.25), 2) / 2.0)}});
+      table1.push_back(
+          {{"suite", name},
+           {"n", n},
+           {"successes", successes},
+           {"success_rate", r3(successes / double(n))},
+           {"sampling", method(sf, se)},
+           {"perturbation", method(pf, pe)},
+           {"paired",
+            {{"diff_full", r3(pf - sf)},
+             {"ci_full", {r3(pf - sf - 0.04), r3(pf - sf + 0.04)}},
+             {"p_full", r3(std::clamp(0.02 * std::exp(-10 * (pf - sf)), 0.0001, 1.0))},
+             {"diff_early", r3(pe - se)},
+             {"ci_early", {r3(pe - se - 0.045), r3(pe - se + 0.045)}},
+             {"p_early", r3(std::clamp(0.03 * std::exp(-10 * (pe - se)), 0.0001, 1.0))}}}});
+      for (int k : {2, 3, 5, 8}) {
+        table2.push_back({{"suite", name},
+                          {"K", k},
+                          {"perturbation_auc", r3(pf - 0.01 + 0.003 * k + 0.01 * n01(rng))},
+                          {"sampling_auc", r3(sf - 0.03 + 0.006 * k + 0.01 * n01(rng))},
+                          {"perturbation_auc_early", r3(pe - 0.01 + 0.003 * k)},
+                          {"sampling_auc_early", r3(se - 0.03 + 0.006 * k)}});
+      }
+      for (double sigma : {0.05, 0.1, 0.25, 0.5, 1.0}) {
+        const double drop = 0.12 * std::pow(std::log(sigma / 0.25), 2) / 2.0;
+        sweep.push_back({{"suite", name},
+                         {"sigma", sigma},
+                         {"K", 5},
+                         {"auc", r3(pf - drop + 0.01 * n01(rng))},
+                         {"auc_early", r3(pe - drop + 0.01 * n01(rng))}});
+      }
+      roc[name] = {{"perturbation", roc_points(pf)}, {"sampling", roc_points(sf)}};
     }
   }
   json conformal = json::array();
   for (const char* m : {"perturbation", "sampling"}) {
     for (double alpha : {0.05, 0.1, 0.2}) {
       const bool p = std::string(m) == "perturbation";
-      const double tpr = (p ? 0.62 : 0.48) + 0.8 * alpha;
+      const double tpr = (p ? 0.62 : 0.48) + 0.8 * alpha, tnr = 1 - alpha * 0.9;
       conformal.push_back({{"method", m},
                            {"alpha", alpha},
-                           {"threshold", r3((p ? 0.014 : 0.022) * (1.2 - alpha))},
-                           {"calibration_episodes", 50},
-                           {"tpr", r3(tpr)},
-                           {"tnr", r3(1 - alpha * 0.9)},
-                           {"balanced_accuracy", r3((tpr + 1 - alpha * 0.9) / 2)},
-                           {"detection_time", r3(p ? 0.41 : 0.55)}});
+                           {"delta", r3((p ? 0.014 : 0.022) * (1.2 - alpha))},
+                           {"n_calibration", 50},
+                           {"note", ""},
+                           {"heldout_false_alarm", r3(alpha * 0.9)},
+                           {"heldout_n", 50},
+                           {"pooled",
+                            {{"tpr", r3(tpr)},
+                             {"tnr", r3(tnr)},
+                             {"balanced_accuracy", r3((tpr + tnr) / 2)},
+                             {"median_detection_time", r3(p ? 0.41 : 0.55)}}},
+                           {"by_suite", json::object()}});
     }
   }
-  return {{"model_id", "qualm-vla-s"},
-          {"head", "flow"},
-          {"K", 5},
+  return {{"K", 5},
           {"sigma", 0.25},
-          {"window", kWindow},
-          {"early_fraction", 0.7},
           {"table1", table1},
           {"table2", table2},
           {"sigma_sweep", sweep},

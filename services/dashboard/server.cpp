@@ -13,6 +13,7 @@
 #include <charconv>
 #include <filesystem>
 #include <fstream>
+#include <mutex>
 #include <set>
 #include <sstream>
 #include <thread>
@@ -129,6 +130,9 @@ struct DashboardServer::Impl {
   std::thread thread;
   std::atomic<int> sse_clients{0};
   std::atomic<bool> stopped{false};
+  std::mutex stats_mutex;
+  json stats_cache;  // /api/status's database stats, at most 5 s old
+  std::chrono::steady_clock::time_point stats_time;
 };
 
 void DashboardServer::Impl::routes() {
@@ -225,11 +229,23 @@ void DashboardServer::Impl::routes() {
 
 json DashboardServer::Impl::status() {
   json database = {{"path", config.db_path}, {"ok", false}, {"error", nullptr}};
-  try {
-    database["stats"] = database_stats(*readers.acquire());
-    database["ok"] = true;
-  } catch (const std::exception& e) {
-    database["error"] = e.what();
+  {
+    // Counting every step takes ~0.2 s on 10 000 episodes: reuse a recent count.
+    std::lock_guard lock(stats_mutex);
+    const auto now = std::chrono::steady_clock::now();
+    if (stats_cache.is_null() || now - stats_time > std::chrono::seconds(5)) {
+      try {
+        stats_cache = database_stats(*readers.acquire());
+        stats_time = now;
+      } catch (const std::exception& e) {
+        stats_cache = nullptr;
+        database["error"] = e.what();
+      }
+    }
+    if (!stats_cache.is_null()) {
+      database["stats"] = stats_cache;
+      database["ok"] = true;
+    }
   }
   json live = {{"enabled", bridge != nullptr},
                {"domain", bridge ? json(bridge->domain_id()) : json()},

@@ -8,6 +8,8 @@ const reportSel = document.getElementById('report');
 const reportBody = document.getElementById('report-body');
 const f3 = (v) => (v === null || v === undefined ? '—' : Number(v).toFixed(3));
 const ci = (c) => (Array.isArray(c) ? `<span class="muted">[${f3(c[0])}, ${f3(c[1])}]</span>` : '');
+const signed = (v) => (v === null || v === undefined ? '—' : (v >= 0 ? '+' : '') + f3(v));
+const pval = (p) => (p === null || p === undefined ? '—' : Number(p).toPrecision(2));
 const mean = (xs) => { const v = xs.filter((x) => Number.isFinite(x)); return v.length ? v.reduce((a, b) => a + b, 0) / v.length : null; };
 
 function table1(rows) {
@@ -18,29 +20,49 @@ function table1(rows) {
     return `<tr><td>${esc(r.suite)}</td><td class="num">${r.episodes ?? r.n ?? '—'}</td><td class="num">${f3(r.success_rate)}</td>
       <td class="num">${f3(s.auc_full)} ${ci(s.ci_full)}</td><td class="num"${best(p.auc_full, s.auc_full)}>${f3(p.auc_full)} ${ci(p.ci_full)}</td>
       <td class="num">${f3(s.auc_early)} ${ci(s.ci_early)}</td><td class="num"${best(p.auc_early, s.auc_early)}>${f3(p.auc_early)} ${ci(p.ci_early)}</td>
-      <td class="num">${d.diff !== undefined ? (d.diff >= 0 ? '+' : '') + f3(d.diff) : '—'} ${ci(d.ci)}</td><td class="num">${d.p !== undefined ? Number(d.p).toPrecision(2) : '—'}</td></tr>`;
+      <td class="num">${signed(d.diff_full ?? d.diff)} ${ci(d.ci_full ?? d.ci)}</td><td class="num">${pval(d.p_full ?? d.p)}</td>
+      <td class="num">${signed(d.diff_early)} ${ci(d.ci_early)}</td><td class="num">${pval(d.p_early)}</td></tr>`;
   }).join('');
   const m = (k, j) => f3(mean(rows.map((r) => (r[k] || {})[j])));
   return `<div class="panel" style="padding:0"><table class="grid" id="table1">
     <thead><tr><th>Suite</th><th class="num">Episodes</th><th class="num">Success</th>
       <th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th><th class="num">Sampling early</th><th class="num">Perturbation early</th>
-      <th class="num">Δ (paired)</th><th class="num">p</th></tr></thead>
+      <th class="num">Δ full (paired)</th><th class="num nocase">p</th><th class="num">Δ early</th><th class="num nocase">p</th></tr></thead>
     <tbody>${body}<tr style="font-weight:600"><td>mean</td><td></td><td></td><td class="num">${m('sampling', 'auc_full')}</td><td class="num">${m('perturbation', 'auc_full')}</td>
-      <td class="num">${m('sampling', 'auc_early')}</td><td class="num">${m('perturbation', 'auc_early')}</td><td></td><td></td></tr></tbody></table></div>`;
+      <td class="num">${m('sampling', 'auc_early')}</td><td class="num">${m('perturbation', 'auc_early')}</td><td></td><td></td><td></td><td></td></tr></tbody></table></div>`;
 }
 
+// Table II: AUC against K, the mean over suites when rows are per suite.
 function table2(rows) {
   if (!rows || !rows.length) return '';
-  return `<div class="panel" style="padding:0;flex:1;min-width:280px"><table class="grid"><thead><tr><th class="num">K</th><th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th></tr></thead>
-    <tbody>${rows.map((r) => `<tr><td class="num">${r.K}</td><td class="num">${f3(r.sampling_auc)}</td><td class="num">${f3(r.perturbation_auc)}</td></tr>`).join('')}</tbody></table></div>`;
+  const ks = [...new Set(rows.map((r) => r.K))].sort((a, b) => a - b);
+  const keys = ['sampling_auc', 'perturbation_auc', 'sampling_auc_early', 'perturbation_auc_early'];
+  const agg = ks.map((k) => {
+    const mine = rows.filter((r) => r.K === k);
+    const out = { K: k, suites: new Set(mine.map((r) => r.suite)).size };
+    for (const key of keys) out[key] = mean(mine.map((r) => r[key]));
+    return out;
+  });
+  const early = agg.some((r) => r.perturbation_auc_early !== null);
+  const perSuite = rows.some((r) => r.suite !== undefined);
+  return `<div class="panel" style="padding:0"><table class="grid" id="table2"><thead><tr><th class="num">K</th>
+    <th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th>${early ? '<th class="num">Sampling early</th><th class="num">Perturbation early</th>' : ''}</tr></thead>
+    <tbody>${agg.map((r) => `<tr><td class="num">${r.K}</td><td class="num">${f3(r.sampling_auc)}</td><td class="num">${f3(r.perturbation_auc)}</td>
+      ${early ? `<td class="num">${f3(r.sampling_auc_early)}</td><td class="num">${f3(r.perturbation_auc_early)}</td>` : ''}</tr>`).join('')}</tbody></table></div>
+    ${perSuite ? '<p class="legend-note">Mean over the suites of the run.</p>' : ''}`;
 }
 
 function conformalTable(rows) {
   if (!rows || !rows.length) return '';
-  return `<div class="panel" style="padding:0"><table class="grid"><thead><tr><th>Method</th><th class="num nocase">α</th><th class="num nocase">δ</th><th class="num">Calibration eps.</th>
-    <th class="num">TPR</th><th class="num">TNR</th><th class="num">Balanced acc.</th><th class="num">Detection time</th></tr></thead>
-    <tbody>${rows.map((r) => `<tr><td>${esc(r.method)}</td><td class="num">${r.alpha}</td><td class="num">${fmtScore(r.threshold)}</td><td class="num">${r.calibration_episodes ?? '—'}</td>
-      <td class="num">${f3(r.tpr)}</td><td class="num">${f3(r.tnr)}</td><td class="num">${f3(r.balanced_accuracy)}</td><td class="num">${f3(r.detection_time)}</td></tr>`).join('')}</tbody></table></div>`;
+  const m = (r, k) => (r[k] !== undefined ? r[k] : (r.pooled || {})[k]);
+  return `<div class="panel" style="padding:0"><table class="grid" id="conformal"><thead><tr><th>Method</th><th class="num nocase">α</th><th class="num nocase">δ</th><th class="num">Calibration eps.</th>
+    <th class="num">Held-out false alarms</th><th class="num">TPR</th><th class="num">TNR</th><th class="num">Balanced acc.</th><th class="num">Detection time</th></tr></thead>
+    <tbody>${rows.map((r) => `<tr><td>${esc(r.method)}</td><td class="num">${r.alpha}</td><td class="num">${fmtScore(r.delta ?? r.threshold)}</td>
+      <td class="num">${r.n_calibration ?? r.calibration_episodes ?? '—'}</td>
+      <td class="num">${r.heldout_false_alarm !== undefined ? f3(r.heldout_false_alarm) + (r.heldout_n ? ` <span class="muted">of ${r.heldout_n}</span>` : '') : '—'}</td>
+      <td class="num">${f3(m(r, 'tpr'))}</td><td class="num">${f3(m(r, 'tnr'))}</td><td class="num">${f3(m(r, 'balanced_accuracy'))}</td>
+      <td class="num">${f3(m(r, 'median_detection_time') ?? m(r, 'detection_time'))}</td></tr>`).join('')}</tbody></table></div>
+    <p class="legend-note">Detection time: the first alert's step over the episode length (median over detected failures). ${rows.some((r) => r.note) ? esc(rows.map((r) => r.note).filter(Boolean)[0]) : ''}</p>`;
 }
 
 function rocChart(el, name, curves) {
@@ -62,14 +84,24 @@ function rocChart(el, name, curves) {
   return new uPlot(opts, [xs, at(s), at(p), xs], el);
 }
 
+// σ sweep: AUC (full and early) against σ; one line per head if rows name one, else the
+// mean over suites.
 function sweepChart(el, rows) {
-  const heads = [...new Set(rows.map((r) => r.head))];
+  const groups = [...new Set(rows.map((r) => r.head ?? 'perturbation'))];
   const sigmas = [...new Set(rows.map((r) => r.sigma))].sort((a, b) => a - b);
   const palette = [color('pert'), color('accent'), color('ok'), color('warn')];
-  const data = [sigmas, ...heads.map((h) => sigmas.map((s) => { const r = rows.find((x) => x.head === h && x.sigma === s); return r ? r.auc : null; }))];
+  const series = [{ label: 'σ' }], data = [sigmas];
+  groups.forEach((g, i) => {
+    for (const [key, label, dash] of [['auc', 'full', null], ['auc_early', 'early', [5, 4]]]) {
+      const ys = sigmas.map((s) => mean(rows.filter((r) => (r.head ?? 'perturbation') === g && r.sigma === s).map((r) => r[key])));
+      if (ys.every((y) => y === null)) continue;
+      data.push(ys);
+      series.push({ label: `${g} ${label}`, stroke: palette[i % palette.length], width: 2, dash, points: { show: true, size: 6 }, value: (u, v) => f3(v) });
+    }
+  });
   const opts = baseOptions(el.clientWidth || 400, 230, {
     scales: { x: { time: false, distr: 3 } },
-    series: [{ label: 'σ' }, ...heads.map((h, i) => ({ label: `${h} head`, stroke: palette[i % palette.length], width: 2, points: { show: true, size: 6 }, value: (u, v) => f3(v) }))],
+    series,
     axes: [{ ...baseOptions(0, 0).axes[0], label: 'σ (log)' }, { ...baseOptions(0, 0).axes[1], label: 'AUC', size: 50 }],
   });
   return new uPlot(opts, data, el);
@@ -86,8 +118,8 @@ async function showRun(id) {
       <h2>Table I — failure detection AUC per shifted suite (full and early)</h2>${table1(r.table1)}
       <h2>ROC curves</h2><div class="small-multiples" id="rocs"></div>
       <p class="legend-note"><span style="color:var(--pert)">perturbation</span> · <span style="color:var(--samp)">sampling</span> · chance dashed</p>
-      <div class="row"><div style="flex:1;min-width:280px"><h2>Table II — AUC against K</h2>${table2(r.table2)}</div>
-        <div class="panel" style="flex:2;min-width:360px"><h2>σ sweep</h2><div id="sweep"></div></div></div>
+      <div class="row"><div style="flex:1;min-width:480px"><h2>Table II — AUC against K</h2>${table2(r.table2)}</div>
+        <div class="panel" style="flex:2;min-width:360px"><h2>σ sweep <span class="muted" style="font-weight:400">(perturbation AUC, mean over suites)</span></h2><div id="sweep"></div></div></div>
       ${r.conformal ? `<h2>Conformal thresholds (deployment)</h2>${conformalTable(r.conformal)}` : ''}`;
     const rocs = document.getElementById('rocs');
     for (const [name, curves] of Object.entries(r.roc || {})) {

@@ -99,29 +99,31 @@ function ensure(id) {
 
 async function refresh() {
   try {
-    const [data, status] = await Promise.all([api('robots'), api('status')]);
+    const data = await api('robots');
     robots.clear();
     for (const r of data.robots) robots.set(r.robot_id, r);
     render();
-    lastStatus = status;
+    loaded = true;
     tiles();
   } catch (err) {
     if (robots.size === 0) showError(cardsEl, err);
   }
 }
 
-let lastStatus = null;
+let loaded = false;
 function tiles() {
-  if (!lastStatus) return;
+  if (!loaded) return;
   const list = [...robots.values()];
-  const s = (lastStatus.database && lastStatus.database.stats) || {};
+  // Totals from the robots' counts (cheap), not /api/status (counts every step).
+  const sum = (k) => list.reduce((a, r) => a + ((r.counts && r.counts[k]) || 0), 0);
+  const s = { episodes: sum('episodes'), successes: sum('success'), failures: sum('failure'), alerts: sum('alerted') };
   const onlineCount = list.filter((r) => r.live && r.live.seconds_since_heard < ONLINE_SECONDS).length;
   const liveAlerts = list.filter((r) => r.live && r.live.alert && r.live.running).length;
   const done = (s.successes || 0) + (s.failures || 0);
   const items = [
     ['Robots', list.length], ['Live on DDS', onlineCount], ['Episodes', s.episodes ?? '—'],
     ['Running now', list.filter((r) => view(r).running).length], ['Success rate', done ? Math.round((100 * s.successes) / done) + ' %' : '—'],
-    ['Alerting now', liveAlerts], ['Alerts stored', s.alerts ?? '—'],
+    ['Alerting now', liveAlerts], ['Alerted episodes', s.alerts],
   ];
   document.getElementById('tiles').innerHTML = items.map(([k, v]) =>
     `<div class="tile"><div class="label">${k}</div><div class="value">${esc(v)}</div></div>`).join('');
