@@ -6,11 +6,15 @@
 // (image[s] - image[s-1]) mod 256 per byte (step 0 holds the image itself).
 #include "sim/dataset.hpp"
 
+#include <algorithm>
+#include <atomic>
 #include <cstring>
+#include <exception>
 #include <filesystem>
 #include <fstream>
 #include <set>
 #include <stdexcept>
+#include <thread>
 #include <tuple>
 
 #include <nlohmann/json.hpp>
@@ -102,9 +106,13 @@ void check_header(const std::string& path, const std::vector<std::uint8_t>& data
 }
 
 std::vector<std::uint8_t> slurp(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
+  std::ifstream in(path, std::ios::binary | std::ios::ate);
   if (!in) throw std::runtime_error(path + ": cannot open");
-  return std::vector<std::uint8_t>(std::istreambuf_iterator<char>(in), {});
+  std::vector<std::uint8_t> data(static_cast<std::size_t>(in.tellg()));
+  in.seekg(0);
+  in.read(reinterpret_cast<char*>(data.data()), static_cast<std::streamsize>(data.size()));
+  if (!in) throw std::runtime_error(path + ": read failed");
+  return data;
 }
 
 // Parses one demo starting at r.pos; decode_images=false only walks the record.
@@ -129,6 +137,11 @@ Demo parse_demo(Reader& r, int w, int h, bool decode_images) {
   }
   r.pos += meta_len;
   std::uint64_t steps = meta.value("steps", 0);
+  // Files written before the delta codec have no "agentview" field: plain PNGs.
+  const std::string agent_codec = meta.value("agentview", std::string("png"));
+  if (agent_codec != "png" && agent_codec != "png-delta")
+    r.fail("unknown image codec '" + agent_codec + "'");
+  const bool agent_delta = agent_codec == "png-delta";
   std::uint64_t body_len = r.get<std::uint64_t>();
   r.need(body_len + 4);
   std::size_t body_start = r.pos;
@@ -161,7 +174,7 @@ Demo parse_demo(Reader& r, int w, int h, bool decode_images) {
         cv::cvtColor(bgr, rgb, cv::COLOR_BGR2RGB);
         auto& dst = cam == 0 ? st->agentview : st->wrist;
         dst.assign(rgb.data, rgb.data + static_cast<std::size_t>(w) * h * 3);
-        if (cam == 0 && s > 0) {  // agent view: difference to the previous step
+        if (cam == 0 && s > 0 && agent_delta) {  // agent view: difference to the previous step
           const auto& prev = d.steps[s - 1].agentview;
           for (std::size_t i = 0; i < dst.size(); ++i)
             dst[i] = static_cast<std::uint8_t>(dst[i] + prev[i]);
@@ -277,12 +290,36 @@ std::vector<Demo> read_dataset(const std::string& path) {
   std::vector<std::uint8_t> data = slurp(path);
   int w = 0, h = 0;
   check_header(path, data, w, h);
+  // Pass 1 walks the records (checking lengths and hashes); pass 2 decodes the PNGs of
+  // different demos on several threads.
+  std::vector<std::size_t> starts;
   Reader r{path, data, kHeaderBytes};
-  std::vector<Demo> out;
   while (r.pos < data.size()) {
-    r.demo = static_cast<int>(out.size());
-    out.push_back(parse_demo(r, w, h, true));
+    r.demo = static_cast<int>(starts.size());
+    starts.push_back(r.pos);
+    parse_demo(r, w, h, false);
   }
+  std::vector<Demo> out(starts.size());
+  unsigned n_threads = std::max(1u, std::min(4u, std::thread::hardware_concurrency()));
+  std::atomic<std::size_t> next{0};
+  std::vector<std::exception_ptr> errors(n_threads);
+  auto work = [&](unsigned t) {
+    try {
+      for (std::size_t i = next++; i < starts.size(); i = next++) {
+        Reader ri{path, data, starts[i], static_cast<int>(i)};
+        out[i] = parse_demo(ri, w, h, true);
+      }
+    } catch (...) {
+      errors[t] = std::current_exception();
+      next = starts.size();
+    }
+  };
+  std::vector<std::thread> threads;
+  for (unsigned t = 1; t < n_threads; ++t) threads.emplace_back(work, t);
+  work(0);
+  for (auto& t : threads) t.join();
+  for (auto& e : errors)
+    if (e) std::rethrow_exception(e);
   return out;
 }
 
