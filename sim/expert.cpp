@@ -131,10 +131,11 @@ struct Expert::Impl {
     return nearest_mod_pi(yaw, st.yaw);
   }
 
-  float grasp_z(const World& w, const WorldState& st, int oi) {
+  // TCP height for grasping: the object's centre, but high enough that the palm clears
+  // a tall object's top and the fingertips clear its support.
+  static float grasp_z(const WorldState& st, int oi) {
     const ObjectState& o = st.objects[oi];
     float top = 2.f * o.position.z() - o.bottom_z;
-    (void)w;
     return std::max({o.position.z(), top - 0.045f, o.bottom_z + 0.012f});
   }
 
@@ -201,7 +202,7 @@ struct Expert::Impl {
         return drive(st, t, grasp_yaw, false, 1.f, false);
       }
       case 1: {  // descend
-        Eigen::Vector3f t{oxy.x(), oxy.y(), grasp_z(w, st, g.object)};
+        Eigen::Vector3f t{oxy.x(), oxy.y(), grasp_z(st, g.object)};
         if (reached(st, t, 0.005f)) next_phase(2);
         if (phase_steps > 40) retry();
         return drive(st, t, grasp_yaw, false, 0.7f, true);

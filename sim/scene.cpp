@@ -170,7 +170,7 @@ struct TaskDef {
   std::string name, instruction;
   std::vector<std::string> unseen;
   std::map<std::string, Region> placements;
-  std::map<std::string, std::pair<Eigen::Vector2f, float>> yaw;  // unused placeholder
+  std::map<std::string, Eigen::Vector2f> yaw;  // per-object yaw range overrides
   std::map<std::string, float> drawer_open;
   std::vector<Predicate> goal;
 };
@@ -438,7 +438,7 @@ void SceneLibrary::Impl::load_suite(const std::filesystem::path& p) {
       }
       if (r.contains("yaw")) {
         Eigen::Vector2f yaw = interval(r["yaw"], wp["yaw"]);
-        d.yaw[o.name] = {yaw, 0.f};
+        d.yaw[o.name] = yaw;
       }
       d.placements[o.name] = reg;
     }
@@ -736,7 +736,7 @@ Scene SceneLibrary::scene(const std::string& suite_name, int task) const {
     if (o.region.relative_to.empty() && !o.region.support.empty())
       o.region.relative_to = o.region.support;
     auto y = t.yaw.find(o.name);
-    if (y != t.yaw.end()) o.yaw_range = y->second.first;
+    if (y != t.yaw.end()) o.yaw_range = y->second;
   }
   s.regions = def.regions;
   s.goal = t.goal;

@@ -368,7 +368,7 @@ struct World::Impl {
                             0.f, true, 1.5f);
     set_gripper_transforms(tcp, yaw);
     // Settle objects on their supports for a few physics steps (deterministic).
-    for (int k = 0; k < 24; ++k) physics_step(false);
+    for (int k = 0; k < 24; ++k) physics_step();
   }
 
   void set_gripper_transforms(const Eigen::Vector3f& p, float y) {
@@ -451,8 +451,7 @@ struct World::Impl {
     }
   }
 
-  void physics_step(bool move_gripper_drawer) {
-    (void)move_gripper_drawer;
+  void physics_step() {
     world->stepSimulation(kDt, 0, kDt);
     for (std::size_t i = 0; i < drawers.size(); ++i) {
       if (!drawers[i]) continue;
@@ -500,7 +499,7 @@ struct World::Impl {
         set_finger_collisions(released, true);
         released = nullptr;
       }
-      physics_step(true);
+      physics_step();
       update_contacts();
       update_grasp();
     }

@@ -165,8 +165,7 @@ TEST(Episode, StepsStopAtMaxStepsAndClipActions) {
 }
 
 // Inline scene fixtures: one object, placed so that a predicate holds (or not) at the start.
-Scene one_object_scene(FixtureType type, const std::string& support, Eigen::Vector2f lo,
-                       Eigen::Vector2f hi) {
+Scene one_object_scene(const std::string& support, Eigen::Vector2f lo, Eigen::Vector2f hi) {
   Scene s = library().scene("goal", 0);
   s.objects.resize(1);
   s.objects[0].region = {};
@@ -174,7 +173,6 @@ Scene one_object_scene(FixtureType type, const std::string& support, Eigen::Vect
   s.objects[0].region.support = support;
   s.objects[0].region.lo = lo;
   s.objects[0].region.hi = hi;
-  (void)type;
   s.goal.clear();
   return s;
 }
@@ -188,40 +186,31 @@ bool holds_after_settling(const Scene& s, const Predicate& p) {
 TEST(Predicates, OnHoldsOnlyForAnObjectRestingOnTheSurface) {
   const std::string cube = library().scene("goal", 0).objects[0].name;
   Predicate on{PredicateType::On, cube, "plate"};
-  EXPECT_TRUE(holds_after_settling(
-      one_object_scene(FixtureType::Plate, "plate", {0, 0}, {0.01f, 0.01f}), on));
-  EXPECT_FALSE(holds_after_settling(
-      one_object_scene(FixtureType::Plate, "", {0.12f, 0}, {0.13f, 0.01f}), on));
+  EXPECT_TRUE(holds_after_settling(one_object_scene("plate", {0, 0}, {0.01f, 0.01f}), on));
+  EXPECT_FALSE(holds_after_settling(one_object_scene("", {0.12f, 0}, {0.13f, 0.01f}), on));
   Predicate on_cab{PredicateType::On, cube, "cabinet"};
-  EXPECT_TRUE(holds_after_settling(
-      one_object_scene(FixtureType::Cabinet, "cabinet", {0, 0}, {0.01f, 0.01f}), on_cab));
+  EXPECT_TRUE(holds_after_settling(one_object_scene("cabinet", {0, 0}, {0.01f, 0.01f}), on_cab));
 }
 
 TEST(Predicates, InHoldsInsideBowlBasketAndDrawer) {
   const std::string cube = library().scene("goal", 0).objects[0].name;
-  EXPECT_TRUE(
-      holds_after_settling(one_object_scene(FixtureType::Bowl, "bowl", {0, 0}, {0.01f, 0.01f}),
-                           {PredicateType::In, cube, "bowl"}));
-  EXPECT_FALSE(
-      holds_after_settling(one_object_scene(FixtureType::Bowl, "bowl", {0, 0}, {0.01f, 0.01f}),
-                           {PredicateType::In, cube, "basket"}));
+  EXPECT_TRUE(holds_after_settling(one_object_scene("bowl", {0, 0}, {0.01f, 0.01f}),
+                                   {PredicateType::In, cube, "bowl"}));
+  EXPECT_FALSE(holds_after_settling(one_object_scene("bowl", {0, 0}, {0.01f, 0.01f}),
+                                    {PredicateType::In, cube, "basket"}));
   // Starting in a basket is refused by the loader but fine for an inline scene.
-  EXPECT_TRUE(
-      holds_after_settling(one_object_scene(FixtureType::Basket, "basket", {0, 0}, {0.01f, 0.01f}),
-                           {PredicateType::In, cube, "basket"}));
-  EXPECT_FALSE(
-      holds_after_settling(one_object_scene(FixtureType::Plate, "", {0.12f, 0}, {0.13f, 0.01f}),
-                           {PredicateType::In, cube, "cabinet"}));
+  EXPECT_TRUE(holds_after_settling(one_object_scene("basket", {0, 0}, {0.01f, 0.01f}),
+                                   {PredicateType::In, cube, "basket"}));
+  EXPECT_FALSE(holds_after_settling(one_object_scene("", {0.12f, 0}, {0.13f, 0.01f}),
+                                    {PredicateType::In, cube, "cabinet"}));
 }
 
 TEST(Predicates, NearHoldsInsideTheRegion) {
   const std::string cube = library().scene("goal", 0).objects[0].name;
   Predicate near{PredicateType::Near, cube, "plate_front"};
   // plate_front is 0.1 m in front (+x) of the plate, +-0.04 x +-0.05.
-  EXPECT_TRUE(holds_after_settling(
-      one_object_scene(FixtureType::Plate, "", {0.1f, 0}, {0.11f, 0.01f}), near));
-  EXPECT_FALSE(holds_after_settling(
-      one_object_scene(FixtureType::Plate, "", {0.0f, 0.12f}, {0.01f, 0.13f}), near));
+  EXPECT_TRUE(holds_after_settling(one_object_scene("", {0.1f, 0}, {0.11f, 0.01f}), near));
+  EXPECT_FALSE(holds_after_settling(one_object_scene("", {0.0f, 0.12f}, {0.01f, 0.13f}), near));
 }
 
 TEST(Predicates, DrawerOpenAndClosedFollowTheDrawer) {
