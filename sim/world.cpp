@@ -407,12 +407,20 @@ struct World::Impl {
   btRigidBody* released = nullptr;
   std::array<float, 2> released_at{};
 
-  void release() {
+  // opening: the gripper was commanded open (finger contacts come back once the fingers
+  // have opened past the object); otherwise the grasp broke or slipped while closing, and the
+  // fingers touch the object again at once (they keep closing on it).
+  void release(bool opening) {
     if (grasp) {
       world->removeConstraint(grasp.get());
       if (released) set_finger_collisions(released, true);
-      released = objects[grasped_object]->rb;
-      released_at = finger;
+      released = nullptr;
+      if (opening) {
+        released = objects[grasped_object]->rb;
+        released_at = finger;
+      } else {
+        set_finger_collisions(objects[grasped_object]->rb, true);
+      }
     }
     grasp.reset();
     grasped_object = -1;
@@ -470,7 +478,7 @@ struct World::Impl {
     Action a;
     for (int i = 0; i < 7; ++i) a[i] = std::clamp(std::isfinite(raw[i]) ? raw[i] : 0.f, -1.f, 1.f);
     closing = a[6] > 0.f;
-    if (!closing && (grasp || grasped_drawer >= 0)) release();
+    if (!closing && (grasp || grasped_drawer >= 0)) release(true);
     Eigen::Vector3f start = tcp;
     Eigen::Vector3f target = (tcp + Control::kPositionScale * Eigen::Vector3f(a[0], a[1], a[2]))
                                  .cwiseMax(kWorkLo)
@@ -511,10 +519,10 @@ struct World::Impl {
     if (grasp) {
       Eigen::Vector3f expect = g * grasp_rel;
       Eigen::Vector3f actual = eig(objects[grasped_object]->rb->getWorldTransform().getOrigin());
-      if (!grasp->isEnabled() || (expect - actual).norm() > 0.02f) release();
+      if (!grasp->isEnabled() || (expect - actual).norm() > 0.02f) release(false);
     } else if (grasped_drawer >= 0) {
       Eigen::Vector3f expect = g * grasp_rel;
-      if ((expect - knob_position(grasped_drawer)).norm() > 0.02f) release();
+      if ((expect - knob_position(grasped_drawer)).norm() > 0.02f) release(false);
     }
     if (!closing || grasp || grasped_drawer >= 0) return;
     if (!touching[0] || touching[0] != touching[1]) return;

@@ -245,6 +245,21 @@ TEST(Grasp, ObjectIsHeldOnlyWhileClosedAndDropsWhenOpened) {
   EXPECT_LT(w.state().objects[0].position.z(), 0.05f);  // it fell
 }
 
+TEST(Grasp, PressingAHeldObjectIntoTheTableBreaksTheGrasp) {
+  Scene s = library().scene("goal", 1);
+  World w(s, 5);
+  Expert expert(5);
+  int n = 0;
+  while (w.state().grasped.empty() && n++ < 100) w.step(expert.act(w));
+  ASSERT_EQ(w.state().grasped, "red_cube");
+  bool broke = false;
+  for (int i = 0; i < 10 && !broke; ++i) {
+    w.step({0, 0, -1, 0, 0, 0, 1});  // keep closing, push down
+    broke = w.state().grasped.empty();
+  }
+  EXPECT_TRUE(broke) << "the helper constraint survived being pressed into the table";
+}
+
 class ExpertPerSuite : public ::testing::TestWithParam<std::string> {};
 
 TEST_P(ExpertPerSuite, SolvesOneTaskOfEveryShift) {
