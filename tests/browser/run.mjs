@@ -108,6 +108,21 @@ test('the alert list updates live when an alert is published', async () => {
   await page.close();
 });
 
+test('an episode page not yet in the database follows it live', async () => {
+  await feed.catch(() => {});
+  const page = await context.newPage();
+  await page.goto(base + '/episode.html?id=robot-2-synthetic-1');
+  await page.locator('body[data-ready="1"]').waitFor();
+  await page.locator('#live-note').waitFor();
+  await until('the live connection', () => page.locator('#live-text', { hasText: 'live' }).count());
+  const before = await pixelsNear(page, '#chart-u canvas', ORANGE);
+  feed = run(bin.qualm, ['feed', '--domain', domain, '--robots', '3', '--episodes', '1', '--queries', '40', '--rate', '50', '--seed', '12', '--quiet']);
+  feed.catch(() => {});
+  await until('the live curve', async () => (await pixelsNear(page, '#chart-u canvas', ORANGE)) > before + 200, 30000);
+  await page.screenshot({ path: path.join(shots, 'episode-live.png') });
+  await page.close();
+});
+
 test('filtering episodes works', async () => {
   const page = await context.newPage();
   await page.goto(base + '/episodes.html');
@@ -181,7 +196,8 @@ async function main() {
   const dash = start('qualm-dashboard', bin.dashboard, ['--db', db, '--port', '0', '--domain', domain]);
   const port = await until('the dashboard to listen', () => (dash.output().match(/http:\/\/127\.0\.0\.1:(\d+)\//) || [])[1], 15000);
   base = `http://127.0.0.1:${port}`;
-  start('qualm-uncertainty', bin.uncertainty, ['--domain', domain, '--threshold-perturbation', '0.002', '--threshold-sampling', '0.002']);
+  const scorer = start('qualm-uncertainty', bin.uncertainty, ['--domain', domain, '--threshold-perturbation', '0.002', '--threshold-sampling', '0.002']);
+  await until('qualm-uncertainty to serve', () => scorer.output().includes('serving'), 15000);
   const browser = await launch();
   context = browser.context;
   let failed = 0;

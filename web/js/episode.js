@@ -1,4 +1,4 @@
-import { header, api, esc, fmtScore, fmtTime, suiteTags, outcomeBadge, color, showError } from './common.js';
+import { header, api, live, esc, fmtScore, fmtTime, suiteTags, outcomeBadge, color, showError, ApiError } from './common.js';
 import { uPlot, baseOptions, markerPlugin } from './charts.js';
 
 header('episodes.html');
@@ -30,7 +30,8 @@ function title(d) {
   document.title = `${e.episode_id} · Qualm`;
   document.getElementById('title').innerHTML = `<h1><span class="mono" style="font-size:18px">${esc(e.episode_id)}</span>
     ${outcomeBadge(e.outcome)} ${e.alerted ? `<span class="badge alert">alert at step ${e.first_alert_step}</span>` : ''}</h1>
-    <p class="muted" style="margin:-8px 0 16px">“${esc(e.instruction)}”</p>`;
+    <p class="muted" style="margin:-8px 0 16px">${e.instruction ? `“${esc(e.instruction)}”` : ''}</p>
+    ${d.live_only ? '<p class="muted" id="live-note">Not in the database (yet): showing what DDS publishes about this episode.</p>' : ''}`;
 }
 
 function chartWidth(el) { return Math.max(320, el.clientWidth || el.parentElement.clientWidth - 32); }
@@ -50,12 +51,16 @@ function clickToSeek(u) {
   });
 }
 
-function uncertaintyChart() {
-  const el = document.getElementById('chart-u');
+function uncertaintyData() {
   const xs = steps.map((s) => s.step);
   const get = (m, k) => steps.map((s) => (s[m] && s[m][k] !== undefined ? s[m][k] : null));
-  const data = [xs, get('perturbation', 'U'), get('sampling', 'U'), get('perturbation', 'threshold'),
+  return [xs, get('perturbation', 'U'), get('sampling', 'U'), get('perturbation', 'threshold'),
     get('sampling', 'threshold'), get('perturbation', 'u'), get('sampling', 'u')];
+}
+
+function uncertaintyChart() {
+  const el = document.getElementById('chart-u');
+  const data = uncertaintyData();
   const opts = baseOptions(chartWidth(el), 300, {
     cursor: { sync: { key: 'episode' }, drag: { x: true, y: false } },
     scales: { x: { time: false } },
@@ -68,7 +73,7 @@ function uncertaintyChart() {
       { label: 'u perturbation', stroke: 'rgba(255,159,67,0.45)', width: 1, show: false, value: (u, v) => fmtScore(v) },
       { label: 'u sampling', stroke: 'rgba(79,195,247,0.45)', width: 1, show: false, value: (u, v) => fmtScore(v) },
     ],
-    axes: [{ ...baseOptions(0, 0).axes[0], label: 'step' }, { ...baseOptions(0, 0).axes[1], size: 60, values: (u, vals) => vals.map((v) => fmtScore(v, 3)) }],
+    axes: [{ ...baseOptions(0, 0).axes[0], label: 'step' }, { ...baseOptions(0, 0).axes[1], size: 60 }],
     plugins: [markerPlugin(markers)],
   });
   const u = new uPlot(opts, data, el);
@@ -151,11 +156,18 @@ function seek(step, moveSlider = true) {
 
 async function main() {
   if (!id) { showError(content, new Error('no episode id in the address (episode.html?id=...)')); return; }
+  let stored = true;
   try {
     detail = await api('episodes/' + encodeURIComponent(id));
   } catch (err) {
-    showError(content, err);
-    return;
+    if (!(err instanceof ApiError && err.status === 404)) { showError(content, err); return; }
+    // Not in the database (yet): follow it live if DDS speaks of it.
+    stored = false;
+    detail = {
+      live_only: true,
+      episode: { episode_id: id, robot_id: '', suite: '', shift: '', task: '—', outcome: 'running', instruction: '', max_steps: 0, queries: 0, length: 0 },
+      steps: [], alerts: [], model: null, frames: { cameras: [], steps: [], url: '' },
+    };
   }
   steps = detail.steps;
   title(detail);
@@ -167,7 +179,48 @@ async function main() {
   window.addEventListener('resize', () => {
     for (const [c, el] of [[charts[0], 'chart-u'], [charts[1], 'chart-a']]) if (c) c.setSize({ width: chartWidth(document.getElementById(el)), height: c.height });
   });
+  if (detail.episode.outcome === 'running') follow(stored);
   document.body.dataset.ready = '1';
+}
+
+// Appends the live scores of a running episode to the chart (from /api/events).
+function follow(stored) {
+  let queued = false;
+  const redraw = () => {
+    if (queued) return;
+    queued = true;
+    requestAnimationFrame(() => {
+      queued = false;
+      charts[0].setData(uncertaintyData());
+      if (!frameSteps.length && steps.length) {
+        const scrub = document.getElementById('scrub');
+        scrub.max = steps.length - 1;
+      }
+    });
+  };
+  live({
+    uncertainty: (u) => {
+      if (u.episode_id !== id) return;
+      if (steps.length && u.step <= steps[steps.length - 1].step) return;  // already stored
+      steps.push({ step: u.step, query: u.query, perturbation: u.perturbation, sampling: u.sampling, nominal: [], action_dim: 0 });
+      if (!stored && !detail.episode.robot_id) { detail.episode.robot_id = u.robot_id; facts(detail); }
+      redraw();
+    },
+    alert: (a) => {
+      if (a.episode_id !== id) return;
+      detail.alerts.push(a);
+      detail.episode.alerted = true;
+      detail.episode.first_alert_step = detail.episode.first_alert_step ?? a.step;
+      title(detail); facts(detail);
+      redraw();
+    },
+    episode: (e) => {
+      if (e.episode_id !== id) return;
+      Object.assign(detail.episode, Object.fromEntries(Object.entries(e).filter(([k, v]) => v !== null && v !== '' && k !== 'phase' && k !== 'step')));
+      if (e.phase === 'start') detail.episode.outcome = 'running';
+      title(detail); facts(detail);
+    },
+  });
 }
 
 main();
