@@ -1,5 +1,7 @@
 #include "eval/runner.hpp"
 
+#include "model/layers.hpp"
+
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -15,6 +17,7 @@
 namespace qualm::eval {
 
 void use_one_thread_per_query() {
+  model::set_threads(1);
 #ifdef _OPENMP
   omp_set_num_threads(1);
 #endif

@@ -210,6 +210,7 @@ TEST(UncertaintyServiceDds, MalformedMessagesAreCountedAndDoNotDisturbTheOtherRo
   constexpr int kDomain = 72;
   uncertainty::ServiceConfig config;
   config.status_period = 100ms;
+  config.tracker.hold_unknown = 200ms;
   ServiceFixture service(kDomain, config);
   Peer peer(kDomain);
   ASSERT_TRUE(peer.ready());

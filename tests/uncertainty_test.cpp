@@ -61,7 +61,9 @@ TEST(Tracker, EarlyScoreAndFirstAlertStepMatchTheMonitor) {
   TrackerConfig config;
   config.perturbation_threshold = 0.5;
   UncertaintyTracker tracker(config);
-  ASSERT_FALSE(tracker.on_episode_event(event("r", "e", topics::EPISODE_START, 20)));
+  std::optional<DropReason> refused;
+  tracker.on_episode_event(event("r", "e", topics::EPISODE_START, 20), &refused);
+  ASSERT_FALSE(refused);
   std::mt19937_64 rng(1);
   uq::EpisodeMonitor reference({5, 20, 0.7, 0.5});
   int alerts = 0;
@@ -128,7 +130,9 @@ TEST(Tracker, DropsAreCountedByReasonAndChangeNothingElse) {
   zero_k.samples(0);
   EXPECT_EQ(tracker.on_policy_output(zero_k).dropped, DropReason::kSizeMismatch);
   auto malformed = event("", "e", topics::EPISODE_START);
-  EXPECT_EQ(tracker.on_episode_event(malformed), DropReason::kMalformedEvent);
+  std::optional<DropReason> refused;
+  tracker.on_episode_event(malformed, &refused);
+  EXPECT_EQ(refused, DropReason::kMalformedEvent);
   EXPECT_EQ(tracker.dropped_total(), 5u);
 
   // The episode's state is untouched: the next good query continues the same window.
@@ -136,6 +140,29 @@ TEST(Tracker, DropsAreCountedByReasonAndChangeNothingElse) {
   ASSERT_TRUE(next.uncertainty);
   EXPECT_EQ(next.uncertainty->query(), 1u);
   EXPECT_DOUBLE_EQ(next.uncertainty->perturbation().window(), window / 2);
+}
+
+TEST(Tracker, OutputsThatOvertakeTheirStartAreHeldThenScoredInOrder) {
+  TrackerConfig config;
+  config.hold_unknown = std::chrono::milliseconds(0);  // expire_held() drops at once
+  UncertaintyTracker tracker(config);
+  std::mt19937_64 rng(6);
+  std::vector<topics::PolicyOutput> early;
+  for (int q : {1, 0, 2})
+    early.push_back(output("r", "e", std::uint32_t(4 * q), 3, 0.1f, true, rng));
+  for (const auto& o : early) EXPECT_TRUE(tracker.on_policy_output(o).held);
+  EXPECT_TRUE(tracker.on_policy_output(output("r", "other", 0, 3, 0.1f, true, rng)).held);
+  const auto replayed = tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  ASSERT_EQ(replayed.size(), 3u);
+  for (int q = 0; q < 3; ++q) {
+    ASSERT_TRUE(replayed[q].uncertainty);
+    EXPECT_EQ(replayed[q].uncertainty->step(), std::uint32_t(4 * q));
+    EXPECT_EQ(replayed[q].uncertainty->query(), std::uint32_t(q));
+  }
+  EXPECT_EQ(tracker.received(), 5u);  // each output counted once, the event once
+  EXPECT_EQ(tracker.dropped_total(), 0u);
+  tracker.expire_held();  // "other" never started
+  EXPECT_EQ(tracker.dropped(DropReason::kUnknownEpisode), 1u);
 }
 
 TEST(Calibration, RoundTripsAndSelectsByMethodKSigmaAlpha) {

@@ -5,6 +5,7 @@
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
 #include <fastdds/dds/subscriber/qos/DataReaderQos.hpp>
 
+#include <chrono>
 #include <cstdlib>
 #include <filesystem>
 #include <mutex>
@@ -94,6 +95,15 @@ Participant::Participant(const ParticipantOptions& options)
 
 Participant::~Participant() {
   if (!participant_) return;
+  const auto deadline = std::chrono::steady_clock::now() + std::chrono::seconds(2);
+  for (auto* writer : writers_) {
+    const auto left = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                          deadline - std::chrono::steady_clock::now())
+                          .count();
+    if (left <= 0) break;
+    writer->wait_for_acknowledgments(
+        eprosima::fastrtps::Duration_t(int32_t(left / 1000000000), uint32_t(left % 1000000000)));
+  }
   if (participant_->delete_contained_entities() != ReturnCode::RETCODE_OK) {
     spdlog::warn("dds: delete_contained_entities failed on domain {}", domain_id_);
   }
@@ -131,6 +141,7 @@ fdds::DataWriter* Participant::create_writer(fdds::Topic* topic, const std::stri
     throw std::runtime_error("cannot create a DDS writer on " + topic->get_name() +
                              " with profile " + profile);
   }
+  writers_.push_back(writer);
   return writer;
 }
 

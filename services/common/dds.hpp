@@ -19,6 +19,7 @@
 #include <fastdds/dds/subscriber/Subscriber.hpp>
 #include <fastdds/dds/topic/Topic.hpp>
 
+#include <chrono>
 #include <optional>
 #include <string>
 #include <vector>
@@ -50,6 +51,15 @@ class Writer {
   /// Publishes `sample`. Returns false (and the caller decides what to count or log)
   /// when Fast DDS refuses it, e.g. when a reliable history stays full too long.
   bool write(const T& sample) { return writer_ && writer_->write(const_cast<T*>(&sample)); }
+
+  /// Blocks until every matched reliable reader acknowledged what was written, or the
+  /// timeout passes; false on timeout.
+  bool wait_for_acknowledgments(std::chrono::milliseconds timeout) const {
+    const auto ns = std::chrono::nanoseconds(timeout).count();
+    return writer_ && writer_->wait_for_acknowledgments(eprosima::fastrtps::Duration_t(
+                          std::int32_t(ns / 1000000000), std::uint32_t(ns % 1000000000))) ==
+                          eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK;
+  }
 
   /// Number of readers currently matched (discovery has completed with them).
   int matched_readers() const;
@@ -91,6 +101,8 @@ class Participant {
  public:
   /// Loads the QoS file (once per process per path) and joins `options.domain_id`.
   explicit Participant(const ParticipantOptions& options);
+  /// Gives each writer up to 2 s to have its samples acknowledged (so an episode's end
+  /// event is not lost when a robot exits right after it), then deletes every entity.
   ~Participant();
   Participant(const Participant&) = delete;
   Participant& operator=(const Participant&) = delete;
@@ -133,6 +145,7 @@ class Participant {
   eprosima::fastdds::dds::DomainParticipant* participant_ = nullptr;
   eprosima::fastdds::dds::Publisher* publisher_ = nullptr;
   eprosima::fastdds::dds::Subscriber* subscriber_ = nullptr;
+  std::vector<eprosima::fastdds::dds::DataWriter*> writers_;
 };
 
 template <typename T>

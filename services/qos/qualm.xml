@@ -37,6 +37,13 @@
         <reliability><kind>RELIABLE</kind></reliability>
         <durability><kind>VOLATILE</kind></durability>
       </qos>
+      <times>
+        <!-- Fast DDS repairs a sample that a late-matched reader missed at the next
+             heartbeat (default every 3 s); 100 ms keeps a fresh episode's start event
+             from arriving seconds after its first policy outputs. -->
+        <initialHeartbeatDelay><sec>0</sec><nanosec>10000000</nanosec></initialHeartbeatDelay>
+        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+      </times>
       <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
     </data_writer>
     <data_reader profile_name="qualm.stream.reader">
@@ -70,6 +77,13 @@
         <reliability><kind>RELIABLE</kind></reliability>
         <durability><kind>TRANSIENT_LOCAL</kind></durability>
       </qos>
+      <times>
+        <!-- Fast DDS repairs a sample that a late-matched reader missed at the next
+             heartbeat (default every 3 s); 100 ms keeps a fresh episode's start event
+             from arriving seconds after its first policy outputs. -->
+        <initialHeartbeatDelay><sec>0</sec><nanosec>10000000</nanosec></initialHeartbeatDelay>
+        <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+      </times>
       <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
     </data_writer>
     <data_reader profile_name="qualm.state.reader">

@@ -12,22 +12,30 @@ UncertaintyService::UncertaintyService(dds::Participant& participant, ServiceCon
       uncertainty_(participant.make_writer<topics::Uncertainty>()),
       alerts_(participant.make_writer<topics::FailureAlert>()),
       status_(participant.make_writer<topics::ServiceStatus>()) {
-  dispatcher_.on<topics::EpisodeEvent>(
-      events_, [this](topics::EpisodeEvent& e) { tracker_.on_episode_event(e); });
+  dispatcher_.on<topics::EpisodeEvent>(events_, [this](topics::EpisodeEvent& e) {
+    for (const auto& out : tracker_.on_episode_event(e)) publish(out);
+  });
   dispatcher_.on<topics::PolicyOutput>(outputs_, [this](topics::PolicyOutput& o) {
     // Events first: a start published just before this output may sit unread in the
-    // other reader, and reading it now keeps the output from looking orphaned.
-    for (auto& e : events_.take()) tracker_.on_episode_event(e);
-    TrackerOutput out = tracker_.on_policy_output(o);
-    if (out.uncertainty && !uncertainty_.write(*out.uncertainty)) ++write_failures_;
-    for (const auto& alert : out.alerts) {
-      spdlog::info("ALERT robot={} episode={} step={} method={} U={:.6g} > delta={:.6g}",
-                   alert.robot_id(), alert.episode_id(), alert.step(), alert.method(),
-                   alert.score(), alert.threshold());
-      if (!alerts_.write(alert)) ++write_failures_;
+    // other reader.
+    for (auto& e : events_.take()) {
+      for (const auto& out : tracker_.on_episode_event(e)) publish(out);
     }
+    publish(tracker_.on_policy_output(o));
   });
   dispatcher_.every(config_.status_period, [this] { publish_status(); });
+  // Outputs held for a start event that never came are dropped (and counted) here.
+  dispatcher_.every(std::chrono::milliseconds(100), [this] { tracker_.expire_held(); });
+}
+
+void UncertaintyService::publish(const TrackerOutput& out) {
+  if (out.uncertainty && !uncertainty_.write(*out.uncertainty)) ++write_failures_;
+  for (const auto& alert : out.alerts) {
+    spdlog::info("ALERT robot={} episode={} step={} method={} U={:.6g} > delta={:.6g}",
+                 alert.robot_id(), alert.episode_id(), alert.step(), alert.method(), alert.score(),
+                 alert.threshold());
+    if (!alerts_.write(alert)) ++write_failures_;
+  }
 }
 
 void UncertaintyService::publish_status() {

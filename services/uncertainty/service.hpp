@@ -28,6 +28,7 @@ class UncertaintyService {
   void stop() { dispatcher_.stop(); }
 
  private:
+  void publish(const TrackerOutput& out);
   void publish_status();
 
   ServiceConfig config_;

@@ -2,6 +2,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <numeric>
@@ -73,30 +74,75 @@ void UncertaintyTracker::count_drop(const std::string& robot, DropReason reason,
   }
 }
 
-std::optional<DropReason> UncertaintyTracker::on_episode_event(const topics::EpisodeEvent& e) {
+std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
+    const topics::EpisodeEvent& e, std::optional<DropReason>* dropped) {
   ++received_;
+  std::vector<TrackerOutput> replayed;
+  auto refuse = [&](DropReason reason, const std::string& detail) {
+    count_drop(e.robot_id(), reason, detail);
+    if (dropped) *dropped = reason;
+    return replayed;
+  };
   if (!dds::has_current_version(e)) {
-    count_drop(e.robot_id(), DropReason::kVersionMismatch,
-               "topic version " + std::to_string(e.version()) + ", expected " +
-                   std::to_string(topics::TOPIC_VERSION));
-    return DropReason::kVersionMismatch;
+    return refuse(DropReason::kVersionMismatch, "topic version " + std::to_string(e.version()) +
+                                                    ", expected " +
+                                                    std::to_string(topics::TOPIC_VERSION));
   }
   if (e.robot_id().empty() || e.episode_id().empty() ||
       (e.phase() == topics::EPISODE_START && e.max_steps() == 0)) {
-    count_drop(e.robot_id(), DropReason::kMalformedEvent,
-               "episode event without robot id, episode id or max steps");
-    return DropReason::kMalformedEvent;
+    return refuse(DropReason::kMalformedEvent,
+                  "episode event without robot id, episode id or max steps");
   }
+  auto& ended = ended_[e.robot_id()];
   if (e.phase() == topics::EPISODE_START) {
+    if (std::find(ended.begin(), ended.end(), e.episode_id()) != ended.end()) return replayed;
     Episode episode;
     episode.episode_id = e.episode_id();
     episode.max_steps = int(e.max_steps());
     robots_[e.robot_id()] = std::move(episode);
+    // Score what arrived before the start, in step order; other episodes' early outputs
+    // stay held until they expire.
+    auto& held = held_[e.robot_id()];
+    std::stable_sort(held.begin(), held.end(), [](const Held& a, const Held& b) {
+      return a.output.step() < b.output.step();
+    });
+    for (auto it = held.begin(); it != held.end();) {
+      if (it->output.episode_id() == e.episode_id()) {
+        replayed.push_back(on_policy_output(it->output));
+        --received_;  // counted once, when it first arrived
+        it = held.erase(it);
+      } else {
+        ++it;
+      }
+    }
   } else {
     auto it = robots_.find(e.robot_id());
     if (it != robots_.end() && it->second.episode_id == e.episode_id()) robots_.erase(it);
+    ended.push_back(e.episode_id());
+    if (ended.size() > 16) ended.pop_front();
+    auto& held = held_[e.robot_id()];
+    for (auto h = held.begin(); h != held.end();) {
+      if (h->output.episode_id() == e.episode_id()) {
+        count_drop(e.robot_id(), DropReason::kUnknownEpisode,
+                   "episode '" + e.episode_id() + "' ended before it started");
+        h = held.erase(h);
+      } else {
+        ++h;
+      }
+    }
   }
-  return std::nullopt;
+  return replayed;
+}
+
+void UncertaintyTracker::expire_held() {
+  const auto now = std::chrono::steady_clock::now();
+  for (auto& [robot, held] : held_) {
+    while (!held.empty() && now - held.front().since > config_.hold_unknown) {
+      count_drop(robot, DropReason::kUnknownEpisode,
+                 "episode '" + held.front().output.episode_id() + "' has no start event");
+      held.pop_front();
+    }
+  }
 }
 
 std::optional<double> UncertaintyTracker::threshold_for(const std::string& method,
@@ -130,8 +176,9 @@ std::optional<DropReason> UncertaintyTracker::validate(const topics::PolicyOutpu
   if (!all_finite(o.nominal()) || !all_finite(o.perturbed()) || !all_finite(o.sampled())) {
     return DropReason::kNonFinite;
   }
-  if (!episode || episode->episode_id != o.episode_id()) return DropReason::kUnknownEpisode;
-  if (int(o.step()) <= episode->last_step) return DropReason::kStepNotIncreasing;
+  if (episode && episode->episode_id == o.episode_id() && int(o.step()) <= episode->last_step) {
+    return DropReason::kStepNotIncreasing;
+  }
   return std::nullopt;
 }
 
@@ -156,7 +203,6 @@ TrackerOutput UncertaintyTracker::on_policy_output(const topics::PolicyOutput& o
         detail = "NaN or Inf in a chunk";
         break;
       case DropReason::kUnknownEpisode:
-        detail = "episode '" + o.episode_id() + "' has no start event";
         break;
       case DropReason::kStepNotIncreasing:
         detail = "step " + std::to_string(o.step()) + " after step " +
@@ -169,7 +215,30 @@ TrackerOutput UncertaintyTracker::on_policy_output(const topics::PolicyOutput& o
     out.dropped = reason;
     return out;
   }
+  if (!episode || episode->episode_id != o.episode_id()) {
+    const auto& ended = ended_[o.robot_id()];
+    if (std::find(ended.begin(), ended.end(), o.episode_id()) != ended.end()) {
+      count_drop(o.robot_id(), DropReason::kUnknownEpisode,
+                 "episode '" + o.episode_id() + "' already ended");
+      out.dropped = DropReason::kUnknownEpisode;
+      return out;
+    }
+    auto& held = held_[o.robot_id()];
+    if (held.size() >= config_.max_held) {
+      count_drop(o.robot_id(), DropReason::kUnknownEpisode,
+                 "episode '" + held.front().output.episode_id() + "' has no start event");
+      held.pop_front();
+    }
+    held.push_back({o, std::chrono::steady_clock::now()});
+    out.held = true;
+    return out;
+  }
+  return score(o, *episode);
+}
 
+TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& ep) {
+  TrackerOutput out;
+  Episode* episode = &ep;
   if (!episode->methods) {
     uq::MonitorConfig base;
     base.window = config_.window;

@@ -2,6 +2,12 @@
 // one EpisodeMonitor per (robot, episode, method), fed by PolicyOutput samples and
 // bracketed by EpisodeEvent start/end.
 //
+// Outputs may overtake their episode's start event (different writers, and a reader that
+// matched late receives the start only at the writer's next heartbeat): an output of an
+// episode not yet started is held, up to `hold_unknown` and `max_held` per robot, and
+// scored when the start arrives; it is dropped as unknown_episode only when it expires,
+// or at once if its episode already ended.
+//
 // Bad input changes nothing else: a sample with the wrong topic version, chunk sizes
 // that disagree with K*H*d, NaN/Inf values, a step that does not increase, or an
 // unknown episode is counted by reason, logged once per (robot, reason), and dropped.
@@ -13,7 +19,9 @@
 #include "uq/uncertainty.hpp"
 
 #include <array>
+#include <chrono>
 #include <cstdint>
+#include <deque>
 #include <limits>
 #include <map>
 #include <optional>
@@ -43,23 +51,30 @@ struct TrackerConfig {
   // Explicit thresholds (from flags) win over the calibration file.
   std::optional<double> perturbation_threshold;
   std::optional<double> sampling_threshold;
+  std::chrono::milliseconds hold_unknown{2000};  // how long an early output waits for its start
+  std::size_t max_held = 64;                     // per robot
 };
 
 /// What one PolicyOutput produced.
 struct TrackerOutput {
-  std::optional<topics::Uncertainty> uncertainty;  // empty when dropped
+  std::optional<topics::Uncertainty> uncertainty;  // empty when dropped or held
   std::vector<topics::FailureAlert> alerts;        // at most one per method per episode
   std::optional<DropReason> dropped;
+  bool held = false;  // waiting for its episode's start event
 };
 
 class UncertaintyTracker {
  public:
   explicit UncertaintyTracker(TrackerConfig config);
 
-  /// Start: begins a new episode for the robot (replacing any unfinished one).
-  /// End: forgets it. Returns the drop reason if the event was refused.
-  std::optional<DropReason> on_episode_event(const topics::EpisodeEvent& event);
+  /// Start: begins a new episode for the robot (replacing any unfinished one) and scores
+  /// the outputs held for it, returned in step order. End: forgets it. `dropped` is set
+  /// if the event itself was refused.
+  std::vector<TrackerOutput> on_episode_event(const topics::EpisodeEvent& event,
+                                              std::optional<DropReason>* dropped = nullptr);
   TrackerOutput on_policy_output(const topics::PolicyOutput& output);
+  /// Drops held outputs older than hold_unknown (call periodically).
+  void expire_held();
 
   std::uint64_t received() const { return received_; }
   std::uint64_t published() const { return published_; }
@@ -89,7 +104,15 @@ class UncertaintyTracker {
   void count_drop(const std::string& robot, DropReason reason, const std::string& detail);
 
   TrackerConfig config_;
+  struct Held {
+    topics::PolicyOutput output;
+    std::chrono::steady_clock::time_point since;
+  };
+  TrackerOutput score(const topics::PolicyOutput& o, Episode& episode);
+
   std::map<std::string, Episode> robots_;
+  std::map<std::string, std::deque<Held>> held_;          // by robot
+  std::map<std::string, std::deque<std::string>> ended_;  // recently ended, by robot
   std::array<std::uint64_t, kDropReasonCount> drops_{};
   std::set<std::pair<std::string, int>> logged_;  // (robot, reason) already logged
   std::set<std::string> warned_uncalibrated_;     // "method K sigma" already warned

@@ -1,0 +1,87 @@
+// qualm-policy: serves a trained VLA to robots over DDS, with uncertainty samples.
+#include "services/policy/policy_service.hpp"
+
+#include "model/layers.hpp"
+
+#include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
+
+#include <atomic>
+#include <cstdio>
+#include <filesystem>
+#include <sstream>
+
+int main(int argc, char** argv) {
+  std::atomic<qualm::policy::PolicyService*> service{nullptr};
+  qualm::dds::StopOnSignals signals([&] {
+    if (auto* s = service.load()) s->stop();
+  });
+
+  CLI::App app{
+      "qualm-policy: answers each Observation with a PolicyOutput: the nominal action chunk,\n"
+      "K chunks under per-episode activation perturbations and K sampled chunks."};
+  std::string model_path = "models/flow.qvla", model_id, head, robots, robot_config, qos_file;
+  std::string log_level = "info";
+  std::optional<int> domain;
+  int threads = 1;
+  qualm::policy::PolicyConfig config;
+  auto& q = config.defaults.query;
+  app.add_option("--model", model_path, "weights file")->capture_default_str();
+  app.add_option("--model-id", model_id, "id in PolicyOutput (default: the file's stem)");
+  app.add_option("--head", head, "flow | l1 (default: flow when the model has it)");
+  app.add_option("--K", q.K, "perturbed (and sampled) chunks per query")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 64));
+  app.add_option("--sigma", q.sigma, "std of the activation noise at the perturbation sites")
+      ->capture_default_str();
+  app.add_option("--site-begin", q.site_begin, "first perturbed backbone layer")
+      ->capture_default_str();
+  app.add_option("--site-end", q.site_end,
+                 "one past the last perturbed layer (-1: through the last)")
+      ->capture_default_str();
+  app.add_flag("!--no-sampling", q.sampling, "skip the K sampled chunks (flow head)");
+  app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)");
+  app.add_option("--robot-config", robot_config,
+                 "per-robot settings JSON (see deploy/robot-config.json)")
+      ->check(CLI::ExistingFile);
+  app.add_option("--threads", threads, "model threads per query")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 64));
+  app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
+  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  try {
+    spdlog::set_level(spdlog::level::from_str(log_level));
+    qualm::model::set_threads(threads);
+    const auto weights = qualm::model::Weights::load(model_path);
+    q.head =
+        qualm::model::parse_head(head.empty() ? (weights.config.flow_head ? "flow" : "l1") : head);
+    if (q.head == qualm::model::Head::l1) q.sampling = false;
+    config.model_id =
+        model_id.empty() ? std::filesystem::path(model_path).stem().string() : model_id;
+    if (!robot_config.empty()) qualm::policy::load_robot_config(robot_config, config);
+    std::stringstream list(robots);
+    for (std::string r; std::getline(list, r, ',');) {
+      if (!r.empty()) config.robots.insert(r);
+    }
+    qualm::dds::ParticipantOptions options;
+    options.domain_id = qualm::dds::resolve_domain_id(domain);
+    options.qos_file = qos_file;
+    options.name = "qualm-policy";
+    qualm::dds::Participant participant(options);
+    qualm::policy::PolicyService s(participant, weights, config);
+    service = &s;
+    if (signals.received()) s.stop();
+    spdlog::info("qualm-policy: {} ({} head, K={}, sigma={}) on domain {}", config.model_id,
+                 qualm::model::head_name(q.head), q.K, q.sigma, options.domain_id);
+    s.run();
+    service = nullptr;
+    spdlog::info("qualm-policy: stopped after {} queries", s.answered());
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "qualm-policy: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}

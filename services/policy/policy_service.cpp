@@ -1,0 +1,167 @@
+#include "services/policy/policy_service.hpp"
+
+#include <spdlog/spdlog.h>
+#include <nlohmann/json.hpp>
+
+#include <chrono>
+#include <fstream>
+#include <stdexcept>
+
+namespace qualm::policy {
+
+namespace {
+
+void apply(const nlohmann::json& j, RobotPolicyConfig& c, const std::string& path,
+           const std::string& where) {
+  if (!j.is_object()) throw std::runtime_error(path + ": " + where + ": must be an object");
+  try {
+    if (j.contains("head")) c.query.head = model::parse_head(j.at("head").get<std::string>());
+    if (j.contains("K")) c.query.K = j.at("K").get<int>();
+    if (j.contains("sigma")) c.query.sigma = j.at("sigma").get<float>();
+    if (j.contains("site_begin")) c.query.site_begin = j.at("site_begin").get<int>();
+    if (j.contains("site_end")) c.query.site_end = j.at("site_end").get<int>();
+    if (j.contains("sampling")) c.query.sampling = j.at("sampling").get<bool>();
+  } catch (const std::exception& e) {
+    throw std::runtime_error(path + ": " + where + ": " + e.what());
+  }
+  if (c.query.K < 1) throw std::runtime_error(path + ": " + where + ".K: must be >= 1");
+  if (c.query.sigma < 0) throw std::runtime_error(path + ": " + where + ".sigma: must be >= 0");
+}
+
+}  // namespace
+
+void load_robot_config(const std::string& path, PolicyConfig& config) {
+  std::ifstream in(path);
+  if (!in) throw std::runtime_error(path + ": cannot be opened");
+  nlohmann::json j;
+  try {
+    j = nlohmann::json::parse(in);
+  } catch (const std::exception& e) {
+    throw std::runtime_error(path + ": not valid JSON (" + e.what() + ")");
+  }
+  if (j.contains("defaults")) apply(j.at("defaults"), config.defaults, path, "defaults");
+  if (j.contains("robots")) {
+    if (!j.at("robots").is_object()) throw std::runtime_error(path + ": robots: must be an object");
+    for (const auto& [robot, value] : j.at("robots").items()) {
+      RobotPolicyConfig c = config.defaults;
+      apply(value, c, path, "robots." + robot);
+      config.per_robot[robot] = c;
+    }
+  }
+}
+
+PolicyService::PolicyService(dds::Participant& participant, const model::Weights& weights,
+                             PolicyConfig config)
+    : weights_(weights),
+      config_(std::move(config)),
+      events_(participant.make_reader<topics::EpisodeEvent>()),
+      observations_(participant.make_reader<topics::Observation>()),
+      outputs_(participant.make_writer<topics::PolicyOutput>()) {
+  // Fail at start-up, not at the first episode, if a robot's settings cannot work.
+  model::InferenceState(weights_, config_.defaults.query, 0);
+  for (const auto& [robot, c] : config_.per_robot) model::InferenceState(weights_, c.query, 0);
+  dispatcher_.on<topics::EpisodeEvent>(events_, [this](auto& e) { on_event(e); });
+  dispatcher_.on<topics::Observation>(observations_, [this](auto& o) { on_observation(o); });
+  dispatcher_.every(std::chrono::seconds(10), [this] {
+    std::string drops;
+    for (const auto& [reason, n] : drops_) drops += " " + reason + "=" + std::to_string(n);
+    spdlog::info("policy: answered={} robots={}{}", answered_, robots_.size(),
+                 drops.empty() ? "" : " dropped:" + drops);
+  });
+}
+
+void PolicyService::run() { dispatcher_.run(); }
+
+const RobotPolicyConfig& PolicyService::config_for(const std::string& robot) const {
+  auto it = config_.per_robot.find(robot);
+  return it == config_.per_robot.end() ? config_.defaults : it->second;
+}
+
+void PolicyService::drop(const std::string& robot, const std::string& reason,
+                         const std::string& detail) {
+  ++drops_[reason];
+  if (logged_.insert({robot, reason}).second) {
+    spdlog::warn(
+        "policy: dropping observation from robot '{}': {} ({}) (logged once per robot and reason)",
+        robot, reason, detail);
+  }
+}
+
+void PolicyService::on_event(const topics::EpisodeEvent& e) {
+  if (!config_.robots.empty() && !config_.robots.count(e.robot_id())) return;
+  if (!dds::has_current_version(e)) return drop(e.robot_id(), "version_mismatch", "episode event");
+  Robot& robot = robots_[e.robot_id()];
+  if (e.phase() == topics::EPISODE_START) {
+    robot.episode_id = e.episode_id();
+    // This episode's perturbation noise, from its seed: the same seed replays the same
+    // "nearby models".
+    if (robot.state) {
+      robot.state->reset(e.seed());
+    } else {
+      robot.state.emplace(weights_, config_for(e.robot_id()).query, e.seed());
+    }
+  } else if (robot.episode_id == e.episode_id()) {
+    robot.episode_id.clear();
+  }
+}
+
+void PolicyService::on_observation(const topics::Observation& o) {
+  if (!config_.robots.empty() && !config_.robots.count(o.robot_id())) return;
+  // Take pending episode events first, so a start sent just before this observation counts.
+  for (auto& e : events_.take()) on_event(e);
+  if (!dds::has_current_version(o)) return drop(o.robot_id(), "version_mismatch", "observation");
+  auto it = robots_.find(o.robot_id());
+  if (it == robots_.end() || !it->second.state || it->second.episode_id != o.episode_id()) {
+    return drop(o.robot_id(), "unknown_episode", "no start event for " + o.episode_id());
+  }
+  const int size = weights_.config.image_size;
+  const topics::Image* cams[2] = {nullptr, nullptr};
+  for (const auto& image : o.images()) {
+    if (image.camera() == "agentview") cams[0] = &image;
+    if (image.camera() == "wrist") cams[1] = &image;
+  }
+  for (const auto* image : cams) {
+    if (!image) return drop(o.robot_id(), "missing_camera", "needs agentview and wrist");
+    if (image->encoding() != "rgb8" || image->width() != size || image->height() != size ||
+        image->data().size() != std::size_t(size) * size * 3) {
+      return drop(o.robot_id(), "bad_image",
+                  "needs rgb8 " + std::to_string(size) + "x" + std::to_string(size) + ", got " +
+                      image->encoding() + " " + std::to_string(image->width()) + "x" +
+                      std::to_string(image->height()));
+    }
+  }
+  if (o.proprio().size() != 8) return drop(o.robot_id(), "bad_proprio", "needs 8 values");
+
+  model::Observation input;
+  input.agentview = cams[0]->data().data();
+  input.wrist = cams[1]->data().data();
+  input.image_size = size;
+  std::copy(o.proprio().begin(), o.proprio().end(), input.proprio.begin());
+  input.instruction = o.instruction();
+  const auto t0 = std::chrono::steady_clock::now();
+  model::query(weights_, *it->second.state, input, result_);
+  const double ms =
+      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+
+  const auto& q = it->second.state->config();
+  topics::PolicyOutput out;
+  out.robot_id(o.robot_id());
+  out.version(topics::TOPIC_VERSION);
+  out.episode_id(o.episode_id());
+  out.step(o.step());
+  out.stamp_ns(dds::now_ns());
+  out.model_id(config_.model_id);
+  out.head(model::head_name(q.head));
+  out.horizon(std::uint16_t(result_.H));
+  out.action_dim(std::uint16_t(result_.d));
+  out.samples(std::uint16_t(result_.K));
+  out.sigma(q.sigma);
+  out.nominal(result_.nominal);
+  out.perturbed(result_.perturbed);
+  out.sampled(result_.sampled);
+  out.inference_ms(ms);
+  if (!outputs_.write(out)) spdlog::warn("policy: DDS refused a PolicyOutput for {}", o.robot_id());
+  ++answered_;
+}
+
+}  // namespace qualm::policy

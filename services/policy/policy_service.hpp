@@ -1,0 +1,69 @@
+// qualm-policy as a class: one loaded model (constant Weights) serving one or more robots,
+// each with its own InferenceState (per-episode perturbation noise, drawn at the
+// EpisodeEvent start from the episode's seed). Each Observation is answered with one
+// PolicyOutput: the nominal chunk, K perturbed chunks and (flow head) K sampled chunks,
+// and the inference time.
+//
+// Bad input is counted and dropped (wrong topic version, an observation without a start
+// event, images of the wrong size or encoding), logged once per robot and reason.
+// Thread-safety: run() on one thread; stop() from any thread. Weights must outlive it.
+#pragma once
+
+#include "model/vla.hpp"
+#include "services/common/dispatcher.hpp"
+
+#include <map>
+#include <optional>
+#include <set>
+#include <string>
+#include <vector>
+
+namespace qualm::policy {
+
+struct RobotPolicyConfig {
+  model::QueryConfig query;  // head, K, sigma, site range, sampling
+};
+
+struct PolicyConfig {
+  std::string model_id = "model";
+  RobotPolicyConfig defaults;
+  std::map<std::string, RobotPolicyConfig> per_robot;  // overrides by robot id
+  std::set<std::string> robots;                        // serve only these (empty: every robot)
+};
+
+/// Reads a per-robot config file: {"defaults": {...}, "robots": {"robot-1": {...}}} where
+/// each object may set "head", "K", "sigma", "site_begin", "site_end", "sampling".
+/// Throws std::runtime_error naming the file, field and reason.
+void load_robot_config(const std::string& path, PolicyConfig& config);
+
+class PolicyService {
+ public:
+  PolicyService(dds::Participant& participant, const model::Weights& weights, PolicyConfig config);
+  void run();
+  void stop() { dispatcher_.stop(); }
+  std::uint64_t answered() const { return answered_; }
+
+ private:
+  struct Robot {
+    std::string episode_id;
+    std::optional<model::InferenceState> state;
+  };
+  void on_event(const topics::EpisodeEvent& e);
+  void on_observation(const topics::Observation& o);
+  void drop(const std::string& robot, const std::string& reason, const std::string& detail);
+  const RobotPolicyConfig& config_for(const std::string& robot) const;
+
+  const model::Weights& weights_;
+  PolicyConfig config_;
+  dds::Reader<topics::EpisodeEvent> events_;
+  dds::Reader<topics::Observation> observations_;
+  dds::Writer<topics::PolicyOutput> outputs_;
+  dds::Dispatcher dispatcher_;
+  std::map<std::string, Robot> robots_;
+  std::map<std::string, std::uint64_t> drops_;
+  std::set<std::pair<std::string, std::string>> logged_;
+  std::uint64_t answered_ = 0;
+  model::QueryResult result_;
+};
+
+}  // namespace qualm::policy

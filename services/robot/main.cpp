@@ -1,0 +1,91 @@
+// qualm-robot: a simulated robot that asks the policy service for actions over DDS.
+#include "services/common/dispatcher.hpp"
+#include "services/robot/robot_service.hpp"
+
+#include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
+
+#include <atomic>
+#include <cstdio>
+#include <sstream>
+
+int main(int argc, char** argv) {
+  std::atomic<qualm::robot::RobotService*> service{nullptr};
+  qualm::dds::StopOnSignals signals([&] {
+    if (auto* s = service.load()) s->stop();
+  });
+
+  CLI::App app{
+      "qualm-robot: drives a simulated robot through a schedule of (suite, shift, task, seed)\n"
+      "episodes, publishing EpisodeEvents and Observations and executing the policy's chunks."};
+  qualm::robot::RobotConfig config;
+  std::string suites = "goal", schedule_file, scenes, qos_file, log_level = "info";
+  int episodes = 3, timeout_ms = 5000;
+  std::uint64_t first_seed = 3'000'000;
+  std::optional<int> domain;
+  app.add_option("--robot-id", config.robot_id, "this robot's id (the DDS key)")
+      ->capture_default_str();
+  app.add_option("--suites", suites, "comma-separated suites, e.g. goal,goal-env")
+      ->capture_default_str();
+  app.add_option("--episodes", episodes, "episodes per suite (tasks cycled)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_option("--first-seed", first_seed, "seed of the first episode of each suite")
+      ->capture_default_str();
+  app.add_option("--schedule", schedule_file,
+                 "JSON list of {suite, task, seed} (instead of --suites)")
+      ->check(CLI::ExistingFile);
+  app.add_flag("--loop", config.loop, "repeat the schedule until stopped");
+  app.add_option("--open-loop", config.open_loop, "actions executed per policy answer (of H = 8)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 64));
+  app.add_flag("--realtime", config.realtime, "control at 20 Hz instead of lock-step");
+  app.add_option("--timeout-ms", timeout_ms,
+                 "abort the episode when the policy does not answer in time")
+      ->capture_default_str();
+  app.add_option("--image-size", config.image_size, "camera image side, pixels")
+      ->capture_default_str();
+  app.add_option("--model-id", config.model_id, "model id recorded in episode events");
+  app.add_option("--scenes", scenes,
+                 "scene directory (default: $QUALM_SOURCE_DIR/scenes or ./scenes)");
+  app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
+  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  CLI11_PARSE(app, argc, argv);
+
+  try {
+    spdlog::set_level(spdlog::level::from_str(log_level));
+    config.answer_timeout = std::chrono::milliseconds(timeout_ms);
+    qualm::sim::SceneLibrary library(scenes.empty() ? qualm::sim::default_scene_directory()
+                                                    : scenes);
+    if (!schedule_file.empty()) {
+      config.schedule = qualm::robot::load_schedule(schedule_file);
+    } else {
+      std::vector<std::string> list;
+      std::stringstream in(suites);
+      for (std::string s; std::getline(in, s, ',');) {
+        if (!s.empty()) list.push_back(s);
+      }
+      config.schedule = qualm::robot::make_schedule(library, list, episodes, first_seed);
+    }
+    qualm::dds::ParticipantOptions options;
+    options.domain_id = qualm::dds::resolve_domain_id(domain);
+    options.qos_file = qos_file;
+    options.name = "qualm-robot/" + config.robot_id;
+    qualm::dds::Participant participant(options);
+    qualm::robot::RobotService s(participant, library, config);
+    service = &s;
+    if (signals.received()) s.stop();
+    spdlog::info("qualm-robot {}: {} episodes{} on domain {}", config.robot_id,
+                 config.schedule.size(), config.loop ? " (looping)" : "", options.domain_id);
+    const auto done = s.run();
+    service = nullptr;
+    int ok = 0;
+    for (const auto& e : done) ok += e.outcome == qualm::topics::OUTCOME_SUCCESS;
+    spdlog::info("qualm-robot {}: {} of {} episodes succeeded", config.robot_id, ok, done.size());
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "qualm-robot: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}

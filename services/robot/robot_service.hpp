@@ -1,0 +1,77 @@
+// qualm-robot as a class: one simulated robot working through a schedule of (suite,
+// task, seed) episodes. Per episode it publishes an EpisodeEvent start, then at every
+// query step an Observation (both cameras as rgb8, proprio, instruction), waits for the
+// PolicyOutput of that step and executes the first `open_loop` actions of its nominal
+// chunk; at the end an EpisodeEvent with the outcome (success, failure, or aborted with
+// the reason when no answer came within the timeout or the robot was stopped).
+// Lock-step by default (as fast as the policy answers); real time (20 Hz) on request.
+// Thread-safety: run() on one thread; stop() from any thread.
+#pragma once
+
+#include "services/common/dds.hpp"
+#include "sim/episode.hpp"
+#include "sim/scene.hpp"
+
+#include <atomic>
+#include <chrono>
+#include <functional>
+#include <string>
+#include <vector>
+
+namespace qualm::robot {
+
+struct EpisodePlan {
+  std::string suite;  // e.g. "goal-env"
+  int task = 0;
+  std::uint64_t seed = 0;
+};
+
+/// `episodes` plans per suite, tasks cycled, seeds from `first_seed` up.
+std::vector<EpisodePlan> make_schedule(const sim::SceneLibrary& library,
+                                       const std::vector<std::string>& suites, int episodes,
+                                       std::uint64_t first_seed);
+/// A schedule file: [{"suite": "goal-env", "task": 2, "seed": 7}, ...]. Throws
+/// std::runtime_error naming the file, the entry and the field.
+std::vector<EpisodePlan> load_schedule(const std::string& path);
+
+struct RobotConfig {
+  std::string robot_id = "robot-1";
+  std::vector<EpisodePlan> schedule;
+  bool loop = false;      // start the schedule over when it ends
+  int open_loop = 4;      // actions executed per policy answer
+  bool realtime = false;  // 20 Hz control instead of lock-step
+  std::chrono::milliseconds answer_timeout{5000};
+  std::chrono::milliseconds discovery_timeout{20000};
+  int image_size = 64;
+  std::string model_id;  // recorded in EpisodeEvent (informational)
+};
+
+struct EpisodeSummary {
+  std::string episode_id;
+  EpisodePlan plan;
+  topics::Outcome outcome = topics::OUTCOME_NONE;
+  int length = 0;
+  std::string reason;
+};
+
+class RobotService {
+ public:
+  RobotService(dds::Participant& participant, const sim::SceneLibrary& library, RobotConfig config);
+  /// Runs the schedule (forever with `loop`) until done or stop(). Returns the episodes.
+  std::vector<EpisodeSummary> run(const std::function<void(const EpisodeSummary&)>& on_end = {});
+  void stop() { stopping_ = true; }
+
+ private:
+  EpisodeSummary run_episode(const EpisodePlan& plan, int index);
+  bool wait_for_peers();
+  void publish_event(const EpisodeSummary& s, const sim::Episode& ep, topics::EpisodePhase phase);
+
+  const sim::SceneLibrary& library_;
+  RobotConfig config_;
+  dds::Writer<topics::EpisodeEvent> events_;
+  dds::Writer<topics::Observation> observations_;
+  dds::Reader<topics::PolicyOutput> outputs_;
+  std::atomic<bool> stopping_{false};
+};
+
+}  // namespace qualm::robot
