@@ -197,9 +197,11 @@ std::vector<EpisodeSummary> RobotService::run(
   }
   std::this_thread::sleep_for(200ms);  // let the remaining readers (storage, uncertainty) match too
   int index = 0;
+  std::uint64_t pass = 0;
   do {
-    for (const auto& plan : config_.schedule) {
+    for (EpisodePlan plan : config_.schedule) {
       if (stopping_) break;
+      plan.seed += pass * 10007;  // a looping robot meets new initial states each pass
       auto s = run_episode(plan, index++);
       spdlog::info("robot {}: {} {} task {} seed {}: {} after {} steps{}{}", config_.robot_id,
                    s.episode_id, plan.suite, plan.task, plan.seed, dds::outcome_name(s.outcome),
@@ -207,6 +209,7 @@ std::vector<EpisodeSummary> RobotService::run(
       if (on_end) on_end(s);
       done.push_back(std::move(s));
     }
+    ++pass;
   } while (config_.loop && !stopping_);
   return done;
 }

@@ -6,6 +6,7 @@
 
 #include <atomic>
 #include <cstdio>
+#include <sstream>
 
 int main(int argc, char** argv) {
   // First, before any thread exists, so every thread inherits the blocked signals.
@@ -44,6 +45,8 @@ int main(int argc, char** argv) {
                  "early cut as a fraction of the episode's max steps")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 1.0));
+  std::string robots;
+  app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)");
   app.add_option("--service-id", config.service_id, "id in ServiceStatus and logs")
       ->capture_default_str();
   app.add_option("--status-period", status_seconds,
@@ -59,6 +62,10 @@ int main(int argc, char** argv) {
       config.tracker.calibration = qualm::uncertainty::load_calibration(calibration_file);
     }
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
+    std::stringstream list(robots);
+    for (std::string r; std::getline(list, r, ',');) {
+      if (!r.empty()) config.robots.insert(r);
+    }
     qualm::dds::ParticipantOptions options;
     options.domain_id = qualm::dds::resolve_domain_id(domain);
     options.qos_file = qos_file;

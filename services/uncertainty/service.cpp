@@ -12,16 +12,19 @@ UncertaintyService::UncertaintyService(dds::Participant& participant, ServiceCon
       uncertainty_(participant.make_writer<topics::Uncertainty>()),
       alerts_(participant.make_writer<topics::FailureAlert>()),
       status_(participant.make_writer<topics::ServiceStatus>()) {
-  dispatcher_.on<topics::EpisodeEvent>(events_, [this](topics::EpisodeEvent& e) {
+  auto mine = [this](const std::string& robot) {
+    return config_.robots.empty() || config_.robots.count(robot) > 0;
+  };
+  auto on_event = [this, mine](const topics::EpisodeEvent& e) {
+    if (!mine(e.robot_id())) return;
     for (const auto& out : tracker_.on_episode_event(e)) publish(out);
-  });
-  dispatcher_.on<topics::PolicyOutput>(outputs_, [this](topics::PolicyOutput& o) {
+  };
+  dispatcher_.on<topics::EpisodeEvent>(events_, on_event);
+  dispatcher_.on<topics::PolicyOutput>(outputs_, [this, mine, on_event](topics::PolicyOutput& o) {
     // Events first: a start published just before this output may sit unread in the
     // other reader.
-    for (auto& e : events_.take()) {
-      for (const auto& out : tracker_.on_episode_event(e)) publish(out);
-    }
-    publish(tracker_.on_policy_output(o));
+    for (auto& e : events_.take()) on_event(e);
+    if (mine(o.robot_id())) publish(tracker_.on_policy_output(o));
   });
   dispatcher_.every(config_.status_period, [this] { publish_status(); });
   // Outputs held for a start event that never came are dropped (and counted) here.

@@ -9,6 +9,7 @@
 #include "services/uncertainty/tracker.hpp"
 
 #include <chrono>
+#include <set>
 #include <string>
 
 namespace qualm::uncertainty {
@@ -17,6 +18,7 @@ struct ServiceConfig {
   TrackerConfig tracker;
   std::string service_id = "uncertainty";
   std::chrono::milliseconds status_period{10000};  // ServiceStatus + one log line
+  std::set<std::string> robots;                    // serve only these robots (empty: every robot)
 };
 
 class UncertaintyService {
