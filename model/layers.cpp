@@ -120,7 +120,8 @@ void attention_forward(T* out, T* att, const T* q, const T* k, const T* v,
   const int ldq = s.ldq ? s.ldq : s.D, ldk = s.ldk ? s.ldk : s.D, ldv = s.ldv ? s.ldv : s.D;
   const T scale = T(1) / std::sqrt(T(hd));
   const int pairs = s.B * s.NH;
-#pragma omp parallel for schedule(static) num_threads(threads()) if (std::int64_t(pairs) * s.Tq * s.Tk * hd > 65536)
+#pragma omp parallel for schedule(static) \
+    num_threads(threads()) if (std::int64_t(pairs) * s.Tq * s.Tk * hd > 65536)
   for (int bh = 0; bh < pairs; ++bh) {
     const int b = bh / s.NH, h = bh % s.NH;
     const int m = s.kv_map ? s.kv_map[b] : b;
@@ -148,7 +149,8 @@ void attention_backward(T* dq, T* dk, T* dv, const T* dout, const T* att, const 
   const T scale = T(1) / std::sqrt(T(hd));
   // Heads write disjoint column slices of dq/dk/dv, so they run in parallel; batch
   // elements may share a memory sequence (kv_map) and therefore run in order.
-#pragma omp parallel for schedule(static) num_threads(threads()) if (std::int64_t(s.B) * s.Tq * s.Tk * s.D > 65536)
+#pragma omp parallel for schedule(static) \
+    num_threads(threads()) if (std::int64_t(s.B) * s.Tq * s.Tk * s.D > 65536)
   for (int h = 0; h < s.NH; ++h) {
     MatR<T> dP(s.Tq, s.Tk);
     for (int b = 0; b < s.B; ++b) {
@@ -253,8 +255,7 @@ void mlp_backward(T* din, const MlpGrads<T>& dp, const T* dout, const T* in, con
   const std::int64_t n = std::int64_t(N) * F;
   std::memset(dscratch, 0, sizeof(T) * n);
   linear_backward(dscratch, dp.w2, dp.b2, dout, g, p.w2, N, F, D);  // dscratch = dg
-  // dh = gelu'(h) ⊙ dg, computed in place: gelu_backward accumulates into its output, so
-  // route through a copy-free trick: dh = dg * gelu'(h) = gelu_backward(0, h, dg).
+  // dh = gelu'(h) ⊙ dg, in place (gelu_backward accumulates, this overwrites).
   {
     const T s = T(0.7978845608028654);
     Eigen::Map<const Eigen::Array<T, Eigen::Dynamic, 1>> x(h, n);

@@ -801,7 +801,6 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
 
 double query_flops(const ModelConfig& c, const QueryConfig& q) {
   const double D = c.width, Tn = c.tokens(), F = c.mlp, H = c.horizon, Fh = c.head_mlp;
-  const int end = q.site_end < 0 ? c.layers : q.site_end;
   const int Bm = 1 + q.K;
   const int Bh = q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
   const double embed = 2.0 * c.cameras * c.patches_per_camera() * c.patch_dim() * D;
@@ -809,7 +808,6 @@ double query_flops(const ModelConfig& c, const QueryConfig& q) {
       2.0 * Tn * D * 3 * D + 4.0 * Tn * Tn * D + 2.0 * Tn * D * D + 4.0 * Tn * D * F;
   double f = embed;
   for (int l = 0; l < c.layers; ++l) f += layer * (l < q.site_begin ? 1 : Bm);
-  (void)end;
   const double kv = 2.0 * Tn * D * 2 * D * c.head_layers * Bm;
   const double block = 2.0 * H * D * 3 * D + 4.0 * H * H * D + 2.0 * H * D * D * 3 +
                        4.0 * H * Tn * D + 4.0 * H * D * Fh;
