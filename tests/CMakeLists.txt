@@ -20,3 +20,8 @@ endif()
 if(TARGET qualm::eval)
   qualm_test(eval_test SOURCES eval_test.cpp DEPS qualm::eval qualm::uncertainty_service)
 endif()
+if(TARGET qualm::robot_service AND TARGET qualm::policy_service)
+  qualm_test(fleet_test SOURCES fleet_test.cpp
+             DEPS qualm::robot_service qualm::policy_service qualm::storage_service
+                  qualm::uncertainty_service qualm::storage)
+endif()

@@ -93,14 +93,19 @@ TEST(Tracker, DeterministicHeadHasNoSamplingScore) {
   EXPECT_FALSE(tracker.has_thresholds());
 }
 
-TEST(Tracker, EndForgetsTheEpisodeAndLateOutputsAreUnknown) {
-  UncertaintyTracker tracker({});
+TEST(Tracker, EndForgetsTheEpisodeAfterGraceAndLaterOutputsAreUnknown) {
+  TrackerConfig config;
+  config.keep_ended = std::chrono::milliseconds(0);
+  UncertaintyTracker tracker(config);
   std::mt19937_64 rng(3);
   tracker.on_episode_event(event("r", "e1", topics::EPISODE_START));
   EXPECT_TRUE(tracker.on_policy_output(output("r", "e1", 0, 2, 0.1f, true, rng)).uncertainty);
   tracker.on_episode_event(event("r", "e1", topics::EPISODE_END));
   EXPECT_EQ(tracker.open_episodes(), 0u);
-  const auto late = tracker.on_policy_output(output("r", "e1", 4, 2, 0.1f, true, rng));
+  // Within the grace, an output that crossed the end on the wire still counts.
+  EXPECT_TRUE(tracker.on_policy_output(output("r", "e1", 4, 2, 0.1f, true, rng)).uncertainty);
+  tracker.expire_held();
+  const auto late = tracker.on_policy_output(output("r", "e1", 8, 2, 0.1f, true, rng));
   EXPECT_EQ(late.dropped, DropReason::kUnknownEpisode);
   // A new episode starts with a fresh window and step counter.
   tracker.on_episode_event(event("r", "e2", topics::EPISODE_START));

@@ -94,12 +94,21 @@ std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
                   "episode event without robot id, episode id or max steps");
   }
   auto& ended = ended_[e.robot_id()];
+  const auto now = std::chrono::steady_clock::now();
   if (e.phase() == topics::EPISODE_START) {
-    if (std::find(ended.begin(), ended.end(), e.episode_id()) != ended.end()) return replayed;
+    if (episodes_.count(e.episode_id()) ||
+        std::find(ended.begin(), ended.end(), e.episode_id()) != ended.end()) {
+      return replayed;  // a redelivered start
+    }
+    // A robot runs one episode at a time: an older one that never sent its end is over.
+    for (auto& [id, other] : episodes_) {
+      if (other.robot_id == e.robot_id() && !other.ended_at) other.ended_at = now;
+    }
     Episode episode;
+    episode.robot_id = e.robot_id();
     episode.episode_id = e.episode_id();
     episode.max_steps = int(e.max_steps());
-    robots_[e.robot_id()] = std::move(episode);
+    episodes_[e.episode_id()] = std::move(episode);
     // Score what arrived before the start, in step order; other episodes' early outputs
     // stay held until they expire.
     auto& held = held_[e.robot_id()];
@@ -116,8 +125,10 @@ std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
       }
     }
   } else {
-    auto it = robots_.find(e.robot_id());
-    if (it != robots_.end() && it->second.episode_id == e.episode_id()) robots_.erase(it);
+    // Kept a little longer: the last outputs may still be on their way (other writer).
+    if (auto it = episodes_.find(e.episode_id()); it != episodes_.end() && !it->second.ended_at) {
+      it->second.ended_at = now;
+    }
     ended.push_back(e.episode_id());
     if (ended.size() > 16) ended.pop_front();
     auto& held = held_[e.robot_id()];
@@ -136,6 +147,9 @@ std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
 
 void UncertaintyTracker::expire_held() {
   const auto now = std::chrono::steady_clock::now();
+  std::erase_if(episodes_, [&](const auto& item) {
+    return item.second.ended_at && now - *item.second.ended_at > config_.keep_ended;
+  });
   for (auto& [robot, held] : held_) {
     while (!held.empty() && now - held.front().since > config_.hold_unknown) {
       count_drop(robot, DropReason::kUnknownEpisode,
@@ -185,8 +199,9 @@ std::optional<DropReason> UncertaintyTracker::validate(const topics::PolicyOutpu
 TrackerOutput UncertaintyTracker::on_policy_output(const topics::PolicyOutput& o) {
   ++received_;
   TrackerOutput out;
-  auto it = robots_.find(o.robot_id());
-  Episode* episode = it == robots_.end() ? nullptr : &it->second;
+  auto it = episodes_.find(o.episode_id());
+  Episode* episode =
+      it == episodes_.end() || it->second.robot_id != o.robot_id() ? nullptr : &it->second;
   if (auto reason = validate(o, episode)) {
     std::string detail;
     switch (*reason) {
@@ -215,7 +230,7 @@ TrackerOutput UncertaintyTracker::on_policy_output(const topics::PolicyOutput& o
     out.dropped = reason;
     return out;
   }
-  if (!episode || episode->episode_id != o.episode_id()) {
+  if (!episode) {
     const auto& ended = ended_[o.robot_id()];
     if (std::find(ended.begin(), ended.end(), o.episode_id()) != ended.end()) {
       count_drop(o.robot_id(), DropReason::kUnknownEpisode,

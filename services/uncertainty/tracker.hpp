@@ -18,6 +18,7 @@
 #include "services/uncertainty/calibration.hpp"
 #include "uq/uncertainty.hpp"
 
+#include <algorithm>
 #include <array>
 #include <chrono>
 #include <cstdint>
@@ -53,6 +54,7 @@ struct TrackerConfig {
   std::optional<double> sampling_threshold;
   std::chrono::milliseconds hold_unknown{2000};  // how long an early output waits for its start
   std::size_t max_held = 64;                     // per robot
+  std::chrono::milliseconds keep_ended{5000};    // late outputs of an ended episode still count
 };
 
 /// What one PolicyOutput produced.
@@ -73,15 +75,19 @@ class UncertaintyTracker {
   std::vector<TrackerOutput> on_episode_event(const topics::EpisodeEvent& event,
                                               std::optional<DropReason>* dropped = nullptr);
   TrackerOutput on_policy_output(const topics::PolicyOutput& output);
-  /// Drops held outputs older than hold_unknown (call periodically).
+  /// Drops held outputs older than hold_unknown and forgets episodes ended longer than
+  /// keep_ended ago (call periodically).
   void expire_held();
 
   std::uint64_t received() const { return received_; }
   std::uint64_t published() const { return published_; }
   std::uint64_t dropped_total() const;
   std::uint64_t dropped(DropReason reason) const { return drops_[int(reason)]; }
-  /// Episodes currently open (one per robot at most).
-  std::size_t open_episodes() const { return robots_.size(); }
+  /// Episodes started and not ended.
+  std::size_t open_episodes() const {
+    return std::size_t(std::count_if(episodes_.begin(), episodes_.end(),
+                                     [](const auto& e) { return !e.second.ended_at; }));
+  }
   /// Whether any threshold can ever fire (false: scores only, no alerts).
   bool has_thresholds() const;
 
@@ -92,7 +98,9 @@ class UncertaintyTracker {
     double threshold = std::numeric_limits<double>::infinity();
   };
   struct Episode {
+    std::string robot_id;
     std::string episode_id;
+    std::optional<std::chrono::steady_clock::time_point> ended_at;
     int max_steps = 0;
     int last_step = -1;
     std::uint32_t queries = 0;
@@ -110,7 +118,7 @@ class UncertaintyTracker {
   };
   TrackerOutput score(const topics::PolicyOutput& o, Episode& episode);
 
-  std::map<std::string, Episode> robots_;
+  std::map<std::string, Episode> episodes_;               // by episode id
   std::map<std::string, std::deque<Held>> held_;          // by robot
   std::map<std::string, std::deque<std::string>> ended_;  // recently ended, by robot
   std::array<std::uint64_t, kDropReasonCount> drops_{};
