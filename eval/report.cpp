@@ -67,14 +67,9 @@ std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& episodes, const 
     if (std::find(suites.begin(), suites.end(), e.spec.suite) == suites.end())
       suites.push_back(e.spec.suite);
   }
-  std::vector<SuiteRow> rows;
-  for (const auto& suite : suites) {
-    std::vector<EpisodeOutcome> mine;
-    for (const auto& e : episodes) {
-      if (e.spec.suite == suite) mine.push_back(e);
-    }
+  auto row_of = [&](const std::string& name, const std::vector<EpisodeOutcome>& mine) {
     SuiteRow row;
-    row.suite = suite;
+    row.suite = name;
     row.episodes = int(mine.size());
     for (const auto& e : mine) row.successes += e.success;
     row.success_rate = row.episodes ? double(row.successes) / row.episodes : kNaN;
@@ -93,8 +88,19 @@ std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& episodes, const 
       row.sampling = {{kNaN, {kNaN, kNaN}}, {kNaN, {kNaN, kNaN}}};
       row.paired_full.difference = row.paired_early.difference = kNaN;
     }
-    rows.push_back(row);
+    return row;
+  };
+  std::vector<SuiteRow> rows;
+  for (const auto& suite : suites) {
+    std::vector<EpisodeOutcome> mine;
+    for (const auto& e : episodes) {
+      if (e.spec.suite == suite) mine.push_back(e);
+    }
+    rows.push_back(row_of(suite, mine));
   }
+  // All suites together: scores are comparable across suites (one model, one threshold
+  // in deployment), and pooling gives both classes when single suites lack one.
+  if (suites.size() > 1) rows.push_back(row_of("pooled", episodes));
   return rows;
 }
 

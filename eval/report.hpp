@@ -42,7 +42,8 @@ struct ReportConfig {
   std::uint64_t seed = 1;
 };
 
-/// One row per suite present in `episodes`, in order of first appearance.
+/// One row per suite present in `episodes`, in order of first appearance, then (with
+/// more than one suite) a "pooled" row over all of them.
 std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& episodes, const ReportConfig& c);
 
 /// AUC (full) of one (method, K, sigma) over `episodes` (NaN when a class is missing).

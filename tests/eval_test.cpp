@@ -165,10 +165,13 @@ TEST_F(EvalTest, CsvAucsMatchAnIndependentPairCount) {
     while (std::getline(ss, cell, ',')) f.push_back(cell);
     if (line.back() == ',') f.push_back("");
     ASSERT_EQ(f.size(), 14u) << line;
-    if (f[8] == "perturbation" && f[9] == "2")
+    if (f[8] == "perturbation" && f[9] == "2") {
       rows[f[1] + "-" + f[2]].push_back({std::stod(f[11]), f[5] == "0"});
+      rows["pooled"].push_back({std::stod(f[11]), f[5] == "0"});
+    }
   }
-  ASSERT_EQ(rows.size(), 2u);
+  ASSERT_EQ(rows.size(), 3u);
+  ASSERT_EQ(results["table1"].size(), 3u);  // two suites and the pooled row
   for (const auto& row : results["table1"]) {
     const auto& list = rows[row["suite"].get<std::string>()];
     double wins = 0, pairs = 0;
