@@ -107,6 +107,11 @@ TEST(Tracker, EndForgetsTheEpisodeAfterGraceAndLaterOutputsAreUnknown) {
   tracker.expire_held();
   const auto late = tracker.on_policy_output(output("r", "e1", 8, 2, 0.1f, true, rng));
   EXPECT_EQ(late.dropped, DropReason::kUnknownEpisode);
+  // Restarting an ended id begins it afresh.
+  tracker.on_episode_event(event("r", "e1", topics::EPISODE_START));
+  EXPECT_EQ(tracker.on_policy_output(output("r", "e1", 0, 2, 0.1f, true, rng)).uncertainty->query(),
+            0u);
+  tracker.on_episode_event(event("r", "e1", topics::EPISODE_END));
   // A new episode starts with a fresh window and step counter.
   tracker.on_episode_event(event("r", "e2", topics::EPISODE_START));
   const auto first = tracker.on_policy_output(output("r", "e2", 0, 2, 0.1f, true, rng));

@@ -96,10 +96,12 @@ std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
   auto& ended = ended_[e.robot_id()];
   const auto now = std::chrono::steady_clock::now();
   if (e.phase() == topics::EPISODE_START) {
-    if (episodes_.count(e.episode_id()) ||
-        std::find(ended.begin(), ended.end(), e.episode_id()) != ended.end()) {
-      return replayed;  // a redelivered start
+    if (auto it = episodes_.find(e.episode_id()); it != episodes_.end() && !it->second.ended_at) {
+      return replayed;  // a redelivered start of a running episode
     }
+    // A start for an id that already ended begins that episode afresh (tools such as
+    // `qualm feed` reuse ids across runs).
+    std::erase(ended, e.episode_id());
     // A robot runs one episode at a time: an older one that never sent its end is over.
     for (auto& [id, other] : episodes_) {
       if (other.robot_id == e.robot_id() && !other.ended_at) other.ended_at = now;
