@@ -5,6 +5,7 @@
 #include "eval/runner.hpp"
 #include "services/uncertainty/calibration.hpp"
 #include "services/uncertainty/tracker.hpp"
+#include "tests/tiny_model.hpp"
 
 #include <gtest/gtest.h>
 
@@ -26,18 +27,7 @@ std::string scenes_dir() {
 }
 
 model::Weights tiny_model() {
-  model::ModelConfig c;
-  c.patch = 16;
-  c.width = 16;
-  c.layers = 2;
-  c.heads = 2;
-  c.mlp = 32;
-  c.head_layers = 1;
-  c.head_mlp = 32;
-  c.time_dim = 8;
-  c.flow_steps = 2;
-  const auto vocab = model::Vocabulary::build({"pick up the black can and place it on the plate"});
-  return model::Weights::init(c, vocab, 3);
+  return testing::tiny_model(3, "pick up the black can and place it on the plate");
 }
 
 class EvalTest : public ::testing::Test {

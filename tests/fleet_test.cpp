@@ -7,6 +7,7 @@
 #include "services/storage/storage_service.hpp"
 #include "services/uncertainty/service.hpp"
 #include "storage/query.hpp"
+#include "tests/tiny_model.hpp"
 #include "uq/uncertainty.hpp"
 
 #include <gtest/gtest.h>
@@ -21,19 +22,7 @@ namespace {
 
 namespace fs = std::filesystem;
 
-model::Weights tiny_model() {
-  model::ModelConfig c;
-  c.patch = 16;
-  c.width = 16;
-  c.layers = 2;
-  c.heads = 2;
-  c.mlp = 32;
-  c.head_layers = 1;
-  c.head_mlp = 32;
-  c.time_dim = 8;
-  c.flow_steps = 2;
-  return model::Weights::init(c, model::Vocabulary::build({"pick up the black can"}), 11);
-}
+model::Weights tiny_model() { return testing::tiny_model(11); }
 
 dds::ParticipantOptions options(int domain, const std::string& name) {
   dds::ParticipantOptions o;
@@ -84,6 +73,7 @@ TEST(Fleet, TwoRobotsThreeEpisodesEachLandInSqliteOnceWithMatchingScores) {
       robots.emplace_back([&, r] {
         robot::RobotConfig rc;
         rc.robot_id = "robot-" + std::to_string(r + 1);
+        rc.answer_timeout = std::chrono::seconds(30);  // a loaded CI machine must not abort
         rc.schedule = robot::make_schedule(library, {"spatial"}, 3, 100 + 10 * r);
         robot::RobotService robot(*robot_participants[r], library, rc);
         done[r] = robot.run();
@@ -91,12 +81,14 @@ TEST(Fleet, TwoRobotsThreeEpisodesEachLandInSqliteOnceWithMatchingScores) {
     }
     for (auto& t : robots) t.join();
     robot_participants.clear();  // waits for acknowledgments of the last end events
-    std::this_thread::sleep_for(std::chrono::milliseconds(500));
+    // Generous settling time: the last uncertainty samples and alerts of a loaded machine
+    // (ctest runs suites in parallel) must reach storage before it stops.
+    std::this_thread::sleep_for(std::chrono::milliseconds(1500));
     pol.stop();
     unc.stop();
     policy_thread.join();
     unc_thread.join();
-    std::this_thread::sleep_for(std::chrono::milliseconds(300));
+    std::this_thread::sleep_for(std::chrono::milliseconds(1000));
     storage.stop();
     storage_thread.join();
     for (const auto& list : done) {

@@ -1,7 +1,7 @@
 # qualm::dds: the DDS layer every service and tool uses (participant from a domain id,
 # QoS from services/qos/qualm.xml by profile name, typed readers and writers, a
 # WaitSet-driven dispatcher with clean SIGINT/SIGTERM shutdown).
-qualm_library(dds SOURCES dds.cpp dispatcher.cpp topics.cpp
-              DEPS qualm::topics spdlog::spdlog Threads::Threads)
+qualm_library(dds SOURCES dds.cpp dispatcher.cpp topics.cpp json_file.cpp
+              DEPS qualm::topics spdlog::spdlog nlohmann_json::nlohmann_json Threads::Threads)
 target_compile_definitions(qualm_dds PRIVATE
   QUALM_SOURCE_QOS_FILE="${PROJECT_SOURCE_DIR}/services/qos/qualm.xml")

@@ -1,6 +1,8 @@
 #include "services/policy/policy_service.hpp"
 
 #include <spdlog/spdlog.h>
+#include "services/common/json_file.hpp"
+
 #include <nlohmann/json.hpp>
 
 #include <chrono>
@@ -31,14 +33,7 @@ void apply(const nlohmann::json& j, RobotPolicyConfig& c, const std::string& pat
 }  // namespace
 
 void load_robot_config(const std::string& path, PolicyConfig& config) {
-  std::ifstream in(path);
-  if (!in) throw std::runtime_error(path + ": cannot be opened");
-  nlohmann::json j;
-  try {
-    j = nlohmann::json::parse(in);
-  } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": not valid JSON (" + e.what() + ")");
-  }
+  const nlohmann::json j = dds::read_json_file(path);
   if (j.contains("defaults")) apply(j.at("defaults"), config.defaults, path, "defaults");
   if (j.contains("robots")) {
     if (!j.at("robots").is_object()) throw std::runtime_error(path + ": robots: must be an object");

@@ -1,6 +1,8 @@
 #include "services/robot/robot_service.hpp"
 
 #include <spdlog/spdlog.h>
+#include "services/common/json_file.hpp"
+
 #include <nlohmann/json.hpp>
 
 #include <fstream>
@@ -37,14 +39,7 @@ std::vector<EpisodePlan> make_schedule(const sim::SceneLibrary& library,
 }
 
 std::vector<EpisodePlan> load_schedule(const std::string& path) {
-  std::ifstream in(path);
-  if (!in) throw std::runtime_error(path + ": cannot be opened");
-  nlohmann::json j;
-  try {
-    j = nlohmann::json::parse(in);
-  } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": not valid JSON (" + e.what() + ")");
-  }
+  const nlohmann::json j = dds::read_json_file(path);
   if (!j.is_array()) throw std::runtime_error(path + ": must be an array of {suite, task, seed}");
   std::vector<EpisodePlan> plans;
   for (std::size_t i = 0; i < j.size(); ++i) {
