@@ -76,7 +76,7 @@ void Dispatcher::stop() {
   }
 }
 
-StopOnSignals::StopOnSignals(std::function<void()> on_signal) {
+StopOnSignals::StopOnSignals() {
   sigset_t set;
   sigemptyset(&set);
   sigaddset(&set, SIGINT);
@@ -84,12 +84,25 @@ StopOnSignals::StopOnSignals(std::function<void()> on_signal) {
   if (pthread_sigmask(SIG_BLOCK, &set, nullptr) != 0) {
     throw std::runtime_error("cannot block SIGINT/SIGTERM");
   }
-  watcher_ = std::thread([this, set, on_signal = std::move(on_signal)] {
+  watcher_ = std::thread([this, set] {
     int signal = 0;
     if (sigwait(&set, &signal) != 0 || closing_) return;
+    std::lock_guard lock(mutex_);
     received_ = signal;
-    on_signal();
+    if (stop_) stop_();
   });
+}
+
+StopOnSignals::Binding StopOnSignals::stop_with(std::function<void()> stop) {
+  std::lock_guard lock(mutex_);
+  stop_ = std::move(stop);
+  if (received_ && stop_) stop_();  // the signal came before the service existed
+  return Binding(this);
+}
+
+StopOnSignals::Binding::~Binding() {
+  std::lock_guard lock(owner_->mutex_);
+  owner_->stop_ = nullptr;
 }
 
 StopOnSignals::~StopOnSignals() {

@@ -15,6 +15,7 @@
 #include <atomic>
 #include <chrono>
 #include <functional>
+#include <mutex>
 #include <thread>
 #include <vector>
 
@@ -64,15 +65,37 @@ class Dispatcher {
   std::atomic<bool> stopped_{false};
 };
 
-/// Blocks SIGINT and SIGTERM in the calling thread (call it first in main(), before any
-/// thread starts, so every thread inherits the mask) and calls `on_signal` from a
-/// watcher thread when one arrives. The destructor ends the watcher.
+/// Blocks SIGINT and SIGTERM in the calling thread (construct it first in main(), before
+/// any thread starts, so every thread inherits the mask) and waits for them on a watcher
+/// thread. Once the service exists, `stop_with()` says how to stop it; a signal that came
+/// earlier stops it at once, so no signal is lost in between. The destructor ends the
+/// watcher.
+///
+///   qualm::dds::StopOnSignals signals;          // first line of main()
+///   ...
+///   Service service(...);
+///   auto stopping = signals.stop_with([&] { service.stop(); });
+///   service.run();                              // returns after SIGINT/SIGTERM
 class StopOnSignals {
  public:
-  explicit StopOnSignals(std::function<void()> on_signal);
+  StopOnSignals();
   ~StopOnSignals();
   StopOnSignals(const StopOnSignals&) = delete;
   StopOnSignals& operator=(const StopOnSignals&) = delete;
+
+  /// While the returned object lives, a signal calls `stop` (on the watcher thread).
+  class Binding {
+   public:
+    explicit Binding(StopOnSignals* owner) : owner_(owner) {}
+    ~Binding();
+    Binding(const Binding&) = delete;
+    Binding& operator=(const Binding&) = delete;
+
+   private:
+    StopOnSignals* owner_;
+  };
+  [[nodiscard]] Binding stop_with(std::function<void()> stop);
+
   /// The signal that arrived (0 if none).
   int received() const { return received_.load(); }
 
@@ -80,6 +103,8 @@ class StopOnSignals {
   std::thread watcher_;
   std::atomic<bool> closing_{false};
   std::atomic<int> received_{0};
+  std::mutex mutex_;  // guards stop_
+  std::function<void()> stop_;
 };
 
 }  // namespace qualm::dds

@@ -5,16 +5,12 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
-#include <atomic>
 #include <cstdio>
 #include <filesystem>
 
 int main(int argc, char** argv) {
   // First, before any thread exists, so every thread inherits the blocked signals.
-  std::atomic<qualm::dashboard::DashboardServer*> server{nullptr};
-  qualm::dds::StopOnSignals signals([&] {
-    if (auto* s = server.load()) s->stop();
-  });
+  qualm::dds::StopOnSignals signals;
 
   CLI::App app{
       "qualm-dashboard: the fleet dashboard. Serves the web pages (web/), a JSON API over the\n"
@@ -61,13 +57,11 @@ int main(int argc, char** argv) {
                    config.db_path);
     }
     qualm::dashboard::DashboardServer s(config);
-    server = &s;
-    if (signals.received()) s.stop();
+    auto stopping = signals.stop_with([&] { s.stop(); });
     spdlog::info("qualm-dashboard: http://{}:{}/ (database {}, live updates {})", config.host,
                  s.port(), config.db_path, config.live ? "on" : "off");
     std::fflush(stdout);
     s.run();
-    server = nullptr;
     s.stop();
     spdlog::info("qualm-dashboard: stopped");
   } catch (const std::exception& e) {

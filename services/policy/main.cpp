@@ -6,16 +6,13 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
-#include <atomic>
 #include <cstdio>
 #include <filesystem>
 #include <sstream>
 
 int main(int argc, char** argv) {
-  std::atomic<qualm::policy::PolicyService*> service{nullptr};
-  qualm::dds::StopOnSignals signals([&] {
-    if (auto* s = service.load()) s->stop();
-  });
+  // First, before any thread exists, so every thread inherits the blocked signals.
+  qualm::dds::StopOnSignals signals;
 
   CLI::App app{
       "qualm-policy: answers each Observation with a PolicyOutput: the nominal action chunk,\n"
@@ -72,12 +69,10 @@ int main(int argc, char** argv) {
     options.name = "qualm-policy";
     qualm::dds::Participant participant(options);
     qualm::policy::PolicyService s(participant, weights, config);
-    service = &s;
-    if (signals.received()) s.stop();
+    auto stopping = signals.stop_with([&] { s.stop(); });
     spdlog::info("qualm-policy: {} ({} head, K={}, sigma={}) on domain {}", config.model_id,
                  qualm::model::head_name(q.head), q.K, q.sigma, options.domain_id);
     s.run();
-    service = nullptr;
     spdlog::info("qualm-policy: stopped after {} queries", s.answered());
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-policy: %s\n", e.what());

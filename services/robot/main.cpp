@@ -5,15 +5,12 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
-#include <atomic>
 #include <cstdio>
 #include <sstream>
 
 int main(int argc, char** argv) {
-  std::atomic<qualm::robot::RobotService*> service{nullptr};
-  qualm::dds::StopOnSignals signals([&] {
-    if (auto* s = service.load()) s->stop();
-  });
+  // First, before any thread exists, so every thread inherits the blocked signals.
+  qualm::dds::StopOnSignals signals;
 
   CLI::App app{
       "qualm-robot: drives a simulated robot through a schedule of (suite, shift, task, seed)\n"
@@ -74,12 +71,10 @@ int main(int argc, char** argv) {
     options.name = "qualm-robot/" + config.robot_id;
     qualm::dds::Participant participant(options);
     qualm::robot::RobotService s(participant, library, config);
-    service = &s;
-    if (signals.received()) s.stop();
+    auto stopping = signals.stop_with([&] { s.stop(); });
     spdlog::info("qualm-robot {}: {} episodes{} on domain {}", config.robot_id,
                  config.schedule.size(), config.loop ? " (looping)" : "", options.domain_id);
     const auto done = s.run();
-    service = nullptr;
     int ok = 0;
     for (const auto& e : done) ok += e.outcome == qualm::topics::OUTCOME_SUCCESS;
     spdlog::info("qualm-robot {}: {} of {} episodes succeeded", config.robot_id, ok, done.size());

@@ -4,15 +4,12 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
-#include <atomic>
 #include <cstdio>
 #include <cstdlib>
 
 int main(int argc, char** argv) {
-  std::atomic<qualm::storage_service::StorageService*> service{nullptr};
-  qualm::dds::StopOnSignals signals([&] {
-    if (auto* s = service.load()) s->stop();
-  });
+  // First, before any thread exists, so every thread inherits the blocked signals.
+  qualm::dds::StopOnSignals signals;
 
   CLI::App app{
       "qualm-storage: subscribes every Qualm topic and writes the SQLite episode database\n"
@@ -52,12 +49,10 @@ int main(int argc, char** argv) {
     options.name = "qualm-storage";
     qualm::dds::Participant participant(options);
     qualm::storage_service::StorageService s(participant, config);
-    service = &s;
-    if (signals.received()) s.stop();
+    auto stopping = signals.stop_with([&] { s.stop(); });
     spdlog::info("qualm-storage: recording domain {} into {} (Ctrl-C to stop)", options.domain_id,
                  config.db_path);
     s.run();
-    service = nullptr;
     spdlog::info("qualm-storage: stopped; database consistent");
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-storage: %s\n", e.what());

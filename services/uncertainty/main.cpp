@@ -4,16 +4,12 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
-#include <atomic>
 #include <cstdio>
 #include <sstream>
 
 int main(int argc, char** argv) {
   // First, before any thread exists, so every thread inherits the blocked signals.
-  std::atomic<qualm::uncertainty::UncertaintyService*> service{nullptr};
-  qualm::dds::StopOnSignals signals([&] {
-    if (auto* s = service.load()) s->stop();
-  });
+  qualm::dds::StopOnSignals signals;
 
   CLI::App app{
       "qualm-uncertainty: scores every PolicyOutput with perturbation- and sampling-based\n"
@@ -72,11 +68,9 @@ int main(int argc, char** argv) {
     options.name = config.service_id;
     qualm::dds::Participant participant(options);
     qualm::uncertainty::UncertaintyService s(participant, config);
-    service = &s;
-    if (signals.received()) s.stop();  // a signal that came before `service` was set
+    auto stopping = signals.stop_with([&] { s.stop(); });
     spdlog::info("qualm-uncertainty: serving on domain {} (Ctrl-C to stop)", options.domain_id);
     s.run();
-    service = nullptr;
     spdlog::info("qualm-uncertainty: stopped");
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-uncertainty: %s\n", e.what());
