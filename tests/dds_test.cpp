@@ -144,6 +144,7 @@ TEST(UncertaintyServiceDds, TwoRobotsScoresEqualBatchAndAlertAtRightStep) {
   for (const auto& r : robots) ASSERT_TRUE(peer.events.write(start_event(r, r + "-ep1", 300)));
   std::mt19937_64 rng(99);
   const int queries = 20;
+  std::vector<topics::Uncertainty> received;
   for (int q = 0; q < queries; ++q) {
     for (std::size_t r = 0; r < robots.size(); ++r) {
       // robot-a's spread rises over the episode; robot-b stays calm.
@@ -152,10 +153,14 @@ TEST(UncertaintyServiceDds, TwoRobotsScoresEqualBatchAndAlertAtRightStep) {
       ASSERT_TRUE(peer.outputs.write(o));
       sent[robots[r]].push_back(std::move(o));
     }
-    std::this_thread::sleep_for(1ms);
+    // Lock-step, as robots are: the next query after this one's scores. A burst would
+    // overrun the stream topics' keep-last history on a loaded machine.
+    for (auto& u : collect<topics::Uncertainty>(peer.uncertainty, [&](const auto& got) {
+           return received.size() + got.size() >= 2u * (q + 1);
+         })) {
+      received.push_back(std::move(u));
+    }
   }
-  auto received = collect<topics::Uncertainty>(
-      peer.uncertainty, [&](const auto& all) { return all.size() >= 2 * queries; });
   ASSERT_EQ(received.size(), 2u * queries);
 
   // Batch results from qualm::uq on what was sent.
