@@ -649,6 +649,10 @@ struct InferenceState::Impl {
   }
 
   void reset(std::uint64_t s) {
+    // Apply the thread count before the first product: Eigen's GEMM blocking depends on
+    // it, and W2·eps computed under Eigen's default would differ in the last bits from the
+    // same episode's W2·eps after a query has set it (replays must reproduce recordings).
+    (void)threads();
     seed = s;
     step = 0;
     rng.reseed(s);
