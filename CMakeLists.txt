@@ -36,6 +36,10 @@ foreach(dir model sim storage eval)
   endif()
 endforeach()
 add_subdirectory(services)
+# Replay testing uses the services' libraries (policy query, uncertainty tracker).
+if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/replay/CMakeLists.txt AND TARGET qualm::eval)
+  add_subdirectory(replay)
+endif()
 add_subdirectory(tools)
 
 if(QUALM_BUILD_TESTS)

@@ -25,3 +25,8 @@ if(TARGET qualm::robot_service AND TARGET qualm::policy_service)
              DEPS qualm::robot_service qualm::policy_service qualm::storage_service
                   qualm::uncertainty_service qualm::storage)
 endif()
+if(TARGET qualm::replay AND TARGET qualm::robot_service AND TARGET qualm::policy_service)
+  qualm_test(replay_test SOURCES replay_test.cpp
+             DEPS qualm::replay qualm::robot_service qualm::policy_service qualm::storage_service
+                  qualm::uncertainty_service qualm::storage)
+endif()

@@ -1,0 +1,307 @@
+#include "replay/compare.hpp"
+
+#include "storage/database.hpp"
+#include "uq/metrics.hpp"
+#include "uq/uncertainty.hpp"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <filesystem>
+
+namespace qualm::replay {
+namespace {
+
+nlohmann::json number(double v) { return std::isfinite(v) ? nlohmann::json(v) : nlohmann::json(); }
+
+nlohmann::json step_or_null(int step) { return step >= 0 ? nlohmann::json(step) : nlohmann::json(); }
+
+nlohmann::json side_json(const Side& s) {
+  nlohmann::json j = {{"label", s.label}, {"model_id", s.model_id}, {"K", s.K}, {"sigma", s.sigma}};
+  if (!s.head.empty()) j["head"] = s.head;
+  return j;
+}
+
+// AUC of `scores` against failure (the positive class) over episodes whose outcome is
+// success or failure; NaN without both classes.
+double auc_of(const std::vector<double>& scores, const std::vector<std::string>& outcomes) {
+  std::vector<double> s;
+  std::vector<std::uint8_t> failure;
+  for (std::size_t i = 0; i < scores.size(); ++i) {
+    if (outcomes[i] != "success" && outcomes[i] != "failure") continue;
+    s.push_back(std::isfinite(scores[i]) ? scores[i] : -1e300);  // no score ranks lowest
+    failure.push_back(outcomes[i] == "failure");
+  }
+  return s.empty() ? std::nan("") : uq::auc(s, failure);
+}
+
+std::string fmt(const nlohmann::json& v, const char* format = "%.5f") {
+  if (v.is_null()) return "-";
+  if (v.is_boolean()) return v.get<bool>() ? "yes" : "no";
+  if (v.is_string()) return v.get<std::string>();
+  char buf[32];
+  if (v.is_number_integer()) {
+    std::snprintf(buf, sizeof buf, "%lld", (long long)v.get<std::int64_t>());
+  } else {
+    std::snprintf(buf, sizeof buf, format, v.get<double>());
+  }
+  return buf;
+}
+
+}  // namespace
+
+void CandidateEpisode::summarise(int max_steps, double early_fraction) {
+  for (int m = 0; m < 2; ++m) {
+    std::vector<double> windowed;
+    std::vector<int> steps;
+    for (const auto& q : queries) {
+      if (!q.valid[m]) continue;
+      windowed.push_back(q.window[m]);
+      steps.push_back(q.step);
+    }
+    score[m] = uq::episode_score(windowed);
+    early[m] = uq::early_episode_score(windowed, steps, max_steps, early_fraction);
+  }
+}
+
+BaselineScores baseline_scores(const RecordedEpisode& recorded, int start_offset, int window,
+                               double early_fraction) {
+  BaselineScores b;
+  const auto& row = recorded.row;
+  if (start_offset <= 0) {
+    b.score = {row.score_perturbation, row.score_sampling};
+    b.early = {row.early_perturbation, row.early_sampling};
+    for (int m = 0; m < 2; ++m) {
+      if (!std::isfinite(b.score[m])) b.score[m] = kNoScore;  // NULL: no (valid) steps
+      if (!std::isfinite(b.early[m])) b.early[m] = kNoScore;
+    }
+    return b;
+  }
+  for (int m = 0; m < 2; ++m) {
+    std::vector<double> u;
+    std::vector<int> steps;
+    for (std::size_t i = std::size_t(start_offset); i < recorded.queries.size(); ++i) {
+      const auto& q = recorded.queries[i];
+      if (!q.has_scores || (m == kSampling && !q.scores.sampling_valid)) continue;
+      u.push_back(m == kPerturbation ? q.scores.u_perturbation : q.scores.u_sampling);
+      steps.push_back(q.step);
+    }
+    const auto windowed = uq::windowed_scores(u, window);
+    b.score[m] = uq::episode_score(windowed);
+    b.early[m] = uq::early_episode_score(windowed, steps, row.max_steps, early_fraction);
+  }
+  return b;
+}
+
+ActionDeviation action_deviation(const RecordedEpisode& recorded,
+                                 const CandidateEpisode& candidate) {
+  ActionDeviation d;
+  double sum = 0, worst = 0;
+  std::size_t n = 0;
+  std::size_t r = 0;
+  for (const auto& c : candidate.queries) {
+    while (r < recorded.queries.size() && recorded.queries[r].step < c.step) ++r;
+    if (r == recorded.queries.size()) break;
+    const auto& old = recorded.queries[r].scores.nominal;
+    if (recorded.queries[r].step != c.step || c.nominal.empty() || old.size() != c.nominal.size()) {
+      continue;
+    }
+    for (std::size_t i = 0; i < old.size(); ++i) {
+      const double diff = std::abs(double(c.nominal[i]) - double(old[i]));
+      sum += diff;
+      worst = std::max(worst, diff);
+    }
+    n += old.size();
+    ++d.steps;
+  }
+  if (n) {
+    d.mean = sum / double(n);
+    d.max = worst;
+  }
+  return d;
+}
+
+nlohmann::json report_json(const ReportHeader& header,
+                           const std::vector<EpisodeComparison>& episodes) {
+  nlohmann::json list = nlohmann::json::array();
+  std::vector<double> base_full, cand_full, base_early, cand_early, base_samp, cand_samp;
+  std::vector<std::string> base_outcomes, cand_outcomes;
+  int agree = 0, gained = 0, lost = 0, outcome_changed = 0;
+  double dev_sum = 0, dev_max = 0;
+  int dev_steps = 0;
+  for (const auto& e : episodes) {
+    const auto& row = e.recorded->row;
+    const auto& c = e.candidate;
+    const bool old_alert = e.recorded->alerted[kPerturbation];
+    const bool new_alert = c.alerted[kPerturbation];
+    agree += old_alert == new_alert;
+    gained += !old_alert && new_alert;
+    lost += old_alert && !new_alert;
+    const std::string cand_outcome = c.outcome.value_or(row.outcome);
+    outcome_changed += cand_outcome != row.outcome;
+    base_full.push_back(e.baseline.score[kPerturbation]);
+    cand_full.push_back(c.score[kPerturbation]);
+    base_early.push_back(e.baseline.early[kPerturbation]);
+    cand_early.push_back(c.early[kPerturbation]);
+    base_samp.push_back(e.baseline.score[kSampling]);
+    cand_samp.push_back(c.score[kSampling]);
+    base_outcomes.push_back(row.outcome);
+    cand_outcomes.push_back(cand_outcome);
+    if (e.deviation.steps) {
+      dev_sum += e.deviation.mean * e.deviation.steps;
+      dev_steps += e.deviation.steps;
+      dev_max = std::max(dev_max, e.deviation.max);
+    }
+    nlohmann::json candidate = {
+        {"score", number(c.score[kPerturbation])},
+        {"early", number(c.early[kPerturbation])},
+        {"alerted", new_alert},
+        {"first_alert_step", step_or_null(c.first_alert_step[kPerturbation])},
+        {"sampling", {{"score", number(c.score[kSampling])}, {"early", number(c.early[kSampling])}}},
+        {"episode_id", c.episode_id},
+        {"queries", c.queries.size()}};
+    if (c.outcome) {
+      candidate["outcome"] = *c.outcome;
+      candidate["length"] = c.length;
+    }
+    if (!c.notes.empty()) candidate["notes"] = c.notes;
+    list.push_back(
+        {{"episode_id", row.episode_id},
+         {"suite", row.suite},
+         {"task", row.task},
+         {"seed", row.seed},
+         {"outcome", row.outcome},
+         {"baseline",
+          {{"score", number(e.baseline.score[kPerturbation])},
+           {"early", number(e.baseline.early[kPerturbation])},
+           {"first_alert_step", step_or_null(e.recorded->first_alert_step[kPerturbation])},
+           {"alerted", old_alert},
+           {"sampling",
+            {{"score", number(e.baseline.score[kSampling])},
+             {"early", number(e.baseline.early[kSampling])}}},
+           {"length", row.length}}},
+         {"candidate", candidate},
+         {"action_deviation",
+          {{"mean", number(e.deviation.mean)},
+           {"max", number(e.deviation.max)},
+           {"steps", e.deviation.steps}}},
+         {"alert_change", old_alert == new_alert ? "" : (new_alert ? "gained" : "lost")}});
+  }
+  const int n = int(episodes.size());
+  nlohmann::json summary = {
+      {"episodes", n},
+      {"auc",
+       {{"baseline", number(auc_of(base_full, base_outcomes))},
+        {"candidate", number(auc_of(cand_full, cand_outcomes))}}},
+      {"auc_early",
+       {{"baseline", number(auc_of(base_early, base_outcomes))},
+        {"candidate", number(auc_of(cand_early, cand_outcomes))}}},
+      {"auc_sampling",
+       {{"baseline", number(auc_of(base_samp, base_outcomes))},
+        {"candidate", number(auc_of(cand_samp, cand_outcomes))}}},
+      {"alert_agreement", n ? double(agree) / n : 0.0},
+      {"alerts_gained", gained},
+      {"alerts_lost", lost},
+      {"action_deviation",
+       {{"mean", number(dev_steps ? dev_sum / dev_steps : std::nan(""))},
+        {"max", number(dev_steps ? dev_max : std::nan(""))}}}};
+  if (header.mode == "resim") summary["outcomes_changed"] = outcome_changed;
+  return {{"source",
+           {{"database", header.database}, {"episodes", n}, {"filter", header.filter}}},
+          {"mode", header.mode},
+          {"baseline", side_json(header.baseline)},
+          {"candidate", side_json(header.candidate)},
+          {"summary", summary},
+          {"episodes", list}};
+}
+
+std::string report_table(const nlohmann::json& r) {
+  const bool resim = r.value("mode", "") == "resim";
+  std::string out;
+  char line[512];
+  std::snprintf(line, sizeof line, "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %-7s", "episode",
+                "suite", "outcome", "old", "new", "old_early", "new_early", "old_samp", "new_samp",
+                "dev_mean", "dev_max", "alert");
+  out += line;
+  if (resim) out += " new_outcome";
+  out += "\n";
+  for (const auto& e : r["episodes"]) {
+    const auto& b = e["baseline"];
+    const auto& c = e["candidate"];
+    std::string alert = b["alerted"].get<bool>() ? "yes" : "no";
+    alert += c["alerted"].get<bool>() ? "->yes" : "->no";
+    std::string id = e["episode_id"].get<std::string>();
+    if (id.size() > 28) {  // keep the end, where ids differ
+      id.erase(0, id.size() - 25);
+      id.insert(0, 3, '.');
+    }
+    std::snprintf(line, sizeof line, "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %-7s",
+                  id.c_str(), e["suite"].get<std::string>().c_str(),
+                  e["outcome"].get<std::string>().c_str(), fmt(b["score"]).c_str(),
+                  fmt(c["score"]).c_str(), fmt(b["early"]).c_str(), fmt(c["early"]).c_str(),
+                  fmt(b["sampling"]["score"]).c_str(), fmt(c["sampling"]["score"]).c_str(),
+                  fmt(e["action_deviation"]["mean"], "%.2e").c_str(),
+                  fmt(e["action_deviation"]["max"], "%.2e").c_str(), alert.c_str());
+    out += line;
+    if (resim) {
+      out += ' ';
+      out += fmt(c.value("outcome", nlohmann::json()));
+    }
+    out += "\n";
+  }
+  const auto& s = r["summary"];
+  const auto& b = r["baseline"];
+  const auto& c = r["candidate"];
+  std::snprintf(line, sizeof line,
+                "\n%s: %s K=%s sigma=%s  ->  %s: %s K=%s sigma=%s  (%s, %s episodes)\n",
+                fmt(b["label"]).c_str(), fmt(b["model_id"]).c_str(), fmt(b["K"]).c_str(),
+                fmt(b["sigma"], "%g").c_str(), fmt(c["label"]).c_str(), fmt(c["model_id"]).c_str(),
+                fmt(c["K"]).c_str(), fmt(c["sigma"], "%g").c_str(), fmt(r["mode"]).c_str(),
+                fmt(s["episodes"]).c_str());
+  out += line;
+  std::snprintf(line, sizeof line,
+                "AUC (perturbation, full) %s -> %s   early %s -> %s   sampling %s -> %s\n",
+                fmt(s["auc"]["baseline"], "%.3f").c_str(), fmt(s["auc"]["candidate"], "%.3f").c_str(),
+                fmt(s["auc_early"]["baseline"], "%.3f").c_str(),
+                fmt(s["auc_early"]["candidate"], "%.3f").c_str(),
+                fmt(s["auc_sampling"]["baseline"], "%.3f").c_str(),
+                fmt(s["auc_sampling"]["candidate"], "%.3f").c_str());
+  out += line;
+  std::snprintf(line, sizeof line,
+                "alerts: agreement %.0f %%, gained %s, lost %s   action deviation mean %s max %s",
+                100.0 * s["alert_agreement"].get<double>(), fmt(s["alerts_gained"]).c_str(),
+                fmt(s["alerts_lost"]).c_str(), fmt(s["action_deviation"]["mean"], "%.3e").c_str(),
+                fmt(s["action_deviation"]["max"], "%.3e").c_str());
+  out += line;
+  if (s.contains("outcomes_changed")) {
+    out += "   outcomes changed ";
+    out += fmt(s["outcomes_changed"]);
+  }
+  out += "\n";
+  return out;
+}
+
+storage::Status store_report(const std::string& db_path, const std::string& report_id,
+                             const nlohmann::json& config, const nlohmann::json& report) {
+  if (!std::filesystem::exists(db_path)) {
+    return storage::Status::Error(db_path + ": no such database");
+  }
+  auto db = storage::Database::open(db_path, storage::OpenMode::kReadWrite);
+  if (!db.ok()) return db.status();
+  try {
+    auto st = db.value()->prepare("INSERT INTO replay_reports VALUES (?1, ?2, ?3, ?4)");
+    const auto now = std::chrono::system_clock::now().time_since_epoch();
+    st.bind(1, report_id)
+        .bind(2, std::int64_t(std::chrono::duration_cast<std::chrono::nanoseconds>(now).count()))
+        .bind(3, config.dump())
+        .bind(4, report.dump());
+    st.run();
+  } catch (const std::exception& e) {
+    return storage::Status::Error(db_path + ": cannot store replay report '" + report_id +
+                                  "': " + e.what());
+  }
+  return storage::Status::Ok();
+}
+
+}  // namespace qualm::replay

@@ -1,0 +1,105 @@
+// The replay regression report: a recorded episode (the baseline) against what a replay
+// produced for it (the candidate), per episode and summarised; as the JSON that
+// `replay_reports.report` holds (shape: docs/api.md, "The shape of replay_reports.report")
+// and as a text table.
+//
+// Thread-safety: pure functions, reentrant.
+#pragma once
+
+#include "replay/recording.hpp"
+
+#include <nlohmann/json.hpp>
+
+#include <array>
+#include <limits>
+#include <optional>
+#include <string>
+#include <vector>
+
+namespace qualm::replay {
+
+constexpr int kPerturbation = 0, kSampling = 1;
+constexpr double kNoScore = -std::numeric_limits<double>::infinity();  // Eq. 7 of no query
+
+/// One replayed query: the scores the uncertainty code gave it and the new nominal chunk.
+struct CandidateQuery {
+  int step = 0;
+  std::array<bool, 2> valid{};  // per method; sampling is invalid for the L1 head
+  std::array<double, 2> chunk{}, window{};  // u_t (Eq. 5), U_t (Eq. 6) per method
+  std::vector<float> nominal;              // [H, d]; empty if no PolicyOutput came
+};
+
+/// What a replay produced for one recorded episode.
+struct CandidateEpisode {
+  std::string episode_id;  // as replayed (suffixed over DDS; the recorded id offline)
+  std::string model_id, head;
+  int K = 0;
+  double sigma = 0;
+  std::vector<CandidateQuery> queries;
+  std::array<double, 2> score{kNoScore, kNoScore}, early{kNoScore, kNoScore};  // Eq. 7
+  std::array<bool, 2> alerted{};
+  std::array<int, 2> first_alert_step{-1, -1};
+  std::optional<std::string> outcome;  // closed-loop re-simulation only
+  int length = 0;                      // control steps (re-simulation)
+  std::vector<std::string> notes;      // what went wrong (timeouts, skipped steps)
+
+  /// Fills score/early of each method from the queries' U_t (uq::episode_score and
+  /// uq::early_episode_score, as the storage writer summarises an episode).
+  void summarise(int max_steps, double early_fraction = 0.7);
+};
+
+/// The baseline scores of a recording. With `start_offset` > 0 they are recomputed
+/// from the recorded u_t of the steps a replay covered (queries from index start_offset
+/// on, through uq::windowed_scores), so both sides score the same stretch.
+struct BaselineScores {
+  std::array<double, 2> score{kNoScore, kNoScore}, early{kNoScore, kNoScore};
+};
+BaselineScores baseline_scores(const RecordedEpisode& recorded, int start_offset, int window = 5,
+                               double early_fraction = 0.7);
+
+/// Mean and max |new - recorded| over every element of the nominal chunks of the steps
+/// that both have (`steps` = how many).
+struct ActionDeviation {
+  double mean = std::numeric_limits<double>::quiet_NaN();
+  double max = std::numeric_limits<double>::quiet_NaN();
+  int steps = 0;
+};
+ActionDeviation action_deviation(const RecordedEpisode& recorded,
+                                 const CandidateEpisode& candidate);
+
+struct EpisodeComparison {
+  const RecordedEpisode* recorded = nullptr;
+  CandidateEpisode candidate;
+  BaselineScores baseline;
+  ActionDeviation deviation;
+};
+
+/// What names the two sides in the report ("baseline" / "candidate" objects).
+struct Side {
+  std::string label;
+  std::string model_id;
+  std::string head;
+  int K = 0;
+  double sigma = 0;
+};
+
+struct ReportHeader {
+  std::string database;  // file name shown on the page
+  nlohmann::json filter = nlohmann::json::object();
+  std::string mode;  // "open-loop" | "offline" | "resim"
+  Side baseline, candidate;
+};
+
+/// The report as replay_reports.report (docs/api.md) plus per-episode deviations,
+/// sampling scores, alert changes and (re-simulation) outcomes.
+nlohmann::json report_json(const ReportHeader& header,
+                           const std::vector<EpisodeComparison>& episodes);
+/// A text table of `report_json(...)` for stdout: one row per episode and a summary.
+std::string report_table(const nlohmann::json& report);
+
+/// Inserts the report into the database's replay_reports table (the only write a
+/// replay makes; a read-write connection opened for it and closed again).
+storage::Status store_report(const std::string& db_path, const std::string& report_id,
+                             const nlohmann::json& config, const nlohmann::json& report);
+
+}  // namespace qualm::replay

@@ -1,0 +1,174 @@
+#include "replay/rescore.hpp"
+
+#include "services/common/topics.hpp"
+
+#include <cmath>
+#include <stdexcept>
+
+namespace qualm::replay {
+namespace {
+
+constexpr const char* kReplayRobot = "replay-offline";
+
+// The PolicyOutput qualm-policy sends for a query result (services/policy).
+topics::PolicyOutput policy_output(const std::string& episode_id, int step,
+                                   const std::string& model_id, const model::QueryConfig& q,
+                                   const model::QueryResult& r) {
+  topics::PolicyOutput out;
+  out.robot_id(kReplayRobot);
+  out.version(topics::TOPIC_VERSION);
+  out.episode_id(episode_id);
+  out.step(std::uint32_t(step));
+  out.model_id(model_id);
+  out.head(model::head_name(q.head));
+  out.horizon(std::uint16_t(r.H));
+  out.action_dim(std::uint16_t(r.d));
+  out.samples(std::uint16_t(r.K));
+  out.sigma(q.sigma);
+  out.nominal(r.nominal);
+  out.perturbed(r.perturbed);
+  out.sampled(r.sampled);
+  return out;
+}
+
+topics::EpisodeEvent start_event(const RecordedEpisode& recorded) {
+  topics::EpisodeEvent e;
+  e.robot_id(kReplayRobot);
+  e.version(topics::TOPIC_VERSION);
+  e.episode_id(recorded.row.episode_id);
+  e.phase(topics::EPISODE_START);
+  e.max_steps(std::uint32_t(std::max(1, recorded.row.max_steps)));
+  e.seed(recorded.row.seed);
+  return e;
+}
+
+void take(const uncertainty::TrackerOutput& t, CandidateEpisode& out) {
+  if (!t.uncertainty) return;
+  const auto& u = *t.uncertainty;
+  CandidateQuery q;
+  q.step = int(u.step());
+  const topics::MethodScore* m[2] = {&u.perturbation(), &u.sampling()};
+  for (int i = 0; i < 2; ++i) {
+    q.valid[i] = m[i]->valid();
+    q.chunk[i] = m[i]->chunk();
+    q.window[i] = m[i]->window();
+  }
+  out.queries.push_back(std::move(q));
+  for (const auto& a : t.alerts) {
+    const int i = a.method() == "sampling" ? kSampling : kPerturbation;
+    out.alerted[i] = true;
+    out.first_alert_step[i] = int(a.step());
+  }
+}
+
+}  // namespace
+
+CandidateEpisode rescore_offline(const model::Weights& weights, const RecordedEpisode& recorded,
+                                 const OfflineConfig& config) {
+  const auto& row = recorded.row;
+  uncertainty::TrackerConfig tc = config.tracker;
+  if (config.recorded_thresholds && !tc.calibration && !tc.perturbation_threshold &&
+      !tc.sampling_threshold) {
+    if (std::isfinite(recorded.threshold[0])) tc.perturbation_threshold = recorded.threshold[0];
+    if (std::isfinite(recorded.threshold[1])) tc.sampling_threshold = recorded.threshold[1];
+  }
+  uncertainty::UncertaintyTracker tracker(tc);
+  tracker.on_episode_event(start_event(recorded));
+
+  // The policy service's per-episode state: noise drawn from the episode's seed.
+  model::InferenceState state(weights, config.query, row.seed);
+  CandidateEpisode out;
+  out.episode_id = row.episode_id;
+  out.model_id = config.model_id;
+  out.head = model::head_name(config.query.head);
+  out.K = config.query.K;
+  out.sigma = config.query.sigma;
+  const int size = weights.config.image_size;
+  model::QueryResult result;
+  for (std::size_t i = std::size_t(std::max(0, config.start_offset)); i < recorded.queries.size();
+       ++i) {
+    const RecordedQuery& rq = recorded.queries[i];
+    const std::string where = "episode '" + row.episode_id + "' step " + std::to_string(rq.step);
+    if (rq.agentview.empty() || rq.wrist.empty()) {
+      throw std::runtime_error(where +
+                               " has no stored frames (recorded with qualm-storage --frame-every "
+                               "> 1?): it cannot be re-scored");
+    }
+    if (rq.image_size != size) {
+      throw std::runtime_error(where + ": frames are " + std::to_string(rq.image_size) + "x" +
+                               std::to_string(rq.image_size) + " but the model takes " +
+                               std::to_string(size) + "x" + std::to_string(size));
+    }
+    model::Observation input;
+    input.agentview = rq.agentview.data();
+    input.wrist = rq.wrist.data();
+    input.image_size = size;
+    input.proprio = rq.proprio;
+    input.instruction = row.instruction;
+    model::query(weights, state, input, result);
+    const auto scored =
+        tracker.on_policy_output(policy_output(row.episode_id, rq.step, config.model_id,
+                                               config.query, result));
+    if (!scored.uncertainty) {
+      out.notes.push_back(where + ": the uncertainty tracker dropped the query (" +
+                          (scored.dropped ? uncertainty::drop_reason_name(*scored.dropped)
+                                          : "held") +
+                          ")");
+      continue;
+    }
+    take(scored, out);
+    out.queries.back().nominal = result.nominal;
+  }
+  out.summarise(row.max_steps, tc.early_fraction);
+  return out;
+}
+
+CandidateEpisode resimulate(const model::Weights& weights, const sim::SceneLibrary& library,
+                            const RecordedEpisode& recorded, const ResimConfig& config) {
+  const auto& row = recorded.row;
+  const eval::EpisodeSpec spec{row.suite, row.task, row.seed};
+  eval::EpisodeOutcome rollout;
+  try {
+    rollout = eval::run_rollout(weights, library, spec, config.rollout);
+  } catch (const std::invalid_argument& e) {
+    throw std::runtime_error("episode '" + row.episode_id + "' (" + spec.key() +
+                             ") cannot be re-simulated: " + e.what());
+  }
+  CandidateEpisode out;
+  out.episode_id = row.episode_id;
+  out.model_id = config.model_id;
+  out.head = model::head_name(config.rollout.head);
+  out.K = config.rollout.K;
+  out.sigma = config.rollout.sigma;
+  out.outcome = rollout.success ? "success" : "failure";
+  out.length = rollout.length;
+  const std::optional<double> threshold[2] = {
+      config.threshold_perturbation
+          ? config.threshold_perturbation
+          : (std::isfinite(recorded.threshold[0]) ? std::optional(recorded.threshold[0])
+                                                  : std::nullopt),
+      config.threshold_sampling
+          ? config.threshold_sampling
+          : (std::isfinite(recorded.threshold[1]) ? std::optional(recorded.threshold[1])
+                                                  : std::nullopt)};
+  const std::vector<double>* windows[2] = {&rollout.window_perturbation, &rollout.window_sampling};
+  for (std::size_t i = 0; i < rollout.query_steps.size(); ++i) {
+    CandidateQuery q;
+    q.step = rollout.query_steps[i];
+    for (int m = 0; m < 2; ++m) {
+      q.valid[m] = i < windows[m]->size();
+      if (!q.valid[m]) continue;
+      q.window[m] = (*windows[m])[i];
+      // The tracker's alert rule: the first U_t above delta (uq::EpisodeMonitor).
+      if (threshold[m] && !out.alerted[m] && q.window[m] > *threshold[m]) {
+        out.alerted[m] = true;
+        out.first_alert_step[m] = q.step;
+      }
+    }
+    out.queries.push_back(q);
+  }
+  out.summarise(row.max_steps, config.rollout.early_fraction);
+  return out;
+}
+
+}  // namespace qualm::replay

@@ -1,0 +1,463 @@
+// qualm::replay: replaying recorded episodes reproduces what was recorded when nothing
+// changed, and shows the change when something did.
+//
+// Most tests share a database recorded in-process (sim + model::query + the uncertainty
+// tracker into storage::EpisodeWriter, the path the services take without the DDS hops).
+// Two tests run the real services over DDS, each on its own domain: one records through
+// robot, policy, uncertainty and storage services (domain 75) and re-scores offline; one
+// replays the shared recording open loop to policy and uncertainty services (domain 76).
+// Both must reproduce the stored scores exactly.
+#include "replay/compare.hpp"
+#include "replay/dds_replay.hpp"
+#include "replay/recording.hpp"
+#include "replay/rescore.hpp"
+#include "services/policy/policy_service.hpp"
+#include "services/robot/robot_service.hpp"
+#include "services/storage/storage_service.hpp"
+#include "services/uncertainty/service.hpp"
+#include "storage/writer.hpp"
+#include "tests/tiny_model.hpp"
+#include "uq/uncertainty.hpp"
+
+#include <gtest/gtest.h>
+
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdlib>
+#include <filesystem>
+#include <thread>
+
+namespace qualm {
+namespace {
+
+namespace fs = std::filesystem;
+
+constexpr int kK = 3;
+constexpr float kSigma = 0.25f;
+constexpr double kThreshold = 0.0;  // every episode alerts at its first query
+
+std::string scene_dir() {
+  const char* src = std::getenv("QUALM_SOURCE_DIR");
+  return std::string(src ? src : ".") + "/scenes";
+}
+
+storage::MethodScores scores_of(const topics::MethodScore& m) {
+  return {m.valid(), m.chunk(), m.window(), m.running_max(), m.threshold(), m.alert()};
+}
+
+// One episode the way robot + policy + uncertainty + storage record it: observations at
+// every query step (frames as PNG), the policy's chunks from an InferenceState seeded by
+// the episode seed, the tracker's scores and alerts, the outcome.
+void record_episode(storage::EpisodeWriter& writer, const model::Weights& weights,
+                    const sim::SceneLibrary& library, const std::string& suite, int task,
+                    std::uint64_t seed, const std::string& episode_id) {
+  const std::string robot = "robot-1";
+  sim::Episode ep(library, suite, task, seed, {64, 64});
+  writer.put(storage::EpisodeStartRecord{episode_id, robot, suite, "", task, seed,
+                                         ep.instruction(), ep.max_steps(), "tiny", 1});
+  uncertainty::TrackerConfig tc;
+  tc.perturbation_threshold = kThreshold;
+  uncertainty::UncertaintyTracker tracker(tc);
+  topics::EpisodeEvent start;
+  start.robot_id(robot);
+  start.version(topics::TOPIC_VERSION);
+  start.episode_id(episode_id);
+  start.phase(topics::EPISODE_START);
+  start.max_steps(std::uint32_t(ep.max_steps()));
+  tracker.on_episode_event(start);
+  model::QueryConfig q;
+  q.K = kK;
+  q.sigma = kSigma;
+  model::InferenceState state(weights, q, seed);
+  model::QueryResult r;
+  while (!ep.done()) {
+    const sim::Observation& obs = ep.observation();
+    const int step = ep.steps();
+    storage::ObservationRecord o{episode_id, robot, step, 2, {obs.proprio.begin(), obs.proprio.end()}, {}};
+    o.frames.push_back({"agentview", 64, 64, replay::encode_png_rgb8(obs.agentview.pixels, 64, 64)});
+    o.frames.push_back({"wrist", 64, 64, replay::encode_png_rgb8(obs.wrist.pixels, 64, 64)});
+    writer.put(std::move(o));
+    model::Observation in;
+    in.agentview = obs.agentview.pixels.data();
+    in.wrist = obs.wrist.pixels.data();
+    in.proprio = obs.proprio;
+    in.instruction = obs.instruction;
+    model::query(weights, state, in, r);
+    topics::PolicyOutput p;
+    p.robot_id(robot);
+    p.version(topics::TOPIC_VERSION);
+    p.episode_id(episode_id);
+    p.step(std::uint32_t(step));
+    p.model_id("tiny");
+    p.head("flow");
+    p.horizon(std::uint16_t(r.H));
+    p.action_dim(std::uint16_t(r.d));
+    p.samples(std::uint16_t(r.K));
+    p.sigma(kSigma);
+    p.nominal(r.nominal);
+    p.perturbed(r.perturbed);
+    p.sampled(r.sampled);
+    writer.put(storage::ChunkRecord{episode_id, robot, step, "tiny", "flow", r.H, r.d, r.K,
+                                    kSigma, 1.0, r.nominal, r.perturbed, r.sampled, 3});
+    const auto t = tracker.on_policy_output(p);
+    ASSERT_TRUE(t.uncertainty);
+    const auto& u = *t.uncertainty;
+    writer.put(storage::StepRecord{episode_id, robot, step, int(u.query()), 4,
+                                   scores_of(u.perturbation()), scores_of(u.sampling())});
+    for (const auto& a : t.alerts) {
+      writer.put(storage::AlertRecord{episode_id, robot, a.method(), int(a.step()), a.score(),
+                                      a.threshold(), a.alpha(), 5});
+    }
+    for (int a = 0; a < 4 && !ep.done(); ++a) {
+      sim::Action action{};
+      for (int i = 0; i < r.d && i < int(action.size()); ++i) action[i] = r.nominal[a * r.d + i];
+      ep.step(action);
+    }
+  }
+  writer.put(storage::EpisodeEndRecord{episode_id, robot, ep.success() ? "success" : "failure",
+                                       ep.steps(), "", 6});
+}
+
+std::vector<replay::RecordedEpisode> load_all(const std::string& path) {
+  auto reader = storage::EpisodeReader::open(path);
+  EXPECT_TRUE(reader.ok()) << reader.status().message();
+  auto rows = replay::select_episodes(*reader.value(), {});
+  EXPECT_TRUE(rows.ok()) << rows.status().message();
+  std::vector<replay::RecordedEpisode> out;
+  for (const auto& row : rows.value()) {
+    auto ep = replay::load_episode(*reader.value(), row);
+    EXPECT_TRUE(ep.ok()) << ep.status().message();
+    out.push_back(std::move(ep).value());
+  }
+  return out;
+}
+
+replay::OfflineConfig recorded_settings() {
+  replay::OfflineConfig c;
+  c.model_id = "tiny";
+  c.query.K = kK;
+  c.query.sigma = kSigma;
+  return c;
+}
+
+class ReplayTest : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    dir_ = new fs::path(fs::temp_directory_path() / ("qualm-replay-" + std::to_string(::getpid())));
+    fs::remove_all(*dir_);
+    fs::create_directories(*dir_);
+    weights_ = new model::Weights(testing::tiny_model(11));
+    library_ = new sim::SceneLibrary(scene_dir());
+    auto writer = storage::EpisodeWriter::open(db());
+    ASSERT_TRUE(writer.ok()) << writer.status().message();
+    record_episode(*writer.value(), *weights_, *library_, "spatial", 0, 100, "robot-1-e0");
+    record_episode(*writer.value(), *weights_, *library_, "spatial", 1, 101, "robot-1-e1");
+    ASSERT_TRUE(writer.value()->flush().ok());
+  }
+  static void TearDownTestSuite() {
+    fs::remove_all(*dir_);
+    delete library_;
+    delete weights_;
+    delete dir_;
+  }
+  static std::string db() { return (*dir_ / "recorded.db").string(); }
+
+  static std::vector<replay::RecordedEpisode> load() { return load_all(db()); }
+
+  static fs::path* dir_;
+  static model::Weights* weights_;
+  static sim::SceneLibrary* library_;
+};
+fs::path* ReplayTest::dir_ = nullptr;
+model::Weights* ReplayTest::weights_ = nullptr;
+sim::SceneLibrary* ReplayTest::library_ = nullptr;
+
+// Every recorded u_t and U_t, and the episode scores, equal the candidate's exactly.
+void expect_reproduced(const replay::RecordedEpisode& rec, const replay::CandidateEpisode& c) {
+  ASSERT_EQ(c.queries.size(), rec.queries.size()) << rec.row.episode_id;
+  for (std::size_t i = 0; i < c.queries.size(); ++i) {
+    const auto& old = rec.queries[i].scores;
+    ASSERT_TRUE(rec.queries[i].has_scores);
+    EXPECT_EQ(c.queries[i].step, old.step);
+    EXPECT_EQ(c.queries[i].chunk[0], old.u_perturbation) << "step " << old.step;
+    EXPECT_EQ(c.queries[i].window[0], old.window_perturbation) << "step " << old.step;
+    EXPECT_EQ(c.queries[i].chunk[1], old.u_sampling) << "step " << old.step;
+    EXPECT_EQ(c.queries[i].window[1], old.window_sampling) << "step " << old.step;
+    EXPECT_EQ(c.queries[i].nominal, old.nominal) << "step " << old.step;
+  }
+  EXPECT_EQ(c.score[0], rec.row.score_perturbation);
+  EXPECT_EQ(c.early[0], rec.row.early_perturbation);
+  EXPECT_EQ(c.score[1], rec.row.score_sampling);
+  EXPECT_EQ(c.early[1], rec.row.early_sampling);
+  EXPECT_EQ(c.alerted[0], rec.alerted[0]);
+  EXPECT_EQ(c.first_alert_step[0], rec.first_alert_step[0]);
+}
+
+TEST_F(ReplayTest, LoadsTheRecordingWithFramesAndSettings) {
+  const auto eps = load();
+  ASSERT_EQ(eps.size(), 2u);
+  for (const auto& e : eps) {
+    EXPECT_EQ(e.K, kK);
+    EXPECT_EQ(e.sigma, double(kSigma));
+    EXPECT_EQ(e.head, "flow");
+    EXPECT_EQ(e.model_id, "tiny");
+    EXPECT_TRUE(e.sampling);
+    EXPECT_EQ(e.threshold[0], kThreshold);
+    EXPECT_TRUE(e.steps_without_frames().empty());
+    ASSERT_FALSE(e.queries.empty());
+    EXPECT_EQ(e.queries[0].image_size, 64);
+    EXPECT_EQ(e.queries[0].agentview.size(), 64u * 64u * 3u);
+    EXPECT_EQ(int(e.queries.size()), e.row.queries);
+  }
+}
+
+TEST_F(ReplayTest, OfflineWithTheRecordedModelAndSettingsReproducesStoredScoresExactly) {
+  for (const auto& rec : load()) {
+    const auto c = replay::rescore_offline(*weights_, rec, recorded_settings());
+    expect_reproduced(rec, c);
+    const auto dev = replay::action_deviation(rec, c);
+    EXPECT_EQ(dev.steps, int(rec.queries.size()));
+    EXPECT_EQ(dev.max, 0.0);
+  }
+}
+
+TEST_F(ReplayTest, ClosedLoopResimulationWithTheSameModelReproducesOutcomeAndScores) {
+  const auto rec = load().front();
+  replay::ResimConfig rc;
+  rc.model_id = "tiny";
+  rc.rollout.K = kK;
+  rc.rollout.sigma = kSigma;
+  const auto c = replay::resimulate(*weights_, *library_, rec, rc);
+  ASSERT_TRUE(c.outcome);
+  EXPECT_EQ(*c.outcome, rec.row.outcome);
+  EXPECT_EQ(c.length, rec.row.length);
+  EXPECT_EQ(c.score[0], rec.row.score_perturbation);
+  EXPECT_EQ(c.early[0], rec.row.early_perturbation);
+  EXPECT_EQ(c.score[1], rec.row.score_sampling);
+  EXPECT_TRUE(c.alerted[0]);  // at the recorded threshold
+}
+
+TEST_F(ReplayTest, ADifferentSigmaChangesTheScoresButNotTheNominalActions) {
+  auto settings = recorded_settings();
+  settings.query.sigma = 0.1f;
+  for (const auto& rec : load()) {
+    const auto c = replay::rescore_offline(*weights_, rec, settings);
+    ASSERT_EQ(c.queries.size(), rec.queries.size());
+    EXPECT_NE(c.score[0], rec.row.score_perturbation);
+    EXPECT_LT(c.score[0], rec.row.score_perturbation);  // less noise, less disagreement
+    EXPECT_NE(c.queries[3].chunk[0], rec.queries[3].scores.u_perturbation);
+    // The flow head's start noise and the sampled chunks do not depend on sigma.
+    EXPECT_EQ(c.score[1], rec.row.score_sampling);
+    EXPECT_EQ(replay::action_deviation(rec, c).max, 0.0);
+  }
+}
+
+TEST_F(ReplayTest, ReportHasTheDocumentedShapeAndIsStoredInTheDatabase) {
+  const auto eps = load();
+  std::vector<replay::EpisodeComparison> comparisons;
+  auto settings = recorded_settings();
+  settings.query.K = 2;
+  settings.tracker.perturbation_threshold = 1e9;  // the candidate never alerts
+  for (const auto& rec : eps) {
+    replay::EpisodeComparison c;
+    c.recorded = &rec;
+    c.candidate = replay::rescore_offline(*weights_, rec, settings);
+    c.baseline = replay::baseline_scores(rec, 0);
+    c.deviation = replay::action_deviation(rec, c.candidate);
+    comparisons.push_back(std::move(c));
+  }
+  replay::ReportHeader h;
+  h.database = "recorded.db";
+  h.mode = "offline";
+  h.baseline = {"recorded", "tiny", "flow", kK, kSigma};
+  h.candidate = {"K=2", "tiny", "flow", 2, kSigma};
+  const auto report = replay::report_json(h, comparisons);
+  // The keys docs/api.md documents (what the dashboard reads).
+  for (const char* key : {"source", "baseline", "candidate", "summary", "episodes"})
+    EXPECT_TRUE(report.contains(key)) << key;
+  EXPECT_EQ(report["source"]["episodes"], 2);
+  EXPECT_EQ(report["candidate"]["K"], 2);
+  EXPECT_EQ(report["candidate"]["label"], "K=2");
+  EXPECT_EQ(report["summary"]["episodes"], 2);
+  EXPECT_TRUE(report["summary"]["auc"].contains("baseline"));
+  EXPECT_TRUE(report["summary"]["auc"].contains("candidate"));
+  EXPECT_EQ(report["summary"]["alert_agreement"], 0.0);
+  EXPECT_EQ(report["summary"]["alerts_lost"], 2);
+  const auto& e = report["episodes"][0];
+  EXPECT_EQ(e["episode_id"], eps[0].row.episode_id);
+  EXPECT_EQ(e["suite"], "spatial");
+  EXPECT_EQ(e["outcome"], eps[0].row.outcome);
+  EXPECT_EQ(e["baseline"]["score"].get<double>(), eps[0].row.score_perturbation);
+  EXPECT_EQ(e["baseline"]["first_alert_step"], 0);
+  EXPECT_EQ(e["candidate"]["alerted"], false);
+  EXPECT_EQ(e["candidate"]["score"].get<double>(), comparisons[0].candidate.score[0]);
+  EXPECT_EQ(e["alert_change"], "lost");
+  // Fewer sampled chunks draw less of the episode's random stream, so the flow head's
+  // later start noises, and with them the nominal chunks, change too.
+  EXPECT_GT(e["action_deviation"]["max"].get<double>(), 0.0);
+  EXPECT_EQ(e["action_deviation"]["steps"], int(eps[0].queries.size()));
+  EXPECT_NE(replay::report_table(report).find("AUC"), std::string::npos);
+
+  const std::string copy = (*dir_ / "report.db").string();
+  fs::copy_file(db(), copy, fs::copy_options::overwrite_existing);
+  ASSERT_TRUE(replay::store_report(copy, "r1", {{"K", 2}}, report).ok());
+  EXPECT_FALSE(replay::store_report(copy, "r1", {}, report).ok());  // ids are unique
+  auto reader = storage::EpisodeReader::open(copy);
+  ASSERT_TRUE(reader.ok());
+  const auto t = reader.value()->sql("SELECT report FROM replay_reports WHERE report_id = 'r1'");
+  ASSERT_TRUE(t.ok());
+  ASSERT_EQ(t.value().rows.size(), 1u);
+  EXPECT_EQ(nlohmann::json::parse(t.value().rows[0][0].get<std::string>()), report);
+}
+
+TEST_F(ReplayTest, StartOffsetSkipsQueriesOnBothSides) {
+  const auto rec = load().front();
+  auto settings = recorded_settings();
+  settings.start_offset = 10;
+  const auto c = replay::rescore_offline(*weights_, rec, settings);
+  EXPECT_EQ(c.queries.size(), rec.queries.size() - 10);
+  EXPECT_EQ(c.queries.front().step, rec.queries[10].step);
+  // The baseline is re-windowed over the same stretch (U restarts at the offset).
+  const auto b = replay::baseline_scores(rec, 10);
+  std::vector<double> u;
+  for (std::size_t i = 10; i < rec.queries.size(); ++i) u.push_back(rec.queries[i].scores.u_perturbation);
+  EXPECT_EQ(b.score[0], uq::episode_score(uq::windowed_scores(u, 5)));
+  EXPECT_NE(b.score[0], rec.row.score_perturbation);
+  EXPECT_EQ(replay::baseline_scores(rec, 0).score[0], rec.row.score_perturbation);
+}
+
+TEST_F(ReplayTest, NoMatchingEpisodeIsAClearError) {
+  auto reader = storage::EpisodeReader::open(db());
+  ASSERT_TRUE(reader.ok());
+  replay::Selection s;
+  s.filter.suite = "goal-env";
+  auto rows = replay::select_episodes(*reader.value(), s);
+  ASSERT_FALSE(rows.ok());
+  EXPECT_NE(rows.status().message().find("no episode"), std::string::npos)
+      << rows.status().message();
+  EXPECT_NE(rows.status().message().find("goal-env"), std::string::npos);
+  replay::Selection by_id;
+  by_id.episode_ids = {"robot-1-e0", "nope"};
+  rows = replay::select_episodes(*reader.value(), by_id);
+  ASSERT_FALSE(rows.ok());
+  EXPECT_NE(rows.status().message().find("'nope'"), std::string::npos);
+}
+
+TEST_F(ReplayTest, MissingFramesNameTheEpisodeAndStep) {
+  const std::string copy = (*dir_ / "thinned.db").string();
+  fs::copy_file(db(), copy, fs::copy_options::overwrite_existing);
+  {
+    auto rw = storage::Database::open(copy);
+    ASSERT_TRUE(rw.ok());
+    rw.value()->exec("DELETE FROM frames WHERE episode_id = 'robot-1-e1' AND step = 8");
+  }
+  const auto eps = load_all(copy);
+  ASSERT_EQ(eps.size(), 2u);
+  EXPECT_TRUE(eps[0].steps_without_frames().empty());
+  EXPECT_EQ(eps[1].steps_without_frames(), std::vector<int>{8});
+  try {
+    replay::rescore_offline(*weights_, eps[1], recorded_settings());
+    FAIL() << "re-scored an episode without frames";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("'robot-1-e1' step 8"), std::string::npos) << e.what();
+    EXPECT_NE(std::string(e.what()).find("frame-every"), std::string::npos) << e.what();
+  }
+}
+
+dds::ParticipantOptions on(int domain, const std::string& name) {
+  dds::ParticipantOptions o;
+  o.domain_id = domain;
+  o.name = name;
+  return o;
+}
+
+// Policy and uncertainty services as the recording had them, on `domain`, until destroyed.
+struct Services {
+  Services(int domain, const model::Weights& weights)
+      : p_policy(on(domain, "policy")), p_unc(on(domain, "uncertainty")) {
+    policy::PolicyConfig pc;
+    pc.model_id = "tiny";
+    pc.defaults.query.K = kK;
+    pc.defaults.query.sigma = kSigma;
+    pol = std::make_unique<policy::PolicyService>(p_policy, weights, pc);
+    uncertainty::ServiceConfig uc;
+    uc.tracker.perturbation_threshold = kThreshold;
+    unc = std::make_unique<uncertainty::UncertaintyService>(p_unc, uc);
+    threads.emplace_back([this] { pol->run(); });
+    threads.emplace_back([this] { unc->run(); });
+  }
+  ~Services() {
+    pol->stop();
+    unc->stop();
+    for (auto& t : threads) t.join();
+  }
+  dds::Participant p_policy, p_unc;
+  std::unique_ptr<policy::PolicyService> pol;
+  std::unique_ptr<uncertainty::UncertaintyService> unc;
+  std::vector<std::thread> threads;
+};
+
+TEST_F(ReplayTest, OpenLoopOverDdsLockStepReproducesTheRecordedScores) {
+  constexpr int kDomain = 76;
+  const auto eps = load();
+  Services services(kDomain, *weights_);
+  dds::Participant participant(on(kDomain, "replay"));
+  replay::DdsReplayConfig rc;
+  rc.rate_hz = 0;
+  rc.answer_timeout = std::chrono::seconds(20);  // a loaded CI machine must not time out
+  rc.settle_timeout = std::chrono::seconds(10);
+  replay::Replayer replayer(participant, rc);
+  replayer.wait_for_services();
+  for (const auto& rec : eps) {
+    const auto c = replayer.replay(rec);
+    EXPECT_TRUE(c.notes.empty()) << c.notes.front();
+    EXPECT_EQ(c.episode_id.rfind(rec.row.episode_id + "-replay-", 0), 0u) << c.episode_id;
+    EXPECT_EQ(replayer.robot_id_for(rec), "replay-robot-1");
+    EXPECT_EQ(c.model_id, "tiny");
+    EXPECT_EQ(c.K, kK);
+    expect_reproduced(rec, c);
+    EXPECT_EQ(c.first_alert_step[0], rec.first_alert_step[0]);
+  }
+}
+
+TEST(ReplayRealPath, RecordedByTheServicesOverDdsIsReproducedOffline) {
+  constexpr int kDomain = 75;
+  const fs::path dir = fs::temp_directory_path() / ("qualm-replay-real-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string db = (dir / "fleet.db").string();
+  const auto weights = testing::tiny_model(11);
+  sim::SceneLibrary library(scene_dir());
+  {
+    dds::Participant p_storage(on(kDomain, "storage"));
+    storage_service::StorageConfig sc;
+    sc.db_path = db;
+    storage_service::StorageService storage(p_storage, sc);
+    std::thread storage_thread([&] { storage.run(); });
+    {
+      Services services(kDomain, weights);
+      dds::Participant p_robot(on(kDomain, "robot"));
+      robot::RobotConfig rc;
+      rc.answer_timeout = std::chrono::seconds(30);
+      rc.schedule = {{"spatial", 2, 102}};
+      robot::RobotService robot(p_robot, library, rc);
+      const auto done = robot.run();
+      ASSERT_EQ(done.size(), 1u);
+      ASSERT_NE(done[0].outcome, topics::OUTCOME_ABORTED) << done[0].reason;
+      std::this_thread::sleep_for(std::chrono::milliseconds(1500));  // last scores to storage
+    }
+    std::this_thread::sleep_for(std::chrono::milliseconds(500));
+    storage.stop();
+    storage_thread.join();
+  }
+  const auto eps = load_all(db);
+  ASSERT_EQ(eps.size(), 1u);
+  ASSERT_EQ(eps[0].row.missing_queries, 0);
+  const auto c = replay::rescore_offline(weights, eps[0], recorded_settings());
+  expect_reproduced(eps[0], c);
+  fs::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace qualm
