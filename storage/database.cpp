@@ -112,6 +112,24 @@ CREATE TABLE ingest_counters (
   name TEXT PRIMARY KEY, value INTEGER NOT NULL
 ) WITHOUT ROWID;
 )sql",
+    // 1 -> 2: per-episode counts of query steps whose stream samples (PolicyOutput chunk,
+    // Observation) never reached the database, e.g. while the storage service was down:
+    // steps come from transient-local Uncertainty and are recovered after a restart,
+    // stream samples are volatile and are not. The fleet totals go to ingest_counters.
+    R"sql(
+ALTER TABLE episodes ADD COLUMN missing_chunks INTEGER NOT NULL DEFAULT 0;
+ALTER TABLE episodes ADD COLUMN missing_observations INTEGER NOT NULL DEFAULT 0;
+UPDATE episodes SET
+  missing_chunks = (SELECT count(*) FROM steps s WHERE s.episode_id = episodes.episode_id
+    AND NOT EXISTS (SELECT 1 FROM chunks c WHERE c.episode_id = s.episode_id AND c.step = s.step)),
+  missing_observations = (SELECT count(*) FROM steps s WHERE s.episode_id = episodes.episode_id
+    AND NOT EXISTS (SELECT 1 FROM observations o
+                    WHERE o.episode_id = s.episode_id AND o.step = s.step));
+INSERT INTO ingest_counters SELECT 'missing_chunks', coalesce(sum(missing_chunks), 0) FROM episodes
+  WHERE true ON CONFLICT(name) DO UPDATE SET value = excluded.value;
+INSERT INTO ingest_counters SELECT 'missing_observations', coalesce(sum(missing_observations), 0)
+  FROM episodes WHERE true ON CONFLICT(name) DO UPDATE SET value = excluded.value;
+)sql",
 };
 static_assert(std::size(kMigrations) == kSchemaVersion);
 

@@ -22,7 +22,7 @@ struct sqlite3_stmt;
 
 namespace qualm::storage {
 
-inline constexpr int kSchemaVersion = 1;
+inline constexpr int kSchemaVersion = 2;
 
 enum class OpenMode { kReadWrite, kReadOnly };
 

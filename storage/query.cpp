@@ -15,7 +15,7 @@ constexpr const char* kEpisodeColumns =
     "episode_id, robot_id, suite, shift, task, seed, instruction, max_steps, model_id, "
     "started_ns, ended_ns, outcome, length, reason, queries, missing_queries, "
     "score_perturbation, score_sampling, early_perturbation, early_sampling, alerted, "
-    "first_alert_step";
+    "first_alert_step, missing_chunks, missing_observations";
 
 EpisodeRow read_episode(const Statement& st) {
   EpisodeRow r;
@@ -41,6 +41,8 @@ EpisodeRow read_episode(const Statement& st) {
   r.early_sampling = st.real(19);
   r.alerted = st.int64(20) != 0;
   r.first_alert_step = st.is_null(21) ? -1 : int(st.int64(21));
+  r.missing_chunks = int(st.int64(22));
+  r.missing_observations = int(st.int64(23));
   return r;
 }
 
@@ -370,6 +372,8 @@ nlohmann::json to_json(const EpisodeRow& r) {
           {"reason", r.reason},
           {"queries", r.queries},
           {"missing_queries", r.missing_queries},
+          {"missing_chunks", r.missing_chunks},
+          {"missing_observations", r.missing_observations},
           {"score_perturbation", number_or_null(r.score_perturbation)},
           {"score_sampling", number_or_null(r.score_sampling)},
           {"early_perturbation", number_or_null(r.early_perturbation)},

@@ -38,6 +38,7 @@ const std::vector<std::string>& sortable_columns();
 struct EpisodeRow {
   std::string episode_id, robot_id, suite, shift, instruction, model_id, outcome, reason;
   int task = 0, max_steps = 0, length = 0, queries = 0, missing_queries = 0;
+  int missing_chunks = 0, missing_observations = 0;  // steps without their stream samples
   std::uint64_t seed = 0, started_ns = 0, ended_ns = 0;
   double score_perturbation = 0, score_sampling = 0, early_perturbation = 0, early_sampling = 0;
   bool alerted = false;

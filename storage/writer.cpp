@@ -58,11 +58,19 @@ struct EpisodeWriter::Statements {
                        "early_sampling = (SELECT max(window_sampling) FROM steps "
                        "  WHERE episode_id = ?1 AND sampling_valid AND step < ?2), "
                        "alerted = EXISTS (SELECT 1 FROM alerts WHERE episode_id = ?1), "
-                       "first_alert_step = (SELECT min(step) FROM alerts WHERE episode_id = ?1) "
-                       "WHERE episode_id = ?1")) {}
+                       "first_alert_step = (SELECT min(step) FROM alerts WHERE episode_id = ?1), "
+                       "missing_chunks = (SELECT count(*) FROM steps s WHERE s.episode_id = ?1 "
+                       "  AND NOT EXISTS (SELECT 1 FROM chunks c "
+                       "    WHERE c.episode_id = ?1 AND c.step = s.step)), "
+                       "missing_observations = (SELECT count(*) FROM steps s WHERE s.episode_id = ?1 "
+                       "  AND NOT EXISTS (SELECT 1 FROM observations o "
+                       "    WHERE o.episode_id = ?1 AND o.step = s.step)) "
+                       "WHERE episode_id = ?1")),
+        missing(db.prepare("SELECT missing_chunks, missing_observations FROM episodes "
+                           "WHERE episode_id = ?1")) {}
 
   Statement robot, model, start, end_placeholder, end, step, chunk, observation, frame, alert,
-      counter, max_steps, summary;
+      counter, max_steps, summary, missing;
 };
 
 Result<std::unique_ptr<EpisodeWriter>> EpisodeWriter::open(const std::string& path,
@@ -224,6 +232,7 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
         bind_floats(s.chunk, 11, r->perturbed);
         bind_floats(s.chunk, 12, r->sampled);
         fresh = changed(s.chunk);
+        if (fresh) touched.insert(r->episode_id);
       } else if (const auto* r = std::get_if<ObservationRecord>(&record)) {
         seen(r->robot_id, r->stamp_ns);
         s.observation.bind(1, r->episode_id).bind(2, r->step).bind(3, r->stamp_ns);
@@ -234,6 +243,7 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
           s.frame.bind(5, f.height).bind_blob(6, f.png.data(), f.png.size());
           fresh = changed(s.frame) || fresh;
         }
+        if (fresh) touched.insert(r->episode_id);
       } else if (const auto* r = std::get_if<AlertRecord>(&record)) {
         s.alert.bind(1, r->episode_id).bind(2, r->method).bind(3, r->robot_id).bind(4, r->step);
         s.alert.bind(5, r->score).bind(6, r->threshold).bind(7, r->alpha).bind(8, r->stamp_ns);
@@ -245,13 +255,33 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
       }
       (fresh ? written : duplicates) += 1;
     }
+    // The fleet totals of steps without their stream samples are kept in ingest_counters
+    // by adding each summary's change, so they always equal the sum over episodes: a chunk
+    // that arrives after its step takes its count back, a redelivery changes nothing.
+    std::int64_t missing_chunks = 0, missing_observations = 0;
+    const auto read_missing = [&](const std::string& episode, int sign) {
+      s.missing.bind(1, episode);
+      if (s.missing.step()) {
+        missing_chunks += sign * s.missing.int64(0);
+        missing_observations += sign * s.missing.int64(1);
+      }
+      s.missing.reset();
+    };
     for (const auto& episode : touched) {
       int max_steps = 0;
       s.max_steps.bind(1, episode);
       if (s.max_steps.step()) max_steps = int(s.max_steps.int64(0));
       s.max_steps.reset();
+      read_missing(episode, -1);
       s.summary.bind(1, episode).bind(2, uq::early_step_limit(max_steps, options_.early_fraction));
       s.summary.run();
+      read_missing(episode, +1);
+    }
+    for (const auto& [name, delta] : {std::pair{"missing_chunks", missing_chunks},
+                                      std::pair{"missing_observations", missing_observations}}) {
+      if (delta == 0) continue;
+      s.counter.bind(1, std::string(name)).bind(2, delta);
+      s.counter.run();
     }
     db_->exec("COMMIT");
     std::lock_guard lock(mutex_);

@@ -24,6 +24,13 @@ if(TARGET qualm::robot_service AND TARGET qualm::policy_service)
   qualm_test(fleet_test SOURCES fleet_test.cpp
              DEPS qualm::robot_service qualm::policy_service qualm::storage_service
                   qualm::uncertainty_service qualm::storage)
+  # Kills and restarts a real qualm-storage child process mid-run.
+  qualm_test(storage_restart_test SOURCES storage_restart_test.cpp
+             DEPS qualm::robot_service qualm::policy_service qualm::uncertainty_service
+                  qualm::storage)
+  target_compile_definitions(storage_restart_test PRIVATE
+    QUALM_STORAGE_BINARY="$<TARGET_FILE:qualm-storage>")
+  add_dependencies(storage_restart_test qualm-storage)
 endif()
 if(TARGET qualm::replay AND TARGET qualm::robot_service AND TARGET qualm::policy_service)
   qualm_test(replay_test SOURCES replay_test.cpp

@@ -11,6 +11,7 @@
 #include <cmath>
 #include <filesystem>
 #include <fstream>
+#include <map>
 #include <random>
 
 namespace qualm::storage {
@@ -179,6 +180,47 @@ TEST_F(StorageTest, MissingQueriesAreCounted) {
   ASSERT_TRUE(w.value()->flush().ok());
   auto reader = EpisodeReader::open(path_);
   EXPECT_EQ(reader.value()->episode("e1")->episode.missing_queries, 2);
+}
+
+// Steps whose chunk or observation never arrived (storage was down for the stream) are
+// counted per episode and in ingest_counters; a late chunk takes its count back, a
+// redelivery changes nothing.
+TEST_F(StorageTest, StepsWithoutStreamSamplesAreCountedOnceAndUncountedWhenTheyArrive) {
+  std::mt19937_64 rng(5);
+  auto records = episode_records("r1", "e1", 10, "success", 1000, rng);
+  std::vector<Record> late;
+  std::erase_if(records, [&](const Record& r) {
+    const auto* c = std::get_if<ChunkRecord>(&r);
+    const auto* o = std::get_if<ObservationRecord>(&r);
+    if (c && (c->step == 8 || c->step == 12 || c->step == 16)) {
+      late.push_back(r);
+      return true;
+    }
+    return o && o->step == 20;
+  });
+  ASSERT_EQ(late.size(), 3u);
+  auto w = EpisodeWriter::open(path_);
+  ASSERT_TRUE(w.ok());
+  const auto counters = [&] {
+    std::map<std::string, std::int64_t> m;
+    for (const auto& [k, v] : EpisodeReader::open(path_).value()->stats().value().counters) m[k] = v;
+    return m;
+  };
+  for (const auto& r : records) w.value()->put(r);
+  ASSERT_TRUE(w.value()->flush().ok());
+  for (const auto& r : records) w.value()->put(r);  // redelivered after a restart
+  ASSERT_TRUE(w.value()->flush().ok());
+  {
+    const auto row = EpisodeReader::open(path_).value()->episode("e1")->episode;
+    EXPECT_EQ(row.missing_chunks, 3);
+    EXPECT_EQ(row.missing_observations, 1);
+    EXPECT_EQ(counters()["missing_chunks"], 3);
+    EXPECT_EQ(counters()["missing_observations"], 1);
+  }
+  w.value()->put(late[0]);
+  ASSERT_TRUE(w.value()->flush().ok());
+  EXPECT_EQ(EpisodeReader::open(path_).value()->episode("e1")->episode.missing_chunks, 2);
+  EXPECT_EQ(counters()["missing_chunks"], 2);
 }
 
 TEST_F(StorageTest, FiltersSortingAndPagination) {
