@@ -4,6 +4,7 @@ qualm_test(uq_test SOURCES uq_test.cpp DEPS qualm::uq)
 qualm_test(uncertainty_test SOURCES uncertainty_test.cpp DEPS qualm::uncertainty_service qualm::calibration)
 qualm_test(storage_test SOURCES storage_test.cpp DEPS qualm::storage)
 qualm_test(dds_test SOURCES dds_test.cpp DEPS qualm::dds qualm::uncertainty_service qualm::uq)
+qualm_test(discovery_test SOURCES discovery_test.cpp DEPS qualm::dds qualm::uncertainty_service)
 
 if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim_test.cpp)
   qualm_test(sim_test SOURCES sim_test.cpp DEPS qualm::sim)

@@ -1,10 +1,12 @@
 #include "services/common/dds.hpp"
 
+#include <fastdds/rtps/attributes/ServerAttributes.h>
 #include <spdlog/spdlog.h>
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
 #include <fastdds/dds/subscriber/qos/DataReaderQos.hpp>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdlib>
 #include <filesystem>
@@ -36,7 +38,31 @@ void load_profiles_once(const std::string& path) {
   loaded.insert(path);
 }
 
+// Makes `qos` a discovery-server client of `servers` (see resolve_discovery_server).
+void use_discovery_servers(const std::string& servers, fdds::DomainParticipantQos& qos) {
+  namespace rtps = eprosima::fastdds::rtps;
+  std::string list = servers;
+  std::replace(list.begin(), list.end(), ',', ';');
+  // Fast DDS's own parser (the one behind ROS_DISCOVERY_SERVER): each position gets the
+  // GUID prefix `fastdds discovery -i <position>` gives its server.
+  rtps::RemoteServerList_t parsed;
+  if (!rtps::load_environment_server_info(list, parsed) || parsed.empty()) {
+    throw std::runtime_error("discovery server list '" + servers +
+                             "' does not parse: expected host:port[,host:port...] (from "
+                             "--discovery-server or QUALM_DISCOVERY_SERVER)");
+  }
+  auto& discovery = qos.wire_protocol().builtin.discovery_config;
+  discovery.discoveryProtocol = eprosima::fastrtps::rtps::DiscoveryProtocol_t::CLIENT;
+  discovery.m_DiscoveryServers = parsed;
+}
+
 }  // namespace
+
+std::string resolve_discovery_server(const std::string& flag) {
+  if (!flag.empty()) return flag;
+  if (const char* env = std::getenv("QUALM_DISCOVERY_SERVER"); env && *env) return env;
+  return "";
+}
 
 int resolve_domain_id(std::optional<int> flag) {
   int id = 0;
@@ -78,10 +104,13 @@ Participant::Participant(const ParticipantOptions& options)
                              "' is not in " + qos_file_);
   }
   qos.name(options.name);
+  const std::string servers = resolve_discovery_server(options.discovery_server);
+  if (!servers.empty()) use_discovery_servers(servers, qos);
   participant_ = factory->create_participant(domain_id_, qos);
   if (!participant_) {
-    throw std::runtime_error("cannot create a DDS participant on domain " +
-                             std::to_string(domain_id_));
+    throw std::runtime_error(
+        "cannot create a DDS participant on domain " + std::to_string(domain_id_) +
+        (servers.empty() ? "" : " as a client of discovery server " + servers));
   }
   publisher_ = participant_->create_publisher(fdds::PUBLISHER_QOS_DEFAULT);
   subscriber_ = participant_->create_subscriber(fdds::SUBSCRIBER_QOS_DEFAULT);

@@ -34,11 +34,20 @@ int resolve_domain_id(std::optional<int> flag = std::nullopt);
 /// services/qos/qualm.xml of the source tree this was built from.
 std::string resolve_qos_file(const std::string& flag = "");
 
+/// The Fast DDS discovery servers to use as a client: `flag` if non-empty, else
+/// $QUALM_DISCOVERY_SERVER, else "" (multicast discovery). A comma list of `host:port`;
+/// the position in the list is the server id (`fastdds discovery -i <id>`), and an empty
+/// entry skips an id, as in Fast DDS's ROS_DISCOVERY_SERVER (which uses ';').
+std::string resolve_discovery_server(const std::string& flag = "");
+
 struct ParticipantOptions {
   int domain_id = 0;
   std::string qos_file;  // empty: resolve_qos_file()
   std::string participant_profile = "qualm.participant";
   std::string name = "qualm";  // shown in discovery tools
+  // Discovery servers (see resolve_discovery_server); empty: $QUALM_DISCOVERY_SERVER, and
+  // when that is unset too, the profile's discovery (multicast by default).
+  std::string discovery_server;
 };
 
 /// Writes samples of one topic type. Non-owning; valid while its Participant lives.
@@ -99,7 +108,9 @@ class Reader {
 /// One DomainParticipant with a publisher and a subscriber, topics created on demand.
 class Participant {
  public:
-  /// Loads the QoS file (once per process per path) and joins `options.domain_id`.
+  /// Loads the QoS file (once per process per path) and joins `options.domain_id`, as a
+  /// discovery-server client when servers are configured. Throws std::runtime_error if
+  /// the server list does not parse or the participant cannot be created.
   explicit Participant(const ParticipantOptions& options);
   /// Gives each writer up to 2 s to have its samples acknowledged (so an episode's end
   /// event is not lost when a robot exits right after it), then deletes every entity.

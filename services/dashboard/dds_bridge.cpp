@@ -74,6 +74,7 @@ struct DdsBridge::Impl {
           dds::ParticipantOptions p;
           p.domain_id = dds::resolve_domain_id(options.domain);
           p.qos_file = options.qos_file;
+          p.discovery_server = options.discovery_server;
           p.name = "qualm-dashboard";
           return p;
         }()),

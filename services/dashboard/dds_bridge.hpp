@@ -15,8 +15,9 @@
 namespace qualm::dashboard {
 
 struct BridgeOptions {
-  std::optional<int> domain;  // nullopt: $QUALM_DOMAIN, else 0
-  std::string qos_file;       // empty: the source tree's QoS profiles
+  std::optional<int> domain;     // nullopt: $QUALM_DOMAIN, else 0
+  std::string qos_file;          // empty: the source tree's QoS profiles
+  std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER, else multicast
 };
 
 class DdsBridge {

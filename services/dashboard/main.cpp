@@ -35,6 +35,9 @@ int main(int argc, char** argv) {
       ->check(CLI::ExistingDirectory);
   app.add_option("--domain", config.domain,
                  "DDS domain id for live updates (default: $QUALM_DOMAIN, else 0)");
+  app.add_option("--discovery-server", config.discovery_server,
+                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
+                 "(default: $QUALM_DISCOVERY_SERVER)");
   app.add_option("--qos-file", config.qos_file,
                  "QoS profile XML (default: $QUALM_QOS_FILE, else services/qos/qualm.xml)");
   app.add_flag("--no-dds", no_dds, "serve the database only, without live updates");

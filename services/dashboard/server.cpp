@@ -400,6 +400,7 @@ DashboardServer::DashboardServer(DashboardConfig config)
     BridgeOptions options;
     options.domain = s.config.domain;
     options.qos_file = s.config.qos_file;
+    options.discovery_server = s.config.discovery_server;
     s.bridge = std::make_unique<DdsBridge>(options, s.hub, s.fleet);
   }
 }

@@ -24,6 +24,7 @@ struct DashboardConfig {
   bool live = true;                           // subscribe to DDS for live updates
   std::optional<int> domain;                  // nullopt: $QUALM_DOMAIN, else 0
   std::string qos_file;                       // empty: the source tree's QoS profiles
+  std::string discovery_server;               // empty: $QUALM_DISCOVERY_SERVER, else multicast
   int max_sse_clients = 16;                   // beyond: 503
   int api_threads = 8;                        // HTTP workers besides those SSE streams hold
   std::chrono::milliseconds heartbeat{2000};  // SSE comment lines keep proxies and us honest

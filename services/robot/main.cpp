@@ -46,6 +46,10 @@ int main(int argc, char** argv) {
   app.add_option("--scenes", scenes,
                  "scene directory (default: $QUALM_SOURCE_DIR/scenes or ./scenes)");
   app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  std::string discovery_server;
+  app.add_option("--discovery-server", discovery_server,
+                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
+                 "(default: $QUALM_DISCOVERY_SERVER)");
   app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
   app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
@@ -68,6 +72,7 @@ int main(int argc, char** argv) {
     qualm::dds::ParticipantOptions options;
     options.domain_id = qualm::dds::resolve_domain_id(domain);
     options.qos_file = qos_file;
+    options.discovery_server = discovery_server;
     options.name = "qualm-robot/" + config.robot_id;
     qualm::dds::Participant participant(options);
     qualm::robot::RobotService s(participant, library, config);

@@ -23,6 +23,10 @@ int main(int argc, char** argv) {
   app.add_option("--db", config.db_path, "database file (default: $QUALM_DB, else data/qualm.db)")
       ->capture_default_str();
   app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  std::string discovery_server;
+  app.add_option("--discovery-server", discovery_server,
+                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
+                 "(default: $QUALM_DISCOVERY_SERVER)");
   app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
   app.add_option("--frame-every", config.frame_every,
                  "store camera frames of every n-th observation of an episode (thinning)")
@@ -46,6 +50,7 @@ int main(int argc, char** argv) {
     qualm::dds::ParticipantOptions options;
     options.domain_id = qualm::dds::resolve_domain_id(domain);
     options.qos_file = qos_file;
+    options.discovery_server = discovery_server;
     options.name = "qualm-storage";
     qualm::dds::Participant participant(options);
     qualm::storage_service::StorageService s(participant, config);

@@ -20,6 +20,10 @@ int main(int argc, char** argv) {
   qualm::uncertainty::ServiceConfig config;
   double status_seconds = 10.0;
   app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  std::string discovery_server;
+  app.add_option("--discovery-server", discovery_server,
+                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
+                 "(default: $QUALM_DISCOVERY_SERVER)");
   app.add_option("--qos-file", qos_file,
                  "QoS profile XML (default: $QUALM_QOS_FILE, else services/qos/qualm.xml)");
   app.add_option("--calibration", calibration_file,
@@ -65,6 +69,7 @@ int main(int argc, char** argv) {
     qualm::dds::ParticipantOptions options;
     options.domain_id = qualm::dds::resolve_domain_id(domain);
     options.qos_file = qos_file;
+    options.discovery_server = discovery_server;
     options.name = config.service_id;
     qualm::dds::Participant participant(options);
     qualm::uncertainty::UncertaintyService s(participant, config);

@@ -31,7 +31,8 @@ struct DemoOptions {
   std::string suites = "goal,goal-env,goal-pos";
   int port = 8080;
   std::optional<int> domain;
-  double duration_s = 0;  // 0: until Ctrl-C
+  std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER (inherited), else multicast
+  double duration_s = 0;         // 0: until Ctrl-C
   bool dashboard = true;
   bool realtime = false;
   int K = 5;
@@ -120,6 +121,12 @@ void run_demo(const DemoOptions& o) {
   const fs::path logs = fs::path(o.db).parent_path() / "demo-logs";
   fs::create_directories(logs);
   const std::string d = std::to_string(domain);
+  // Every child joins the same discovery; the environment variable is inherited anyway.
+  const auto with_discovery = [&](std::vector<std::string> args) {
+    if (!o.discovery_server.empty())
+      args.insert(args.end(), {"--discovery-server", o.discovery_server});
+    return args;
+  };
 
   struct sigaction sa {};
   sa.sa_handler = on_signal;
@@ -127,15 +134,16 @@ void run_demo(const DemoOptions& o) {
   sigaction(SIGTERM, &sa, nullptr);
 
   std::vector<Child> robots, workers, storage, web;
-  storage.push_back(spawn("storage", {service("storage"), "--domain", d, "--db", o.db},
+  storage.push_back(spawn("storage",
+                          with_discovery({service("storage"), "--domain", d, "--db", o.db}),
                           (logs / "storage.log").string()));
   if (o.dashboard) {
     const auto dash = bin / "services" / "dashboard" / "qualm-dashboard";
     if (fs::exists(dash)) {
-      web.push_back(
-          spawn("dashboard",
-                {dash.string(), "--domain", d, "--db", o.db, "--port", std::to_string(o.port)},
-                (logs / "dashboard.log").string()));
+      web.push_back(spawn("dashboard",
+                          with_discovery({dash.string(), "--domain", d, "--db", o.db, "--port",
+                                          std::to_string(o.port)}),
+                          (logs / "dashboard.log").string()));
     }
   }
   for (int r = 1; r <= o.robots; ++r) {
@@ -143,12 +151,13 @@ void run_demo(const DemoOptions& o) {
     std::vector<std::string> unc = {service("uncertainty"), "--domain",         d, "--robots", id,
                                     "--service-id",         "uncertainty/" + id};
     if (!calibration.empty()) unc.insert(unc.end(), {"--calibration", calibration});
+    workers.push_back(spawn("uncertainty/" + id, with_discovery(unc),
+                            (logs / ("uncertainty-" + id + ".log")).string()));
     workers.push_back(
-        spawn("uncertainty/" + id, unc, (logs / ("uncertainty-" + id + ".log")).string()));
-    workers.push_back(spawn("policy/" + id,
-                            {service("policy"), "--domain", d, "--model", o.model, "--robots", id,
-                             "--K", std::to_string(o.K), "--sigma", std::to_string(o.sigma)},
-                            (logs / ("policy-" + id + ".log")).string()));
+        spawn("policy/" + id,
+              with_discovery({service("policy"), "--domain", d, "--model", o.model, "--robots", id,
+                              "--K", std::to_string(o.K), "--sigma", std::to_string(o.sigma)}),
+              (logs / ("policy-" + id + ".log")).string()));
   }
   std::this_thread::sleep_for(1500ms);  // let the services discover each other before robots start
   for (int r = 1; r <= o.robots; ++r) {
@@ -168,7 +177,7 @@ void run_demo(const DemoOptions& o) {
                                      "--model-id",
                                      fs::path(o.model).stem().string()};
     if (o.realtime) args.push_back("--realtime");
-    robots.push_back(spawn(id, args, (logs / (id + ".log")).string()));
+    robots.push_back(spawn(id, with_discovery(args), (logs / (id + ".log")).string()));
   }
   std::fprintf(stderr,
                "qualm demo: %d robots on domain %d, model %s, %s\n  database %s, logs in %s/%s\n"
@@ -181,7 +190,7 @@ void run_demo(const DemoOptions& o) {
                    ? (", dashboard http://127.0.0.1:" + std::to_string(o.port)).c_str()
                    : "");
 
-  dds::Participant participant({domain, "", "qualm.participant", "qualm-demo"});
+  dds::Participant participant({domain, "", "qualm.participant", "qualm-demo", o.discovery_server});
   auto scores = participant.make_reader<topics::Uncertainty>();
   auto events = participant.make_reader<topics::EpisodeEvent>();
   auto alerts = participant.make_reader<topics::FailureAlert>();
@@ -262,6 +271,9 @@ void add_demo(CLI::App& verb) {
   verb.add_option("--suites", o->suites, "suites each robot cycles through")->capture_default_str();
   verb.add_option("--port", o->port, "dashboard port")->capture_default_str();
   verb.add_option("--domain", o->domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  verb.add_option("--discovery-server", o->discovery_server,
+                  "Fast DDS discovery server(s) host:port[,...] for every child, instead of "
+                  "multicast (default: $QUALM_DISCOVERY_SERVER)");
   verb.add_option("--duration", o->duration_s, "stop after this many seconds (0: at Ctrl-C)")
       ->capture_default_str();
   verb.add_flag("!--no-dashboard", o->dashboard, "do not start the dashboard");

@@ -25,7 +25,8 @@ using Message = std::variant<topics::EpisodeEvent, topics::PolicyOutput>;
 struct FeedOptions {
   std::optional<int> domain;
   std::string qos_file;
-  std::string input;  // JSON lines; empty: synthetic
+  std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER, else multicast
+  std::string input;             // JSON lines; empty: synthetic
   int robots = 2;
   int episodes = 2;  // per robot (synthetic)
   int queries = 40;  // per episode (synthetic)
@@ -161,6 +162,7 @@ void run_feed(const FeedOptions& o) {
   dds::ParticipantOptions options;
   options.domain_id = dds::resolve_domain_id(o.domain);
   options.qos_file = o.qos_file;
+  options.discovery_server = o.discovery_server;
   options.name = "qualm-feed";
   dds::Participant participant(options);
   auto events = participant.make_writer<topics::EpisodeEvent>();
@@ -234,6 +236,9 @@ void add_feed(CLI::App& verb) {
           "JSON lines of episode_event / policy_output records (default: synthetic episodes)")
       ->check(CLI::ExistingFile);
   verb.add_option("--domain", o->domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+  verb.add_option("--discovery-server", o->discovery_server,
+                  "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
+                  "(default: $QUALM_DISCOVERY_SERVER)");
   verb.add_option("--qos-file", o->qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
   verb.add_option("--robots", o->robots, "synthetic robots")
       ->capture_default_str()
