@@ -44,9 +44,9 @@ dds::ParticipantOptions options(const std::string& name) {
 
 // qualm-storage as a child process, its output appended to `log`.
 pid_t spawn_storage(const std::string& db, const std::string& log) {
-  std::vector<std::string> args = {QUALM_STORAGE_BINARY, "--domain",    std::to_string(kDomain),
-                                   "--db",               db,            "--batch-ms",
-                                   "20",                 "--log-level", "warn"};
+  std::vector<std::string> args = {
+      QUALM_STORAGE_BINARY, "--domain", std::to_string(kDomain), "--db", db,
+      "--batch-ms",         "20",       "--log-level",           "warn"};
   std::vector<char*> argv;
   for (auto& a : args) argv.push_back(a.data());
   argv.push_back(nullptr);
@@ -218,7 +218,8 @@ TEST(StorageRestart, KilledMidRunAndRestartedLosesNoEventOrAlertAndCountsMissedS
         return observer.ends.size() == expected_episodes &&
                count(db, "SELECT count(*) FROM episodes WHERE outcome != 'running'") ==
                    std::int64_t(expected_episodes) &&
-               count(db, "SELECT count(*) FROM alerts") == std::int64_t(observer.alert_keys.size()) &&
+               count(db, "SELECT count(*) FROM alerts") ==
+                   std::int64_t(observer.alert_keys.size()) &&
                count(db, "SELECT count(*) FROM steps") == std::int64_t(observer.steps.size());
       },
       25s);
@@ -281,12 +282,14 @@ TEST(StorageRestart, KilledMidRunAndRestartedLosesNoEventOrAlertAndCountsMissedS
   // counted. The counters equal the per-episode columns and the rows that really lack them.
   std::map<std::string, std::int64_t> counters;
   for (const auto& [name, value] : reader.value()->stats().value().counters) counters[name] = value;
-  const auto lacking_chunks = count(
-      db, "SELECT count(*) FROM steps s WHERE NOT EXISTS (SELECT 1 FROM chunks c "
-          "WHERE c.episode_id = s.episode_id AND c.step = s.step)");
-  const auto lacking_observations = count(
-      db, "SELECT count(*) FROM steps s WHERE NOT EXISTS (SELECT 1 FROM observations o "
-          "WHERE o.episode_id = s.episode_id AND o.step = s.step)");
+  const auto lacking_chunks =
+      count(db,
+            "SELECT count(*) FROM steps s WHERE NOT EXISTS (SELECT 1 FROM chunks c "
+            "WHERE c.episode_id = s.episode_id AND c.step = s.step)");
+  const auto lacking_observations =
+      count(db,
+            "SELECT count(*) FROM steps s WHERE NOT EXISTS (SELECT 1 FROM observations o "
+            "WHERE o.episode_id = s.episode_id AND o.step = s.step)");
   EXPECT_EQ(counters["missing_chunks"], lacking_chunks);
   EXPECT_EQ(counters["missing_observations"], lacking_observations);
   EXPECT_EQ(count(db, "SELECT sum(missing_chunks) FROM episodes"), lacking_chunks);

@@ -203,7 +203,8 @@ TEST_F(StorageTest, StepsWithoutStreamSamplesAreCountedOnceAndUncountedWhenTheyA
   ASSERT_TRUE(w.ok());
   const auto counters = [&] {
     std::map<std::string, std::int64_t> m;
-    for (const auto& [k, v] : EpisodeReader::open(path_).value()->stats().value().counters) m[k] = v;
+    for (const auto& [k, v] : EpisodeReader::open(path_).value()->stats().value().counters)
+      m[k] = v;
     return m;
   };
   for (const auto& r : records) w.value()->put(r);
