@@ -6,7 +6,7 @@ target_compile_options(qualm PRIVATE ${QUALM_WARNINGS})
 target_include_directories(qualm PRIVATE ${PROJECT_SOURCE_DIR})
 target_link_libraries(qualm PRIVATE CLI11::CLI11 spdlog::spdlog nlohmann_json::nlohmann_json
                                     qualm::uq qualm::dds qualm::uncertainty_service qualm::storage qualm::calibration)
-foreach(lib model sim storage eval)
+foreach(lib model sim storage eval replay)
   if(TARGET qualm::${lib})
     target_link_libraries(qualm PRIVATE qualm::${lib})
     string(TOUPPER ${lib} LIB_UPPER)

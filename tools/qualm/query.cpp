@@ -1,6 +1,7 @@
 // `qualm query`: read-only questions to the episode database. Results go to stdout as a
 // table, CSV or JSON (so they fit pipes); messages go to stderr.
 #include "storage/query.hpp"
+#include "tools/qualm/episode_filter.hpp"
 #include "tools/qualm/verbs.hpp"
 
 #include <cmath>
@@ -20,8 +21,7 @@ std::string default_db() {
 struct QueryOptions {
   std::string db = default_db();
   std::string format = "table";
-  storage::EpisodeFilter filter;
-  std::string alerted;  // "", "yes", "no"
+  EpisodeFilterFlags filter;
   bool ascending = false;
   std::string episode_id;
   std::string sql;
@@ -123,11 +123,10 @@ void add_common(CLI::App& sub, QueryOptions& o) {
 
 void episodes(QueryOptions& o) {
   auto reader = open_reader(o.db);
-  if (o.alerted == "yes") o.filter.alerted = true;
-  if (o.alerted == "no") o.filter.alerted = false;
-  o.filter.descending = !o.ascending;
-  const auto rows = need(reader->episodes(o.filter));
-  const auto total = need(reader->count_episodes(o.filter));
+  storage::EpisodeFilter filter = o.filter.resolved();
+  filter.descending = !o.ascending;
+  const auto rows = need(reader->episodes(filter));
+  const auto total = need(reader->count_episodes(filter));
   nlohmann::json objects = nlohmann::json::array();
   for (const auto& r : rows) objects.push_back(storage::to_json(r));
   print_objects(
@@ -215,31 +214,11 @@ void add_query(CLI::App& verb) {
 
   auto* ep = verb.add_subcommand("episodes", "List episodes matching filters");
   add_common(*ep, *o);
-  auto& f = o->filter;
-  ep->add_option("--robot", f.robot, "robot id");
-  ep->add_option("--suite", f.suite, "suite, e.g. goal or goal-env");
-  ep->add_option("--shift", f.shift, "shift, e.g. env or pos+env");
-  ep->add_option("--task", f.task, "task index");
-  ep->add_option("--outcome", f.outcome, "running | success | failure | aborted");
-  ep->add_option("--model", f.model, "model id");
-  ep->add_option("--score-method", f.score_method,
-                 "perturbation | sampling: what --min/--max-score use")
-      ->capture_default_str();
-  ep->add_option("--min-score", f.min_score, "episode score (Eq. 7) at least");
-  ep->add_option("--max-score", f.max_score, "episode score at most");
-  ep->add_option("--alerted", o->alerted, "yes | no")->check(CLI::IsMember({"yes", "no"}));
-  ep->add_option("--since-ns", f.since_ns, "started at or after (ns since the epoch)");
-  ep->add_option("--until-ns", f.until_ns, "started at or before (ns since the epoch)");
-  ep->add_option("--sort", f.sort, "column to sort by")
+  add_episode_filter_flags(*ep, o->filter);
+  ep->add_option("--sort", o->filter.filter.sort, "column to sort by")
       ->capture_default_str()
       ->check(CLI::IsMember(storage::sortable_columns()));
   ep->add_flag("--ascending", o->ascending, "sort ascending (default descending)");
-  ep->add_option("--limit", f.limit, "rows per page (1..10000)")
-      ->capture_default_str()
-      ->check(CLI::Range(1, 10000));
-  ep->add_option("--offset", f.offset, "rows to skip")
-      ->capture_default_str()
-      ->check(CLI::NonNegativeNumber);
   ep->callback([o] { episodes(*o); });
 
   auto* one = verb.add_subcommand("episode", "One episode: per-step u_t, U_t, alerts, actions");
