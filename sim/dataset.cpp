@@ -132,6 +132,7 @@ Demo parse_demo(Reader& r, int w, int h, bool decode_images) {
     d.seed = meta.at("seed").get<std::uint64_t>();
     d.instruction = meta.at("instruction").get<std::string>();
     d.success = meta.at("success").get<bool>();
+    d.label = meta.value("label", std::string("executed"));
   } catch (const std::exception& e) {
     r.fail(std::string("bad metadata: ") + e.what());
   }
@@ -252,7 +253,7 @@ void DatasetWriter::append(const Demo& demo) {
                                 std::to_string(m.width) + "x" + std::to_string(m.height));
   nlohmann::json meta = {{"suite", demo.suite},     {"task", demo.task},
                          {"seed", demo.seed},       {"instruction", demo.instruction},
-                         {"success", demo.success}, {"agentview", "png-delta"},
+                         {"success", demo.success}, {"label", demo.label}, {"agentview", "png-delta"},
                          {"wrist", "png"},          {"steps", demo.steps.size()}};
   std::string meta_s = meta.dump();
   std::vector<std::uint8_t> body;

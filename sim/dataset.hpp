@@ -30,6 +30,10 @@ struct Demo {
   int image_width = 64;
   int image_height = 64;
   bool success = false;     // the expert's outcome (datasets normally keep successes only)
+  // What `action` holds: "clean" (the expert's action before its noise, while the noisy
+  // one was executed) or "executed" (the noisy action; files written before labels had a
+  // name hold this).
+  std::string label = "clean";
   std::vector<DemoStep> steps;
 };
 

@@ -51,6 +51,7 @@ struct Expert::Impl {
   int phase_steps = 0;
   int retries = 0;
   float grasp_yaw = 0.f;
+  Action clean{};  // the last action before its noise
 
   void plan(const World& w) {
     const Scene& s = w.scene();
@@ -110,10 +111,14 @@ struct Expert::Impl {
     Eigen::Vector3f d = (target - st.tcp) / Control::kPositionScale;
     float n = d.norm();
     if (n > speed) d *= speed / n;
-    float sigma = fine ? config.fine_noise : config.noise;
-    for (int i = 0; i < 3; ++i) a[i] = d[i] + sigma * normal(rng);
-    a[5] = std::clamp(wrap(yaw - st.yaw) / Control::kYawScale, -1.f, 1.f) + sigma * normal(rng);
+    for (int i = 0; i < 3; ++i) a[i] = d[i];
+    a[5] = std::clamp(wrap(yaw - st.yaw) / Control::kYawScale, -1.f, 1.f);
     a[6] = close ? 1.f : -1.f;
+    for (auto& x : a) x = std::clamp(x, -1.f, 1.f);
+    clean = a;
+    const float sigma = fine ? config.fine_noise : config.noise;
+    for (int i = 0; i < 3; ++i) a[i] += sigma * normal(rng);
+    a[5] += sigma * normal(rng);
     for (auto& x : a) x = std::clamp(x, -1.f, 1.f);
     return a;
   }
@@ -361,6 +366,7 @@ struct Expert::Impl {
       case Kind::CloseDrawer:
         return drawer(w, st, g, false);
     }
+    clean = {};
     return {};
   }
 };
@@ -374,6 +380,8 @@ Expert::Expert(std::uint64_t seed, ExpertConfig config) : impl_(std::make_unique
 Expert::~Expert() = default;
 Expert::Expert(Expert&&) noexcept = default;
 Expert& Expert::operator=(Expert&&) noexcept = default;
+
+const Action& Expert::last_clean_action() const { return impl_->clean; }
 
 Action Expert::act(const World& world) { return impl_->act(world); }
 

@@ -24,8 +24,12 @@ class Expert {
   Expert(Expert&&) noexcept;
   Expert& operator=(Expert&&) noexcept;
 
-  /// The next action for this world (plans on the first call).
+  /// The next action for this world (plans on the first call), with its seeded noise.
   Action act(const World& world);
+  /// The last act()'s action without the noise: the label a demonstration records while
+  /// the noisy action is executed (DART: the noise shows the learner off-path states,
+  /// the clean label says how to recover from them).
+  const Action& last_clean_action() const;
 
  private:
   struct Impl;

@@ -27,6 +27,7 @@ struct DatasetOptions {
   int size = 64;
   std::uint64_t first_seed = 0;
   float noise = 0.1f;
+  std::string label = "clean";
   bool check = false;
 };
 
@@ -97,14 +98,16 @@ void run(const DatasetOptions& o) {
         demo.instruction = ep.instruction();
         demo.image_width = o.size;
         demo.image_height = o.size;
+        demo.label = o.label;
         while (!ep.done()) {
           const Observation& obs = ep.observation();
           DemoStep st;
           st.agentview = obs.agentview.pixels;
           st.wrist = obs.wrist.pixels;
           st.proprio = obs.proprio;
-          st.action = expert.act(ep.world());
-          ep.step(st.action);
+          const Action executed = expert.act(ep.world());
+          st.action = o.label == "clean" ? expert.last_clean_action() : executed;
+          ep.step(executed);
           demo.steps.push_back(std::move(st));
         }
         demo.success = ep.success();
@@ -135,6 +138,11 @@ void add_dataset(CLI::App& app) {
   app.add_option("--size", o->size, "Image width and height")->check(CLI::Range(8, 256));
   app.add_option("--first-seed", o->first_seed, "First episode seed");
   app.add_option("--noise", o->noise, "Expert action noise (std)")->check(CLI::Range(0.0, 1.0));
+  app.add_option("--label", o->label,
+                 "Recorded action: clean (the expert's action before its noise; the noisy one is "
+                 "executed) or executed")
+      ->check(CLI::IsMember({"clean", "executed"}))
+      ->capture_default_str();
   app.add_flag("--check", o->check, "Only read --out back and print its size and read time");
   app.callback([o] {
     try {

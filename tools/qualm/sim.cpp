@@ -8,6 +8,8 @@
 #include <string>
 #include <vector>
 
+#include "model/vla.hpp"
+#include "model/weights.hpp"
 #include "sim/episode.hpp"
 #include "sim/expert.hpp"
 #include "sim/media.hpp"
@@ -24,6 +26,11 @@ struct SimOptions {
   int task = 0;
   std::uint64_t seed = 0;
   std::string policy = "expert";
+  std::string model;  // weights file for --policy model
+  int open_loop = 4;  // actions of the model's chunk executed per query
+  int K = 5;          // as `qualm eval run`
+  float sigma = 0.25f;
+  bool trace = false;
   std::string video;
   std::string strip;
   int size = 128;
@@ -66,8 +73,81 @@ void list(const SceneLibrary& lib) {
   }
 }
 
+// A learned policy: executes the nominal chunk of the model, `open_loop` actions per query
+// (as qualm-robot and qualm eval do). The query computes K perturbed and sampled chunks
+// like `qualm eval run` (same defaults), because they draw from the episode's random
+// stream: with the same K and sigma, an episode here is the evaluation's episode.
+class ModelPolicy {
+ public:
+  ModelPolicy(const std::string& path, int open_loop, int K, float sigma, std::uint64_t seed)
+      : weights_(qualm::model::Weights::load(path)),
+        state_(weights_, query_config(weights_, K, sigma), seed),
+        open_loop_(open_loop) {
+    if (open_loop < 1 || open_loop > weights_.config.horizon)
+      throw std::invalid_argument("--open-loop must be in 1.." +
+                                  std::to_string(weights_.config.horizon));
+  }
+  int image_size() const { return weights_.config.image_size; }
+
+  Action act(Episode& ep, bool trace) {
+    if (next_ >= open_loop_) next_ = 0;
+    if (next_ == 0) {
+      const Observation& obs = ep.observation();
+      qualm::model::Observation in;
+      in.agentview = obs.agentview.pixels.data();
+      in.wrist = obs.wrist.pixels.data();
+      in.image_size = image_size();
+      in.proprio = obs.proprio;
+      in.instruction = obs.instruction;
+      qualm::model::query(weights_, state_, in, result_);
+      if (trace) {
+        const WorldState st = ep.world().state();
+        const float* a = result_.nominal.data();
+        std::printf("step %3d tcp %6.3f %6.3f %6.3f yaw %5.2f fingers %.3f %.3f grasped %-10s "
+                    "a0 %5.2f %5.2f %5.2f %5.2f g %5.2f\n",
+                    ep.steps(), st.tcp.x(), st.tcp.y(), st.tcp.z(), st.yaw, st.finger[0],
+                    st.finger[1], st.grasped.empty() ? "-" : st.grasped.c_str(), a[0], a[1], a[2],
+                    a[5], a[6]);
+      }
+    }
+    Action action{};
+    const int d = result_.d;
+    for (int i = 0; i < d && i < int(action.size()); ++i)
+      action[i] = result_.nominal[std::size_t(next_) * d + i];
+    ++next_;
+    return action;
+  }
+
+ private:
+  static qualm::model::QueryConfig query_config(const qualm::model::Weights& w, int K,
+                                                float sigma) {
+    qualm::model::QueryConfig q;
+    q.head = w.config.flow_head ? qualm::model::Head::flow : qualm::model::Head::l1;
+    q.K = K;
+    q.sigma = sigma;
+    q.sampling = q.head == qualm::model::Head::flow;
+    return q;
+  }
+  qualm::model::Weights weights_;
+  qualm::model::InferenceState state_;
+  qualm::model::QueryResult result_;
+  int open_loop_;
+  int next_ = 0;
+};
+
 void run_one(const SceneLibrary& lib, const SimOptions& o) {
-  ObsConfig cfg{o.size, o.size};
+  std::unique_ptr<ModelPolicy> model;
+  if (o.policy == "model") {
+    if (o.model.empty()) throw qualm::tools::UsageError("--policy model needs --model FILE");
+    try {
+      model = std::make_unique<ModelPolicy>(o.model, o.open_loop, o.K, o.sigma, o.seed);
+    } catch (const std::runtime_error& e) {
+      throw qualm::tools::UsageError(e.what());
+    }
+  }
+  // A model sees images at its training size; the video shows what it saw.
+  const int size = model ? model->image_size() : o.size;
+  ObsConfig cfg{size, size};
   Episode ep(lib, o.suite, o.task, o.seed, cfg);
   Expert expert(o.seed);
   std::mt19937_64 rng(o.seed);
@@ -75,7 +155,7 @@ void run_one(const SceneLibrary& lib, const SimOptions& o) {
   std::vector<Rgb8Image> frames;
   if (need_frames) frames.push_back(compose_frame(ep.observation()));
   while (!ep.done()) {
-    ep.step(policy_action(o.policy, expert, ep, rng));
+    ep.step(model ? model->act(ep, o.trace) : policy_action(o.policy, expert, ep, rng));
     if (need_frames) frames.push_back(compose_frame(ep.observation()));
   }
   std::printf("%s task %d (%s) seed %llu: %s after %d steps\n  \"%s\"\n", o.suite.c_str(), o.task,
@@ -167,8 +247,15 @@ void add_sim(CLI::App& app) {
                  "Suite name, e.g. goal, goal-env, goal-pos+env (comma list with --summary)");
   app.add_option("--task", o->task, "Task index within the suite");
   app.add_option("--seed", o->seed, "Episode seed (with --summary: the first seed)");
-  app.add_option("--policy", o->policy, "expert | zero | random")
-      ->check(CLI::IsMember({"expert", "zero", "random"}));
+  app.add_option("--policy", o->policy, "expert | zero | random | model (with --model)")
+      ->check(CLI::IsMember({"expert", "zero", "random", "model"}));
+  app.add_option("--model", o->model, "Weights file for --policy model (one episode, not --summary)");
+  app.add_option("--open-loop", o->open_loop, "With --policy model: actions executed per query");
+  app.add_option("--K", o->K, "With --policy model: perturbed/sampled chunks per query (as eval)")
+      ->check(CLI::Range(1, 64));
+  app.add_option("--sigma", o->sigma, "With --policy model: perturbation scale (as eval)")
+      ->check(CLI::Range(0.0, 10.0));
+  app.add_flag("--trace", o->trace, "With --policy model: print the state and action at each query");
   app.add_option("--video", o->video,
                  "Write the episode as an MP4 (*.mp4) or PNG frames (a directory)");
   app.add_option(
@@ -191,6 +278,8 @@ void add_sim(CLI::App& app) {
     }
     try {
       if (o->list) return list(*lib);
+      if (o->summary && o->policy == "model")
+        throw qualm::tools::UsageError("--summary runs scripted policies; use `qualm eval run` for a model");
       if (o->summary) return run_summary(*lib, *o);
       if (o->suite.find(',') != std::string::npos) {
         if (o->strip.empty())
