@@ -126,11 +126,14 @@ class Participant {
     return Writer<T>(create_writer(topic, writer_profile(TopicTraits<T>::qos)));
   }
 
-  /// A reader on T's topic (or `topic_name`) with T's reader profile from the QoS file.
+  /// A reader on T's topic (or `topic_name`) with T's reader profile from the QoS file,
+  /// or the data_reader profile named `profile` (e.g. "qualm.stream.recorder").
   template <typename T>
-  Reader<T> make_reader(const std::string& topic_name = TopicTraits<T>::name) {
+  Reader<T> make_reader(const std::string& topic_name = TopicTraits<T>::name,
+                        const std::string& profile = "") {
     auto* topic = topic_for<T>(topic_name);
-    return Reader<T>(create_reader(topic, reader_profile(TopicTraits<T>::qos)));
+    return Reader<T>(
+        create_reader(topic, profile.empty() ? reader_profile(TopicTraits<T>::qos) : profile));
   }
 
   int domain_id() const { return domain_id_; }

@@ -63,6 +63,28 @@
       <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
     </data_reader>
 
+    <!-- The storage service's stream readers. A reliable writer does not wait for a slow
+         reader's take(): with keep-last 8 on the reader, a recorder that fell 8 samples
+         behind a lock-step robot (e.g. busy encoding frames on a loaded machine) lost the
+         oldest. 256 per robot gives it seconds; what is lost anyway is counted
+         (missing_chunks / missing_observations, docs/storage.md). -->
+    <data_reader profile_name="qualm.stream.recorder">
+      <topic>
+        <historyQos><kind>KEEP_LAST</kind><depth>256</depth></historyQos>
+        <resourceLimitsQos>
+          <max_samples>65536</max_samples>
+          <max_instances>256</max_instances>
+          <max_samples_per_instance>256</max_samples_per_instance>
+          <allocated_samples>64</allocated_samples>
+        </resourceLimitsQos>
+      </topic>
+      <qos>
+        <reliability><kind>RELIABLE</kind></reliability>
+        <durability><kind>VOLATILE</kind></durability>
+      </qos>
+      <historyMemoryPolicy>PREALLOCATED_WITH_REALLOC</historyMemoryPolicy>
+    </data_reader>
+
     <data_writer profile_name="qualm.state.writer">
       <topic>
         <historyQos><kind>KEEP_LAST</kind><depth>256</depth></historyQos>

@@ -37,8 +37,12 @@ bool encode_png(const topics::Image& image, std::vector<std::uint8_t>& png) {
 StorageService::StorageService(dds::Participant& participant, StorageConfig config)
     : config_(std::move(config)),
       events_(participant.make_reader<topics::EpisodeEvent>()),
-      observations_(participant.make_reader<topics::Observation>()),
-      outputs_(participant.make_reader<topics::PolicyOutput>()),
+      // A recorder must not lose what a slow moment let pile up: deeper history than the
+      // services' keep-last 8 (services/qos/qualm.xml, qualm.stream.recorder).
+      observations_(participant.make_reader<topics::Observation>(
+          dds::TopicTraits<topics::Observation>::name, "qualm.stream.recorder")),
+      outputs_(participant.make_reader<topics::PolicyOutput>(
+          dds::TopicTraits<topics::PolicyOutput>::name, "qualm.stream.recorder")),
       uncertainty_(participant.make_reader<topics::Uncertainty>()),
       alerts_(participant.make_reader<topics::FailureAlert>()) {
   if (config_.frame_every < 1) throw std::runtime_error("frame_every must be >= 1");
