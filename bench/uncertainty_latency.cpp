@@ -56,7 +56,7 @@ PolicyOutput payload(std::uint32_t step, std::mt19937_64& rng) {
 
 // The bare peer: a listener that writes each request back unchanged.
 int run_echo(int domain) {
-  qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-echo"});
+  qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-echo", ""});
   auto reply = participant.make_writer<PolicyOutput>(kEchoReply);
   struct Echo : eprosima::fastdds::dds::DataReaderListener {
     qualm::dds::Writer<PolicyOutput>* reply;
@@ -154,7 +154,7 @@ int main(int argc, char** argv) {
       spawn({service, "--domain", std::to_string(domain), "--log-level", "warn"});
   int rc = 0;
   try {
-    qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-driver"});
+    qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-driver", ""});
     auto echo_out = participant.make_writer<PolicyOutput>(kEchoRequest);
     auto echo_in = participant.make_reader<PolicyOutput>(kEchoReply);
     auto events = participant.make_writer<qualm::topics::EpisodeEvent>();
