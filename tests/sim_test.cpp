@@ -1,4 +1,5 @@
 // Simulator tests: scene files, determinism, predicates, the expert, shifts, datasets.
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -275,6 +276,32 @@ TEST_P(ExpertPerSuite, SolvesOneTaskOfEveryShift) {
 
 INSTANTIATE_TEST_SUITE_P(AllSuites, ExpertPerSuite,
                          ::testing::Values("spatial", "object", "goal", "long"));
+
+// The clean label is the executed action minus its noise: equal where no noise is added
+// (roll, pitch, gripper), within a few noise sigmas elsewhere, and exactly the action of
+// a noise-free expert in the same state.
+TEST(Expert, CleanLabelIsTheActionWithoutItsNoise) {
+  const Scene scene = library().scene("spatial", 0);
+  World world(scene, 11), twin(scene, 11);
+  Expert noisy(11), noiseless(11, {0.f, 0.f});
+  int differing = 0;
+  for (int t = 0; t < 30; ++t) {
+    const Action a = noisy.act(world);
+    const Action clean = noisy.last_clean_action();
+    for (int i : {3, 4, 6}) EXPECT_EQ(a[i], clean[i]) << "step " << t << " dim " << i;
+    for (int i : {0, 1, 2, 5}) {
+      EXPECT_LE(std::abs(a[i] - clean[i]), 0.5f) << "step " << t << " dim " << i;
+      differing += a[i] != clean[i];
+    }
+    // A noise-free expert in the same state (its own twin world, driven identically)
+    // plans the same action as the clean label.
+    const Action plain = noiseless.act(twin);
+    for (int i = 0; i < 7; ++i) EXPECT_FLOAT_EQ(plain[i], clean[i]) << "step " << t << " dim " << i;
+    world.step(a);
+    twin.step(a);
+  }
+  EXPECT_GT(differing, 60);  // the noise is really there
+}
 
 TEST(Shifts, EnvChangesTheImageLangDoesNot) {
   auto first = [](const std::string& suite) {
