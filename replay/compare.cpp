@@ -18,7 +18,9 @@ nlohmann::json number(double v) { return std::isfinite(v) ? nlohmann::json(v) : 
 nlohmann::json step_or_null(int step) { return step >= 0 ? nlohmann::json(step) : nlohmann::json(); }
 
 nlohmann::json side_json(const Side& s) {
-  nlohmann::json j = {{"label", s.label}, {"model_id", s.model_id}, {"K", s.K}, {"sigma", s.sigma}};
+  // sigma is a float on the wire: 0.1f shown as 0.1, not 0.10000000149011612.
+  const double sigma = std::round(s.sigma * 1e7) / 1e7;
+  nlohmann::json j = {{"label", s.label}, {"model_id", s.model_id}, {"K", s.K}, {"sigma", sigma}};
   if (!s.head.empty()) j["head"] = s.head;
   return j;
 }

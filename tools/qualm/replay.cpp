@@ -26,6 +26,7 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <deque>
 #include <filesystem>
 #include <fstream>
 #include <iostream>
@@ -162,50 +163,7 @@ void run_replay(ReplayOptions& o) {
   std::optional<dds::StopOnSignals> signals;
   if (!o.offline && !o.resim) signals.emplace();
 
-  // Selection and recordings (read-only).
-  if (!fs::exists(o.db)) throw UsageError(o.db + ": no such database (--db or $QUALM_DB)");
-  auto opened = storage::EpisodeReader::open(o.db);
-  if (!opened.ok()) throw UsageError(opened.status().message());
-  auto reader = std::move(opened).value();
-  replay::Selection selection;
-  selection.filter = o.filter.resolved();
-  selection.episode_ids = o.episode_ids;
-  selection.include_running = o.include_running;
-  auto rows = replay::select_episodes(*reader, selection);
-  if (!rows.ok()) throw UsageError(rows.status().message());
-  std::fprintf(stderr, "qualm replay: %zu episode%s from %s (%s)\n", rows.value().size(),
-               rows.value().size() == 1 ? "" : "s", o.db.c_str(), mode_of(o).c_str());
-
-  std::vector<replay::RecordedEpisode> recorded;
-  for (const auto& row : rows.value()) {
-    auto ep = replay::load_episode(*reader, row, /*with_frames=*/!o.resim);
-    if (!ep.ok()) {
-      if (o.strict) throw UsageError(ep.status().message());
-      std::fprintf(stderr, "qualm replay: skipping: %s\n", ep.status().message().c_str());
-      continue;
-    }
-    if (!o.resim) {
-      const auto missing = ep.value().steps_without_frames();
-      if (!missing.empty()) {
-        const std::string msg = "episode '" + row.episode_id + "' has no frames at step " +
-                                std::to_string(missing.front()) + " (" +
-                                std::to_string(missing.size()) + " of " +
-                                std::to_string(ep.value().queries.size()) +
-                                " query steps; recorded with qualm-storage --frame-every > 1?)";
-        if (o.strict) throw UsageError(msg + "; nothing replayed (--strict)");
-        std::fprintf(stderr, "qualm replay: skipping %s\n", msg.c_str());
-        continue;
-      }
-    }
-    recorded.push_back(std::move(ep).value());
-  }
-  reader.reset();
-  if (recorded.empty()) {
-    throw UsageError("none of the " + std::to_string(rows.value().size()) +
-                     " selected episodes can be replayed (see above)");
-  }
-
-  // The model, for the in-process modes.
+  // The model first, for the in-process modes: a bad file fails before any decoding.
   model::Weights weights;
   std::optional<sim::SceneLibrary> library;
   if (o.offline || o.resim) {
@@ -224,6 +182,53 @@ void run_replay(ReplayOptions& o) {
       }
     }
   }
+
+  // Selection and recordings (read-only).
+  if (!fs::exists(o.db)) throw UsageError(o.db + ": no such database (--db or $QUALM_DB)");
+  auto opened = storage::EpisodeReader::open(o.db);
+  if (!opened.ok()) throw UsageError(opened.status().message());
+  auto reader = std::move(opened).value();
+  replay::Selection selection;
+  selection.filter = o.filter.resolved();
+  selection.episode_ids = o.episode_ids;
+  selection.include_running = o.include_running;
+  auto rows = replay::select_episodes(*reader, selection);
+  if (!rows.ok()) throw UsageError(rows.status().message());
+  std::fprintf(stderr, "qualm replay: %zu episode%s from %s (%s)\n", rows.value().size(),
+               rows.value().size() == 1 ? "" : "s", o.db.c_str(), mode_of(o).c_str());
+
+  // Episodes are loaded one at a time (decoded frames are large) and their frames freed
+  // once replayed; the deque keeps the rest for the report at stable addresses.
+  std::deque<replay::RecordedEpisode> recorded;
+  auto load = [&](const storage::EpisodeRow& row) -> const replay::RecordedEpisode* {
+    auto ep = replay::load_episode(*reader, row, /*with_frames=*/!o.resim);
+    if (!ep.ok()) {
+      if (o.strict) throw UsageError(ep.status().message() + "; stopped (--strict)");
+      std::fprintf(stderr, "qualm replay: skipping: %s\n", ep.status().message().c_str());
+      return nullptr;
+    }
+    if (!o.resim) {
+      const auto missing = ep.value().steps_without_frames();
+      if (!missing.empty()) {
+        const std::string msg = "episode '" + row.episode_id + "' has no frames at step " +
+                                std::to_string(missing.front()) + " (" +
+                                std::to_string(missing.size()) + " of " +
+                                std::to_string(ep.value().queries.size()) +
+                                " query steps; recorded with qualm-storage --frame-every > 1?)";
+        if (o.strict) throw UsageError(msg + "; stopped (--strict)");
+        std::fprintf(stderr, "qualm replay: skipping: %s\n", msg.c_str());
+        return nullptr;
+      }
+    }
+    recorded.push_back(std::move(ep).value());
+    return &recorded.back();
+  };
+  auto free_frames = [](replay::RecordedEpisode& rec) {
+    for (auto& q : rec.queries) {
+      std::vector<std::uint8_t>().swap(q.agentview);
+      std::vector<std::uint8_t>().swap(q.wrist);
+    }
+  };
 
   const auto tracker = tracker_config(o);
   // One replay of one recorded episode, by mode.
@@ -257,11 +262,14 @@ void run_replay(ReplayOptions& o) {
                                                                   int)>& replay_one) {
     std::vector<replay::EpisodeComparison> out;
     const int loops = (o.offline || o.resim) ? 1 : o.loops;
-    const int total = int(recorded.size()) * loops;
+    const int total = int(rows.value().size()) * loops;
     for (int loop = 0; loop < loops && !stopped(); ++loop) {
-      for (const auto& rec : recorded) {
+      for (const auto& row : rows.value()) {
         if (stopped()) break;
         const auto t0 = clock::now();
+        const replay::RecordedEpisode* loaded = load(row);
+        if (!loaded) continue;
+        const replay::RecordedEpisode& rec = *loaded;
         replay::EpisodeComparison c;
         c.recorded = &rec;
         try {
@@ -282,7 +290,12 @@ void run_replay(ReplayOptions& o) {
         for (const auto& note : c.candidate.notes)
           std::fprintf(stderr, "    note: %s\n", note.c_str());
         out.push_back(std::move(c));
+        free_frames(recorded.back());
       }
+    }
+    if (out.empty() && !stopped()) {
+      throw UsageError("none of the " + std::to_string(rows.value().size()) +
+                       " selected episodes could be replayed (see above)");
     }
     return out;
   };
