@@ -15,7 +15,9 @@ namespace {
 
 nlohmann::json number(double v) { return std::isfinite(v) ? nlohmann::json(v) : nlohmann::json(); }
 
-nlohmann::json step_or_null(int step) { return step >= 0 ? nlohmann::json(step) : nlohmann::json(); }
+nlohmann::json step_or_null(int step) {
+  return step >= 0 ? nlohmann::json(step) : nlohmann::json();
+}
 
 nlohmann::json side_json(const Side& s) {
   // sigma is a float on the wire: 0.1f shown as 0.1, not 0.10000000149011612.
@@ -160,7 +162,8 @@ nlohmann::json report_json(const ReportHeader& header,
         {"early", number(c.early[kPerturbation])},
         {"alerted", new_alert},
         {"first_alert_step", step_or_null(c.first_alert_step[kPerturbation])},
-        {"sampling", {{"score", number(c.score[kSampling])}, {"early", number(c.early[kSampling])}}},
+        {"sampling",
+         {{"score", number(c.score[kSampling])}, {"early", number(c.early[kSampling])}}},
         {"episode_id", c.episode_id},
         {"queries", c.queries.size()}};
     if (c.outcome) {
@@ -191,26 +194,24 @@ nlohmann::json report_json(const ReportHeader& header,
          {"alert_change", old_alert == new_alert ? "" : (new_alert ? "gained" : "lost")}});
   }
   const int n = int(episodes.size());
-  nlohmann::json summary = {
-      {"episodes", n},
-      {"auc",
-       {{"baseline", number(auc_of(base_full, base_outcomes))},
-        {"candidate", number(auc_of(cand_full, cand_outcomes))}}},
-      {"auc_early",
-       {{"baseline", number(auc_of(base_early, base_outcomes))},
-        {"candidate", number(auc_of(cand_early, cand_outcomes))}}},
-      {"auc_sampling",
-       {{"baseline", number(auc_of(base_samp, base_outcomes))},
-        {"candidate", number(auc_of(cand_samp, cand_outcomes))}}},
-      {"alert_agreement", n ? double(agree) / n : 0.0},
-      {"alerts_gained", gained},
-      {"alerts_lost", lost},
-      {"action_deviation",
-       {{"mean", number(dev_steps ? dev_sum / dev_steps : std::nan(""))},
-        {"max", number(dev_steps ? dev_max : std::nan(""))}}}};
+  nlohmann::json summary = {{"episodes", n},
+                            {"auc",
+                             {{"baseline", number(auc_of(base_full, base_outcomes))},
+                              {"candidate", number(auc_of(cand_full, cand_outcomes))}}},
+                            {"auc_early",
+                             {{"baseline", number(auc_of(base_early, base_outcomes))},
+                              {"candidate", number(auc_of(cand_early, cand_outcomes))}}},
+                            {"auc_sampling",
+                             {{"baseline", number(auc_of(base_samp, base_outcomes))},
+                              {"candidate", number(auc_of(cand_samp, cand_outcomes))}}},
+                            {"alert_agreement", n ? double(agree) / n : 0.0},
+                            {"alerts_gained", gained},
+                            {"alerts_lost", lost},
+                            {"action_deviation",
+                             {{"mean", number(dev_steps ? dev_sum / dev_steps : std::nan(""))},
+                              {"max", number(dev_steps ? dev_max : std::nan(""))}}}};
   if (header.mode == "resim") summary["outcomes_changed"] = outcome_changed;
-  return {{"source",
-           {{"database", header.database}, {"episodes", n}, {"filter", header.filter}}},
+  return {{"source", {{"database", header.database}, {"episodes", n}, {"filter", header.filter}}},
           {"mode", header.mode},
           {"baseline", side_json(header.baseline)},
           {"candidate", side_json(header.candidate)},
@@ -222,9 +223,9 @@ std::string report_table(const nlohmann::json& r) {
   const bool resim = r.value("mode", "") == "resim";
   std::string out;
   char line[512];
-  std::snprintf(line, sizeof line, "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %-7s", "episode",
-                "suite", "outcome", "old", "new", "old_early", "new_early", "old_samp", "new_samp",
-                "dev_mean", "dev_max", "alert");
+  std::snprintf(line, sizeof line, "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %-7s",
+                "episode", "suite", "outcome", "old", "new", "old_early", "new_early", "old_samp",
+                "new_samp", "dev_mean", "dev_max", "alert");
   out += line;
   if (resim) out += " new_outcome";
   out += "\n";
@@ -262,13 +263,13 @@ std::string report_table(const nlohmann::json& r) {
                 fmt(c["K"]).c_str(), fmt(c["sigma"], "%g").c_str(), fmt(r["mode"]).c_str(),
                 fmt(s["episodes"]).c_str());
   out += line;
-  std::snprintf(line, sizeof line,
-                "AUC (perturbation, full) %s -> %s   early %s -> %s   sampling %s -> %s\n",
-                fmt(s["auc"]["baseline"], "%.3f").c_str(), fmt(s["auc"]["candidate"], "%.3f").c_str(),
-                fmt(s["auc_early"]["baseline"], "%.3f").c_str(),
-                fmt(s["auc_early"]["candidate"], "%.3f").c_str(),
-                fmt(s["auc_sampling"]["baseline"], "%.3f").c_str(),
-                fmt(s["auc_sampling"]["candidate"], "%.3f").c_str());
+  std::snprintf(
+      line, sizeof line, "AUC (perturbation, full) %s -> %s   early %s -> %s   sampling %s -> %s\n",
+      fmt(s["auc"]["baseline"], "%.3f").c_str(), fmt(s["auc"]["candidate"], "%.3f").c_str(),
+      fmt(s["auc_early"]["baseline"], "%.3f").c_str(),
+      fmt(s["auc_early"]["candidate"], "%.3f").c_str(),
+      fmt(s["auc_sampling"]["baseline"], "%.3f").c_str(),
+      fmt(s["auc_sampling"]["candidate"], "%.3f").c_str());
   out += line;
   std::snprintf(line, sizeof line,
                 "alerts: agreement %.0f %%, gained %s, lost %s   action deviation mean %s max %s",

@@ -24,9 +24,9 @@ constexpr double kNoScore = -std::numeric_limits<double>::infinity();  // Eq. 7 
 /// One replayed query: the scores the uncertainty code gave it and the new nominal chunk.
 struct CandidateQuery {
   int step = 0;
-  std::array<bool, 2> valid{};  // per method; sampling is invalid for the L1 head
+  std::array<bool, 2> valid{};              // per method; sampling is invalid for the L1 head
   std::array<double, 2> chunk{}, window{};  // u_t (Eq. 5), U_t (Eq. 6) per method
-  std::vector<float> nominal;              // [H, d]; empty if no PolicyOutput came
+  std::vector<float> nominal;               // [H, d]; empty if no PolicyOutput came
 };
 
 /// What a replay produced for one recorded episode.

@@ -169,7 +169,8 @@ CandidateEpisode Replayer::replay(const RecordedEpisode& recorded, int loop) {
     o.task(std::uint32_t(row.task));
     o.instruction(row.instruction);
     o.proprio(std::vector<float>(q.proprio.begin(), q.proprio.end()));
-    o.images({image("agentview", q.image_size, q.agentview), image("wrist", q.image_size, q.wrist)});
+    o.images(
+        {image("agentview", q.image_size, q.agentview), image("wrist", q.image_size, q.wrist)});
     if (!observations_.write(o)) {
       out.notes.push_back("step " + std::to_string(q.step) + ": DDS refused the observation");
       continue;

@@ -24,13 +24,13 @@ namespace qualm::replay {
 
 struct DdsReplayConfig {
   double rate_hz = 0;  // observations per second; 0 = lock-step (wait for each answer)
-  std::chrono::milliseconds answer_timeout{5000};     // lock-step: per observation
-  std::chrono::milliseconds settle_timeout{3000};     // after the end: late scores
+  std::chrono::milliseconds answer_timeout{5000};  // lock-step: per observation
+  std::chrono::milliseconds settle_timeout{3000};  // after the end: late scores
   std::chrono::milliseconds discovery_timeout{10000};
-  int start_offset = 0;     // skip the first N query steps of each episode
-  std::string robot_id;     // empty: "replay-<recorded robot id>"
-  std::string run_tag;      // in episode ids; empty: unix milliseconds at construction
-  bool collect_scores = true;  // wait for Uncertainty / FailureAlert (--compare)
+  int start_offset = 0;         // skip the first N query steps of each episode
+  std::string robot_id;         // empty: "replay-<recorded robot id>"
+  std::string run_tag;          // in episode ids; empty: unix milliseconds at construction
+  bool collect_scores = true;   // wait for Uncertainty / FailureAlert (--compare)
   double early_fraction = 0.7;  // the uncertainty service's early cut (for the report)
 };
 

@@ -20,7 +20,8 @@ Result<std::vector<storage::EpisodeRow>> select_episodes(storage::EpisodeReader&
   if (!selection.episode_ids.empty()) {
     for (const auto& id : selection.episode_ids) {
       auto d = reader.episode(id);
-      if (!d.ok()) return Status::Error("episode '" + id + "' is not in " + reader.database().path());
+      if (!d.ok())
+        return Status::Error("episode '" + id + "' is not in " + reader.database().path());
       rows.push_back(d.value().episode);
     }
     return rows;
@@ -137,19 +138,21 @@ Result<RecordedEpisode> load_episode(storage::EpisodeReader& reader, const stora
     for (const auto& a : detail.value().alerts) {
       const int m = a.method == "sampling" ? 1 : 0;
       ep.alerted[m] = true;
-      ep.first_alert_step[m] = ep.first_alert_step[m] < 0 ? a.step
-                                                          : std::min(ep.first_alert_step[m], a.step);
+      ep.first_alert_step[m] =
+          ep.first_alert_step[m] < 0 ? a.step : std::min(ep.first_alert_step[m], a.step);
       if (std::isfinite(a.threshold)) ep.threshold[m] = a.threshold;
     }
-    auto obs = db.prepare("SELECT step, proprio FROM observations WHERE episode_id = ?1 ORDER BY step");
+    auto obs =
+        db.prepare("SELECT step, proprio FROM observations WHERE episode_id = ?1 ORDER BY step");
     obs.bind(1, id);
     while (obs.step()) {
       RecordedQuery q;
       q.step = int(obs.int64(0));
       const auto proprio = obs.floats(1);
       if (proprio.size() != q.proprio.size()) {
-        return Status::Error("episode '" + id + "' step " + std::to_string(q.step) + ": proprio has " +
-                             std::to_string(proprio.size()) + " values, expected 8");
+        return Status::Error("episode '" + id + "' step " + std::to_string(q.step) +
+                             ": proprio has " + std::to_string(proprio.size()) +
+                             " values, expected 8");
       }
       std::copy(proprio.begin(), proprio.end(), q.proprio.begin());
       if (auto it = scores.find(q.step); it != scores.end()) {

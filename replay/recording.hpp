@@ -34,9 +34,9 @@ nlohmann::json filter_json(const Selection& selection);
 
 /// One recorded policy query.
 struct RecordedQuery {
-  int step = 0;                    // control step (20 Hz)
-  std::array<float, 8> proprio{};  // as the robot sent it
-  int image_size = 0;              // S (square frames)
+  int step = 0;                                // control step (20 Hz)
+  std::array<float, 8> proprio{};              // as the robot sent it
+  int image_size = 0;                          // S (square frames)
   std::vector<std::uint8_t> agentview, wrist;  // U8 [S, S, 3] rgb8, empty if not stored
   bool has_scores = false;                     // a steps row exists for this query
   storage::StepRow scores;                     // recorded u, U, alerts, nominal chunk [H, d]

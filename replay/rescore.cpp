@@ -106,14 +106,12 @@ CandidateEpisode rescore_offline(const model::Weights& weights, const RecordedEp
     input.proprio = rq.proprio;
     input.instruction = row.instruction;
     model::query(weights, state, input, result);
-    const auto scored =
-        tracker.on_policy_output(policy_output(row.episode_id, rq.step, config.model_id,
-                                               config.query, result));
+    const auto scored = tracker.on_policy_output(
+        policy_output(row.episode_id, rq.step, config.model_id, config.query, result));
     if (!scored.uncertainty) {
-      out.notes.push_back(where + ": the uncertainty tracker dropped the query (" +
-                          (scored.dropped ? uncertainty::drop_reason_name(*scored.dropped)
-                                          : "held") +
-                          ")");
+      out.notes.push_back(
+          where + ": the uncertainty tracker dropped the query (" +
+          (scored.dropped ? uncertainty::drop_reason_name(*scored.dropped) : "held") + ")");
       continue;
     }
     take(scored, out);

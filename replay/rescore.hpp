@@ -23,8 +23,8 @@
 namespace qualm::replay {
 
 struct OfflineConfig {
-  std::string model_id = "model";   // written into the PolicyOutputs (calibration lookup)
-  model::QueryConfig query;          // head, K, sigma, site range, sampling
+  std::string model_id = "model";      // written into the PolicyOutputs (calibration lookup)
+  model::QueryConfig query;            // head, K, sigma, site range, sampling
   uncertainty::TrackerConfig tracker;  // window, early cut, thresholds / calibration
   /// With no threshold or calibration in `tracker`, alert at the recording's thresholds
   /// (so "alerts gained / lost" compares like with like).

@@ -54,8 +54,8 @@ void record_episode(storage::EpisodeWriter& writer, const model::Weights& weight
                     std::uint64_t seed, const std::string& episode_id) {
   const std::string robot = "robot-1";
   sim::Episode ep(library, suite, task, seed, {64, 64});
-  writer.put(storage::EpisodeStartRecord{episode_id, robot, suite, "", task, seed,
-                                         ep.instruction(), ep.max_steps(), "tiny", 1});
+  writer.put(storage::EpisodeStartRecord{episode_id, robot, suite, "", task, seed, ep.instruction(),
+                                         ep.max_steps(), "tiny", 1});
   uncertainty::TrackerConfig tc;
   tc.perturbation_threshold = kThreshold;
   uncertainty::UncertaintyTracker tracker(tc);
@@ -74,8 +74,10 @@ void record_episode(storage::EpisodeWriter& writer, const model::Weights& weight
   while (!ep.done()) {
     const sim::Observation& obs = ep.observation();
     const int step = ep.steps();
-    storage::ObservationRecord o{episode_id, robot, step, 2, {obs.proprio.begin(), obs.proprio.end()}, {}};
-    o.frames.push_back({"agentview", 64, 64, replay::encode_png_rgb8(obs.agentview.pixels, 64, 64)});
+    storage::ObservationRecord o{
+        episode_id, robot, step, 2, {obs.proprio.begin(), obs.proprio.end()}, {}};
+    o.frames.push_back(
+        {"agentview", 64, 64, replay::encode_png_rgb8(obs.agentview.pixels, 64, 64)});
     o.frames.push_back({"wrist", 64, 64, replay::encode_png_rgb8(obs.wrist.pixels, 64, 64)});
     writer.put(std::move(o));
     model::Observation in;
@@ -98,8 +100,8 @@ void record_episode(storage::EpisodeWriter& writer, const model::Weights& weight
     p.nominal(r.nominal);
     p.perturbed(r.perturbed);
     p.sampled(r.sampled);
-    writer.put(storage::ChunkRecord{episode_id, robot, step, "tiny", "flow", r.H, r.d, r.K,
-                                    kSigma, 1.0, r.nominal, r.perturbed, r.sampled, 3});
+    writer.put(storage::ChunkRecord{episode_id, robot, step, "tiny", "flow", r.H, r.d, r.K, kSigma,
+                                    1.0, r.nominal, r.perturbed, r.sampled, 3});
     const auto t = tracker.on_policy_output(p);
     ASSERT_TRUE(t.uncertainty);
     const auto& u = *t.uncertainty;
@@ -321,7 +323,8 @@ TEST_F(ReplayTest, StartOffsetSkipsQueriesOnBothSides) {
   // The baseline is re-windowed over the same stretch (U restarts at the offset).
   const auto b = replay::baseline_scores(rec, 10);
   std::vector<double> u;
-  for (std::size_t i = 10; i < rec.queries.size(); ++i) u.push_back(rec.queries[i].scores.u_perturbation);
+  for (std::size_t i = 10; i < rec.queries.size(); ++i)
+    u.push_back(rec.queries[i].scores.u_perturbation);
   EXPECT_EQ(b.score[0], uq::episode_score(uq::windowed_scores(u, 5)));
   EXPECT_NE(b.score[0], rec.row.score_perturbation);
   EXPECT_EQ(replay::baseline_scores(rec, 0).score[0], rec.row.score_perturbation);
@@ -423,7 +426,8 @@ TEST_F(ReplayTest, OpenLoopOverDdsLockStepReproducesTheRecordedScores) {
 
 TEST(ReplayRealPath, RecordedByTheServicesOverDdsIsReproducedOffline) {
   constexpr int kDomain = 75;
-  const fs::path dir = fs::temp_directory_path() / ("qualm-replay-real-" + std::to_string(::getpid()));
+  const fs::path dir =
+      fs::temp_directory_path() / ("qualm-replay-real-" + std::to_string(::getpid()));
   fs::remove_all(dir);
   fs::create_directories(dir);
   const std::string db = (dir / "fleet.db").string();

@@ -9,26 +9,26 @@
 // The compare report (always offline / resim, with --compare over DDS) goes to stdout as
 // a table, to --report FILE as JSON and into the database's replay_reports table.
 // Progress and warnings go to stderr. Library: replay/ (qualm::replay).
+#include "model/layers.hpp"
 #include "replay/compare.hpp"
 #include "replay/dds_replay.hpp"
 #include "replay/recording.hpp"
 #include "replay/rescore.hpp"
 #include "services/common/dispatcher.hpp"
 #include "services/uncertainty/calibration.hpp"
-#include "model/layers.hpp"
 #include "tools/qualm/episode_filter.hpp"
 #include "tools/qualm/verbs.hpp"
 
 #include <spdlog/spdlog.h>
 
 #include <chrono>
-#include <functional>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <deque>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <iostream>
 
 namespace qualm::tools {
@@ -125,8 +125,10 @@ uncertainty::TrackerConfig tracker_config(const ReplayOptions& o) {
 }
 
 nlohmann::json config_json(const ReplayOptions& o) {
-  nlohmann::json j = {{"mode", mode_of(o)}, {"start_offset", o.start_offset},
-                      {"window", o.window}, {"early_fraction", o.early_fraction}};
+  nlohmann::json j = {{"mode", mode_of(o)},
+                      {"start_offset", o.start_offset},
+                      {"window", o.window},
+                      {"early_fraction", o.early_fraction}};
   if (!o.model_path.empty()) j["model"] = o.model_path;
   if (o.K) j["K"] = *o.K;
   if (o.sigma) j["sigma"] = *o.sigma;
@@ -151,8 +153,9 @@ void run_replay(ReplayOptions& o) {
                      " needs --model FILE (the weights to re-score with)");
   }
   if (!o.offline && !o.resim && !o.model_path.empty()) {
-    throw UsageError("--model is for --offline / --resim; over DDS the running qualm-policy "
-                     "decides the model");
+    throw UsageError(
+        "--model is for --offline / --resim; over DDS the running qualm-policy "
+        "decides the model");
   }
   if (o.resim && o.start_offset > 0) {
     throw UsageError("--start-offset does not apply to --resim (a re-simulation starts at step 0)");
@@ -385,7 +388,8 @@ void add_replay(CLI::App& verb) {
       "              the report adds the new outcome.\n"
       "K, sigma and head default to what each episode was recorded with.\n\n"
       "Examples:\n"
-      "  qualm replay --db data/demo.db --outcome failure --offline --model models/flow.qvla --K 2\n"
+      "  qualm replay --db data/demo.db --outcome failure --offline --model models/flow.qvla --K "
+      "2\n"
       "  qualm replay --db data/demo.db --suite goal-env --compare --rate 0 --report r.json\n"
       "  qualm replay --db data/demo.db --episode robot-1-1765-3 --resim --model new.qvla\n"
       "Report shape: docs/api.md (replay_reports.report); guide: docs/replay.md");
