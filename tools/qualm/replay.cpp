@@ -336,7 +336,10 @@ void run_replay(ReplayOptions& o) {
                  done == 1 ? "" : "s");
     return;
   }
-  if (comparisons.empty()) throw std::runtime_error("nothing was replayed, so there is no report");
+  if (comparisons.empty()) {
+    if (stopped()) return;  // stopped before the first episode: nothing to report
+    throw std::runtime_error("nothing was replayed, so there is no report");
+  }
 
   replay::ReportHeader header;
   header.database = fs::path(o.db).filename().string();
