@@ -147,7 +147,24 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
 
   TrainResult result;
   Weights& w = result.weights;
-  w = Weights::init(config, vocab, Rng::mix(t.seed, 0x1417));
+  if (!t.init.empty()) {
+    // Fine-tuning: the start model keeps its input normalisation (its proprio statistics)
+    // and must have this architecture and vocabulary.
+    Weights start = Weights::load(t.init);
+    ModelConfig same = config;
+    same.proprio_mean = start.config.proprio_mean;
+    same.proprio_std = start.config.proprio_std;
+    if (nlohmann::json(start.config) != nlohmann::json(same))
+      throw std::runtime_error("train: --init '" + t.init +
+                               "' has another architecture than the flags ask for");
+    if (start.vocab.words() != vocab.words())
+      throw std::runtime_error("train: --init '" + t.init +
+                               "' was trained on other instructions (vocabulary differs)");
+    config = same;
+    w = std::move(start);
+  } else {
+    w = Weights::init(config, vocab, Rng::mix(t.seed, 0x1417));
+  }
   const std::size_t n = w.data.size();
   AlignedVector<float> m(n, 0.0f), v(n, 0.0f), grad(n);
   std::vector<char> decay(n, 0);

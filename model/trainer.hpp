@@ -39,6 +39,7 @@ struct TrainConfig {
   std::string checkpoint;  // checkpoint path ("" = none); optimizer state at path + ".opt"
   int checkpoint_every = 1000;
   bool resume = false;  // continue from `checkpoint`
+  std::string init;     // start from these weights (fine-tuning: new optimizer and schedule)
   int stop_after = -1;  // stop after this many steps (keeping the schedule), -1 = all
   std::function<void(const std::string&)> log;  // progress lines (none if empty)
 };

@@ -741,6 +741,42 @@ TEST(Training, CheckpointResumeContinuesTheSameRun) {
   std::filesystem::remove(ckpt + ".opt");
 }
 
+// Fine-tuning starts from the given weights with their input normalisation, even on a
+// dataset whose proprio statistics differ; another vocabulary is refused.
+TEST(Training, InitStartsFromTheGivenWeightsAndKeepsTheirNormalisation) {
+  const auto demos = tiny_demos(2, 4);
+  const auto c = tiny_config();
+  qm::TrainConfig t;
+  t.steps = 30;
+  t.batch = 4;
+  t.val_demos = 0;
+  t.log_every = 0;
+  t.seed = 3;
+  const auto base = qm::train(demos, c, t);
+  const auto path = temp_path("init.qvla");
+  base.weights.save(path);
+
+  auto shifted = demos;  // other proprio statistics, same instructions
+  for (auto& d : shifted)
+    for (auto& st : d.steps) st.proprio[0] += 0.5f;
+  qm::TrainConfig f = t;
+  f.init = path;
+  f.steps = 1;
+  f.lr = 1e-12;  // a step that changes (almost) nothing
+  const auto tuned = qm::train(shifted, c, f);
+  EXPECT_EQ(tuned.weights.config.proprio_mean, base.weights.config.proprio_mean);
+  EXPECT_EQ(tuned.weights.config.proprio_std, base.weights.config.proprio_std);
+  double max_diff = 0;
+  for (std::size_t i = 0; i < base.weights.data.size(); ++i)
+    max_diff = std::max(max_diff, double(std::abs(tuned.weights.data[i] - base.weights.data[i])));
+  EXPECT_LT(max_diff, 1e-6);
+
+  auto other = demos;
+  for (auto& d : other) d.instruction = "open the drawer";
+  EXPECT_THROW(qm::train(other, c, f), std::runtime_error);
+  std::filesystem::remove(path);
+}
+
 TEST(WeightsFile, HeadVariantsKeepTheSharedBackbone) {
   QueryFixture f;
   const auto flow = f.w.with_heads(true, false), l1 = f.w.with_heads(false, true);

@@ -5,10 +5,13 @@
 #include <cstdio>
 #include <filesystem>
 #include <memory>
+#include <random>
 #include <sstream>
 #include <string>
 #include <vector>
 
+#include "model/vla.hpp"
+#include "model/weights.hpp"
 #include "sim/dataset.hpp"
 #include "sim/episode.hpp"
 #include "sim/expert.hpp"
@@ -28,7 +31,67 @@ struct DatasetOptions {
   std::uint64_t first_seed = 0;
   float noise = 0.1f;
   std::string label = "clean";
+  // DAgger: a learned policy drives part of each episode, the expert labels every state.
+  std::string policy_model;
+  float policy_share = 0.5f;  // fraction of query windows the policy drives
+  int open_loop = 4;          // actions of the policy's chunk per query window
   bool check = false;
+};
+
+// The learned policy of a DAgger episode: the nominal chunk of `weights`, one query per
+// window of `open_loop` steps (as qualm-robot runs it). Per window, a seeded coin decides
+// whether the policy or the (noisy) expert acts; the expert is asked every step either
+// way, so its plan follows the world and its clean action labels every state.
+class DaggerDriver {
+ public:
+  DaggerDriver(const qualm::model::Weights& weights, float share, int open_loop,
+               std::uint64_t seed)
+      : weights_(weights),
+        state_(weights, config(weights), seed),
+        rng_(seed ^ 0xda66e5ull),
+        share_(share),
+        open_loop_(open_loop) {}
+
+  // The action to execute at this step, given the expert's (noisy) action.
+  Action act(Episode& ep, const Action& expert_action) {
+    if (step_ % open_loop_ == 0) {
+      policy_window_ = std::uniform_real_distribution<float>(0.f, 1.f)(rng_) < share_;
+      if (policy_window_) {
+        const Observation& obs = ep.observation();
+        qualm::model::Observation in;
+        in.agentview = obs.agentview.pixels.data();
+        in.wrist = obs.wrist.pixels.data();
+        in.image_size = weights_.config.image_size;
+        in.proprio = obs.proprio;
+        in.instruction = obs.instruction;
+        qualm::model::query(weights_, state_, in, result_);
+      }
+    }
+    const int a = step_++ % open_loop_;
+    if (!policy_window_) return expert_action;
+    Action out{};
+    for (int i = 0; i < result_.d && i < int(out.size()); ++i)
+      out[i] = result_.nominal[std::size_t(a) * result_.d + i];
+    return out;
+  }
+
+ private:
+  static qualm::model::QueryConfig config(const qualm::model::Weights& w) {
+    qualm::model::QueryConfig q;
+    q.head = w.config.flow_head ? qualm::model::Head::flow : qualm::model::Head::l1;
+    q.K = 1;
+    q.sigma = 0.f;
+    q.sampling = false;
+    return q;
+  }
+  const qualm::model::Weights& weights_;
+  qualm::model::InferenceState state_;
+  qualm::model::QueryResult result_;
+  std::mt19937_64 rng_;
+  float share_;
+  int open_loop_;
+  int step_ = 0;
+  bool policy_window_ = false;
 };
 
 // Reads the whole file back (as the trainer does) and prints what is in it.
@@ -69,6 +132,25 @@ void run(const DatasetOptions& o) {
   for (const auto& s : suites)
     if (!parse_suite_name(s).shifts.empty())
       throw qualm::tools::UsageError("datasets hold nominal suites only, got '" + s + "'");
+  std::unique_ptr<qualm::model::Weights> policy;
+  if (!o.policy_model.empty()) {
+    if (o.label != "clean")
+      throw qualm::tools::UsageError("--policy-model needs --label clean (the expert labels)");
+    try {
+      policy = std::make_unique<qualm::model::Weights>(
+          qualm::model::Weights::load(o.policy_model));
+    } catch (const std::runtime_error& e) {
+      throw qualm::tools::UsageError(e.what());
+    }
+    if (policy->config.image_size != o.size)
+      throw qualm::tools::UsageError("--policy-model sees " +
+                                     std::to_string(policy->config.image_size) +
+                                     " px images; pass --size " +
+                                     std::to_string(policy->config.image_size));
+    if (o.open_loop < 1 || o.open_loop > policy->config.horizon)
+      throw qualm::tools::UsageError("--open-loop must be in 1.." +
+                                     std::to_string(policy->config.horizon));
+  }
   DatasetWriter writer(o.out, o.size, o.size);
   int total = 0;
   for (const auto& s : suites) total += lib.num_tasks(s) * o.episodes_per_task;
@@ -91,6 +173,9 @@ void run(const DatasetOptions& o) {
         }
         Episode ep(scene, seed, {o.size, o.size});
         Expert expert(seed, {o.noise, o.noise * 0.3f});
+        std::unique_ptr<DaggerDriver> dagger;
+        if (policy)
+          dagger = std::make_unique<DaggerDriver>(*policy, o.policy_share, o.open_loop, seed);
         Demo demo;
         demo.suite = suite;
         demo.task = task;
@@ -105,13 +190,16 @@ void run(const DatasetOptions& o) {
           st.agentview = obs.agentview.pixels;
           st.wrist = obs.wrist.pixels;
           st.proprio = obs.proprio;
-          const Action executed = expert.act(ep.world());
+          const Action noisy = expert.act(ep.world());
+          const Action executed = dagger ? dagger->act(ep, noisy) : noisy;
           st.action = o.label == "clean" ? expert.last_clean_action() : executed;
           ep.step(executed);
           demo.steps.push_back(std::move(st));
         }
         demo.success = ep.success();
-        if (!demo.success) {
+        // A DAgger episode is kept whatever its outcome: its states are the policy's
+        // mistakes, its labels the expert's way back.
+        if (!demo.success && !dagger) {
           ++failed;
           continue;
         }
@@ -142,6 +230,16 @@ void add_dataset(CLI::App& app) {
                  "Recorded action: clean (the expert's action before its noise; the noisy one is "
                  "executed) or executed")
       ->check(CLI::IsMember({"clean", "executed"}))
+      ->capture_default_str();
+  app.add_option("--policy-model", o->policy_model,
+                 "DAgger: this model drives --policy-share of the query windows, the expert "
+                 "labels every step; episodes are kept whatever their outcome");
+  app.add_option("--policy-share", o->policy_share,
+                 "With --policy-model: fraction of query windows the policy drives")
+      ->check(CLI::Range(0.0, 1.0))
+      ->capture_default_str();
+  app.add_option("--open-loop", o->open_loop,
+                 "With --policy-model: policy actions executed per query")
       ->capture_default_str();
   app.add_flag("--check", o->check, "Only read --out back and print its size and read time");
   app.callback([o] {

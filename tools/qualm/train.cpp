@@ -70,6 +70,7 @@ void run_train(const TrainOptions& o) {
   cmd << "qualm train --dataset " << o.dataset << " --steps " << tc.steps << " --batch " << tc.batch
       << " --lr " << tc.lr << " --warmup " << tc.warmup << " --patch " << mc.patch << " --width "
       << mc.width << " --layers " << mc.layers << " --seed " << tc.seed;
+  if (!tc.init.empty()) cmd << " --init " << tc.init;
   nlohmann::json meta = {{"dataset", o.dataset},
                          {"demos", demos.size()},
                          {"samples", steps},
@@ -136,6 +137,10 @@ void add_train(CLI::App& app) {
   app.add_option("--checkpoint-every", o->train.checkpoint_every, "steps between checkpoints")
       ->capture_default_str();
   app.add_flag("--resume", o->train.resume, "continue from --checkpoint");
+  app.add_option("--init", o->train.init,
+                 "start from this weights file (fine-tuning: fresh optimizer and schedule; the "
+                 "file's input normalisation is kept)")
+      ->check(CLI::ExistingFile);
   app.add_option("--stop-after", o->train.stop_after,
                  "stop after N steps of this run (keeps the schedule)");
   app.add_option("--patch", o->model.patch, "patch size (8 or 16)")->capture_default_str();
