@@ -1,6 +1,7 @@
 #include "services/common/dds.hpp"
 
 #include <fastdds/rtps/attributes/ServerAttributes.h>
+#include <fastdds/rtps/transport/UDPv4TransportDescriptor.h>
 #include <spdlog/spdlog.h>
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
@@ -104,6 +105,11 @@ Participant::Participant(const ParticipantOptions& options)
                              "' is not in " + qos_file_);
   }
   qos.name(options.name);
+  if (!options.shared_memory) {
+    qos.transport().use_builtin_transports = false;
+    qos.transport().user_transports.push_back(
+        std::make_shared<eprosima::fastdds::rtps::UDPv4TransportDescriptor>());
+  }
   const std::string servers = resolve_discovery_server(options.discovery_server);
   if (!servers.empty()) use_discovery_servers(servers, qos);
   participant_ = factory->create_participant(domain_id_, qos);

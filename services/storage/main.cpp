@@ -52,6 +52,9 @@ int main(int argc, char** argv) {
     options.qos_file = qos_file;
     options.discovery_server = discovery_server;
     options.name = "qualm-storage";
+    // Storage is the service meant to be restarted after a crash and catch up; over
+    // shared memory a restarted reader can stay deaf (see ParticipantOptions).
+    options.shared_memory = false;
     qualm::dds::Participant participant(options);
     qualm::storage_service::StorageService s(participant, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
