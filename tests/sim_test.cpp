@@ -317,19 +317,29 @@ TEST(Shifts, EnvChangesTheImageLangDoesNot) {
   EXPECT_NE(nominal.first, obj.first);
   EXPECT_NE(nominal.second, lang.second);
   EXPECT_EQ(nominal.second, env.second);
-  // Fraction of pixels the env shift changes: the table and background, not a few pixels.
+  // Fraction of pixels the env shift changes: the light falls on everything lit, so most
+  // of the image, not the few pixels of the distractors.
   int changed = 0;
   for (std::size_t i = 0; i < nominal.first.size(); i += 3)
     changed += nominal.first[i] != env.first[i] || nominal.first[i + 1] != env.first[i + 1];
   EXPECT_GT(changed, static_cast<int>(nominal.first.size() / 3 / 2));
 }
 
-TEST(Shifts, PosMovesObjectsOutOfTheirTrainingRegion) {
-  Scene nominal = library().scene("object", 0);
-  Scene shifted = library().scene("object-pos", 0);
-  World a(nominal, 2), b(shifted, 2);
-  Eigen::Vector3f pa = a.state().objects[0].position, pb = b.state().objects[0].position;
-  EXPECT_GT((pa - pb).head<2>().norm(), 0.1f);
+// The pos shift (scenes/shift_pos.json) moves every table-standing object's placement
+// region by 2.5 cm along x: the same seed puts each object 2.5 cm from where it stood.
+TEST(Shifts, PosMovesEveryTableObjectByTheShiftOffset) {
+  for (const std::string suite : {"spatial", "object", "goal"}) {
+    Scene nominal = library().scene(suite, 0);
+    Scene shifted = library().scene(suite + "-pos", 0);
+    World a(nominal, 2), b(shifted, 2);
+    ASSERT_EQ(a.state().objects.size(), b.state().objects.size());
+    for (std::size_t i = 0; i < a.state().objects.size(); ++i) {
+      const Eigen::Vector3f pa = a.state().objects[i].position, pb = b.state().objects[i].position;
+      if (pa.z() > 0.06f) continue;  // on a fixture (cabinet top, in a bowl): not moved
+      EXPECT_NEAR(pb.x() - pa.x(), 0.025f, 2e-3f) << suite << " object " << i;
+      EXPECT_NEAR(pb.y() - pa.y(), 0.0f, 2e-3f) << suite << " object " << i;
+    }
+  }
 }
 
 TEST(Shifts, LangUsesOnlyUnseenInstructions) {
