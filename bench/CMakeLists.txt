@@ -15,6 +15,17 @@ endif()
 if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/model.cpp)
   qualm_bench(bench_model SOURCES model.cpp DEPS qualm::model benchmark::benchmark)
 endif()
+# The LibTorch peer of the model: built only when LibTorch is found (Debian:
+# apt-get install libtorch-dev); CI without it just skips the target.
+if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/torch_peer.cpp)
+  find_package(LibTorch QUIET)
+  if(LibTorch_FOUND)
+    qualm_bench(bench_torch_peer SOURCES torch_peer.cpp
+                DEPS qualm::model LibTorch::LibTorch CLI11::CLI11)
+  else()
+    message(STATUS "LibTorch not found: bench_torch_peer skipped (apt-get install libtorch-dev)")
+  endif()
+endif()
 if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/render.cpp)
   qualm_bench(bench_render SOURCES render.cpp DEPS qualm::sim benchmark::benchmark)
 endif()
