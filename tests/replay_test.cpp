@@ -412,6 +412,11 @@ TEST_F(ReplayTest, OpenLoopOverDdsLockStepReproducesTheRecordedScores) {
   rc.settle_timeout = std::chrono::seconds(10);
   replay::Replayer replayer(participant, rc);
   replayer.wait_for_services();
+  // wait_for_services sees the policy and uncertainty services from the replayer's side;
+  // the two services must also have matched each other, or the uncertainty service misses
+  // the first outputs (seen once under ctest -j2: 55 outputs, 54 scores). Let their
+  // discovery settle.
+  std::this_thread::sleep_for(std::chrono::seconds(2));
   for (const auto& rec : eps) {
     const auto c = replayer.replay(rec);
     EXPECT_TRUE(c.notes.empty()) << c.notes.front();
