@@ -9,6 +9,16 @@
 
 namespace qualm::eval {
 
+model::Observation to_model(const sim::Observation& o, int image_size) {
+  model::Observation m;
+  m.agentview = o.agentview.pixels.data();
+  m.wrist = o.wrist.pixels.data();
+  m.image_size = image_size;
+  m.proprio = o.proprio;
+  m.instruction = o.instruction;
+  return m;
+}
+
 std::string EpisodeSpec::key() const {
   return suite + "/" + std::to_string(task) + "/" + std::to_string(seed);
 }
@@ -37,16 +47,6 @@ double disagreement_first_k(const std::vector<float>& chunks, const std::vector<
   scratch.assign(nominal.begin(), nominal.end());
   scratch.insert(scratch.end(), chunks.begin(), chunks.begin() + std::ptrdiff_t(chunk));
   return uq::chunk_disagreement(scratch, {2, H, d});
-}
-
-model::Observation to_model(const sim::Observation& o, int image_size) {
-  model::Observation m;
-  m.agentview = o.agentview.pixels.data();
-  m.wrist = o.wrist.pixels.data();
-  m.image_size = image_size;
-  m.proprio = o.proprio;
-  m.instruction = o.instruction;
-  return m;
 }
 
 struct Trace {

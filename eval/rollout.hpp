@@ -77,6 +77,9 @@ struct EpisodeOutcome {
   double seconds = 0;  // wall time of the rollout
 };
 
+/// The model's view of a simulator observation (pointers into `o`, which must outlive it).
+model::Observation to_model(const sim::Observation& o, int image_size);
+
 EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrary& library,
                            const EpisodeSpec& spec, const RolloutConfig& config);
 

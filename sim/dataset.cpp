@@ -251,10 +251,11 @@ void DatasetWriter::append(const Demo& demo) {
     throw std::invalid_argument(m.path + ": demo images are " + std::to_string(demo.image_width) +
                                 "x" + std::to_string(demo.image_height) + ", dataset is " +
                                 std::to_string(m.width) + "x" + std::to_string(m.height));
-  nlohmann::json meta = {{"suite", demo.suite},     {"task", demo.task},
-                         {"seed", demo.seed},       {"instruction", demo.instruction},
-                         {"success", demo.success}, {"label", demo.label}, {"agentview", "png-delta"},
-                         {"wrist", "png"},          {"steps", demo.steps.size()}};
+  nlohmann::json meta = {{"suite", demo.suite},       {"task", demo.task},
+                         {"seed", demo.seed},         {"instruction", demo.instruction},
+                         {"success", demo.success},   {"label", demo.label},
+                         {"agentview", "png-delta"},  {"wrist", "png"},
+                         {"steps", demo.steps.size()}};
   std::string meta_s = meta.dump();
   std::vector<std::uint8_t> body;
   body.reserve(demo.steps.size() * 8000);

@@ -29,7 +29,7 @@ struct Demo {
   std::string instruction;  // the training instruction used for this episode
   int image_width = 64;
   int image_height = 64;
-  bool success = false;     // the expert's outcome (datasets normally keep successes only)
+  bool success = false;  // the expert's outcome (datasets normally keep successes only)
   // What `action` holds: "clean" (the expert's action before its noise, while the noisy
   // one was executed) or "executed" (the noisy action; files written before labels had a
   // name hold this).

@@ -11,8 +11,8 @@
 #include "storage/query.hpp"
 #include "tests/tiny_model.hpp"
 
-#include <cstdio>
 #include <gtest/gtest.h>
+#include <cstdio>
 
 #include <fcntl.h>
 #include <signal.h>

@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "eval/rollout.hpp"
 #include "model/vla.hpp"
 #include "model/weights.hpp"
 #include "sim/dataset.hpp"
@@ -44,8 +45,7 @@ struct DatasetOptions {
 // way, so its plan follows the world and its clean action labels every state.
 class DaggerDriver {
  public:
-  DaggerDriver(const qualm::model::Weights& weights, float share, int open_loop,
-               std::uint64_t seed)
+  DaggerDriver(const qualm::model::Weights& weights, float share, int open_loop, std::uint64_t seed)
       : weights_(weights),
         state_(weights, config(weights), seed),
         rng_(seed ^ 0xda66e5ull),
@@ -58,12 +58,7 @@ class DaggerDriver {
       policy_window_ = std::uniform_real_distribution<float>(0.f, 1.f)(rng_) < share_;
       if (policy_window_) {
         const Observation& obs = ep.observation();
-        qualm::model::Observation in;
-        in.agentview = obs.agentview.pixels.data();
-        in.wrist = obs.wrist.pixels.data();
-        in.image_size = weights_.config.image_size;
-        in.proprio = obs.proprio;
-        in.instruction = obs.instruction;
+        const qualm::model::Observation in = qualm::eval::to_model(obs, weights_.config.image_size);
         qualm::model::query(weights_, state_, in, result_);
       }
     }
@@ -137,16 +132,14 @@ void run(const DatasetOptions& o) {
     if (o.label != "clean")
       throw qualm::tools::UsageError("--policy-model needs --label clean (the expert labels)");
     try {
-      policy = std::make_unique<qualm::model::Weights>(
-          qualm::model::Weights::load(o.policy_model));
+      policy = std::make_unique<qualm::model::Weights>(qualm::model::Weights::load(o.policy_model));
     } catch (const std::runtime_error& e) {
       throw qualm::tools::UsageError(e.what());
     }
     if (policy->config.image_size != o.size)
-      throw qualm::tools::UsageError("--policy-model sees " +
-                                     std::to_string(policy->config.image_size) +
-                                     " px images; pass --size " +
-                                     std::to_string(policy->config.image_size));
+      throw qualm::tools::UsageError(
+          "--policy-model sees " + std::to_string(policy->config.image_size) +
+          " px images; pass --size " + std::to_string(policy->config.image_size));
     if (o.open_loop < 1 || o.open_loop > policy->config.horizon)
       throw qualm::tools::UsageError("--open-loop must be in 1.." +
                                      std::to_string(policy->config.horizon));

@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "eval/rollout.hpp"
 #include "model/vla.hpp"
 #include "model/weights.hpp"
 #include "sim/episode.hpp"
@@ -93,21 +94,16 @@ class ModelPolicy {
     if (next_ >= open_loop_) next_ = 0;
     if (next_ == 0) {
       const Observation& obs = ep.observation();
-      qualm::model::Observation in;
-      in.agentview = obs.agentview.pixels.data();
-      in.wrist = obs.wrist.pixels.data();
-      in.image_size = image_size();
-      in.proprio = obs.proprio;
-      in.instruction = obs.instruction;
+      const qualm::model::Observation in = qualm::eval::to_model(obs, image_size());
       qualm::model::query(weights_, state_, in, result_);
       if (trace) {
         const WorldState st = ep.world().state();
         const float* a = result_.nominal.data();
-        std::printf("step %3d tcp %6.3f %6.3f %6.3f yaw %5.2f fingers %.3f %.3f grasped %-10s "
-                    "a0 %5.2f %5.2f %5.2f %5.2f g %5.2f\n",
-                    ep.steps(), st.tcp.x(), st.tcp.y(), st.tcp.z(), st.yaw, st.finger[0],
-                    st.finger[1], st.grasped.empty() ? "-" : st.grasped.c_str(), a[0], a[1], a[2],
-                    a[5], a[6]);
+        std::printf(
+            "step %3d tcp %6.3f %6.3f %6.3f yaw %5.2f fingers %.3f %.3f grasped %-10s "
+            "a0 %5.2f %5.2f %5.2f %5.2f g %5.2f\n",
+            ep.steps(), st.tcp.x(), st.tcp.y(), st.tcp.z(), st.yaw, st.finger[0], st.finger[1],
+            st.grasped.empty() ? "-" : st.grasped.c_str(), a[0], a[1], a[2], a[5], a[6]);
       }
     }
     Action action{};
@@ -249,13 +245,15 @@ void add_sim(CLI::App& app) {
   app.add_option("--seed", o->seed, "Episode seed (with --summary: the first seed)");
   app.add_option("--policy", o->policy, "expert | zero | random | model (with --model)")
       ->check(CLI::IsMember({"expert", "zero", "random", "model"}));
-  app.add_option("--model", o->model, "Weights file for --policy model (one episode, not --summary)");
+  app.add_option("--model", o->model,
+                 "Weights file for --policy model (one episode, not --summary)");
   app.add_option("--open-loop", o->open_loop, "With --policy model: actions executed per query");
   app.add_option("--K", o->K, "With --policy model: perturbed/sampled chunks per query (as eval)")
       ->check(CLI::Range(1, 64));
   app.add_option("--sigma", o->sigma, "With --policy model: perturbation scale (as eval)")
       ->check(CLI::Range(0.0, 10.0));
-  app.add_flag("--trace", o->trace, "With --policy model: print the state and action at each query");
+  app.add_flag("--trace", o->trace,
+               "With --policy model: print the state and action at each query");
   app.add_option("--video", o->video,
                  "Write the episode as an MP4 (*.mp4) or PNG frames (a directory)");
   app.add_option(
@@ -279,7 +277,8 @@ void add_sim(CLI::App& app) {
     try {
       if (o->list) return list(*lib);
       if (o->summary && o->policy == "model")
-        throw qualm::tools::UsageError("--summary runs scripted policies; use `qualm eval run` for a model");
+        throw qualm::tools::UsageError(
+            "--summary runs scripted policies; use `qualm eval run` for a model");
       if (o->summary) return run_summary(*lib, *o);
       if (o->suite.find(',') != std::string::npos) {
         if (o->strip.empty())
