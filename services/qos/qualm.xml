@@ -67,7 +67,8 @@
          reader's take(): with keep-last 8 on the reader, a recorder that fell 8 samples
          behind a lock-step robot (e.g. busy encoding frames on a loaded machine) lost the
          oldest. 256 per robot gives it seconds; what is lost anyway is counted
-         (missing_chunks / missing_observations, docs/storage.md). -->
+         (missing_chunks / missing_observations, docs/storage.md). The uncertainty
+         service reads PolicyOutput with this profile too: it scores every step. -->
     <data_reader profile_name="qualm.stream.recorder">
       <topic>
         <historyQos><kind>KEEP_LAST</kind><depth>256</depth></historyQos>

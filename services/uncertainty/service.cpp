@@ -7,7 +7,11 @@ namespace qualm::uncertainty {
 UncertaintyService::UncertaintyService(dds::Participant& participant, ServiceConfig config)
     : config_(std::move(config)),
       tracker_(config_.tracker),
-      outputs_(participant.make_reader<topics::PolicyOutput>()),
+      // Every output is a step of an episode score, so outputs are read like the storage
+      // service records them (keep-last 256 per robot): at keep-last 8 a dispatcher thread
+      // descheduled for ~50 ms on a loaded machine lost scores of a fast fleet.
+      outputs_(participant.make_reader<topics::PolicyOutput>(
+          dds::TopicTraits<topics::PolicyOutput>::name, "qualm.stream.recorder")),
       events_(participant.make_reader<topics::EpisodeEvent>()),
       uncertainty_(participant.make_writer<topics::Uncertainty>()),
       alerts_(participant.make_writer<topics::FailureAlert>()),
