@@ -52,6 +52,8 @@ struct Expert::Impl {
   int retries = 0;
   float grasp_yaw = 0.f;
   Action clean{};  // the last action before its noise
+  int push_left = 0;  // steps left of the current push
+  Eigen::Vector2f push{0.f, 0.f};
 
   void plan(const World& w) {
     const Scene& s = w.scene();
@@ -119,6 +121,25 @@ struct Expert::Impl {
     const float sigma = fine ? config.fine_noise : config.noise;
     for (int i = 0; i < 3; ++i) a[i] += sigma * normal(rng);
     a[5] += sigma * normal(rng);
+    if (fine) {
+      push_left = 0;
+    } else if (config.push_rate > 0.f) {
+      // Drawn only when pushes are on, so push_rate = 0 keeps the seeded noise stream
+      // (and every existing dataset) bit for bit.
+      if (push_left == 0 && std::uniform_real_distribution<float>(0.f, 1.f)(rng) < config.push_rate) {
+        float angle = std::uniform_real_distribution<float>(-kPi, kPi)(rng);
+        push = config.push_strength * Eigen::Vector2f(std::cos(angle), std::sin(angle));
+        // Lengths 1..push_steps: displacements from a few millimetres to the full push.
+        push_left = std::uniform_int_distribution<int>(1, std::max(1, config.push_steps))(rng);
+      }
+      if (push_left > 0) {
+        // The push replaces the xy command: added to it, the deadbeat controller above
+        // would cancel it within the step, leaving the arm only push*scale off its path.
+        a[0] = push.x() + sigma * normal(rng);
+        a[1] = push.y() + sigma * normal(rng);
+        --push_left;
+      }
+    }
     for (auto& x : a) x = std::clamp(x, -1.f, 1.f);
     return a;
   }

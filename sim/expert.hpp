@@ -15,6 +15,15 @@ namespace qualm::sim {
 struct ExpertConfig {
   float noise = 0.1f;        // std of the action noise while moving (position and yaw dims)
   float fine_noise = 0.03f;  // std while descending / grasping
+  // Pushes: with probability push_rate per moving step (never while descending or
+  // grasping), a constant velocity of push_strength in a random xy direction replaces the
+  // executed action's xy for 1..push_steps steps. White noise of std `noise` is corrected
+  // within a step or two, so demos stay within millimetres of the expert's path; a push
+  // carries the arm centimetres off it, which is how far a learned policy drifts, and
+  // the clean labels there say how to come back (DART with correlated noise).
+  float push_rate = 0.f;
+  float push_strength = 0.6f;  // action units (x kPositionScale metres per step)
+  int push_steps = 6;  // longest push
 };
 
 class Expert {

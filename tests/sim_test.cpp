@@ -1,4 +1,5 @@
 // Simulator tests: scene files, determinism, predicates, the expert, shifts, datasets.
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
@@ -301,6 +302,32 @@ TEST(Expert, CleanLabelIsTheActionWithoutItsNoise) {
     twin.step(a);
   }
   EXPECT_GT(differing, 60);  // the noise is really there
+}
+
+TEST(Expert, PushesCarryTheArmCentimetresOffItsPathAndTheCleanLabelLeadsBack) {
+  const Scene scene = library().scene("spatial", 0);
+  ExpertConfig pushing{0.f, 0.f};  // no white noise: only the pushes differ
+  pushing.push_rate = 1.f;
+  pushing.push_strength = 0.5f;
+  pushing.push_steps = 6;
+  World world(scene, 11), twin(scene, 11), unpushed(scene, 11);
+  Expert pushed(11, pushing), noiseless(11, {0.f, 0.f}), reference(11, {0.f, 0.f});
+  float farthest = 0.f;
+  int pushed_steps = 0;
+  for (int t = 0; t < 30; ++t) {
+    const Action a = pushed.act(world);
+    const Action clean = pushed.last_clean_action();
+    pushed_steps += a[0] != clean[0] || a[1] != clean[1];
+    // The label is what a push-free expert plans in the very state the push led to.
+    const Action plain = noiseless.act(twin);
+    for (int i = 0; i < 7; ++i) EXPECT_FLOAT_EQ(plain[i], clean[i]) << "step " << t << " dim " << i;
+    world.step(a);
+    twin.step(a);
+    unpushed.step(reference.act(unpushed));
+    farthest = std::max(farthest, (world.state().tcp - unpushed.state().tcp).head<2>().norm());
+  }
+  EXPECT_GT(pushed_steps, 10);
+  EXPECT_GT(farthest, 0.02f);  // white noise of 0.1 stays within millimetres
 }
 
 TEST(Shifts, EnvChangesTheImageLangDoesNot) {

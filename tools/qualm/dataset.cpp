@@ -31,6 +31,9 @@ struct DatasetOptions {
   int size = 64;
   std::uint64_t first_seed = 0;
   float noise = 0.1f;
+  float push_rate = 0.f;
+  float push_strength = 0.6f;
+  int push_steps = 6;
   std::string label = "clean";
   // DAgger: a learned policy drives part of each episode, the expert labels every state.
   std::string policy_model;
@@ -165,7 +168,7 @@ void run(const DatasetOptions& o) {
           continue;
         }
         Episode ep(scene, seed, {o.size, o.size});
-        Expert expert(seed, {o.noise, o.noise * 0.3f});
+        Expert expert(seed, {o.noise, o.noise * 0.3f, o.push_rate, o.push_strength, o.push_steps});
         std::unique_ptr<DaggerDriver> dagger;
         if (policy)
           dagger = std::make_unique<DaggerDriver>(*policy, o.policy_share, o.open_loop, seed);
@@ -219,6 +222,17 @@ void add_dataset(CLI::App& app) {
   app.add_option("--size", o->size, "Image width and height")->check(CLI::Range(8, 256));
   app.add_option("--first-seed", o->first_seed, "First episode seed");
   app.add_option("--noise", o->noise, "Expert action noise (std)")->check(CLI::Range(0.0, 1.0));
+  app.add_option("--push-rate", o->push_rate,
+                 "Probability per moving step that the expert's executed action is pushed off "
+                 "its path for 1..--push-steps steps (0 = no pushes)")
+      ->check(CLI::Range(0.0, 1.0))
+      ->capture_default_str();
+  app.add_option("--push-strength", o->push_strength, "Size of a push, action units")
+      ->check(CLI::Range(0.0, 2.0))
+      ->capture_default_str();
+  app.add_option("--push-steps", o->push_steps, "Longest push, steps")
+      ->check(CLI::Range(1, 100))
+      ->capture_default_str();
   app.add_option("--label", o->label,
                  "Recorded action: clean (the expert's action before its noise; the noisy one is "
                  "executed) or executed")
