@@ -3,12 +3,13 @@
 
 #include "model/layers.hpp"
 
+#include "services/common/service_flags.hpp"
+
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
 #include <cstdio>
 #include <filesystem>
-#include <sstream>
 
 int main(int argc, char** argv) {
   // First, before any thread exists, so every thread inherits the blocked signals.
@@ -17,9 +18,8 @@ int main(int argc, char** argv) {
   CLI::App app{
       "qualm-policy: answers each Observation with a PolicyOutput: the nominal action chunk,\n"
       "K chunks under per-episode activation perturbations and K sampled chunks."};
-  std::string model_path = "models/flow.qvla", model_id, head, robots, robot_config, qos_file;
-  std::string log_level = "info";
-  std::optional<int> domain;
+  std::string model_path = "models/flow.qvla", model_id, head, robots, robot_config;
+  qualm::dds::ServiceFlags flags;
   int threads = 1;
   qualm::policy::PolicyConfig config;
   auto& q = config.defaults.query;
@@ -44,17 +44,12 @@ int main(int argc, char** argv) {
   app.add_option("--threads", threads, "model threads per query")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
-  app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
-  std::string discovery_server;
-  app.add_option("--discovery-server", discovery_server,
-                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
-                 "(default: $QUALM_DISCOVERY_SERVER)");
-  app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
-  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  flags.add_to(app);
   CLI11_PARSE(app, argc, argv);
 
   try {
-    spdlog::set_level(spdlog::level::from_str(log_level));
+    // First: it sets the log level everything after it logs at.
+    const qualm::dds::ParticipantOptions options = flags.apply("qualm-policy");
     qualm::model::set_threads(threads);
     const auto weights = qualm::model::Weights::load(model_path);
     q.head =
@@ -63,15 +58,7 @@ int main(int argc, char** argv) {
     config.model_id =
         model_id.empty() ? std::filesystem::path(model_path).stem().string() : model_id;
     if (!robot_config.empty()) qualm::policy::load_robot_config(robot_config, config);
-    std::stringstream list(robots);
-    for (std::string r; std::getline(list, r, ',');) {
-      if (!r.empty()) config.robots.insert(r);
-    }
-    qualm::dds::ParticipantOptions options;
-    options.domain_id = qualm::dds::resolve_domain_id(domain);
-    options.qos_file = qos_file;
-    options.discovery_server = discovery_server;
-    options.name = "qualm-policy";
+    config.robots = qualm::dds::parse_robot_list(robots);
     qualm::dds::Participant participant(options);
     qualm::policy::PolicyService s(participant, weights, config);
     auto stopping = signals.stop_with([&] { s.stop(); });

@@ -2,6 +2,8 @@
 #include "services/common/dispatcher.hpp"
 #include "services/robot/robot_service.hpp"
 
+#include "services/common/service_flags.hpp"
+
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
@@ -16,10 +18,10 @@ int main(int argc, char** argv) {
       "qualm-robot: drives a simulated robot through a schedule of (suite, shift, task, seed)\n"
       "episodes, publishing EpisodeEvents and Observations and executing the policy's chunks."};
   qualm::robot::RobotConfig config;
-  std::string suites = "goal", schedule_file, scenes, qos_file, log_level = "info";
+  std::string suites = "goal", schedule_file, scenes;
   int episodes = 3, timeout_ms = 5000;
   std::uint64_t first_seed = 3'000'000;
-  std::optional<int> domain;
+  qualm::dds::ServiceFlags flags;
   app.add_option("--robot-id", config.robot_id, "this robot's id (the DDS key)")
       ->capture_default_str();
   app.add_option("--suites", suites, "comma-separated suites, e.g. goal,goal-env")
@@ -45,17 +47,12 @@ int main(int argc, char** argv) {
   app.add_option("--model-id", config.model_id, "model id recorded in episode events");
   app.add_option("--scenes", scenes,
                  "scene directory (default: $QUALM_SOURCE_DIR/scenes or ./scenes)");
-  app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
-  std::string discovery_server;
-  app.add_option("--discovery-server", discovery_server,
-                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
-                 "(default: $QUALM_DISCOVERY_SERVER)");
-  app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
-  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  flags.add_to(app);
   CLI11_PARSE(app, argc, argv);
 
   try {
-    spdlog::set_level(spdlog::level::from_str(log_level));
+    // First: it sets the log level everything after it logs at.
+    const qualm::dds::ParticipantOptions options = flags.apply("qualm-robot/" + config.robot_id);
     config.answer_timeout = std::chrono::milliseconds(timeout_ms);
     qualm::sim::SceneLibrary library(scenes.empty() ? qualm::sim::default_scene_directory()
                                                     : scenes);
@@ -69,11 +66,6 @@ int main(int argc, char** argv) {
       }
       config.schedule = qualm::robot::make_schedule(library, list, episodes, first_seed);
     }
-    qualm::dds::ParticipantOptions options;
-    options.domain_id = qualm::dds::resolve_domain_id(domain);
-    options.qos_file = qos_file;
-    options.discovery_server = discovery_server;
-    options.name = "qualm-robot/" + config.robot_id;
     qualm::dds::Participant participant(options);
     qualm::robot::RobotService s(participant, library, config);
     auto stopping = signals.stop_with([&] { s.stop(); });

@@ -1,6 +1,8 @@
 // qualm-storage: records every Qualm topic of a domain into the SQLite episode database.
 #include "services/storage/storage_service.hpp"
 
+#include "services/common/service_flags.hpp"
+
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
@@ -16,18 +18,11 @@ int main(int argc, char** argv) {
       "(episodes, steps with u_t/U_t per method, chunks, alerts, frames as PNG)."};
   qualm::storage_service::StorageConfig config;
   if (const char* env = std::getenv("QUALM_DB"); env && *env) config.db_path = env;
-  std::optional<int> domain;
-  std::string qos_file, log_level = "info";
+  qualm::dds::ServiceFlags flags;
   double status_seconds = 10.0;
   int batch_ms = 100;
   app.add_option("--db", config.db_path, "database file (default: $QUALM_DB, else data/qualm.db)")
       ->capture_default_str();
-  app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
-  std::string discovery_server;
-  app.add_option("--discovery-server", discovery_server,
-                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
-                 "(default: $QUALM_DISCOVERY_SERVER)");
-  app.add_option("--qos-file", qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
   app.add_option("--frame-every", config.frame_every,
                  "store camera frames of every n-th observation of an episode (thinning)")
       ->capture_default_str()
@@ -40,18 +35,14 @@ int main(int argc, char** argv) {
   app.add_option("--status-period", status_seconds, "seconds between counter log lines")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
-  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  flags.add_to(app);
   CLI11_PARSE(app, argc, argv);
 
   try {
-    spdlog::set_level(spdlog::level::from_str(log_level));
+    // First: it sets the log level everything after it logs at.
+    qualm::dds::ParticipantOptions options = flags.apply("qualm-storage");
     config.writer.max_delay = std::chrono::milliseconds(batch_ms);
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
-    qualm::dds::ParticipantOptions options;
-    options.domain_id = qualm::dds::resolve_domain_id(domain);
-    options.qos_file = qos_file;
-    options.discovery_server = discovery_server;
-    options.name = "qualm-storage";
     // Storage is the service meant to be restarted after a crash and catch up; over
     // shared memory a restarted reader can stay deaf (see ParticipantOptions).
     options.shared_memory = false;

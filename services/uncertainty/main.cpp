@@ -1,11 +1,12 @@
 // qualm-uncertainty: the per-robot (or per-fleet) uncertainty service.
 #include "services/uncertainty/service.hpp"
 
+#include "services/common/service_flags.hpp"
+
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
 #include <cstdio>
-#include <sstream>
 
 int main(int argc, char** argv) {
   // First, before any thread exists, so every thread inherits the blocked signals.
@@ -15,17 +16,10 @@ int main(int argc, char** argv) {
       "qualm-uncertainty: scores every PolicyOutput with perturbation- and sampling-based\n"
       "uncertainty (chunk disagreement, windowed, running max) and alerts at the first\n"
       "threshold crossing of an episode."};
-  std::optional<int> domain;
-  std::string qos_file, calibration_file, log_level = "info";
+  qualm::dds::ServiceFlags flags;
+  std::string calibration_file;
   qualm::uncertainty::ServiceConfig config;
   double status_seconds = 10.0;
-  app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
-  std::string discovery_server;
-  app.add_option("--discovery-server", discovery_server,
-                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
-                 "(default: $QUALM_DISCOVERY_SERVER)");
-  app.add_option("--qos-file", qos_file,
-                 "QoS profile XML (default: $QUALM_QOS_FILE, else services/qos/qualm.xml)");
   app.add_option("--calibration", calibration_file,
                  "calibration JSON from `qualm eval calibrate` (thresholds per method, K, sigma, "
                  "alpha); without it or a --threshold-*, scores only and no alerts")
@@ -53,24 +47,17 @@ int main(int argc, char** argv) {
                  "seconds between ServiceStatus messages and counter log lines")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
-  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
+  flags.add_to(app);
   CLI11_PARSE(app, argc, argv);
 
   try {
-    spdlog::set_level(spdlog::level::from_str(log_level));
+    // First: it sets the log level everything after it logs at.
+    const qualm::dds::ParticipantOptions options = flags.apply(config.service_id);
     if (!calibration_file.empty()) {
       config.tracker.calibration = qualm::uncertainty::load_calibration(calibration_file);
     }
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
-    std::stringstream list(robots);
-    for (std::string r; std::getline(list, r, ',');) {
-      if (!r.empty()) config.robots.insert(r);
-    }
-    qualm::dds::ParticipantOptions options;
-    options.domain_id = qualm::dds::resolve_domain_id(domain);
-    options.qos_file = qos_file;
-    options.discovery_server = discovery_server;
-    options.name = config.service_id;
+    config.robots = qualm::dds::parse_robot_list(robots);
     qualm::dds::Participant participant(options);
     qualm::uncertainty::UncertaintyService s(participant, config);
     auto stopping = signals.stop_with([&] { s.stop(); });

@@ -1,0 +1,62 @@
+// The command-line flags every Qualm service shares: DDS domain, discovery server, QoS
+// file and log level, plus the `--robots` list the per-robot services take. One place,
+// so the services spell them, default them and document them alike (docs/deploy.md).
+// Header-only: CLI11 is header-only and only the services' mains include this.
+#pragma once
+
+#include "services/common/dds.hpp"
+
+#include <spdlog/spdlog.h>
+#include <CLI/CLI.hpp>
+
+#include <optional>
+#include <set>
+#include <sstream>
+#include <string>
+
+namespace qualm::dds {
+
+struct ServiceFlags {
+  std::optional<int> domain;
+  std::string discovery_server;
+  std::string qos_file;
+  std::string log_level = "info";
+
+  void add_to(CLI::App& app) {
+    app.add_option("--domain", domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
+    app.add_option("--discovery-server", discovery_server,
+                   "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
+                   "(default: $QUALM_DISCOVERY_SERVER)");
+    app.add_option("--qos-file", qos_file,
+                   "QoS profile XML (default: $QUALM_QOS_FILE, else services/qos/qualm.xml)");
+    app.add_option("--log-level", log_level, "log verbosity")
+        ->capture_default_str()
+        ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error"}));
+  }
+
+  /// Sets the log level and returns the participant options for a participant called
+  /// `name` (the domain resolved from $QUALM_DOMAIN when --domain is absent; throws on
+  /// an invalid one).
+  ParticipantOptions apply(const std::string& name) const {
+    spdlog::set_level(spdlog::level::from_str(log_level));
+    ParticipantOptions options;
+    options.domain_id = resolve_domain_id(domain);
+    options.qos_file = qos_file;
+    options.discovery_server = discovery_server;
+    options.name = name;
+    return options;
+  }
+};
+
+/// "robot-1,robot-2" -> {"robot-1", "robot-2"}; empty items are skipped, so "" is the
+/// empty set (serve every robot).
+inline std::set<std::string> parse_robot_list(const std::string& csv) {
+  std::set<std::string> robots;
+  std::stringstream list(csv);
+  for (std::string r; std::getline(list, r, ',');) {
+    if (!r.empty()) robots.insert(r);
+  }
+  return robots;
+}
+
+}  // namespace qualm::dds
