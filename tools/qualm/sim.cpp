@@ -1,6 +1,7 @@
 // `qualm sim`: run simulated episodes (one with a video, or many with a success summary),
 // or list suites, tasks and shifts.
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <memory>
 #include <random>
@@ -99,11 +100,18 @@ class ModelPolicy {
       if (trace) {
         const WorldState st = ep.world().state();
         const float* a = result_.nominal.data();
+        // The first goal's object, if it is one (drawer goals name a fixture): how far the
+        // gripper is from what it should pick is the first thing a failure asks.
+        Eigen::Vector3f target = Eigen::Vector3f::Constant(NAN);
+        const auto& goal = ep.world().scene().goal;
+        for (const auto& o : st.objects)
+          if (!goal.empty() && o.name == goal.front().a) target = o.position;
         std::printf(
             "step %3d tcp %6.3f %6.3f %6.3f yaw %5.2f fingers %.3f %.3f grasped %-10s "
-            "a0 %5.2f %5.2f %5.2f %5.2f g %5.2f\n",
+            "target %6.3f %6.3f %6.3f a0 %5.2f %5.2f %5.2f %5.2f g %5.2f\n",
             ep.steps(), st.tcp.x(), st.tcp.y(), st.tcp.z(), st.yaw, st.finger[0], st.finger[1],
-            st.grasped.empty() ? "-" : st.grasped.c_str(), a[0], a[1], a[2], a[5], a[6]);
+            st.grasped.empty() ? "-" : st.grasped.c_str(), target.x(), target.y(), target.z(), a[0],
+            a[1], a[2], a[5], a[6]);
       }
     }
     Action action{};
