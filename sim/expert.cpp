@@ -51,7 +51,7 @@ struct Expert::Impl {
   int phase_steps = 0;
   int retries = 0;
   float grasp_yaw = 0.f;
-  Action clean{};  // the last action before its noise
+  Action clean{};     // the last action before its noise
   int push_left = 0;  // steps left of the current push
   Eigen::Vector2f push{0.f, 0.f};
 
@@ -126,7 +126,8 @@ struct Expert::Impl {
     } else if (config.push_rate > 0.f) {
       // Drawn only when pushes are on, so push_rate = 0 keeps the seeded noise stream
       // (and every existing dataset) bit for bit.
-      if (push_left == 0 && std::uniform_real_distribution<float>(0.f, 1.f)(rng) < config.push_rate) {
+      if (push_left == 0 &&
+          std::uniform_real_distribution<float>(0.f, 1.f)(rng) < config.push_rate) {
         float angle = std::uniform_real_distribution<float>(-kPi, kPi)(rng);
         push = config.push_strength * Eigen::Vector2f(std::cos(angle), std::sin(angle));
         // Lengths 1..push_steps: displacements from a few millimetres to the full push.

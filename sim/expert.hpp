@@ -23,7 +23,7 @@ struct ExpertConfig {
   // the clean labels there say how to come back (DART with correlated noise).
   float push_rate = 0.f;
   float push_strength = 0.6f;  // action units (x kPositionScale metres per step)
-  int push_steps = 6;  // longest push
+  int push_steps = 6;          // longest push
 };
 
 class Expert {
