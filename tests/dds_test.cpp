@@ -3,11 +3,13 @@
 // on its own domain id.
 #include "services/common/dds.hpp"
 #include "services/common/dispatcher.hpp"
+#include "services/common/service_flags.hpp"
 #include "services/uncertainty/service.hpp"
 #include "uq/uncertainty.hpp"
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <map>
@@ -294,6 +296,38 @@ TEST(DdsConfig, DomainIdFromFlagEnvOrDefault) {
   EXPECT_THROW(dds::resolve_domain_id(), std::runtime_error);
   unsetenv("QUALM_DOMAIN");
   EXPECT_THROW(dds::resolve_domain_id(500), std::runtime_error);
+}
+
+TEST(DdsConfig, ServiceFlagsParseIntoParticipantOptionsAndRefuseAnUnknownLogLevel) {
+  auto parse = [](std::vector<std::string> args, dds::ServiceFlags& flags) {
+    CLI::App app;
+    flags.add_to(app);
+    std::reverse(args.begin(), args.end());  // CLI11 takes them last to first
+    app.parse(args);
+  };
+  unsetenv("QUALM_DOMAIN");
+  dds::ServiceFlags flags;
+  parse({"--domain", "42", "--discovery-server", "127.0.0.1:11811", "--qos-file", "q.xml",
+         "--log-level", "warn"},
+        flags);
+  const auto options = flags.apply("qualm-test");
+  EXPECT_EQ(options.domain_id, 42);
+  EXPECT_EQ(options.discovery_server, "127.0.0.1:11811");
+  EXPECT_EQ(options.qos_file, "q.xml");
+  EXPECT_EQ(options.name, "qualm-test");
+  EXPECT_EQ(spdlog::get_level(), spdlog::level::warn);
+  spdlog::set_level(spdlog::level::info);
+
+  dds::ServiceFlags defaults;
+  parse({}, defaults);
+  EXPECT_EQ(defaults.apply("x").domain_id, 0);
+  spdlog::set_level(spdlog::level::info);
+
+  dds::ServiceFlags bad;
+  EXPECT_THROW(parse({"--log-level", "loud"}, bad), CLI::ValidationError);
+  EXPECT_EQ(dds::parse_robot_list("robot-1,,robot-2,robot-1"),
+            (std::set<std::string>{"robot-1", "robot-2"}));
+  EXPECT_TRUE(dds::parse_robot_list("").empty());
 }
 
 TEST(DdsConfig, MissingQosFileIsAClearError) {
