@@ -1,7 +1,7 @@
 // The command-line flags every Qualm service shares: DDS domain, discovery server, QoS
 // file and log level, plus the `--robots` list the per-robot services take. One place,
 // so the services spell them, default them and document them alike (docs/deploy.md).
-// Header-only: CLI11 is header-only and only the services' mains include this.
+// Header-only, like CLI11 itself, so qualm::dds does not link CLI11 for the services' mains.
 #pragma once
 
 #include "services/common/dds.hpp"

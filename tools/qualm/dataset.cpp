@@ -30,10 +30,8 @@ struct DatasetOptions {
   std::string out = "data/demos.qds";
   int size = 64;
   std::uint64_t first_seed = 0;
-  float noise = 0.1f;
-  float push_rate = 0.f;
-  float push_strength = 0.6f;
-  int push_steps = 6;
+  // The expert's noise and pushes (its defaults); fine_noise follows noise (noise * 0.3).
+  ExpertConfig expert;
   std::string label = "clean";
   // DAgger: a learned policy drives part of each episode, the expert labels every state.
   std::string policy_model;
@@ -168,7 +166,9 @@ void run(const DatasetOptions& o) {
           continue;
         }
         Episode ep(scene, seed, {o.size, o.size});
-        Expert expert(seed, {o.noise, o.noise * 0.3f, o.push_rate, o.push_strength, o.push_steps});
+        ExpertConfig expert_config = o.expert;
+        expert_config.fine_noise = o.expert.noise * 0.3f;
+        Expert expert(seed, expert_config);
         std::unique_ptr<DaggerDriver> dagger;
         if (policy)
           dagger = std::make_unique<DaggerDriver>(*policy, o.policy_share, o.open_loop, seed);
@@ -221,16 +221,17 @@ void add_dataset(CLI::App& app) {
   app.add_option("--out", o->out, "Dataset file (appended to and resumed if it exists)");
   app.add_option("--size", o->size, "Image width and height")->check(CLI::Range(8, 256));
   app.add_option("--first-seed", o->first_seed, "First episode seed");
-  app.add_option("--noise", o->noise, "Expert action noise (std)")->check(CLI::Range(0.0, 1.0));
-  app.add_option("--push-rate", o->push_rate,
+  app.add_option("--noise", o->expert.noise, "Expert action noise (std)")
+      ->check(CLI::Range(0.0, 1.0));
+  app.add_option("--push-rate", o->expert.push_rate,
                  "Probability per moving step that the expert's executed action is pushed off "
                  "its path for 1..--push-steps steps (0 = no pushes)")
       ->check(CLI::Range(0.0, 1.0))
       ->capture_default_str();
-  app.add_option("--push-strength", o->push_strength, "Size of a push, action units")
+  app.add_option("--push-strength", o->expert.push_strength, "Size of a push, action units")
       ->check(CLI::Range(0.0, 2.0))
       ->capture_default_str();
-  app.add_option("--push-steps", o->push_steps, "Longest push, steps")
+  app.add_option("--push-steps", o->expert.push_steps, "Longest push, steps")
       ->check(CLI::Range(1, 100))
       ->capture_default_str();
   app.add_option("--label", o->label,
