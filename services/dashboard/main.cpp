@@ -1,5 +1,6 @@
 // qualm-dashboard: the fleet dashboard (HTTP + JSON API + live updates + web pages).
 #include "services/common/dispatcher.hpp"
+#include "services/common/service_flags.hpp"
 #include "services/dashboard/server.hpp"
 
 #include <spdlog/spdlog.h>
@@ -17,7 +18,7 @@ int main(int argc, char** argv) {
       "episode database (read-only; see docs/api.md) and live updates by server-sent events\n"
       "from DDS (EpisodeEvent, Uncertainty, FailureAlert)."};
   qualm::dashboard::DashboardConfig config;
-  std::string log_level = "info";
+  qualm::dds::ServiceFlags flags;  // --domain, --discovery-server, --qos-file, --log-level
   bool no_dds = false;
   app.add_option("--db", config.db_path,
                  "episode database (SQLite, opened read-only; it may appear later, written by "
@@ -33,13 +34,7 @@ int main(int argc, char** argv) {
          "--web-root", config.web_root,
          "folder of the static pages (default: " + qualm::dashboard::default_web_root() + ")")
       ->check(CLI::ExistingDirectory);
-  app.add_option("--domain", config.domain,
-                 "DDS domain id for live updates (default: $QUALM_DOMAIN, else 0)");
-  app.add_option("--discovery-server", config.discovery_server,
-                 "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
-                 "(default: $QUALM_DISCOVERY_SERVER)");
-  app.add_option("--qos-file", config.qos_file,
-                 "QoS profile XML (default: $QUALM_QOS_FILE, else services/qos/qualm.xml)");
+  flags.add_to(app);
   app.add_flag("--no-dds", no_dds, "serve the database only, without live updates");
   app.add_option("--max-sse-clients", config.max_sse_clients,
                  "live (server-sent events) clients at once; more get 503")
@@ -49,11 +44,13 @@ int main(int argc, char** argv) {
                  "HTTP worker threads besides those the live clients hold")
       ->capture_default_str()
       ->check(CLI::Range(1, 256));
-  app.add_option("--log-level", log_level, "trace|debug|info|warn|error")->capture_default_str();
   CLI11_PARSE(app, argc, argv);
 
   try {
-    spdlog::set_level(spdlog::level::from_str(log_level));
+    const qualm::dds::ParticipantOptions dds = flags.apply("qualm-dashboard");  // and log level
+    config.domain = dds.domain_id;
+    config.qos_file = dds.qos_file;
+    config.discovery_server = dds.discovery_server;
     config.live = !no_dds;
     if (!std::filesystem::exists(config.db_path)) {
       spdlog::warn("qualm-dashboard: {} does not exist yet; the API answers 503 until it does",
