@@ -1,7 +1,8 @@
 // Dataset file format (docs/dataset.md):
 //   file header: "QUALMDS1" (8 bytes) | u32 version = 1 | u32 image_width | u32 image_height
 //   demo record: u32 'DEMO' | u32 meta_len | meta JSON | u64 body_len | body | u32 fnv1a(body)
-//   body, per step: f32 proprio[8] | f32 action[7] | u32 n | PNG agentview | u32 n | PNG wrist
+//   body, per step: f32 proprio[8] | f32 action[7] | [f32 waypoint[3] if meta "waypoint"] |
+//                   u32 n | PNG agentview | u32 n | PNG wrist
 // All integers and floats little-endian. PNGs are RGB; the agent view PNG of step s > 0 holds
 // (image[s] - image[s-1]) mod 256 per byte (step 0 holds the image itself).
 #include "sim/dataset.hpp"
@@ -133,6 +134,7 @@ Demo parse_demo(Reader& r, int w, int h, bool decode_images) {
     d.instruction = meta.at("instruction").get<std::string>();
     d.success = meta.at("success").get<bool>();
     d.label = meta.value("label", std::string("executed"));
+    d.has_waypoints = meta.value("waypoint", false);
   } catch (const std::exception& e) {
     r.fail(std::string("bad metadata: ") + e.what());
   }
@@ -162,6 +164,11 @@ Demo parse_demo(Reader& r, int w, int h, bool decode_images) {
       float v = r.get<float>();
       if (st) st->action[i] = v;
     }
+    if (d.has_waypoints)
+      for (int i = 0; i < 3; ++i) {
+        float v = r.get<float>();
+        if (st) st->waypoint[i] = v;
+      }
     for (int cam = 0; cam < 2; ++cam) {
       std::uint32_t n = r.get<std::uint32_t>();
       r.need(n);
@@ -256,6 +263,7 @@ void DatasetWriter::append(const Demo& demo) {
                          {"success", demo.success},   {"label", demo.label},
                          {"agentview", "png-delta"},  {"wrist", "png"},
                          {"steps", demo.steps.size()}};
+  if (demo.has_waypoints) meta["waypoint"] = true;
   std::string meta_s = meta.dump();
   std::vector<std::uint8_t> body;
   body.reserve(demo.steps.size() * 8000);
@@ -264,6 +272,8 @@ void DatasetWriter::append(const Demo& demo) {
   for (const auto& s : demo.steps) {
     for (float v : s.proprio) put(body, v);
     for (float v : s.action) put(body, v);
+    if (demo.has_waypoints)
+      for (float v : s.waypoint) put(body, v);
     put_png(body, s.agentview, m.width, m.height, prev);
     put_png(body, s.wrist, m.width, m.height, nullptr);
     prev = &s.agentview;

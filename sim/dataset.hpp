@@ -19,6 +19,7 @@ struct DemoStep {
   std::vector<std::uint8_t> wrist;      // U8 [height, width, 3] RGB, row-major
   std::array<float, 8> proprio{};       // EEF position 3, EEF axis-angle 3, 2 finger positions
   std::array<float, 7> action{};        // delta pos 3, delta rot 3, gripper; each in [-1, 1]
+  std::array<float, 3> waypoint{};      // the expert's waypoint minus the TCP, metres (if any)
 };
 
 /// One expert episode.
@@ -34,6 +35,9 @@ struct Demo {
   // one was executed) or "executed" (the noisy action; files written before labels had a
   // name hold this).
   std::string label = "clean";
+  // Whether steps carry the expert's waypoint (Expert::last_waypoint; files written
+  // before it was recorded do not, and read with zeros).
+  bool has_waypoints = false;
   std::vector<DemoStep> steps;
 };
 

@@ -51,8 +51,9 @@ struct Expert::Impl {
   int phase_steps = 0;
   int retries = 0;
   float grasp_yaw = 0.f;
-  Action clean{};     // the last action before its noise
-  int push_left = 0;  // steps left of the current push
+  Action clean{};                   // the last action before its noise
+  std::array<float, 3> waypoint{};  // the last drive() target minus the TCP, metres
+  int push_left = 0;                // steps left of the current push
   Eigen::Vector2f push{0.f, 0.f};
 
   void plan(const World& w) {
@@ -118,6 +119,7 @@ struct Expert::Impl {
     a[6] = close ? 1.f : -1.f;
     for (auto& x : a) x = std::clamp(x, -1.f, 1.f);
     clean = a;
+    for (int i = 0; i < 3; ++i) waypoint[i] = target[i] - st.tcp[i];
     const float sigma = fine ? config.fine_noise : config.noise;
     for (int i = 0; i < 3; ++i) a[i] += sigma * normal(rng);
     a[5] += sigma * normal(rng);
@@ -389,6 +391,7 @@ struct Expert::Impl {
         return drawer(w, st, g, false);
     }
     clean = {};
+    waypoint = {};
     return {};
   }
 };
@@ -404,6 +407,7 @@ Expert::Expert(Expert&&) noexcept = default;
 Expert& Expert::operator=(Expert&&) noexcept = default;
 
 const Action& Expert::last_clean_action() const { return impl_->clean; }
+const std::array<float, 3>& Expert::last_waypoint() const { return impl_->waypoint; }
 
 Action Expert::act(const World& world) { return impl_->act(world); }
 

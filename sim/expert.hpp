@@ -5,6 +5,7 @@
 // Deterministic for a given seed. Not thread-safe (one per episode).
 #pragma once
 
+#include <array>
 #include <cstdint>
 #include <memory>
 
@@ -39,6 +40,11 @@ class Expert {
   /// the noisy action is executed (DART: the noise shows the learner off-path states,
   /// the clean label says how to recover from them).
   const Action& last_clean_action() const;
+  /// Where the last act() drove the TCP: its waypoint minus the TCP position, metres,
+  /// world frame (before noise and the speed limit). Unlike the action, which saturates
+  /// at full speed a few centimetres out, this follows the target object's exact position
+  /// at every distance: the auxiliary training target that makes a policy locate it.
+  const std::array<float, 3>& last_waypoint() const;
 
  private:
   struct Impl;

@@ -304,6 +304,29 @@ TEST(Expert, CleanLabelIsTheActionWithoutItsNoise) {
   EXPECT_GT(differing, 60);  // the noise is really there
 }
 
+TEST(Expert, WaypointIsTheApproachPointAboveTheTargetObject) {
+  for (std::uint64_t seed : {3u, 4u}) {
+    const Scene scene = library().scene("object", 1);
+    World world(scene, seed);
+    Expert expert(seed);
+    expert.act(world);
+    const WorldState st = world.state();
+    const auto& wp = expert.last_waypoint();
+    const Eigen::Vector3f goal = st.tcp + Eigen::Vector3f(wp[0], wp[1], wp[2]);
+    // The first stage approaches its object from above: the waypoint's xy is that object's.
+    float nearest = 1.f;
+    for (const auto& o : st.objects) {
+      const float d = (o.position.head<2>() - goal.head<2>()).norm();
+      if (d < nearest) {
+        nearest = d;
+        EXPECT_GT(goal.z(), o.position.z());
+      }
+    }
+    EXPECT_LT(nearest, 1e-4f) << "seed " << seed;
+    EXPECT_GT(Eigen::Vector3f(wp[0], wp[1], wp[2]).norm(), 0.02f);
+  }
+}
+
 TEST(Expert, PushesCarryTheArmCentimetresOffItsPathAndTheCleanLabelLeadsBack) {
   const Scene scene = library().scene("spatial", 0);
   ExpertConfig pushing{0.f, 0.f};  // no white noise: only the pushes differ
@@ -395,6 +418,7 @@ Demo small_demo(int steps) {
     for (auto& p : st.wrist) p = static_cast<std::uint8_t>(rng());
     for (int i = 0; i < 8; ++i) st.proprio[i] = 0.1f * i + s;
     for (int i = 0; i < 7; ++i) st.action[i] = -0.5f + 0.1f * i;
+    for (int i = 0; i < 3; ++i) st.waypoint[i] = 0.01f * (i + 1) - 0.002f * s;
     d.steps.push_back(st);
   }
   return d;
@@ -409,6 +433,7 @@ TEST(Dataset, RoundTripsResumesAndReportsCorruption) {
     w.append(d);
     Demo d2 = d;
     d2.seed = 43;
+    d2.has_waypoints = true;
     w.append(d2);
     EXPECT_EQ(w.size(), 2);
   }
@@ -430,7 +455,12 @@ TEST(Dataset, RoundTripsResumesAndReportsCorruption) {
     EXPECT_EQ(back[0].steps[s].wrist, d.steps[s].wrist);
     EXPECT_EQ(back[0].steps[s].proprio, d.steps[s].proprio);
     EXPECT_EQ(back[0].steps[s].action, d.steps[s].action);
+    // Demo 0 was written without waypoints (as older files are): zeros; demo 1 with.
+    EXPECT_EQ(back[0].steps[s].waypoint, (std::array<float, 3>{}));
+    EXPECT_EQ(back[1].steps[s].waypoint, d.steps[s].waypoint);
   }
+  EXPECT_FALSE(back[0].has_waypoints);
+  EXPECT_TRUE(back[1].has_waypoints);
   // Cut the file inside the second demo: the reader names demo 1 and an offset; a writer
   // reopening it drops the partial demo and keeps the first.
   auto full = fs::file_size(path);

@@ -180,6 +180,7 @@ void run(const DatasetOptions& o) {
         demo.image_width = o.size;
         demo.image_height = o.size;
         demo.label = o.label;
+        demo.has_waypoints = true;
         while (!ep.done()) {
           const Observation& obs = ep.observation();
           DemoStep st;
@@ -189,6 +190,7 @@ void run(const DatasetOptions& o) {
           const Action noisy = expert.act(ep.world());
           const Action executed = dagger ? dagger->act(ep, noisy) : noisy;
           st.action = o.label == "clean" ? expert.last_clean_action() : executed;
+          st.waypoint = expert.last_waypoint();
           ep.step(executed);
           demo.steps.push_back(std::move(st));
         }
