@@ -47,6 +47,7 @@ void to_json(nlohmann::json& j, const ModelConfig& c) {
                      {"flow_steps", c.flow_steps},
                      {"flow_head", c.flow_head},
                      {"l1_head", c.l1_head},
+                     {"waypoint_head", c.waypoint_head},
                      {"proprio_mean", c.proprio_mean},
                      {"proprio_std", c.proprio_std}};
 }
@@ -74,6 +75,7 @@ void from_json(const nlohmann::json& j, ModelConfig& c) {
   get("flow_steps", c.flow_steps);
   get("flow_head", c.flow_head);
   get("l1_head", c.l1_head);
+  get("waypoint_head", c.waypoint_head);
   get("proprio_mean", c.proprio_mean);
   get("proprio_std", c.proprio_std);
 }
@@ -199,6 +201,7 @@ std::vector<TensorInfo> parameter_layout(const ModelConfig& c, int vocab_size) {
     L.add("l1.queries", {c.horizon, D});
     head_layout(L, "l1", c);
   }
+  if (c.waypoint_head) L.linear("waypoint", D, 3);
   return L.out;
 }
 

@@ -31,6 +31,11 @@ struct ModelConfig {
   int flow_steps = 10;  // Euler steps at inference
   bool flow_head = true;
   bool l1_head = true;
+  // Auxiliary waypoint head (training signal only, unused by queries): a linear map from
+  // the proprio token's final backbone state to the expert's waypoint relative to the
+  // TCP (model/trainer.hpp). It makes the backbone locate the target object at every
+  // distance, where the action labels, saturated at full speed, only care near it.
+  bool waypoint_head = false;
   std::array<float, 8> proprio_mean{};  // normalisation, from the training set
   std::array<float, 8> proprio_std{1, 1, 1, 1, 1, 1, 1, 1};
 

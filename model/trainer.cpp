@@ -23,6 +23,22 @@ void action_chunk(const sim::Demo& demo, int t, int H, float* out) {
 }
 
 namespace {
+constexpr float kWaypointScale = 0.05f;  // metres: where the squash turns from linear to bounded
+}
+
+std::array<float, 3> squash_waypoint(const std::array<float, 3>& o) {
+  const float r = std::sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]);
+  const float k = 1.f / (r + kWaypointScale);
+  return {o[0] * k, o[1] * k, o[2] * k};
+}
+
+std::array<float, 3> unsquash_waypoint(const std::array<float, 3>& y) {
+  const float n = std::min(0.999f, std::sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]));
+  const float k = kWaypointScale / (1.f - n);  // |o| = scale·n / (1 − n)
+  return {y[0] * k, y[1] * k, y[2] * k};
+}
+
+namespace {
 
 struct Sample {
   int demo, step;
@@ -63,6 +79,7 @@ void fill_batch(Batch<float>& b, const ModelConfig& c, const Vocabulary& vocab,
   b.actions.resize(std::size_t(B) * Hd);
   b.noise.resize(std::size_t(B) * Hd);
   b.time.resize(B);
+  b.waypoint.resize(c.waypoint_head ? std::size_t(B) * 3 : 0);
   for (int i = 0; i < B; ++i) {
     const sim::Demo& d = demos[samples[i].demo];
     const sim::DemoStep& s = d.steps[samples[i].step];
@@ -77,6 +94,10 @@ void fill_batch(Batch<float>& b, const ModelConfig& c, const Vocabulary& vocab,
     action_chunk(d, samples[i].step, c.horizon, b.actions.data() + std::size_t(i) * Hd);
     for (int k = 0; k < Hd; ++k) b.noise[std::size_t(i) * Hd + k] = float(noise_rng.normal());
     b.time[i] = float(noise_rng.uniform());
+    if (c.waypoint_head) {
+      const auto y = squash_waypoint(s.waypoint);
+      std::copy(y.begin(), y.end(), b.waypoint.begin() + std::size_t(i) * 3);
+    }
   }
 }
 
@@ -95,6 +116,10 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
                                std::to_string(d.image_width) + "x" +
                                std::to_string(d.image_height) + " images, the model expects " +
                                std::to_string(config.image_size));
+    if (config.waypoint_head && !d.has_waypoints)
+      throw std::runtime_error("train: demo " + std::to_string(i) +
+                               " has no expert waypoints (the waypoint loss needs a dataset "
+                               "written by this version of `qualm dataset`)");
     for (const auto& s : d.steps)
       if (s.agentview.size() != px || s.wrist.size() != px)
         throw std::runtime_error("train: demo " + std::to_string(i) +
@@ -207,6 +232,7 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
   threads();  // applies QUALM_MODEL_THREADS / set_threads to Eigen
   const int B = t.batch;
   Graph<float> graph(config, w.tensors, B);
+  graph.set_waypoint_weight(t.waypoint_weight);
   Batch<float> batch;
 
   auto validate = [&]() -> double {
@@ -218,7 +244,7 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
       std::vector<Sample> part(val_samples.begin() + i,
                                val_samples.begin() + std::min(val_samples.size(), i + B));
       fill_batch(batch, config, vocab, demos, part, r);
-      total += graph.run(w.data.data(), nullptr, batch).total * double(part.size());
+      total += graph.run(w.data.data(), nullptr, batch).action() * double(part.size());
       seen += int(part.size());
     }
     return total / seen;
@@ -287,7 +313,7 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
       const double sps = dt > 0 ? window_steps * B / dt : 0;
       window_start = now;
       window_steps = 0;
-      StepLog s{step, L.flow, L.l1, L.total, lr, sps, val_now ? validate() : -1.0};
+      StepLog s{step, L.flow, L.l1, L.waypoint, L.total, lr, sps, val_now ? validate() : -1.0};
       if (val_now) result.val_loss = s.val;
       result.history.push_back(s);
       if (t.log) {
@@ -296,9 +322,9 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
         const double eta = elapsed / done * (end - step - 1);
         char line[256];
         std::snprintf(line, sizeof line,
-                      "step %6d/%d  loss %.4f (flow %.4f l1 %.4f)  lr %.2e  %.1f samples/s  "
-                      "elapsed %s  ETA %s%s",
-                      step + 1, t.steps, L.total, L.flow, L.l1, lr, sps,
+                      "step %6d/%d  loss %.4f (flow %.4f l1 %.4f wp %.4f)  lr %.2e  "
+                      "%.1f samples/s  elapsed %s  ETA %s%s",
+                      step + 1, t.steps, L.total, L.flow, L.l1, L.waypoint, lr, sps,
                       fmt_duration(elapsed).c_str(), fmt_duration(eta).c_str(),
                       s.val >= 0 ? ("  val " + std::to_string(s.val)).c_str() : "");
         t.log(line);

@@ -7,6 +7,12 @@
 // global-norm gradient clipping. No image augmentation: colour or crop jitter would teach
 // the backbone invariance to exactly the visual shifts (env, obj) the detector must see.
 //
+// With `config.waypoint_head` the backbone also learns the expert's waypoint relative to
+// the TCP (sim::DemoStep::waypoint, so the dataset must record it), squashed as
+// o / (|o| + 5 cm): linear (×20) within a few centimetres, where grasps are won or lost,
+// and bounded further out. Loss = flow + L1 + waypoint_weight · MSE; the validation loss
+// reported is the action part (flow + L1), comparable with models trained without it.
+//
 // Determinism: the batch of step s, its flow noise and flow times are functions of
 // (seed, s) only, so a resumed run continues bit for bit (for a fixed thread count).
 #pragma once
@@ -15,6 +21,7 @@
 #include "model/weights.hpp"
 #include "sim/dataset.hpp"
 
+#include <array>
 #include <cstdint>
 #include <functional>
 #include <string>
@@ -23,7 +30,8 @@
 namespace qualm::model {
 
 struct TrainConfig {
-  int steps = 6000;  // optimizer steps (the schedule's length)
+  int steps = 6000;              // optimizer steps (the schedule's length)
+  double waypoint_weight = 1.0;  // weight of the waypoint loss (config.waypoint_head only)
   int batch = 32;
   double lr = 1e-3;            // peak learning rate
   double min_lr_ratio = 0.05;  // cosine floor, as a fraction of lr
@@ -46,16 +54,16 @@ struct TrainConfig {
 
 struct StepLog {
   int step = 0;
-  double flow = 0, l1 = 0, total = 0;  // this step's training losses
+  double flow = 0, l1 = 0, waypoint = 0, total = 0;  // this step's training losses
   double lr = 0;
   double samples_per_s = 0;
-  double val = -1;  // validation total loss at this step, or -1
+  double val = -1;  // validation action loss (flow + L1) at this step, or -1
 };
 
 struct TrainResult {
   Weights weights;
   std::vector<StepLog> history;
-  double val_loss = -1;      // final validation loss (total), -1 without validation
+  double val_loss = -1;      // final validation action loss (flow + L1), -1 without validation
   double samples_per_s = 0;  // mean training throughput of this run
   int steps_done = 0;
   double seconds = 0;
@@ -65,6 +73,11 @@ struct TrainResult {
 /// split). Throws std::runtime_error for an empty dataset, demos whose images do not
 /// match `config.image_size`, or a checkpoint that does not match on resume.
 TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const TrainConfig& t);
+
+/// The waypoint head's target for a TCP-relative waypoint o (metres): o / (|o| + 5 cm).
+std::array<float, 3> squash_waypoint(const std::array<float, 3>& o);
+/// Inverse of squash_waypoint (for |y| < 1): metres.
+std::array<float, 3> unsquash_waypoint(const std::array<float, 3>& y);
 
 /// Target chunk of step t: a[t .. t+H), repeating the demo's last action past its end.
 /// out F32 [H, 7].

@@ -4,6 +4,8 @@
 //
 #include "model/vla.hpp"
 
+#include "model/trainer.hpp"
+
 #include "model/layers.hpp"
 #include "model/rng.hpp"
 
@@ -73,6 +75,7 @@ struct Index {
   std::vector<BBlock> blocks;
   Ln ln_f;
   HeadIx flow, l1;
+  Lin waypoint;  // auxiliary, training only
 };
 
 Index build_index(const ModelConfig& c, const std::vector<TensorInfo>& layout) {
@@ -119,6 +122,7 @@ Index build_index(const ModelConfig& c, const std::vector<TensorInfo>& layout) {
   };
   if (c.flow_head) ix.flow = head("flow", true);
   if (c.l1_head) ix.l1 = head("l1", false);
+  if (c.waypoint_head) ix.waypoint = lin("waypoint");
   return ix;
 }
 
@@ -519,17 +523,35 @@ struct Net {
 
 }  // namespace
 
+std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* row) {
+  if (!weights.config.waypoint_head)
+    throw std::invalid_argument("these weights have no waypoint head");
+  const int D = weights.config.width;
+  std::array<float, 3> y{};
+  linear_forward(y.data(), row, weights.tensor("waypoint.w"), weights.tensor("waypoint.b"), 1, D,
+                 3);
+  return unsquash_waypoint(y);
+}
+
 // ---- training graph ----------------------------------------------------------------------
 template <class T>
 struct Graph<T>::Impl {
   Net<T> net;
   V<T> xt, target, dout;
+  V<T> wp_in, wp_out, dwp_in, dwp_out;  // waypoint head: [B, D], [B, 3]
+  double waypoint_weight = 1;
   Impl(const ModelConfig& c, const std::vector<TensorInfo>& layout, int max_batch)
       : net(c, layout, max_batch, max_batch, max_batch, true) {
     const std::size_t n = std::size_t(max_batch) * c.horizon * c.action_dim;
     xt.resize(n);
     target.resize(n);
     dout.resize(n);
+    if (c.waypoint_head) {
+      wp_in.resize(std::size_t(max_batch) * c.width);
+      dwp_in.resize(std::size_t(max_batch) * c.width);
+      wp_out.resize(std::size_t(max_batch) * 3);
+      dwp_out.resize(std::size_t(max_batch) * 3);
+    }
   }
 };
 
@@ -538,6 +560,11 @@ Graph<T>::Graph(const ModelConfig& config, const std::vector<TensorInfo>& layout
     : impl_(std::make_unique<Impl>(config, layout, max_batch)) {}
 template <class T>
 Graph<T>::~Graph() = default;
+
+template <class T>
+void Graph<T>::set_waypoint_weight(double weight) {
+  impl_->waypoint_weight = weight;
+}
 
 template <class T>
 const T* Graph<T>::flow_output() const {
@@ -597,6 +624,34 @@ Losses Graph<T>::run(const T* P, T* G, const Batch<T>& batch) {
     if (G) net.head_backward(P, G, net.ix.l1, net.l1_ws, B, nullptr, impl_->dout.data());
   }
   L.total = L.flow + L.l1;
+  if (c.waypoint_head && !batch.waypoint.empty()) {
+    // Read from the proprio token (the last of each sequence), which sees the whole
+    // image through attention and knows where the TCP is.
+    Impl& m = *impl_;
+    const int D = net.D, Tn = net.Tn;
+    for (int b = 0; b < B; ++b)
+      std::memcpy(m.wp_in.data() + std::size_t(b) * D,
+                  net.mem.data() + (std::size_t(b) * Tn + Tn - 1) * D, sizeof(T) * D);
+    const Lin& w = net.ix.waypoint;
+    linear_forward(m.wp_out.data(), m.wp_in.data(), P + w.w, P + w.b, B, D, 3);
+    double sum = 0;
+    const T scale = T(2 * m.waypoint_weight / (3.0 * B));
+    for (int k = 0; k < 3 * B; ++k) {
+      const T e = m.wp_out[k] - batch.waypoint[k];
+      sum += double(e) * double(e);
+      m.dwp_out[k] = scale * e;
+    }
+    L.waypoint = sum / (3.0 * B);
+    L.total += m.waypoint_weight * L.waypoint;
+    if (G) {
+      zero(m.dwp_in, std::size_t(B) * D);
+      linear_backward(m.dwp_in.data(), G + w.w, G + w.b, m.dwp_out.data(), m.wp_in.data(), P + w.w,
+                      B, D, 3);
+      for (int b = 0; b < B; ++b)
+        add_to(net.dmem.data() + (std::size_t(b) * Tn + Tn - 1) * D,
+               m.dwp_in.data() + std::size_t(b) * D, D);
+    }
+  }
   if (G)
     net.backbone_backward(P, G, B, batch.patches.data(), batch.words.data(), batch.proprio.data());
   return L;

@@ -115,6 +115,12 @@ class InferenceState {
 void query(const Weights& weights, InferenceState& state, const Observation& obs, QueryResult& out,
            const Observer& observer = {});
 
+/// The auxiliary waypoint head (config.waypoint_head) on one row of "backbone.norm":
+/// the proprio token's row (the last of a sequence) gives where the model thinks the
+/// expert would drive the TCP, metres relative to the TCP (unsquashed, model/trainer.hpp).
+/// A diagnostic (`qualm sim --trace`); queries do not compute it.
+std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* proprio_row);
+
 /// Floating-point operations of one query (for GFLOP/s figures), counting multiply-adds
 /// as two.
 double query_flops(const ModelConfig& config, const QueryConfig& q);
@@ -131,12 +137,15 @@ struct Batch {
   AlignedVector<T> actions;           // [B, H, d] target chunk
   AlignedVector<T> noise;             // [B, H, d] flow start noise x0
   AlignedVector<T> time;              // [B] flow time t in [0, 1]
+  AlignedVector<T> waypoint;          // [B, 3] waypoint target; empty = no waypoint loss
 };
 
 struct Losses {
-  double flow = 0;   // mean squared velocity error
-  double l1 = 0;     // mean absolute chunk error
-  double total = 0;  // flow + l1 (the heads present)
+  double flow = 0;      // mean squared velocity error
+  double l1 = 0;        // mean absolute chunk error
+  double waypoint = 0;  // mean squared waypoint error (waypoint head and targets present)
+  double total = 0;     // flow + l1 + waypoint_weight · waypoint (what is minimised)
+  double action() const { return flow + l1; }
 };
 
 /// Forward and backward over a batch: the training graph with its activation buffers,
@@ -149,6 +158,8 @@ class Graph {
   /// Losses of `batch` under `params` [n_params]; if `grads` [n_params] is given, ADDS the
   /// gradient of `total` to it.
   Losses run(const T* params, T* grads, const Batch<T>& batch);
+  /// Weight of the waypoint loss in `total` (default 1).
+  void set_waypoint_weight(double weight);
   /// Head outputs of the last run(), F32 [B, H, d] (flow: velocity, l1: chunk).
   const T* flow_output() const;
   const T* l1_output() const;

@@ -269,6 +269,10 @@ qm::Batch<T> random_batch(const qm::ModelConfig& c, int B, int V, qm::Rng& rng) 
   for (auto& x : b.noise) x = T(rng.normal());
   b.time.resize(B);
   for (auto& t : b.time) t = T(rng.uniform());
+  if (c.waypoint_head) {
+    b.waypoint.resize(std::size_t(B) * 3);
+    for (auto& x : b.waypoint) x = T(rng.uniform() - 0.5);
+  }
   return b;
 }
 
@@ -328,6 +332,42 @@ TEST(ModelGradient, WholeModelFlowOnlyThreeHeadLayers) {
   c.head_layers = 3;
   c.cameras = 1;
   check_whole_model(c);
+}
+
+TEST(ModelGradient, WholeModelWithWaypointHead) {
+  auto c = tiny_config();
+  c.waypoint_head = true;
+  check_whole_model(c);
+}
+
+TEST(ModelGradient, WaypointLossIsWeightedIntoTheTotal) {
+  auto c = tiny_config();
+  c.waypoint_head = true;
+  const auto vocab = tiny_vocab();
+  const auto w = qm::Weights::init(c, vocab, 3);
+  qm::Rng rng(4);
+  const auto batch = random_batch<float>(c, 2, vocab.size(), rng);
+  qm::Graph<float> graph(c, w.tensors, 2);
+  const qm::Losses one = graph.run(w.data.data(), nullptr, batch);
+  graph.set_waypoint_weight(3.0);
+  const qm::Losses three = graph.run(w.data.data(), nullptr, batch);
+  EXPECT_GT(one.waypoint, 0.0);
+  EXPECT_DOUBLE_EQ(one.waypoint, three.waypoint);
+  EXPECT_NEAR(three.total - three.action(), 3.0 * one.waypoint, 1e-6);
+  EXPECT_NEAR(one.total - one.action(), one.waypoint, 1e-6);
+}
+
+TEST(Training, WaypointSquashIsInvertibleAndBounded) {
+  for (const std::array<float, 3> o :
+       {std::array<float, 3>{0.01f, -0.02f, 0.005f}, {0.3f, 0.1f, -0.2f}, {0.f, 0.f, 0.f}}) {
+    const auto y = qm::squash_waypoint(o);
+    const float n = std::sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
+    EXPECT_LT(n, 1.f);
+    const auto back = qm::unsquash_waypoint(y);
+    for (int i = 0; i < 3; ++i) EXPECT_NEAR(back[i], o[i], 1e-5f);
+  }
+  // Linear (x20) near the TCP: 1 cm is 0.2 of the unit.
+  EXPECT_NEAR(qm::squash_waypoint({0.001f, 0.f, 0.f})[0], 0.001f / 0.051f, 1e-6f);
 }
 
 // ---- vocabulary ---------------------------------------------------------------------------

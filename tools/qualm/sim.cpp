@@ -3,6 +3,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 #include <memory>
 #include <random>
 #include <sstream>
@@ -96,7 +97,18 @@ class ModelPolicy {
     if (next_ == 0) {
       const Observation& obs = ep.observation();
       const qualm::model::Observation in = qualm::eval::to_model(obs, image_size());
-      qualm::model::query(weights_, state_, in, result_);
+      // With a waypoint head, the trace also shows where the model aims: the proprio
+      // token's row of the nominal sequence (row T − 1 of "backbone.norm").
+      Eigen::Vector3f aim = Eigen::Vector3f::Constant(NAN);
+      qualm::model::Observer see_aim;
+      if (trace && weights_.config.waypoint_head)
+        see_aim = [&](const char* name, int, const float* data, int, int cols) {
+          if (std::strcmp(name, "backbone.norm") != 0) return;
+          const auto wp = qualm::model::waypoint_from_memory(
+              weights_, data + std::size_t(weights_.config.tokens() - 1) * cols);
+          aim = Eigen::Vector3f(wp[0], wp[1], wp[2]);
+        };
+      qualm::model::query(weights_, state_, in, result_, see_aim);
       if (trace) {
         const WorldState st = ep.world().state();
         const float* a = result_.nominal.data();
@@ -112,6 +124,11 @@ class ModelPolicy {
             ep.steps(), st.tcp.x(), st.tcp.y(), st.tcp.z(), st.yaw, st.finger[0], st.finger[1],
             st.grasped.empty() ? "-" : st.grasped.c_str(), target.x(), target.y(), target.z(), a[0],
             a[1], a[2], a[5], a[6]);
+        if (weights_.config.waypoint_head) {
+          const Eigen::Vector3f p = st.tcp + aim;
+          std::printf("         aim %6.3f %6.3f %6.3f (the model's waypoint)\n", p.x(), p.y(),
+                      p.z());
+        }
       }
     }
     Action action{};

@@ -22,7 +22,11 @@ struct TrainOptions {
   std::string l1_out = "models/l1.qvla";
   std::string heads = "flow,l1";
   model::ModelConfig model;
-  model::TrainConfig train;
+  model::TrainConfig train = [] {
+    model::TrainConfig t;
+    t.waypoint_weight = 0;  // off unless asked for: old datasets have no waypoints
+    return t;
+  }();
   int threads = 0;
   int max_demos = -1;
 };
@@ -37,6 +41,8 @@ void run_train(const TrainOptions& o) {
   } catch (const std::exception& e) {
     throw UsageError(e.what());
   }
+  if (o.train.waypoint_weight < 0) throw UsageError("--waypoint-loss must be >= 0");
+  mc.waypoint_head = o.train.waypoint_weight > 0;
   if (o.threads > 0) model::set_threads(o.threads);
 
   std::fprintf(stderr, "qualm train: reading %s\n", o.dataset.c_str());
@@ -70,6 +76,7 @@ void run_train(const TrainOptions& o) {
   cmd << "qualm train --dataset " << o.dataset << " --steps " << tc.steps << " --batch " << tc.batch
       << " --lr " << tc.lr << " --warmup " << tc.warmup << " --patch " << mc.patch << " --width "
       << mc.width << " --layers " << mc.layers << " --seed " << tc.seed;
+  if (mc.waypoint_head) cmd << " --waypoint-loss " << tc.waypoint_weight;
   if (!tc.init.empty()) cmd << " --init " << tc.init;
   nlohmann::json meta = {{"dataset", o.dataset},
                          {"demos", demos.size()},
@@ -143,6 +150,10 @@ void add_train(CLI::App& app) {
       ->check(CLI::ExistingFile);
   app.add_option("--stop-after", o->train.stop_after,
                  "stop after N steps of this run (keeps the schedule)");
+  app.add_option("--waypoint-loss", o->train.waypoint_weight,
+                 "weight of the auxiliary loss on the expert's waypoint (0 = off; needs a "
+                 "dataset with waypoints; docs/model.md)")
+      ->capture_default_str();
   app.add_option("--patch", o->model.patch, "patch size (8 or 16)")->capture_default_str();
   app.add_option("--width", o->model.width, "model width")->capture_default_str();
   app.add_option("--layers", o->model.layers, "backbone layers")->capture_default_str();
