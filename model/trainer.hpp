@@ -9,9 +9,10 @@
 //
 // With `config.waypoint_head` the backbone also learns the expert's waypoint relative to
 // the TCP (sim::DemoStep::waypoint, so the dataset must record it), squashed as
-// o / (|o| + 5 cm): linear (×20) within a few centimetres, where grasps are won or lost,
-// and bounded further out. Loss = flow + L1 + waypoint_weight · MSE; the validation loss
-// reported is the action part (flow + L1), comparable with models trained without it.
+// o / (|o| + 5 cm) (squash_waypoint, model/vla.hpp): linear (×20) within a few centimetres, where
+// grasps are won or lost, and bounded further out. Loss = flow + L1 + waypoint_weight · MSE; the
+// validation loss reported is the action part (flow + L1), comparable with models trained without
+// it.
 //
 // Determinism: the batch of step s, its flow noise and flow times are functions of
 // (seed, s) only, so a resumed run continues bit for bit (for a fixed thread count).
@@ -21,7 +22,6 @@
 #include "model/weights.hpp"
 #include "sim/dataset.hpp"
 
-#include <array>
 #include <cstdint>
 #include <functional>
 #include <string>
@@ -73,11 +73,6 @@ struct TrainResult {
 /// split). Throws std::runtime_error for an empty dataset, demos whose images do not
 /// match `config.image_size`, or a checkpoint that does not match on resume.
 TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const TrainConfig& t);
-
-/// The waypoint head's target for a TCP-relative waypoint o (metres): o / (|o| + 5 cm).
-std::array<float, 3> squash_waypoint(const std::array<float, 3>& o);
-/// Inverse of squash_waypoint (for |y| < 1): metres.
-std::array<float, 3> unsquash_waypoint(const std::array<float, 3>& y);
 
 /// Target chunk of step t: a[t .. t+H), repeating the demo's last action past its end.
 /// out F32 [H, 7].

@@ -4,11 +4,10 @@
 //
 #include "model/vla.hpp"
 
-#include "model/trainer.hpp"
-
 #include "model/layers.hpp"
 #include "model/rng.hpp"
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <map>
@@ -522,6 +521,22 @@ struct Net {
 };
 
 }  // namespace
+
+namespace {
+constexpr float kWaypointScale = 0.05f;  // metres: where the squash turns from linear to bounded
+}
+
+std::array<float, 3> squash_waypoint(const std::array<float, 3>& o) {
+  const float r = std::sqrt(o[0] * o[0] + o[1] * o[1] + o[2] * o[2]);
+  const float k = 1.f / (r + kWaypointScale);
+  return {o[0] * k, o[1] * k, o[2] * k};
+}
+
+std::array<float, 3> unsquash_waypoint(const std::array<float, 3>& y) {
+  const float n = std::min(0.999f, std::sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]));
+  const float k = kWaypointScale / (1.f - n);  // |o| = scale·n / (1 − n)
+  return {y[0] * k, y[1] * k, y[2] * k};
+}
 
 std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* row) {
   if (!weights.config.waypoint_head)

@@ -115,9 +115,15 @@ class InferenceState {
 void query(const Weights& weights, InferenceState& state, const Observation& obs, QueryResult& out,
            const Observer& observer = {});
 
+/// The waypoint head's target for a TCP-relative waypoint o (metres): o / (|o| + 5 cm),
+/// linear (×20) within a few centimetres and bounded (|y| < 1) further out.
+std::array<float, 3> squash_waypoint(const std::array<float, 3>& o);
+/// Inverse of squash_waypoint (for |y| < 1): metres.
+std::array<float, 3> unsquash_waypoint(const std::array<float, 3>& y);
+
 /// The auxiliary waypoint head (config.waypoint_head) on one row of "backbone.norm":
 /// the proprio token's row (the last of a sequence) gives where the model thinks the
-/// expert would drive the TCP, metres relative to the TCP (unsquashed, model/trainer.hpp).
+/// expert would drive the TCP, metres relative to the TCP (unsquash_waypoint applied).
 /// A diagnostic (`qualm sim --trace`); queries do not compute it.
 std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* proprio_row);
 
