@@ -538,13 +538,13 @@ std::array<float, 3> unsquash_waypoint(const std::array<float, 3>& y) {
   return {y[0] * k, y[1] * k, y[2] * k};
 }
 
-std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* row) {
-  if (!weights.config.waypoint_head)
-    throw std::invalid_argument("these weights have no waypoint head");
-  const int D = weights.config.width;
+std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* sequence) {
+  const ModelConfig& c = weights.config;
+  if (!c.waypoint_head) throw std::invalid_argument("these weights have no waypoint head");
+  const float* proprio_row = sequence + std::size_t(c.tokens() - 1) * c.width;  // last token
   std::array<float, 3> y{};
-  linear_forward(y.data(), row, weights.tensor("waypoint.w"), weights.tensor("waypoint.b"), 1, D,
-                 3);
+  linear_forward(y.data(), proprio_row, weights.tensor("waypoint.w"), weights.tensor("waypoint.b"),
+                 1, c.width, 3);
   return unsquash_waypoint(y);
 }
 

@@ -17,6 +17,8 @@
 //         predicts the velocity v(x_t, t) of the rectified flow x_t = (1−t)·x0 + t·a,
 //         trained on |v − (a − x0)|²; inference integrates 10 Euler steps from x0 ~ N(0, I).
 //   l1:   token h = queries[h]; predicts the chunk directly; trained on |â − a|₁.
+// Auxiliary (config.waypoint_head, training only): a linear D → 3 on the proprio token's
+// final state predicts the expert's waypoint relative to the TCP (squash_waypoint).
 #pragma once
 
 #include "model/aligned.hpp"
@@ -121,11 +123,11 @@ std::array<float, 3> squash_waypoint(const std::array<float, 3>& o);
 /// Inverse of squash_waypoint (for |y| < 1): metres.
 std::array<float, 3> unsquash_waypoint(const std::array<float, 3>& y);
 
-/// The auxiliary waypoint head (config.waypoint_head) on one row of "backbone.norm":
-/// the proprio token's row (the last of a sequence) gives where the model thinks the
+/// The auxiliary waypoint head (config.waypoint_head) on one sequence of "backbone.norm"
+/// (F32 [T, D], e.g. the nominal block an Observer sees): where the model thinks the
 /// expert would drive the TCP, metres relative to the TCP (unsquash_waypoint applied).
 /// A diagnostic (`qualm sim --trace`); queries do not compute it.
-std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* proprio_row);
+std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* sequence);
 
 /// Floating-point operations of one query (for GFLOP/s figures), counting multiply-adds
 /// as two.

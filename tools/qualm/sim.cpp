@@ -97,15 +97,14 @@ class ModelPolicy {
     if (next_ == 0) {
       const Observation& obs = ep.observation();
       const qualm::model::Observation in = qualm::eval::to_model(obs, image_size());
-      // With a waypoint head, the trace also shows where the model aims: the proprio
-      // token's row of the nominal sequence (row T − 1 of "backbone.norm").
+      // With a waypoint head, the trace also shows where the model aims (from the
+      // nominal sequence, the first block of "backbone.norm").
       Eigen::Vector3f aim = Eigen::Vector3f::Constant(NAN);
       qualm::model::Observer see_aim;
       if (trace && weights_.config.waypoint_head)
-        see_aim = [&](const char* name, int, const float* data, int, int cols) {
+        see_aim = [&](const char* name, int, const float* data, int, int) {
           if (std::strcmp(name, "backbone.norm") != 0) return;
-          const auto wp = qualm::model::waypoint_from_memory(
-              weights_, data + std::size_t(weights_.config.tokens() - 1) * cols);
+          const auto wp = qualm::model::waypoint_from_memory(weights_, data);
           aim = Eigen::Vector3f(wp[0], wp[1], wp[2]);
         };
       qualm::model::query(weights_, state_, in, result_, see_aim);

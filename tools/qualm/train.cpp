@@ -22,11 +22,7 @@ struct TrainOptions {
   std::string l1_out = "models/l1.qvla";
   std::string heads = "flow,l1";
   model::ModelConfig model;
-  model::TrainConfig train = [] {
-    model::TrainConfig t;
-    t.waypoint_weight = 0;  // off unless asked for: old datasets have no waypoints
-    return t;
-  }();
+  model::TrainConfig train;
   int threads = 0;
   int max_demos = -1;
 };
@@ -110,7 +106,8 @@ void run_train(const TrainOptions& o) {
 
 void add_train(CLI::App& app) {
   auto o = std::make_shared<TrainOptions>();
-  o->model.patch = 16;  // the shipped models' patch size (docs/model.md: time budget)
+  o->model.patch = 16;           // the shipped models' patch size (docs/model.md: time budget)
+  o->train.waypoint_weight = 0;  // off unless asked for: older datasets have no waypoints
   app.add_option("--dataset", o->dataset, "dataset file from `qualm dataset`")
       ->capture_default_str();
   app.add_option("--flow-out", o->flow_out, "weights of the flow variant ('' = skip)")
