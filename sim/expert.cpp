@@ -55,6 +55,8 @@ struct Expert::Impl {
   std::array<float, 3> waypoint{};  // the last drive() target minus the TCP, metres
   int push_left = 0;                // steps left of the current push
   Eigen::Vector2f push{0.f, 0.f};
+  bool detour_drawn = false;              // this phase's detour coin has been tossed
+  Eigen::Vector3f detour{0.f, 0.f, 0.f};  // executed approach target minus the true one
 
   void plan(const World& w) {
     const Scene& s = w.scene();
@@ -105,20 +107,48 @@ struct Expert::Impl {
   void next_phase(int p) {
     phase = p;
     phase_steps = 0;
+    detour_drawn = false;
+    detour.setZero();
   }
 
-  // Drives the TCP toward target (and yaw toward target yaw); returns the action.
+  // The offset of the executed approach toward `target` (zero without a detour): drawn
+  // once per phase, dropped once the TCP has reached the detour point, so the expert
+  // then corrects to the true target (an approach phase does not end while it is set). Draws only
+  // when detours are on, so detour_rate = 0 keeps the seeded noise stream (and every existing
+  // dataset) bit for bit.
+  Eigen::Vector3f approach_detour(const WorldState& st, const Eigen::Vector3f& target) {
+    if (config.detour_rate <= 0.f) return Eigen::Vector3f::Zero();
+    if (!detour_drawn) {
+      detour_drawn = true;
+      std::uniform_real_distribution<float> uni(0.f, 1.f);
+      if (uni(rng) < config.detour_rate) {
+        const float angle = std::uniform_real_distribution<float>(-kPi, kPi)(rng);
+        const float r = config.detour_min + (config.detour_max - config.detour_min) * uni(rng);
+        detour = {r * std::cos(angle), r * std::sin(angle), 0.f};
+      }
+    }
+    if (!detour.isZero() && reached(st, target + detour, 0.012f)) detour.setZero();
+    return detour;
+  }
+
+  // Drives the TCP toward target (and yaw toward target yaw); returns the action. The
+  // executed action heads for target + detour; the clean label and the waypoint for
+  // target itself.
   Action drive(const WorldState& st, const Eigen::Vector3f& target, float yaw, bool close,
-               float speed, bool fine) {
-    Action a{};
-    Eigen::Vector3f d = (target - st.tcp) / Control::kPositionScale;
-    float n = d.norm();
-    if (n > speed) d *= speed / n;
-    for (int i = 0; i < 3; ++i) a[i] = d[i];
-    a[5] = std::clamp(wrap(yaw - st.yaw) / Control::kYawScale, -1.f, 1.f);
-    a[6] = close ? 1.f : -1.f;
-    for (auto& x : a) x = std::clamp(x, -1.f, 1.f);
-    clean = a;
+               float speed, bool fine, const Eigen::Vector3f& detour_offset = {0.f, 0.f, 0.f}) {
+    auto toward = [&](const Eigen::Vector3f& t) {
+      Action a{};
+      Eigen::Vector3f d = (t - st.tcp) / Control::kPositionScale;
+      float n = d.norm();
+      if (n > speed) d *= speed / n;
+      for (int i = 0; i < 3; ++i) a[i] = d[i];
+      a[5] = std::clamp(wrap(yaw - st.yaw) / Control::kYawScale, -1.f, 1.f);
+      a[6] = close ? 1.f : -1.f;
+      for (auto& x : a) x = std::clamp(x, -1.f, 1.f);
+      return a;
+    };
+    clean = toward(target);
+    Action a = detour_offset.isZero() ? clean : toward(target + detour_offset);
     for (int i = 0; i < 3; ++i) waypoint[i] = target[i] - st.tcp[i];
     const float sigma = fine ? config.fine_noise : config.noise;
     for (int i = 0; i < 3; ++i) a[i] += sigma * normal(rng);
@@ -225,10 +255,12 @@ struct Expert::Impl {
         grasp_yaw = object_grasp_yaw(w, st, g.object);
         float hover = std::max(kCarryZ, 2.f * o.position.z() - o.bottom_z + 0.06f);
         Eigen::Vector3f t{oxy.x(), oxy.y(), hover};
-        if (reached(st, t, 0.012f) && std::abs(wrap(grasp_yaw - st.yaw)) < 0.06f &&
+        const Eigen::Vector3f detour_offset = approach_detour(st, t);
+        if (detour_offset.isZero() && reached(st, t, 0.012f) &&
+            std::abs(wrap(grasp_yaw - st.yaw)) < 0.06f &&
             st.finger[0] > Control::kFingerOpen - 0.002f && st.grasped.empty())
           next_phase(1);
-        return drive(st, t, grasp_yaw, false, 1.f, false);
+        return drive(st, t, grasp_yaw, false, 1.f, false, detour_offset);
       }
       case 1: {  // descend
         Eigen::Vector3f t{oxy.x(), oxy.y(), grasp_z(st, g.object)};
@@ -256,11 +288,13 @@ struct Expert::Impl {
         Eigen::Vector2f dest = destination(w, g);
         Eigen::Vector2f off = st.tcp.head<2>() - oxy;
         Eigen::Vector3f t{dest.x() + off.x(), dest.y() + off.y(), kCarryZ};
+        const Eigen::Vector3f detour_offset = approach_detour(st, t);
         if (!held)
           retry();
-        else if ((oxy - dest).norm() < 0.008f && std::abs(st.tcp.z() - kCarryZ) < 0.015f)
+        else if (detour_offset.isZero() && (oxy - dest).norm() < 0.008f &&
+                 std::abs(st.tcp.z() - kCarryZ) < 0.015f)
           next_phase(5);
-        return drive(st, t, grasp_yaw, true, 0.8f, false);
+        return drive(st, t, grasp_yaw, true, 0.8f, false, detour_offset);
       }
       case 5: {  // descend to the release height
         Eigen::Vector2f dest = destination(w, g);
@@ -299,10 +333,12 @@ struct Expert::Impl {
     switch (phase) {
       case 0: {
         Eigen::Vector3f t = knob + Eigen::Vector3f(0, 0, 0.09f);
-        if (reached(st, t, 0.01f) && std::abs(wrap(yaw - st.yaw)) < 0.05f &&
-            st.finger[0] > Control::kFingerOpen - 0.002f && st.grasped.empty())
+        const Eigen::Vector3f detour_offset = approach_detour(st, t);
+        if (detour_offset.isZero() && reached(st, t, 0.01f) &&
+            std::abs(wrap(yaw - st.yaw)) < 0.05f && st.finger[0] > Control::kFingerOpen - 0.002f &&
+            st.grasped.empty())
           next_phase(1);
-        return drive(st, t, yaw, false, 1.f, false);
+        return drive(st, t, yaw, false, 1.f, false, detour_offset);
       }
       case 1: {
         if (reached(st, knob, 0.004f)) next_phase(2);

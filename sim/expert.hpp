@@ -25,6 +25,17 @@ struct ExpertConfig {
   float push_rate = 0.f;
   float push_strength = 0.6f;  // action units (x kPositionScale metres per step)
   int push_steps = 6;          // longest push
+  // Detours: with probability detour_rate per approach (above an object to grasp, above
+  // the place to put it, above a drawer knob) the executed approach heads for a point
+  // detour_min..detour_max metres off the true one, at the same height, and on arriving
+  // there corrects to the true point before it descends. The labels stay the clean
+  // expert's, toward the true point. A learned policy arrives above its target a
+  // centimetre or two off (it aims near the task's mean placement); white noise and
+  // pushes seldom leave the expert there, so without detours the demos never show the
+  // wrist camera with the target off-centre at that moment, nor the correction.
+  float detour_rate = 0.f;
+  float detour_min = 0.015f;
+  float detour_max = 0.04f;
 };
 
 class Expert {

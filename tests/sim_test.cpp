@@ -353,6 +353,41 @@ TEST(Expert, PushesCarryTheArmCentimetresOffItsPathAndTheCleanLabelLeadsBack) {
   EXPECT_GT(farthest, 0.02f);  // white noise of 0.1 stays within millimetres
 }
 
+// With a detour on every approach, the expert's arm leaves the detour-free path by more
+// than a centimetre (while the label already points at the true target), then corrects
+// and still solves the task, closing right over the object.
+TEST(Expert, DetoursLeaveThePathThenCorrectBeforeDescending) {
+  const Scene scene = library().scene("spatial", 3);  // can_a (object 0) onto the plate
+  ExpertConfig detours{0.f, 0.f};                     // no white noise: only detours differ
+  detours.detour_rate = 1.f;
+  // (Not seed 12: there the can starts tipped over and rolls off the table.)
+  for (std::uint64_t seed : {11u, 13u, 14u}) {
+    World world(scene, seed), plain_world(scene, seed);
+    Expert expert(seed, detours), plain(seed, {0.f, 0.f});
+    float farthest = 0.f, miss_at_close = 1.f;
+    int label_differs = 0;
+    bool closed = false, solved = false;
+    for (int n = 0; n < scene.max_steps && !solved; ++n) {
+      const Action a = expert.act(world);
+      const Action clean = expert.last_clean_action();
+      label_differs += std::abs(a[0] - clean[0]) + std::abs(a[1] - clean[1]) > 0.2f;
+      const WorldState st = world.state();
+      if (!closed && a[6] > 0.f)
+        closed = true, miss_at_close = (st.tcp.head<2>() - st.objects[0].position.head<2>()).norm();
+      world.step(a);
+      plain_world.step(plain.act(plain_world));
+      if (!closed)
+        farthest =
+            std::max(farthest, (world.state().tcp - plain_world.state().tcp).head<2>().norm());
+      solved = world.success();
+    }
+    EXPECT_TRUE(solved) << "seed " << seed;
+    EXPECT_GT(farthest, 0.012f) << "seed " << seed;
+    EXPECT_LT(miss_at_close, 0.006f) << "seed " << seed;
+    EXPECT_GT(label_differs, 3) << "seed " << seed;
+  }
+}
+
 TEST(Shifts, EnvChangesTheImageLangDoesNot) {
   auto first = [](const std::string& suite) {
     Episode ep(library(), suite, 1, 4, {48, 48});

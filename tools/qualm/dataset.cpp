@@ -30,7 +30,7 @@ struct DatasetOptions {
   std::string out = "data/demos.qds";
   int size = 64;
   std::uint64_t first_seed = 0;
-  // The expert's noise and pushes (its defaults); fine_noise follows noise (noise * 0.3).
+  // The expert's noise, pushes and detours (its defaults); fine_noise follows noise (noise * 0.3).
   ExpertConfig expert;
   std::string label = "clean";
   // DAgger: a learned policy drives part of each episode, the expert labels every state.
@@ -236,6 +236,18 @@ void add_dataset(CLI::App& app) {
   app.add_option("--push-steps", o->expert.push_steps, "Longest push, steps")
       ->check(CLI::Range(1, 100))
       ->capture_default_str();
+  app.add_option("--detour-rate", o->expert.detour_rate,
+                 "Probability per approach (above an object, a destination, a drawer knob) that "
+                 "the executed approach stops --detour-min..--detour-max metres off the target, "
+                 "then corrects to it; the labels point at the target (0 = no detours)")
+      ->check(CLI::Range(0.0, 1.0))
+      ->capture_default_str();
+  app.add_option("--detour-min", o->expert.detour_min, "Smallest detour, metres")
+      ->check(CLI::Range(0.0, 0.2))
+      ->capture_default_str();
+  app.add_option("--detour-max", o->expert.detour_max, "Largest detour, metres")
+      ->check(CLI::Range(0.0, 0.2))
+      ->capture_default_str();
   app.add_option("--label", o->label,
                  "Recorded action: clean (the expert's action before its noise; the noisy one is "
                  "executed) or executed")
@@ -255,6 +267,8 @@ void add_dataset(CLI::App& app) {
   app.callback([o] {
     try {
       if (o->check) return check(o->out);
+      if (o->expert.detour_min > o->expert.detour_max)
+        throw qualm::tools::UsageError("--detour-min must not exceed --detour-max");
       run(*o);
     } catch (const std::invalid_argument& e) {
       throw qualm::tools::UsageError(e.what());
