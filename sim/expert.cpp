@@ -113,7 +113,9 @@ struct Expert::Impl {
 
   // The offset of the executed approach toward `target` (zero without a detour): drawn
   // once per phase, dropped once the TCP has reached the detour point, so the expert
-  // then corrects to the true target (an approach phase does not end while it is set). Draws only
+  // then corrects to the true target (an approach phase does not end while it is set).
+  // The arrival tolerance is tight (4 mm; the approach's own is 12 mm) so the arm stops
+  // the detour's full distance off the target, not a detour minus a tolerance. Draws only
   // when detours are on, so detour_rate = 0 keeps the seeded noise stream (and every existing
   // dataset) bit for bit.
   Eigen::Vector3f approach_detour(const WorldState& st, const Eigen::Vector3f& target) {
@@ -127,7 +129,7 @@ struct Expert::Impl {
         detour = {r * std::cos(angle), r * std::sin(angle), 0.f};
       }
     }
-    if (!detour.isZero() && reached(st, target + detour, 0.012f)) detour.setZero();
+    if (!detour.isZero() && reached(st, target + detour, 0.004f)) detour.setZero();
     return detour;
   }
 
