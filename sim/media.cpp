@@ -2,7 +2,9 @@
 
 #include <algorithm>
 #include <cstdio>
+#include <filesystem>
 #include <stdexcept>
+#include <system_error>
 
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
@@ -55,6 +57,9 @@ void write_video(const std::string& path, const std::vector<Rgb8Image>& frames, 
     for (const auto& f : frames) vw.write(to_bgr(f));
     return;
   }
+  std::error_code ec;
+  std::filesystem::create_directories(path, ec);
+  if (ec) throw std::runtime_error(path + ": cannot create the frame directory: " + ec.message());
   for (std::size_t i = 0; i < frames.size(); ++i) {
     char name[32];
     std::snprintf(name, sizeof(name), "/frame_%04zu.png", i);

@@ -13,7 +13,7 @@ namespace qualm::sim {
 Rgb8Image compose_frame(const Observation& obs, bool caption = true);
 
 /// Writes frames as an MP4 (path ends in .mp4) or as frame_NNNN.png files in directory
-/// `path`. Throws std::runtime_error if the file cannot be written.
+/// `path` (created if missing). Throws std::runtime_error if a file cannot be written.
 void write_video(const std::string& path, const std::vector<Rgb8Image>& frames, double fps = 20.0);
 
 /// Stacks images vertically into one PNG. Throws std::runtime_error on failure.

@@ -7,11 +7,14 @@
 #include <random>
 #include <string>
 
+#include <unistd.h>
+
 #include <gtest/gtest.h>
 
 #include "sim/dataset.hpp"
 #include "sim/episode.hpp"
 #include "sim/expert.hpp"
+#include "sim/media.hpp"
 #include "sim/scene.hpp"
 #include "sim/world.hpp"
 
@@ -386,6 +389,20 @@ TEST(Expert, DetoursLeaveThePathThenCorrectBeforeDescending) {
     EXPECT_LT(miss_at_close, 0.006f) << "seed " << seed;
     EXPECT_GT(label_differs, 3) << "seed " << seed;
   }
+}
+
+// Frames written as PNGs go into the directory named, created if it does not exist.
+TEST(Media, VideoAsFramesCreatesItsDirectory) {
+  namespace fs = std::filesystem;
+  const fs::path dir =
+      fs::temp_directory_path() / ("qualm-sim-frames-" + std::to_string(::getpid())) / "episode";
+  fs::remove_all(dir.parent_path());
+  Episode ep(library(), "goal", 0, 1, {16, 16});
+  const Rgb8Image frame = compose_frame(ep.observation(), false);
+  write_video(dir.string(), {frame, frame});
+  EXPECT_TRUE(fs::exists(dir / "frame_0000.png"));
+  EXPECT_TRUE(fs::exists(dir / "frame_0001.png"));
+  fs::remove_all(dir.parent_path());
 }
 
 TEST(Shifts, EnvChangesTheImageLangDoesNot) {
