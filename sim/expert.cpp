@@ -57,6 +57,8 @@ struct Expert::Impl {
   Eigen::Vector2f push{0.f, 0.f};
   bool detour_drawn = false;              // this phase's detour coin has been tossed
   Eigen::Vector3f detour{0.f, 0.f, 0.f};  // executed approach target minus the true one
+  bool miss_drawn = false;                // this phase's miss coin has been tossed
+  Eigen::Vector3f miss{0.f, 0.f, 0.f};    // executed grasp point minus the true one
 
   void plan(const World& w) {
     const Scene& s = w.scene();
@@ -109,6 +111,22 @@ struct Expert::Impl {
     phase_steps = 0;
     detour_drawn = false;
     detour.setZero();
+    miss_drawn = false;
+    miss.setZero();
+  }
+
+  // The offset of the executed grasp descent (zero unless this grasp misses on purpose):
+  // drawn once per descent, only when misses are on (as detours).
+  Eigen::Vector3f grasp_miss() {
+    if (config.miss_rate <= 0.f || miss_drawn) return miss;
+    miss_drawn = true;
+    std::uniform_real_distribution<float> uni(0.f, 1.f);
+    if (uni(rng) < config.miss_rate) {
+      const float angle = std::uniform_real_distribution<float>(-kPi, kPi)(rng);
+      const float r = config.miss_min + (config.miss_max - config.miss_min) * uni(rng);
+      miss = {r * std::cos(angle), r * std::sin(angle), 0.f};
+    }
+    return miss;
   }
 
   // The offset of the executed approach toward `target` (zero without a detour): drawn
@@ -264,17 +282,20 @@ struct Expert::Impl {
           next_phase(1);
         return drive(st, t, grasp_yaw, false, 1.f, false, detour_offset);
       }
-      case 1: {  // descend
+      case 1: {  // descend (beside the object when this grasp misses on purpose)
         Eigen::Vector3f t{oxy.x(), oxy.y(), grasp_z(st, g.object)};
-        if (reached(st, t, 0.005f)) next_phase(2);
+        const Eigen::Vector3f miss_offset = grasp_miss();
+        if (reached(st, t + miss_offset, 0.005f)) next_phase(2);
         if (phase_steps > 40) retry();
-        return drive(st, t, grasp_yaw, false, 0.7f, true);
+        return drive(st, t, grasp_yaw, false, 0.7f, true, miss_offset);
       }
       case 2: {  // close
         Eigen::Vector3f t = st.tcp;
+        const bool shut_on_nothing = st.finger[0] < Control::kFingerClosed + 0.002f &&
+                                     st.finger[1] < Control::kFingerClosed + 0.002f;
         if (held)
           next_phase(3);
-        else if (phase_steps > 14)
+        else if (phase_steps > 14 || shut_on_nothing)
           retry();
         return drive(st, t, grasp_yaw, true, 0.3f, true);
       }

@@ -391,6 +391,44 @@ TEST(Expert, DetoursLeaveThePathThenCorrectBeforeDescending) {
   }
 }
 
+// A grasp that misses on purpose closes beside the object, on nothing, while the labels
+// of its descent point at the object; the expert then reopens and rises to try again.
+TEST(Expert, AMissedGraspClosesOnNothingThenReopensAndRises) {
+  const Scene scene = library().scene("object", 0);
+  ExpertConfig misses{0.f, 0.f};
+  misses.miss_rate = 1.f;
+  for (std::uint64_t seed : {21u, 22u}) {
+    World world(scene, seed);
+    Expert expert(seed, misses);
+    int first_close = -1, reopened = -1, label_differs = 0;
+    float miss_at_close = 0.f;
+    for (int n = 0; n < 150 && reopened < 0; ++n) {
+      const Action a = expert.act(world);
+      const Action clean = expert.last_clean_action();
+      const WorldState st = world.state();
+      if (first_close < 0) {
+        label_differs += std::abs(a[0] - clean[0]) + std::abs(a[1] - clean[1]) > 0.05f;
+        if (a[6] > 0.f) {
+          first_close = n;
+          float nearest = 1.f;
+          for (const auto& o : st.objects)
+            nearest = std::min(nearest, (st.tcp.head<2>() - o.position.head<2>()).norm());
+          miss_at_close = nearest;
+        }
+      } else if (a[6] < 0.f && st.tcp.z() > 0.15f) {
+        reopened = n;
+        EXPECT_TRUE(st.grasped.empty()) << "seed " << seed;
+      }
+      world.step(a);
+    }
+    ASSERT_GE(first_close, 0) << "seed " << seed;
+    EXPECT_GT(miss_at_close, 0.02f) << "seed " << seed;
+    EXPECT_GT(label_differs, 2) << "seed " << seed;
+    EXPECT_GT(reopened, first_close) << "seed " << seed;
+    EXPECT_LT(reopened, first_close + 30) << "seed " << seed;
+  }
+}
+
 // Frames written as PNGs go into the directory named, created if it does not exist.
 TEST(Media, VideoAsFramesCreatesItsDirectory) {
   namespace fs = std::filesystem;

@@ -30,7 +30,8 @@ struct DatasetOptions {
   std::string out = "data/demos.qds";
   int size = 64;
   std::uint64_t first_seed = 0;
-  // The expert's noise, pushes and detours (its defaults); fine_noise follows noise (noise * 0.3).
+  // The expert's noise, pushes, detours and misses (its defaults); fine_noise follows noise (noise
+  // * 0.3).
   ExpertConfig expert;
   std::string label = "clean";
   // DAgger: a learned policy drives part of each episode, the expert labels every state.
@@ -248,6 +249,18 @@ void add_dataset(CLI::App& app) {
   app.add_option("--detour-max", o->expert.detour_max, "Largest detour, metres")
       ->check(CLI::Range(0.0, 0.2))
       ->capture_default_str();
+  app.add_option("--miss-rate", o->expert.miss_rate,
+                 "Probability per grasp that the executed descent goes --miss-min..--miss-max "
+                 "metres beside the object and closes on nothing, then the expert reopens and "
+                 "retries; the labels point at the object (0 = no misses)")
+      ->check(CLI::Range(0.0, 1.0))
+      ->capture_default_str();
+  app.add_option("--miss-min", o->expert.miss_min, "Smallest miss, metres")
+      ->check(CLI::Range(0.0, 0.2))
+      ->capture_default_str();
+  app.add_option("--miss-max", o->expert.miss_max, "Largest miss, metres")
+      ->check(CLI::Range(0.0, 0.2))
+      ->capture_default_str();
   app.add_option("--label", o->label,
                  "Recorded action: clean (the expert's action before its noise; the noisy one is "
                  "executed) or executed")
@@ -269,6 +282,8 @@ void add_dataset(CLI::App& app) {
       if (o->check) return check(o->out);
       if (o->expert.detour_min > o->expert.detour_max)
         throw qualm::tools::UsageError("--detour-min must not exceed --detour-max");
+      if (o->expert.miss_min > o->expert.miss_max)
+        throw qualm::tools::UsageError("--miss-min must not exceed --miss-max");
       run(*o);
     } catch (const std::invalid_argument& e) {
       throw qualm::tools::UsageError(e.what());
