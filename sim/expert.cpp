@@ -291,7 +291,10 @@ struct Expert::Impl {
       }
       case 2: {  // close
         Eigen::Vector3f t = st.tcp;
-        const bool shut_on_nothing = st.finger[0] < Control::kFingerClosed + 0.002f &&
+        // With misses on, retry as soon as the fingers have shut on nothing (without, the
+        // expert waits out its 14 steps, as the shipped model's demos were recorded).
+        const bool shut_on_nothing = config.miss_rate > 0.f &&
+                                     st.finger[0] < Control::kFingerClosed + 0.002f &&
                                      st.finger[1] < Control::kFingerClosed + 0.002f;
         if (held)
           next_phase(3);
