@@ -130,12 +130,12 @@ struct Expert::Impl {
   }
 
   // The offset of the executed approach toward `target` (zero without a detour): drawn
-  // once per phase, dropped once the TCP has reached the detour point, so the expert
-  // then corrects to the true target (an approach phase does not end while it is set).
-  // The arrival tolerance is tight (4 mm; the approach's own is 12 mm) so the arm stops
-  // the detour's full distance off the target, not a detour minus a tolerance. Draws only
-  // when detours are on, so detour_rate = 0 keeps the seeded noise stream (and every existing
-  // dataset) bit for bit.
+  // once per phase, dropped once the TCP has reached the detour point, so the expert then
+  // corrects to the true target (an approach phase does not end while it is set). The
+  // arrival tolerance is tight (4 mm; the approach's own is 12 mm) so the arm stops the
+  // detour's full distance off the target, not a detour minus a tolerance. Draws only
+  // when detours are on, so detour_rate = 0 keeps the seeded noise stream (and every
+  // existing dataset) bit for bit.
   Eigen::Vector3f approach_detour(const WorldState& st, const Eigen::Vector3f& target) {
     if (config.detour_rate <= 0.f) return Eigen::Vector3f::Zero();
     if (!detour_drawn) {

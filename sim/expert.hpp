@@ -38,11 +38,11 @@ struct ExpertConfig {
   float detour_max = 0.04f;
   // Misses: with probability miss_rate per grasp of an object, the executed descent goes
   // to a point miss_min..miss_max metres beside the grasp point and closes there. The
-  // labels stay the clean expert's (down onto the object); after the close on nothing
-  // the expert reopens, rises and tries again (with misses on, as soon as its fingers
-  // have shut on nothing; otherwise after 14 steps of closing, as before). A learned policy that
-  // misses a grasp has never seen its fingers shut on nothing, so it carries on as if it held the
-  // object.
+  // labels stay the clean expert's (down onto the object). The expert then reopens, rises
+  // and tries again; with misses on it retries as soon as its fingers have shut on
+  // nothing (otherwise after 14 steps of closing, as before). A learned policy that
+  // misses has never seen its fingers shut on nothing, so it carries on as if it held
+  // the object.
   float miss_rate = 0.f;
   float miss_min = 0.025f;
   float miss_max = 0.045f;

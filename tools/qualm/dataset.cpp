@@ -30,8 +30,8 @@ struct DatasetOptions {
   std::string out = "data/demos.qds";
   int size = 64;
   std::uint64_t first_seed = 0;
-  // The expert's noise, pushes, detours and misses (its defaults); fine_noise follows noise (noise
-  // * 0.3).
+  // The expert's noise, pushes, detours and misses (its defaults); fine_noise follows
+  // noise (noise * 0.3).
   ExpertConfig expert;
   std::string label = "clean";
   // DAgger: a learned policy drives part of each episode, the expert labels every state.
