@@ -115,17 +115,22 @@ struct Expert::Impl {
     miss.setZero();
   }
 
+  // With probability `rate`, a horizontal offset of length lo..hi in a random direction;
+  // otherwise zero. Draws the coin, then (only if it came up) the direction and length.
+  Eigen::Vector3f random_xy_offset(float rate, float lo, float hi) {
+    std::uniform_real_distribution<float> uni(0.f, 1.f);
+    if (uni(rng) >= rate) return Eigen::Vector3f::Zero();
+    const float angle = std::uniform_real_distribution<float>(-kPi, kPi)(rng);
+    const float r = lo + (hi - lo) * uni(rng);
+    return {r * std::cos(angle), r * std::sin(angle), 0.f};
+  }
+
   // The offset of the executed grasp descent (zero unless this grasp misses on purpose):
   // drawn once per descent, only when misses are on (as detours).
   Eigen::Vector3f grasp_miss() {
     if (config.miss_rate <= 0.f || miss_drawn) return miss;
     miss_drawn = true;
-    std::uniform_real_distribution<float> uni(0.f, 1.f);
-    if (uni(rng) < config.miss_rate) {
-      const float angle = std::uniform_real_distribution<float>(-kPi, kPi)(rng);
-      const float r = config.miss_min + (config.miss_max - config.miss_min) * uni(rng);
-      miss = {r * std::cos(angle), r * std::sin(angle), 0.f};
-    }
+    miss = random_xy_offset(config.miss_rate, config.miss_min, config.miss_max);
     return miss;
   }
 
@@ -140,22 +145,17 @@ struct Expert::Impl {
     if (config.detour_rate <= 0.f) return Eigen::Vector3f::Zero();
     if (!detour_drawn) {
       detour_drawn = true;
-      std::uniform_real_distribution<float> uni(0.f, 1.f);
-      if (uni(rng) < config.detour_rate) {
-        const float angle = std::uniform_real_distribution<float>(-kPi, kPi)(rng);
-        const float r = config.detour_min + (config.detour_max - config.detour_min) * uni(rng);
-        detour = {r * std::cos(angle), r * std::sin(angle), 0.f};
-      }
+      detour = random_xy_offset(config.detour_rate, config.detour_min, config.detour_max);
     }
     if (!detour.isZero() && reached(st, target + detour, 0.004f)) detour.setZero();
     return detour;
   }
 
   // Drives the TCP toward target (and yaw toward target yaw); returns the action. The
-  // executed action heads for target + detour; the clean label and the waypoint for
-  // target itself.
+  // executed action heads for target + executed_offset (a detour or a miss); the clean
+  // label and the waypoint for target itself.
   Action drive(const WorldState& st, const Eigen::Vector3f& target, float yaw, bool close,
-               float speed, bool fine, const Eigen::Vector3f& detour_offset = {0.f, 0.f, 0.f}) {
+               float speed, bool fine, const Eigen::Vector3f& executed_offset = {0.f, 0.f, 0.f}) {
     auto toward = [&](const Eigen::Vector3f& t) {
       Action a{};
       Eigen::Vector3f d = (t - st.tcp) / Control::kPositionScale;
@@ -168,7 +168,7 @@ struct Expert::Impl {
       return a;
     };
     clean = toward(target);
-    Action a = detour_offset.isZero() ? clean : toward(target + detour_offset);
+    Action a = executed_offset.isZero() ? clean : toward(target + executed_offset);
     for (int i = 0; i < 3; ++i) waypoint[i] = target[i] - st.tcp[i];
     const float sigma = fine ? config.fine_noise : config.noise;
     for (int i = 0; i < 3; ++i) a[i] += sigma * normal(rng);

@@ -1,7 +1,9 @@
 // The scripted expert: solves any task from the true world state with waypoints
 // (approach above, descend, close, lift, move, descend, open, retreat; drawers: grasp the
 // knob, pull or push), retrying when an object slips or a stage's predicate fails. Small
-// seeded Gaussian noise is added to its actions so demonstrations show recoveries.
+// seeded Gaussian noise is added to its actions so demonstrations show recoveries; pushes,
+// detours and missed grasps (ExpertConfig, all off by default) carry the executed path
+// further off while the clean label still says how to get back.
 // Deterministic for a given seed. Not thread-safe (one per episode).
 #pragma once
 
