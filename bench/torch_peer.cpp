@@ -77,10 +77,40 @@ class TorchVla {
 
   // patches [B, CP, pd], words Long [B, Lw], proprio [B, 8] (normalised) → x [B, T, D].
   Tensor embed(const Tensor& patches, const Tensor& words, const Tensor& proprio) const {
-    Tensor x = torch::cat({lin(patches, "patch"), torch::embedding(p("word.emb"), words),
-                           lin(proprio, "proprio").unsqueeze(1)},
-                          1);
-    return x + p("pos");
+    std::vector<Tensor> parts{lin(patches, "patch")};
+    if (c_.keypoints > 0) parts.push_back(keypoint_tokens(patches));
+    parts.push_back(torch::embedding(p("word.emb"), words));
+    parts.push_back(lin(proprio, "proprio").unsqueeze(1));
+    return torch::cat(parts, 1) + p("pos");
+  }
+
+  // The keypoint stem (ModelConfig::keypoints): patches [B, CP, pd] → [B, cameras, D].
+  Tensor keypoint_tokens(const Tensor& patches) const {
+    const std::int64_t B = patches.size(0), cams = c_.cameras, S = c_.image_size, pp = c_.patch,
+                       n = S / pp, NI = B * cams;
+    Tensor img = patches.reshape({NI, n, n, pp, pp, 3})
+                     .permute({0, 5, 1, 3, 2, 4})  // [NI, 3, n, pp, n, pp]
+                     .reshape({NI, 3, S, S});
+    Tensor g = gelu(conv(img, "stem.conv1", 3, c_.stem_channels, qm::kStemConv1));
+    Tensor z = conv(g, "stem.conv2", c_.stem_channels, c_.keypoints, qm::kStemConv2);
+    const std::int64_t Ho = z.size(2), Wo = z.size(3);
+    Tensor prob = torch::softmax(z.reshape({NI, c_.keypoints, Ho * Wo}), -1);
+    auto centres = [](std::int64_t m) {
+      return (torch::arange(m, torch::kFloat) * 2 + 1) / float(m) - 1;
+    };
+    Tensor xs = centres(Wo).repeat({Ho}), ys = centres(Ho).repeat_interleave(Wo);
+    Tensor kp = torch::stack({(prob * xs).sum(-1), (prob * ys).sum(-1)}, -1)  // [NI, C, 2]
+                    .reshape({B, cams, 2 * c_.keypoints});
+    std::vector<Tensor> tokens;
+    for (int cam = 0; cam < cams; ++cam)
+      tokens.push_back(lin(kp.select(1, cam), "stem.token." + std::to_string(cam)));
+    return torch::stack(tokens, 1);
+  }
+
+  // Qualm's conv weights are [k·k·Cin, Cout] over NHWC im2col rows; torch's [Cout, Cin, k, k].
+  Tensor conv(const Tensor& x, const std::string& n, int cin, int cout, qm::StemConv g) const {
+    Tensor w = p(n + ".w").reshape({g.k, g.k, cin, cout}).permute({3, 2, 0, 1});
+    return torch::conv2d(x, w, p(n + ".b"), g.stride, g.pad);
   }
 
   // Pre-LN blocks, then LN_f. w2eps [B, nl, T, D] is added after fc2 in layers

@@ -1,5 +1,7 @@
 #include "model/config.hpp"
 
+#include "model/layers.hpp"
+
 #include <nlohmann/json.hpp>
 
 #include <cctype>
@@ -25,6 +27,9 @@ void ModelConfig::validate() const {
   need(head_layers >= 1 && head_layers <= 16, "head_layers must be 1..16");
   need(time_dim >= 2 && time_dim % 2 == 0, "time_dim must be even");
   need(flow_steps >= 1, "flow_steps must be >= 1");
+  need(keypoints >= 0 && keypoints <= kMaxKeypoints, "keypoints must be 0..256");
+  need(keypoints == 0 || (stem_channels >= 1 && image_size % 4 == 0),
+       "the keypoint stem needs stem_channels >= 1 and image_size a multiple of 4");
   need(flow_head || l1_head, "at least one head (flow_head or l1_head)");
   for (float s : proprio_std) need(s > 0, "proprio_std must be positive");
 }
@@ -45,6 +50,8 @@ void to_json(nlohmann::json& j, const ModelConfig& c) {
                      {"head_mlp", c.head_mlp},
                      {"time_dim", c.time_dim},
                      {"flow_steps", c.flow_steps},
+                     {"keypoints", c.keypoints},
+                     {"stem_channels", c.stem_channels},
                      {"flow_head", c.flow_head},
                      {"l1_head", c.l1_head},
                      {"waypoint_head", c.waypoint_head},
@@ -73,6 +80,8 @@ void from_json(const nlohmann::json& j, ModelConfig& c) {
   get("head_mlp", c.head_mlp);
   get("time_dim", c.time_dim);
   get("flow_steps", c.flow_steps);
+  get("keypoints", c.keypoints);
+  get("stem_channels", c.stem_channels);
   get("flow_head", c.flow_head);
   get("l1_head", c.l1_head);
   get("waypoint_head", c.waypoint_head);
@@ -178,6 +187,12 @@ std::vector<TensorInfo> parameter_layout(const ModelConfig& c, int vocab_size) {
   LayoutBuilder L;
   const int D = c.width;
   L.linear("patch", c.patch_dim(), D);
+  if (c.keypoints > 0) {
+    L.linear("stem.conv1", kStemConv1.k * kStemConv1.k * 3, c.stem_channels);
+    L.linear("stem.conv2", kStemConv2.k * kStemConv2.k * c.stem_channels, c.keypoints);
+    for (int cam = 0; cam < c.cameras; ++cam)
+      L.linear("stem.token." + std::to_string(cam), 2 * c.keypoints, D);
+  }
   L.add("word.emb", {vocab_size, D});
   L.linear("proprio", c.proprio_dim, D);
   L.add("pos", {c.tokens(), D});

@@ -11,6 +11,13 @@
 
 namespace qualm::model {
 
+/// Geometry of the keypoint stem's two convolutions (ModelConfig::keypoints).
+struct StemConv {
+  int k, stride, pad;
+};
+inline constexpr StemConv kStemConv1{4, 4, 0};  // S → S/4: a 4-pixel patch embedding
+inline constexpr StemConv kStemConv2{3, 1, 1};  // S/4 → S/4
+
 /// Architecture of the reference VLA (DESIGN.md §4). Defaults are the design's defaults;
 /// the shipped models' values are in their model cards (models/*.md).
 struct ModelConfig {
@@ -29,6 +36,14 @@ struct ModelConfig {
   int head_mlp = 256;   // MLP hidden size in the heads
   int time_dim = 32;    // sinusoidal features of the flow time
   int flow_steps = 10;  // Euler steps at inference
+  // Keypoint stem (0 = off, as in the session-1..5 models): per camera, conv 4×4 stride 4
+  // (3 → stem_channels) · GELU · conv 3×3 (→ keypoints) · spatial softmax over the S/4 × S/4
+  // map gives
+  // `keypoints` expected (x, y) positions, which a per-camera linear turns into one extra
+  // token. Why: patch tokens carry an object's position at patch resolution (16 px of a
+  // 64 px image), and the patch-16 policy grasped beside the object (models/flow.md).
+  int keypoints = 0;
+  int stem_channels = 16;
   bool flow_head = true;
   bool l1_head = true;
   // Auxiliary waypoint head (training signal only, unused by queries): a linear map from
@@ -41,8 +56,11 @@ struct ModelConfig {
 
   int patches_per_camera() const { return (image_size / patch) * (image_size / patch); }
   int patch_dim() const { return patch * patch * 3; }
-  /// Backbone tokens per sequence: camera patches, instruction words, one proprio token.
-  int tokens() const { return cameras * patches_per_camera() + max_words + 1; }
+  /// Keypoint tokens per sequence: one per camera with the stem, else none.
+  int keypoint_tokens() const { return keypoints > 0 ? cameras : 0; }
+  /// Backbone tokens per sequence: camera patches, keypoint tokens, instruction words, one
+  /// proprio token.
+  int tokens() const { return cameras * patches_per_camera() + keypoint_tokens() + max_words + 1; }
   /// Throws std::runtime_error naming the first inconsistent field.
   void validate() const;
 };

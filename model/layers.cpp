@@ -267,6 +267,120 @@ void mlp_backward(T* din, const MlpGrads<T>& dp, const T* dout, const T* in, con
   linear_backward(din, dp.w1, dp.b1, dscratch, in, p.w1, N, D, F);
 }
 
+// ---- 2-D convolution ----------------------------------------------------------------------
+namespace {
+// Visits every (output pixel, kernel tap) pair whose input pixel is inside the image:
+// f(col row, col column of tap channel 0, input offset of channel 0).
+template <class F>
+void for_each_tap(const ConvShape& s, F&& f) {
+  const int Ho = s.Ho(), Wo = s.Wo();
+  for (int n = 0; n < s.N; ++n)
+    for (int oy = 0; oy < Ho; ++oy)
+      for (int ox = 0; ox < Wo; ++ox) {
+        const std::int64_t row = (std::int64_t(n) * Ho + oy) * Wo + ox;
+        for (int ky = 0; ky < s.k; ++ky) {
+          const int y = oy * s.stride - s.pad + ky;
+          if (y < 0 || y >= s.H) continue;
+          for (int kx = 0; kx < s.k; ++kx) {
+            const int x = ox * s.stride - s.pad + kx;
+            if (x < 0 || x >= s.W) continue;
+            f(row, (ky * s.k + kx) * s.Cin, ((std::int64_t(n) * s.H + y) * s.W + x) * s.Cin);
+          }
+        }
+      }
+}
+}  // namespace
+
+template <class T>
+void conv2d_forward(T* out, T* col, const T* in, const T* W, const T* b, const ConvShape& s) {
+  const int rows = s.rows(), pc = s.patch();
+  std::memset(col, 0, sizeof(T) * std::size_t(rows) * pc);  // the padding taps stay 0
+  for_each_tap(s, [&](std::int64_t row, int c0, std::int64_t i0) {
+    std::memcpy(col + row * pc + c0, in + i0, sizeof(T) * s.Cin);
+  });
+  linear_forward(out, col, W, b, rows, pc, s.Cout);
+}
+
+template <class T>
+void conv2d_backward(T* din, T* dW, T* db, T* dcol, const T* dout, const T* col, const T* W,
+                     const ConvShape& s) {
+  const int rows = s.rows(), pc = s.patch();
+  linear_backward<T>(nullptr, dW, db, dout, col, W, rows, pc, s.Cout);
+  if (!din) return;
+  MapR<T>(dcol, rows, pc).noalias() =
+      CMapR<T>(dout, rows, s.Cout) * CMapR<T>(W, pc, s.Cout).transpose();
+  for_each_tap(s, [&](std::int64_t row, int c0, std::int64_t i0) {
+    const T* src = dcol + row * pc + c0;
+    for (int c = 0; c < s.Cin; ++c) din[i0 + c] += src[c];
+  });
+}
+
+// ---- spatial softmax ----------------------------------------------------------------------
+namespace {
+template <class T>
+T pixel_centre(int i, int n) {
+  return T(2 * i + 1) / T(n) - T(1);
+}
+// Per-channel row vectors on the stack (C <= kMaxKeypoints, ModelConfig::validate), so
+// queries stay allocation-free.
+template <class T>
+using ChannelRow = Eigen::Matrix<T, 1, Eigen::Dynamic, Eigen::RowMajor, 1, kMaxKeypoints>;
+
+// E[x], E[y] per channel of one image's probabilities p [H·W, C].
+template <class T>
+void expected_position(ChannelRow<T>& ex, ChannelRow<T>& ey, const CMapR<T>& p, int H, int W) {
+  const int C = int(p.cols());
+  ex.setZero(C);
+  ey.setZero(C);
+  for (int i = 0; i < H * W; ++i) {
+    ex += pixel_centre<T>(i % W, W) * p.row(i);
+    ey += pixel_centre<T>(i / W, H) * p.row(i);
+  }
+}
+}  // namespace
+
+template <class T>
+void spatial_softmax_forward(T* out, T* prob, const T* in, int N, int H, int W, int C) {
+  const int HW = H * W;
+  ChannelRow<T> m(C), sum(C), ex(C), ey(C);
+  for (int n = 0; n < N; ++n) {
+    CMapR<T> z(in + std::int64_t(n) * HW * C, HW, C);
+    MapR<T> p(prob + std::int64_t(n) * HW * C, HW, C);
+    m = z.colwise().maxCoeff();  // shift for exp's range; softmax is shift-invariant
+    p = (z.rowwise() - m).array().exp().matrix();
+    sum = p.colwise().sum();
+    p.array().rowwise() /= sum.array();
+    expected_position(ex, ey, CMapR<T>(p.data(), HW, C), H, W);
+    T* o = out + std::int64_t(n) * 2 * C;
+    for (int c = 0; c < C; ++c) {
+      o[2 * c] = ex[c];
+      o[2 * c + 1] = ey[c];
+    }
+  }
+}
+
+template <class T>
+void spatial_softmax_backward(T* din, const T* dout, const T* prob, int N, int H, int W, int C) {
+  // d out_x / d z_i = p_i (x_i − E[x]), d out_y / d z_i = p_i (y_i − E[y]).
+  const int HW = H * W;
+  ChannelRow<T> ex(C), ey(C), gx(C), gy(C);
+  for (int n = 0; n < N; ++n) {
+    CMapR<T> p(prob + std::int64_t(n) * HW * C, HW, C);
+    MapR<T> dz(din + std::int64_t(n) * HW * C, HW, C);
+    expected_position(ex, ey, p, H, W);
+    const T* o = dout + std::int64_t(n) * 2 * C;
+    for (int c = 0; c < C; ++c) {
+      gx[c] = o[2 * c];
+      gy[c] = o[2 * c + 1];
+    }
+    for (int i = 0; i < HW; ++i) {
+      const T x = pixel_centre<T>(i % W, W), y = pixel_centre<T>(i / W, H);
+      dz.row(i).array() +=
+          p.row(i).array() * (gx.array() * (x - ex.array()) + gy.array() * (y - ey.array()));
+    }
+  }
+}
+
 #define QUALM_INSTANTIATE(T)                                                                       \
   template void linear_forward<T>(T*, const T*, const T*, const T*, int, int, int);                \
   template void linear_backward<T>(T*, T*, T*, const T*, const T*, const T*, int, int, int);       \
@@ -285,6 +399,11 @@ void mlp_backward(T* din, const MlpGrads<T>& dp, const T* dout, const T* in, con
   template void patchify<T>(T*, const std::uint8_t*, int, int, int);                               \
   template void patch_embed_forward<T>(T*, const T*, const T*, const T*, int, int, int);           \
   template void patch_embed_backward<T>(T*, T*, const T*, const T*, int, int, int);                \
+  template void conv2d_forward<T>(T*, T*, const T*, const T*, const T*, const ConvShape&);         \
+  template void conv2d_backward<T>(T*, T*, T*, T*, const T*, const T*, const T*,                   \
+                                   const ConvShape&);                                              \
+  template void spatial_softmax_forward<T>(T*, T*, const T*, int, int, int, int);                  \
+  template void spatial_softmax_backward<T>(T*, const T*, const T*, int, int, int, int);           \
   template void mlp_forward<T>(T*, T*, T*, const T*, const MlpParams<T>&, int, int, int);          \
   template void mlp_backward<T>(T*, const MlpGrads<T>&, const T*, const T*, const T*, const T*,    \
                                 const MlpParams<T>&, T*, int, int, int);

@@ -88,6 +88,39 @@ template <class T>
 void patch_embed_backward(T* dW, T* db, const T* dout, const T* patches, int N, int patch_dim,
                           int D);
 
+// ---- 2-D convolution (the keypoint stem) ----------------------------------------------
+// NHWC images: in [N, H, W, Cin] → out [N·Ho·Wo, Cout] (= [N, Ho, Wo, Cout]), with
+// Ho = (H + 2·pad − k)/stride + 1 (Wo alike), zero padding. Computed as im2col + one GEMM:
+// col [N·Ho·Wo, k·k·Cin] (row = output pixel, column = (ky·k + kx)·Cin + ci) is kept for
+// the backward pass; W [k·k·Cin, Cout], b [Cout].
+struct ConvShape {
+  int N = 1, H = 1, W = 1, Cin = 1, Cout = 1, k = 1, stride = 1, pad = 0;
+  int Ho() const { return (H + 2 * pad - k) / stride + 1; }
+  int Wo() const { return (W + 2 * pad - k) / stride + 1; }
+  int rows() const { return N * Ho() * Wo(); }  // output pixels
+  int patch() const { return k * k * Cin; }     // im2col columns
+};
+template <class T>
+void conv2d_forward(T* out, T* col, const T* in, const T* W, const T* b, const ConvShape& s);
+// din [N, H, W, Cin] (null: not needed, e.g. the image) accumulates through dcol
+// [rows, patch] (scratch, overwritten).
+template <class T>
+void conv2d_backward(T* din, T* dW, T* db, T* dcol, const T* dout, const T* col, const T* W,
+                     const ConvShape& s);
+
+inline constexpr int kMaxKeypoints = 256;  // channels C of spatial_softmax_*
+
+// ---- spatial softmax (Levine et al. 2016): feature maps → expected keypoint positions --
+// in [N, H·W, C] (NHWC): per image n and channel c, p = softmax over the H·W positions of
+// in[n, :, c]; out[n, 2c] = Σ p·x, out[n, 2c + 1] = Σ p·y, with pixel centres x, y in
+// (−1, 1) (x across the width). prob [N, H·W, C] is kept for the backward pass. It turns
+// "where is the red can" into two numbers, which patch tokens give only at patch
+// resolution.
+template <class T>
+void spatial_softmax_forward(T* out, T* prob, const T* in, int N, int H, int W, int C);
+template <class T>
+void spatial_softmax_backward(T* din, const T* dout, const T* prob, int N, int H, int W, int C);
+
 // ---- MLP block: out[N,D] = fc2(gelu(fc1(in))) ------------------------------------------
 // h [N,F] (fc1 output) and g [N,F] (GELU output) are saved for the backward pass. The
 // perturbation site `*.mlp.hidden` is g, right before fc2 (see model/vla.hpp).

@@ -70,6 +70,8 @@ struct HeadIx {
 };
 struct Index {
   Lin patch, proprio;
+  Lin conv1, conv2;           // keypoint stem (config.keypoints > 0)
+  std::vector<Lin> kp_token;  // per camera
   std::int64_t word = -1, pos = -1;
   std::vector<BBlock> blocks;
   Ln ln_f;
@@ -89,6 +91,12 @@ Index build_index(const ModelConfig& c, const std::vector<TensorInfo>& layout) {
   auto ln = [&](const std::string& p) { return Ln{at(p + ".g"), at(p + ".b")}; };
   Index ix;
   ix.patch = lin("patch");
+  if (c.keypoints > 0) {
+    ix.conv1 = lin("stem.conv1");
+    ix.conv2 = lin("stem.conv2");
+    for (int cam = 0; cam < c.cameras; ++cam)
+      ix.kp_token.push_back(lin("stem.token." + std::to_string(cam)));
+  }
   ix.proprio = lin("proprio");
   ix.word = at("word.emb");
   ix.pos = at("pos");
@@ -177,8 +185,13 @@ struct Net {
   int maxB, maxBh, maxBm;
   bool train;
   int D, Tn, CP, Lw, F, NH, H, d, Fh, Dt, pd;
+  int KT;  // keypoint tokens per sequence (0 without the stem)
 
   V<T> patch_out, word_out, prop_out, x0;
+  // Keypoint stem, over maxB·cameras images: image [S, S, 3] → conv1 (col1, h1, g1) →
+  // conv2 (col2, z2), both at S/4 → spatial softmax (prob) → kp [2·keypoints] → kp_out [D].
+  V<T> img, col1, h1, g1, col2, z2, prob, kp, kp_out;
+  V<T> dkp_out, dkp, dz2, dcol2, dg1, dh1;
   std::vector<BlockActs<T>> blocks;
   V<T> mem, mem_m, mem_r;
   V<T> dmem, dx, dx1, dln, dao, dqkv, dhid, dgather;
@@ -196,7 +209,9 @@ struct Net {
     D = c.width, Tn = c.tokens(), CP = c.cameras * c.patches_per_camera(), Lw = c.max_words;
     F = c.mlp, NH = c.heads, H = c.horizon, d = c.action_dim, Fh = c.head_mlp, Dt = c.time_dim;
     pd = c.patch_dim();
+    KT = c.keypoint_tokens();
     const std::size_t N = std::size_t(maxB) * Tn;
+    if (c.keypoints > 0) alloc_stem();
     patch_out.resize(std::size_t(maxB) * CP * D);
     word_out.resize(std::size_t(maxB) * Lw * D);
     prop_out.resize(std::size_t(maxB) * D);
@@ -220,6 +235,86 @@ struct Net {
     }
     if (c.flow_head) alloc_head(flow_ws, true);
     if (c.l1_head) alloc_head(l1_ws, false);
+  }
+
+  ConvShape stem_conv1(int images) const {
+    const auto [k, st, pad] = kStemConv1;
+    return {images, c.image_size, c.image_size, 3, c.stem_channels, k, st, pad};
+  }
+  ConvShape stem_conv2(int images) const {
+    const ConvShape s1 = stem_conv1(images);
+    const auto [k, st, pad] = kStemConv2;
+    return {images, s1.Ho(), s1.Wo(), c.stem_channels, c.keypoints, k, st, pad};
+  }
+
+  void alloc_stem() {
+    const int NI = maxB * c.cameras;
+    const ConvShape s1 = stem_conv1(NI), s2 = stem_conv2(NI);
+    img.resize(std::size_t(NI) * c.image_size * c.image_size * 3);
+    col1.resize(std::size_t(s1.rows()) * s1.patch());
+    for (V<T>* v : {&h1, &g1}) v->resize(std::size_t(s1.rows()) * s1.Cout);
+    col2.resize(std::size_t(s2.rows()) * s2.patch());
+    for (V<T>* v : {&z2, &prob}) v->resize(std::size_t(s2.rows()) * s2.Cout);
+    kp.resize(std::size_t(NI) * 2 * c.keypoints);
+    kp_out.resize(std::size_t(NI) * D);
+    if (train) {
+      dkp_out.resize(kp_out.size());
+      dkp.resize(kp.size());
+      dz2.resize(z2.size());
+      dcol2.resize(col2.size());
+      dg1.resize(g1.size());
+      dh1.resize(h1.size());
+    }
+  }
+
+  // The keypoint stem over B samples' camera images, read back from their patches
+  // (patchify's layout), so the batch and query inputs stay one patch buffer.
+  // Output: kp_out [B·cameras, D], row b·cameras + cam.
+  void stem_forward(const T* P, int B, const T* patches) {
+    const int S = c.image_size, p = c.patch, pw = S / p, NI = B * c.cameras;
+    for (int i = 0; i < NI; ++i) {
+      const T* src = patches + std::size_t(i) * c.patches_per_camera() * pd;
+      T* dst = img.data() + std::size_t(i) * S * S * 3;
+      for (int y = 0; y < S; ++y)
+        for (int x = 0; x < S; ++x)
+          std::memcpy(dst + (std::size_t(y) * S + x) * 3,
+                      src + std::size_t((y / p) * pw + x / p) * pd + ((y % p) * p + x % p) * 3,
+                      sizeof(T) * 3);
+    }
+    const ConvShape s1 = stem_conv1(NI), s2 = stem_conv2(NI);
+    conv2d_forward(h1.data(), col1.data(), img.data(), P + ix.conv1.w, P + ix.conv1.b, s1);
+    gelu_forward(g1.data(), h1.data(), std::int64_t(s1.rows()) * s1.Cout);
+    conv2d_forward(z2.data(), col2.data(), g1.data(), P + ix.conv2.w, P + ix.conv2.b, s2);
+    spatial_softmax_forward(kp.data(), prob.data(), z2.data(), NI, s2.Ho(), s2.Wo(), c.keypoints);
+    const int K2 = 2 * c.keypoints;
+    for (int i = 0; i < NI; ++i) {
+      const Lin& w = ix.kp_token[i % c.cameras];
+      linear_forward(kp_out.data() + std::size_t(i) * D, kp.data() + std::size_t(i) * K2, P + w.w,
+                     P + w.b, 1, K2, D);
+    }
+  }
+
+  // Backward of stem_forward given dkp_out [B·cameras, D].
+  void stem_backward(const T* P, T* G, int B) {
+    const int NI = B * c.cameras, K2 = 2 * c.keypoints;
+    const ConvShape s1 = stem_conv1(NI), s2 = stem_conv2(NI);
+    zero(dkp, std::size_t(NI) * K2);
+    for (int i = 0; i < NI; ++i) {
+      const Lin& w = ix.kp_token[i % c.cameras];
+      linear_backward(dkp.data() + std::size_t(i) * K2, G + w.w, G + w.b,
+                      dkp_out.data() + std::size_t(i) * D, kp.data() + std::size_t(i) * K2, P + w.w,
+                      1, K2, D);
+    }
+    zero(dz2, std::size_t(s2.rows()) * s2.Cout);
+    spatial_softmax_backward(dz2.data(), dkp.data(), prob.data(), NI, s2.Ho(), s2.Wo(),
+                             c.keypoints);
+    zero(dg1, std::size_t(s1.rows()) * s1.Cout);
+    conv2d_backward(dg1.data(), G + ix.conv2.w, G + ix.conv2.b, dcol2.data(), dz2.data(),
+                    col2.data(), P + ix.conv2.w, s2);
+    zero(dh1, std::size_t(s1.rows()) * s1.Cout);
+    gelu_backward(dh1.data(), h1.data(), dg1.data(), std::int64_t(s1.rows()) * s1.Cout);
+    conv2d_backward<T>(nullptr, G + ix.conv1.w, G + ix.conv1.b, nullptr, dh1.data(), col1.data(),
+                       P + ix.conv1.w, s1);
   }
 
   void alloc_head(HeadWs<T>& w, bool flow) {
@@ -268,12 +363,16 @@ struct Net {
     embedding_forward(word_out.data(), words, P + ix.word, B * Lw, D);
     linear_forward(prop_out.data(), proprio, P + ix.proprio.w, P + ix.proprio.b, B, c.proprio_dim,
                    D);
+    if (KT) stem_forward(P, B, patches);
     for (int b = 0; b < B; ++b) {
       T* xb = x0.data() + std::size_t(b) * Tn * D;
       std::memcpy(xb, patch_out.data() + std::size_t(b) * CP * D, sizeof(T) * CP * D);
-      std::memcpy(xb + std::size_t(CP) * D, word_out.data() + std::size_t(b) * Lw * D,
+      if (KT)
+        std::memcpy(xb + std::size_t(CP) * D, kp_out.data() + std::size_t(b) * KT * D,
+                    sizeof(T) * KT * D);
+      std::memcpy(xb + std::size_t(CP + KT) * D, word_out.data() + std::size_t(b) * Lw * D,
                   sizeof(T) * Lw * D);
-      std::memcpy(xb + std::size_t(CP + Lw) * D, prop_out.data() + std::size_t(b) * D,
+      std::memcpy(xb + std::size_t(CP + KT + Lw) * D, prop_out.data() + std::size_t(b) * D,
                   sizeof(T) * D);
     }
     positions_forward(x0.data(), P + ix.pos, B, Tn, D);
@@ -381,9 +480,13 @@ struct Net {
     for (int b = 0; b < B; ++b) {
       const T* xb = dx.data() + std::size_t(b) * Tn * D;
       std::memcpy(dp + std::size_t(b) * CP * D, xb, sizeof(T) * CP * D);
-      std::memcpy(dw + std::size_t(b) * Lw * D, xb + std::size_t(CP) * D, sizeof(T) * Lw * D);
-      std::memcpy(dpr + std::size_t(b) * D, xb + std::size_t(CP + Lw) * D, sizeof(T) * D);
+      if (KT)
+        std::memcpy(dkp_out.data() + std::size_t(b) * KT * D, xb + std::size_t(CP) * D,
+                    sizeof(T) * KT * D);
+      std::memcpy(dw + std::size_t(b) * Lw * D, xb + std::size_t(CP + KT) * D, sizeof(T) * Lw * D);
+      std::memcpy(dpr + std::size_t(b) * D, xb + std::size_t(CP + KT + Lw) * D, sizeof(T) * D);
     }
+    if (KT) stem_backward(P, G, B);
     patch_embed_backward(G + ix.patch.w, G + ix.patch.b, dp, patches, B * CP, pd, D);
     embedding_backward(G + ix.word, words, dw, B * Lw, D);
     linear_backward<T>(nullptr, G + ix.proprio.w, G + ix.proprio.b, dpr, proprio, P + ix.proprio.w,
@@ -877,7 +980,14 @@ double query_flops(const ModelConfig& c, const QueryConfig& q) {
   const double D = c.width, Tn = c.tokens(), F = c.mlp, H = c.horizon, Fh = c.head_mlp;
   const int Bm = 1 + q.K;
   const int Bh = q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
-  const double embed = 2.0 * c.cameras * c.patches_per_camera() * c.patch_dim() * D;
+  double embed = 2.0 * c.cameras * c.patches_per_camera() * c.patch_dim() * D;
+  if (c.keypoints > 0) {
+    const int S = c.image_size, k1 = kStemConv1.k, k2 = kStemConv2.k;
+    const double px1 = double(S / 4) * (S / 4), px2 = px1;
+    embed += c.cameras *
+             (2.0 * px1 * k1 * k1 * 3 * c.stem_channels +
+              2.0 * px2 * k2 * k2 * c.stem_channels * c.keypoints + 2.0 * 2 * c.keypoints * D);
+  }
   const double layer =
       2.0 * Tn * D * 3 * D + 4.0 * Tn * Tn * D + 2.0 * Tn * D * D + 4.0 * Tn * D * F;
   double f = embed;

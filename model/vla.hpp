@@ -6,8 +6,10 @@
 // buffers. `query()` reads a Weights and writes only its InferenceState, so one loaded
 // model can serve many robots from many threads (one state per robot).
 //
-// Backbone tokens, per sequence (T = cameras·P + max_words + 1):
-//   [agentview patches P][wrist patches P][instruction words max_words][proprio 1]
+// Backbone tokens, per sequence (T = cameras·P + KT + max_words + 1):
+//   [agentview patches P][wrist patches P][keypoints KT][instruction words max_words][proprio 1]
+// KT = cameras with the keypoint stem (config.keypoints > 0: per camera, conv · GELU ·
+// conv · spatial softmax → expected (x, y) of each feature map → linear → one token), else 0.
 // Each block:  x += proj(attn(LN1(x)));  x += fc2(gelu(fc1(LN2(x))) + eps)
 // where eps is the perturbation at site `backbone.<l>.mlp.hidden` (zero for the nominal).
 //

@@ -166,6 +166,9 @@ Weights Weights::init(const ModelConfig& config, const Vocabulary& vocab, std::u
       double std = 0.02;
       if (ends_with(t.name, "proj.w") || ends_with(t.name, "fc2.w")) std = resid;
       if (ends_with(t.name, ".out.w")) std = 0.002;  // heads start near zero output
+      // The stem's convolutions feed GELU and a softmax, not a residual stream: He
+      // initialisation, so its feature maps (and the softmax's peaks) start at unit scale.
+      if (t.name.rfind("stem.conv", 0) == 0) std = std::sqrt(2.0 / t.shape[0]);
       for (std::int64_t i = 0; i < t.size(); ++i) p[i] = float(std * rng.normal());
     }  // biases and LayerNorm offsets stay 0
   }

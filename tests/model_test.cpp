@@ -219,6 +219,69 @@ TEST(LayerGradient, MlpBlock) {
   expect_gradient("mlp db2", b2, db2, loss);
 }
 
+TEST(LayerGradient, Conv2dStrideAndPadding) {
+  qm::Rng rng(8);
+  const qm::ConvShape s{2, 6, 5, 2, 3, 3, 2, 1};  // N, H, W, Cin, Cout, k, stride, pad
+  ASSERT_EQ(s.Ho(), 3);
+  ASSERT_EQ(s.Wo(), 3);
+  auto x = randn(std::size_t(s.N) * s.H * s.W * s.Cin, rng), W = randn(s.patch() * s.Cout, rng),
+       b = randn(s.Cout, rng), R = randn(std::size_t(s.rows()) * s.Cout, rng);
+  std::vector<double> out(R.size()), col(std::size_t(s.rows()) * s.patch()), dcol(col.size());
+  auto loss = [&] {
+    qm::conv2d_forward(out.data(), col.data(), x.data(), W.data(), b.data(), s);
+    return dot(out, R);
+  };
+  loss();
+  // The forward against the convolution's definition, with zero padding.
+  for (int n = 0; n < s.N; ++n)
+    for (int oy = 0; oy < s.Ho(); ++oy)
+      for (int ox = 0; ox < s.Wo(); ++ox)
+        for (int co = 0; co < s.Cout; ++co) {
+          double want = b[co];
+          for (int ky = 0; ky < s.k; ++ky)
+            for (int kx = 0; kx < s.k; ++kx)
+              for (int ci = 0; ci < s.Cin; ++ci) {
+                const int y = oy * s.stride - s.pad + ky, xx = ox * s.stride - s.pad + kx;
+                if (y < 0 || y >= s.H || xx < 0 || xx >= s.W) continue;
+                want += x[((std::size_t(n) * s.H + y) * s.W + xx) * s.Cin + ci] *
+                        W[std::size_t((ky * s.k + kx) * s.Cin + ci) * s.Cout + co];
+              }
+          EXPECT_NEAR(out[((std::size_t(n) * s.Ho() + oy) * s.Wo() + ox) * s.Cout + co], want,
+                      1e-12);
+        }
+  std::vector<double> dx(x.size()), dW(W.size()), db(b.size());
+  qm::conv2d_backward(dx.data(), dW.data(), db.data(), dcol.data(), R.data(), col.data(), W.data(),
+                      s);
+  expect_gradient("conv dx", x, dx, loss);
+  expect_gradient("conv dW", W, dW, loss);
+  expect_gradient("conv db", b, db, loss);
+}
+
+TEST(LayerGradient, SpatialSoftmax) {
+  qm::Rng rng(9);
+  const int N = 2, H = 4, W = 5, C = 3;
+  auto z = randn(std::size_t(N) * H * W * C, rng), R = randn(std::size_t(N) * 2 * C, rng);
+  std::vector<double> out(R.size()), prob(z.size());
+  auto loss = [&] {
+    qm::spatial_softmax_forward(out.data(), prob.data(), z.data(), N, H, W, C);
+    return dot(out, R);
+  };
+  loss();
+  std::vector<double> dz(z.size());
+  qm::spatial_softmax_backward(dz.data(), R.data(), prob.data(), N, H, W, C);
+  expect_gradient("spatial softmax", z, dz, loss);
+
+  // A single sharp peak at pixel (x 3, y 1) of channel 1 puts that keypoint on the
+  // pixel's centre: x = (2·3 + 1)/5 − 1, y = (2·1 + 1)/4 − 1.
+  std::vector<double> peak(std::size_t(H) * W * C, 0.0);
+  peak[(std::size_t(1) * W + 3) * C + 1] = 50;
+  qm::spatial_softmax_forward(out.data(), prob.data(), peak.data(), 1, H, W, C);
+  EXPECT_NEAR(out[2], 0.4, 1e-9);
+  EXPECT_NEAR(out[3], -0.25, 1e-9);
+  EXPECT_NEAR(out[0], 0.0, 1e-12);  // a flat channel averages to the image centre
+  EXPECT_NEAR(out[1], 0.0, 1e-12);
+}
+
 // ---- fixtures for whole-model tests -------------------------------------------------------
 
 namespace {
@@ -337,6 +400,15 @@ TEST(ModelGradient, WholeModelFlowOnlyThreeHeadLayers) {
 TEST(ModelGradient, WholeModelWithWaypointHead) {
   auto c = tiny_config();
   c.waypoint_head = true;
+  check_whole_model(c);
+}
+
+TEST(ModelGradient, WholeModelWithKeypointStem) {
+  auto c = tiny_config();  // 16x16 images: stem maps 4x4x2, then 4x4x3
+  c.keypoints = 3;
+  c.stem_channels = 2;
+  c.waypoint_head = true;
+  EXPECT_EQ(c.tokens(), 2 * 4 + 2 + 4 + 1);
   check_whole_model(c);
 }
 
@@ -482,8 +554,8 @@ struct QueryFixture {
   qm::Weights w;
   std::vector<std::uint8_t> a, b;
   qm::Observation obs;
-  explicit QueryFixture(std::uint64_t seed = 21)
-      : w(qm::Weights::init(tiny_config(), tiny_vocab(), seed)) {
+  explicit QueryFixture(std::uint64_t seed = 21, const qm::ModelConfig& config = tiny_config())
+      : w(qm::Weights::init(config, tiny_vocab(), seed)) {
     // Non-trivial heads (init has near-zero outputs).
     qm::Rng rng(seed + 1);
     for (const auto& t : w.tensors)
@@ -598,23 +670,28 @@ TEST(Query, SameSeedSameOutputsBitForBit) {
 }
 
 TEST(Query, BatchOfOnePlusKEqualsSeparateCalls) {
-  QueryFixture f;
-  for (auto head : {qm::Head::flow, qm::Head::l1}) {
-    for (int begin : {0, 1}) {
-      qm::QueryConfig q;
-      q.head = head;
-      q.K = 4;
-      q.sigma = 0.4f;
-      q.site_begin = begin;
-      qm::InferenceState batched(f.w, q, 9), single(f.w, q, 9);
-      single.set_unbatched(true);
-      for (int step = 0; step < 2; ++step) {
-        qm::QueryResult a, b;
-        qm::query(f.w, batched, f.obs, a);
-        qm::query(f.w, single, f.obs, b);
-        EXPECT_LE(max_abs_diff(a.nominal, b.nominal), 1e-5f);
-        EXPECT_LE(max_abs_diff(a.perturbed, b.perturbed), 1e-5f);
-        EXPECT_LE(max_abs_diff(a.sampled, b.sampled), 1e-5f);
+  auto with_stem = tiny_config();
+  with_stem.keypoints = 3;
+  with_stem.stem_channels = 2;
+  for (const auto& config : {tiny_config(), with_stem}) {
+    QueryFixture f(21, config);
+    for (auto head : {qm::Head::flow, qm::Head::l1}) {
+      for (int begin : {0, 1}) {
+        qm::QueryConfig q;
+        q.head = head;
+        q.K = 4;
+        q.sigma = 0.4f;
+        q.site_begin = begin;
+        qm::InferenceState batched(f.w, q, 9), single(f.w, q, 9);
+        single.set_unbatched(true);
+        for (int step = 0; step < 2; ++step) {
+          qm::QueryResult a, b;
+          qm::query(f.w, batched, f.obs, a);
+          qm::query(f.w, single, f.obs, b);
+          EXPECT_LE(max_abs_diff(a.nominal, b.nominal), 1e-5f);
+          EXPECT_LE(max_abs_diff(a.perturbed, b.perturbed), 1e-5f);
+          EXPECT_LE(max_abs_diff(a.sampled, b.sampled), 1e-5f);
+        }
       }
     }
   }

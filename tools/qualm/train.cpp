@@ -54,10 +54,10 @@ void run_train(const TrainOptions& o) {
   if (demos.empty()) throw UsageError("dataset '" + o.dataset + "' holds no demos");
   mc.image_size = demos.front().image_width;
   std::fprintf(stderr,
-               "qualm train: %zu demos, %zu samples, images %dx%d; patch %d, width %d, %d layers, "
-               "batch %d, %d steps, %d thread(s)\n",
-               demos.size(), steps, mc.image_size, mc.image_size, mc.patch, mc.width, mc.layers,
-               o.train.batch, o.train.steps, model::threads());
+               "qualm train: %zu demos, %zu samples, images %dx%d; patch %d, keypoints %d, width "
+               "%d, %d layers, batch %d, %d steps, %d thread(s)\n",
+               demos.size(), steps, mc.image_size, mc.image_size, mc.patch, mc.keypoints, mc.width,
+               mc.layers, o.train.batch, o.train.steps, model::threads());
 
   model::TrainConfig tc = o.train;
   tc.log = [](const std::string& line) { std::fprintf(stderr, "%s\n", line.c_str()); };
@@ -72,6 +72,8 @@ void run_train(const TrainOptions& o) {
   cmd << "qualm train --dataset " << o.dataset << " --steps " << tc.steps << " --batch " << tc.batch
       << " --lr " << tc.lr << " --warmup " << tc.warmup << " --patch " << mc.patch << " --width "
       << mc.width << " --layers " << mc.layers << " --seed " << tc.seed;
+  if (mc.keypoints > 0)
+    cmd << " --keypoints " << mc.keypoints << " --stem-channels " << mc.stem_channels;
   if (mc.waypoint_head) cmd << " --waypoint-loss " << tc.waypoint_weight;
   if (!tc.init.empty()) cmd << " --init " << tc.init;
   nlohmann::json meta = {{"dataset", o.dataset},
@@ -152,6 +154,14 @@ void add_train(CLI::App& app) {
                  "dataset with waypoints; docs/model.md)")
       ->capture_default_str();
   app.add_option("--patch", o->model.patch, "patch size (8 or 16)")->capture_default_str();
+  app.add_option("--keypoints", o->model.keypoints,
+                 "spatial-softmax keypoints per camera from a small conv stem, one extra token "
+                 "per camera (0 = no stem; docs/model.md)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 256));
+  app.add_option("--stem-channels", o->model.stem_channels, "channels of the stem's first conv")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 256));
   app.add_option("--width", o->model.width, "model width")->capture_default_str();
   app.add_option("--layers", o->model.layers, "backbone layers")->capture_default_str();
   app.add_option("--heads-per-layer", o->model.heads, "attention heads")->capture_default_str();
