@@ -68,9 +68,10 @@ struct QueryFixture {
   qm::Weights w;
   std::vector<std::uint8_t> img;
   qm::Observation obs;
-  explicit QueryFixture(int patch) {
+  QueryFixture(int patch, int keypoints) {
     qm::ModelConfig c;
     c.patch = patch;
+    c.keypoints = keypoints;
     w = qm::Weights::init(c, qm::Vocabulary::build({"put the red block in the bowl"}), 5);
     img = std::vector<std::uint8_t>(64 * 64 * 3);
     qm::Rng r(7);
@@ -81,9 +82,9 @@ struct QueryFixture {
   }
 };
 
-// Arguments: patch, head (0 flow, 1 l1), K.
+// Arguments: patch, head (0 flow, 1 l1), K, keypoints (0 = no stem).
 void BM_Query(benchmark::State& state) {
-  QueryFixture f(static_cast<int>(state.range(0)));
+  QueryFixture f(static_cast<int>(state.range(0)), static_cast<int>(state.range(3)));
   qm::QueryConfig q;
   q.head = state.range(1) ? qm::Head::l1 : qm::Head::flow;
   q.K = static_cast<int>(state.range(2));
@@ -106,13 +107,15 @@ void BM_Query(benchmark::State& state) {
   state.counters["GFLOP/query"] = flops * 1e-9;
   state.counters["threads"] = threads();
   state.SetLabel(std::string(qm::head_name(q.head)) + " patch " + std::to_string(state.range(0)) +
-                 " K " + std::to_string(q.K));
+                 " K " + std::to_string(q.K) + " keypoints " + std::to_string(state.range(3)));
 }
 
 // One training step (forward + backward + no optimizer) on a batch; samples/s.
+// Arguments: patch, batch, keypoints.
 void BM_TrainStep(benchmark::State& state) {
   qm::ModelConfig c;
   c.patch = static_cast<int>(state.range(0));
+  c.keypoints = static_cast<int>(state.range(2));
   const int B = static_cast<int>(state.range(1));
   const auto w = qm::Weights::init(c, qm::Vocabulary::build({"a b c"}), 1);
   qm::Graph<float> g(c, w.tensors, B);
@@ -148,15 +151,17 @@ BENCHMARK(BM_GemmModelShape)
     ->Unit(benchmark::kMicrosecond)
     ->UseRealTime();
 BENCHMARK(BM_Query)
-    ->Args({16, 0, 5})
-    ->Args({8, 0, 5})
-    ->Args({16, 1, 5})
-    ->Args({16, 0, 2})
+    ->Args({16, 0, 5, 0})
+    ->Args({16, 0, 5, 16})
+    ->Args({8, 0, 5, 0})
+    ->Args({16, 1, 5, 16})
+    ->Args({16, 0, 2, 16})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 BENCHMARK(BM_TrainStep)
-    ->Args({16, 32})
-    ->Args({8, 32})
+    ->Args({16, 32, 0})
+    ->Args({16, 32, 16})
+    ->Args({8, 32, 0})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 

@@ -520,8 +520,13 @@ int main(int argc, char** argv) {
     double gdiff = 0, gmax = 0;
     std::string worst;
     for (const auto& t : joint.tensors) {
-      const double d = max_abs_diff(grads.data() + t.offset, t_joint.p(t.name).grad());
-      gmax = std::max(gmax, double(t_joint.p(t.name).grad().abs().max().item<float>()));
+      const Tensor& g = t_joint.p(t.name).grad();
+      // Tensors off the loss's path (the waypoint head: this batch has no waypoints) have
+      // no torch gradient; Qualm's must then be zero.
+      const double d = g.defined()
+                           ? max_abs_diff(grads.data() + t.offset, g)
+                           : max_abs_diff(grads.data() + t.offset, torch::zeros({t.size()}));
+      if (g.defined()) gmax = std::max(gmax, double(g.abs().max().item<float>()));
       if (d > gdiff) gdiff = d, worst = t.name;
     }
     std::printf("  gradients: largest |g| %.3g; worst tensor %s\n", gmax, worst.c_str());
