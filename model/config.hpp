@@ -36,12 +36,12 @@ struct ModelConfig {
   int head_mlp = 256;   // MLP hidden size in the heads
   int time_dim = 32;    // sinusoidal features of the flow time
   int flow_steps = 10;  // Euler steps at inference
-  // Keypoint stem (0 = off, as in the session-1..5 models): per camera, conv 4×4 stride 4
-  // (3 → stem_channels) · GELU · conv 3×3 (→ keypoints) · spatial softmax over the S/4 × S/4
-  // map gives
-  // `keypoints` expected (x, y) positions, which a per-camera linear turns into one extra
-  // token. Why: patch tokens carry an object's position at patch resolution (16 px of a
-  // 64 px image), and the patch-16 policy grasped beside the object (models/flow.md).
+  // Keypoint stem (0 = off, as in the default models): per camera, conv 4×4 stride 4
+  // (3 → stem_channels) · GELU · conv 3×3 (→ keypoints) · spatial softmax over the
+  // S/4 × S/4 maps gives `keypoints` expected (x, y) positions, which a per-camera linear
+  // turns into one extra token. Why: patch tokens carry an object's position at patch
+  // resolution (16 px of a 64 px image), and the patch-16 policy grasped beside the
+  // object (models/flow.md, models/flow-kp.md).
   int keypoints = 0;
   int stem_channels = 16;
   bool flow_head = true;
