@@ -305,10 +305,9 @@ template <class T>
 void conv2d_backward(T* din, T* dW, T* db, T* dcol, const T* dout, const T* col, const T* W,
                      const ConvShape& s) {
   const int rows = s.rows(), pc = s.patch();
-  linear_backward<T>(nullptr, dW, db, dout, col, W, rows, pc, s.Cout);
+  if (din) std::memset(dcol, 0, sizeof(T) * std::size_t(rows) * pc);
+  linear_backward<T>(din ? dcol : nullptr, dW, db, dout, col, W, rows, pc, s.Cout);
   if (!din) return;
-  MapR<T>(dcol, rows, pc).noalias() =
-      CMapR<T>(dout, rows, s.Cout) * CMapR<T>(W, pc, s.Cout).transpose();
   for_each_tap(s, [&](std::int64_t row, int c0, std::int64_t i0) {
     const T* src = dcol + row * pc + c0;
     for (int c = 0; c < s.Cin; ++c) din[i0 + c] += src[c];

@@ -79,6 +79,17 @@ struct Index {
   Lin waypoint;  // auxiliary, training only
 };
 
+// The keypoint stem's two convolutions over `images` camera images (kStemConv1/2).
+ConvShape stem_conv1(const ModelConfig& c, int images) {
+  const auto [k, st, pad] = kStemConv1;
+  return {images, c.image_size, c.image_size, 3, c.stem_channels, k, st, pad};
+}
+ConvShape stem_conv2(const ModelConfig& c, int images) {
+  const ConvShape s1 = stem_conv1(c, images);
+  const auto [k, st, pad] = kStemConv2;
+  return {images, s1.Ho(), s1.Wo(), c.stem_channels, c.keypoints, k, st, pad};
+}
+
 Index build_index(const ModelConfig& c, const std::vector<TensorInfo>& layout) {
   std::map<std::string, std::int64_t> off;
   for (const auto& t : layout) off[t.name] = t.offset;
@@ -237,19 +248,9 @@ struct Net {
     if (c.l1_head) alloc_head(l1_ws, false);
   }
 
-  ConvShape stem_conv1(int images) const {
-    const auto [k, st, pad] = kStemConv1;
-    return {images, c.image_size, c.image_size, 3, c.stem_channels, k, st, pad};
-  }
-  ConvShape stem_conv2(int images) const {
-    const ConvShape s1 = stem_conv1(images);
-    const auto [k, st, pad] = kStemConv2;
-    return {images, s1.Ho(), s1.Wo(), c.stem_channels, c.keypoints, k, st, pad};
-  }
-
   void alloc_stem() {
     const int NI = maxB * c.cameras;
-    const ConvShape s1 = stem_conv1(NI), s2 = stem_conv2(NI);
+    const ConvShape s1 = stem_conv1(c, NI), s2 = stem_conv2(c, NI);
     img.resize(std::size_t(NI) * c.image_size * c.image_size * 3);
     col1.resize(std::size_t(s1.rows()) * s1.patch());
     for (V<T>* v : {&h1, &g1}) v->resize(std::size_t(s1.rows()) * s1.Cout);
@@ -281,7 +282,7 @@ struct Net {
                       src + std::size_t((y / p) * pw + x / p) * pd + ((y % p) * p + x % p) * 3,
                       sizeof(T) * 3);
     }
-    const ConvShape s1 = stem_conv1(NI), s2 = stem_conv2(NI);
+    const ConvShape s1 = stem_conv1(c, NI), s2 = stem_conv2(c, NI);
     conv2d_forward(h1.data(), col1.data(), img.data(), P + ix.conv1.w, P + ix.conv1.b, s1);
     gelu_forward(g1.data(), h1.data(), std::int64_t(s1.rows()) * s1.Cout);
     conv2d_forward(z2.data(), col2.data(), g1.data(), P + ix.conv2.w, P + ix.conv2.b, s2);
@@ -297,7 +298,7 @@ struct Net {
   // Backward of stem_forward given dkp_out [B·cameras, D].
   void stem_backward(const T* P, T* G, int B) {
     const int NI = B * c.cameras, K2 = 2 * c.keypoints;
-    const ConvShape s1 = stem_conv1(NI), s2 = stem_conv2(NI);
+    const ConvShape s1 = stem_conv1(c, NI), s2 = stem_conv2(c, NI);
     zero(dkp, std::size_t(NI) * K2);
     for (int i = 0; i < NI; ++i) {
       const Lin& w = ix.kp_token[i % c.cameras];
@@ -982,11 +983,9 @@ double query_flops(const ModelConfig& c, const QueryConfig& q) {
   const int Bh = q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
   double embed = 2.0 * c.cameras * c.patches_per_camera() * c.patch_dim() * D;
   if (c.keypoints > 0) {
-    const int S = c.image_size, k1 = kStemConv1.k, k2 = kStemConv2.k;
-    const double px1 = double(S / 4) * (S / 4), px2 = px1;
-    embed += c.cameras *
-             (2.0 * px1 * k1 * k1 * 3 * c.stem_channels +
-              2.0 * px2 * k2 * k2 * c.stem_channels * c.keypoints + 2.0 * 2 * c.keypoints * D);
+    const ConvShape s1 = stem_conv1(c, c.cameras), s2 = stem_conv2(c, c.cameras);
+    embed += 2.0 * s1.rows() * s1.patch() * s1.Cout + 2.0 * s2.rows() * s2.patch() * s2.Cout +
+             2.0 * c.cameras * 2 * c.keypoints * D;
   }
   const double layer =
       2.0 * Tn * D * 3 * D + 4.0 * Tn * Tn * D + 2.0 * Tn * D * D + 4.0 * Tn * D * F;

@@ -158,7 +158,7 @@ void add_train(CLI::App& app) {
                  "spatial-softmax keypoints per camera from a small conv stem, one extra token "
                  "per camera (0 = no stem; docs/model.md)")
       ->capture_default_str()
-      ->check(CLI::Range(0, 256));
+      ->check(CLI::Range(0, model::kMaxKeypoints));
   app.add_option("--stem-channels", o->model.stem_channels, "channels of the stem's first conv")
       ->capture_default_str()
       ->check(CLI::Range(1, 256));
