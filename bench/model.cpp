@@ -111,14 +111,16 @@ void BM_Query(benchmark::State& state) {
 }
 
 // One training step (forward + backward + no optimizer) on a batch; samples/s.
-// Arguments: patch, batch, keypoints.
+// Arguments: patch, batch, keypoints, shards (data parallelism, model/trainer.hpp: with
+// QUALM_MODEL_THREADS=2, shards 2 against 1 is the gain of splitting the batch over the
+// threads instead of each product).
 void BM_TrainStep(benchmark::State& state) {
   qm::ModelConfig c;
   c.patch = static_cast<int>(state.range(0));
   c.keypoints = static_cast<int>(state.range(2));
   const int B = static_cast<int>(state.range(1));
   const auto w = qm::Weights::init(c, qm::Vocabulary::build({"a b c"}), 1);
-  qm::Graph<float> g(c, w.tensors, B);
+  qm::ShardedGraph g(c, w.tensors, B, static_cast<int>(state.range(3)));
   qm::Batch<float> b;
   b.B = B;
   qm::Rng r(3);
@@ -140,6 +142,7 @@ void BM_TrainStep(benchmark::State& state) {
   state.counters["samples/s"] =
       benchmark::Counter(B, benchmark::Counter::kIsIterationInvariantRate);
   state.counters["threads"] = threads();
+  state.counters["shards"] = g.shards();
 }
 
 }  // namespace
@@ -159,9 +162,10 @@ BENCHMARK(BM_Query)
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 BENCHMARK(BM_TrainStep)
-    ->Args({16, 32, 0})
-    ->Args({16, 32, 16})
-    ->Args({8, 32, 0})
+    ->Args({16, 32, 0, 1})
+    ->Args({16, 32, 16, 1})
+    ->Args({16, 32, 16, 2})
+    ->Args({8, 32, 0, 1})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 

@@ -85,7 +85,86 @@ void fill_batch(Batch<float>& b, const ModelConfig& c, const Vocabulary& vocab,
   }
 }
 
+// Samples [from, from + count) of `b` as a batch of its own.
+void slice_batch(const Batch<float>& b, int from, int count, Batch<float>& out) {
+  auto slice = [&](const auto& src, auto& dst) {
+    const std::size_t per = src.size() / std::size_t(b.B);
+    dst.assign(src.begin() + std::size_t(from) * per,
+               src.begin() + std::size_t(from + count) * per);
+  };
+  out.B = count;
+  slice(b.patches, out.patches);
+  slice(b.words, out.words);
+  slice(b.proprio, out.proprio);
+  slice(b.actions, out.actions);
+  slice(b.noise, out.noise);
+  slice(b.time, out.time);
+  slice(b.waypoint, out.waypoint);
+}
+
 }  // namespace
+
+ShardedGraph::ShardedGraph(const ModelConfig& config, const std::vector<TensorInfo>& layout,
+                           int max_batch, int shards)
+    : config_(config) {
+  if (shards < 1 || max_batch < 1)
+    throw std::runtime_error("ShardedGraph: shards and batch must be >= 1");
+  shards = std::min(shards, max_batch);
+  std::size_t n = 0;
+  for (const auto& t : layout) n = std::max(n, std::size_t(t.offset + t.size()));
+  const int per = (max_batch + shards - 1) / shards;
+  for (int s = 0; s < shards; ++s)
+    graphs_.push_back(std::make_unique<Graph<float>>(config, layout, per));
+  parts_.resize(shards);
+  if (shards > 1) part_grads_.assign(shards, AlignedVector<float>(n));
+}
+
+void ShardedGraph::set_waypoint_weight(double weight) {
+  for (auto& g : graphs_) g->set_waypoint_weight(weight);
+}
+
+Losses ShardedGraph::run(const float* params, float* grads, const Batch<float>& batch) {
+  if (graphs_.size() == 1) return graphs_[0]->run(params, grads, batch);
+  // Near-equal parts: the first B % S get one sample more.
+  const int S = std::min(int(graphs_.size()), batch.B), base = batch.B / S, extra = batch.B % S;
+  std::vector<int> from(S), count(S);
+  for (int s = 0, at = 0; s < S; ++s) {
+    from[s] = at;
+    count[s] = base + (s < extra ? 1 : 0);
+    at += count[s];
+    slice_batch(batch, from[s], count[s], parts_[s]);
+  }
+  std::vector<Losses> losses(S);
+#pragma omp parallel for schedule(static, 1) num_threads(S)
+  for (int s = 0; s < S; ++s) {
+    float* g = nullptr;
+    if (grads) {
+      std::fill(part_grads_[s].begin(), part_grads_[s].end(), 0.0f);
+      g = part_grads_[s].data();
+    }
+    losses[s] = graphs_[s]->run(params, g, parts_[s]);
+  }
+  // Each part's losses are means over its samples, so the batch's are their count-weighted
+  // mean, and so is the gradient.
+  Losses mean;
+  for (int s = 0; s < S; ++s) {
+    const double w = double(count[s]) / batch.B;
+    mean.flow += w * losses[s].flow;
+    mean.l1 += w * losses[s].l1;
+    mean.waypoint += w * losses[s].waypoint;
+    mean.total += w * losses[s].total;
+  }
+  if (grads) {
+    const std::int64_t n = std::int64_t(part_grads_[0].size());
+#pragma omp parallel for schedule(static) num_threads(threads())
+    for (std::int64_t i = 0; i < n; ++i) {
+      float sum = 0;
+      for (int s = 0; s < S; ++s) sum += float(count[s]) / float(batch.B) * part_grads_[s][i];
+      grads[i] += sum;
+    }
+  }
+  return mean;
+}
 
 TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const TrainConfig& t) {
   if (demos.empty()) throw std::runtime_error("train: the dataset has no demos");
@@ -215,7 +294,7 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
 
   threads();  // applies QUALM_MODEL_THREADS / set_threads to Eigen
   const int B = t.batch;
-  Graph<float> graph(config, w.tensors, B);
+  ShardedGraph graph(config, w.tensors, B, t.shards);
   graph.set_waypoint_weight(t.waypoint_weight);
   Batch<float> batch;
 

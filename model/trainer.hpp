@@ -15,15 +15,17 @@
 // it.
 //
 // Determinism: the batch of step s, its flow noise and flow times are functions of
-// (seed, s) only, so a resumed run continues bit for bit (for a fixed thread count).
+// (seed, s) only, so a resumed run continues bit for bit (for a fixed thread and shard count).
 #pragma once
 
 #include "model/config.hpp"
+#include "model/vla.hpp"
 #include "model/weights.hpp"
 #include "sim/dataset.hpp"
 
 #include <cstdint>
 #include <functional>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -33,7 +35,8 @@ struct TrainConfig {
   int steps = 6000;              // optimizer steps (the schedule's length)
   double waypoint_weight = 1.0;  // weight of the waypoint loss (config.waypoint_head only)
   int batch = 32;
-  double lr = 1e-3;            // peak learning rate
+  int shards = 1;    // data parallelism: the batch split over this many threads (ShardedGraph)
+  double lr = 1e-3;  // peak learning rate
   double min_lr_ratio = 0.05;  // cosine floor, as a fraction of lr
   int warmup = 300;            // linear warm-up steps
   double weight_decay = 0.01;  // AdamW, on matrices only (not biases, LayerNorm, positions)
@@ -50,6 +53,29 @@ struct TrainConfig {
   std::string init;     // start from these weights (fine-tuning: new optimizer and schedule)
   int stop_after = -1;  // stop after this many steps (keeping the schedule), -1 = all
   std::function<void(const std::string&)> log;  // progress lines (none if empty)
+};
+
+/// Data-parallel forward and backward: the batch split into up to `shards` near-equal parts
+/// that run at once, each on its own OpenMP thread with its own Graph and gradient buffer
+/// (the products inside a part then run on that one thread: nested parallelism is off), the
+/// parts' losses and gradients averaged weighted by their sample counts. On two cores this
+/// trains faster than one Graph whose batch-32 products are split over two threads, whose
+/// threads wait on each other at every product (docs/model.md). shards = 1 is exactly Graph.
+class ShardedGraph {
+ public:
+  ShardedGraph(const ModelConfig& config, const std::vector<TensorInfo>& layout, int max_batch,
+               int shards);
+  /// As Graph::run: losses of `batch` (B <= max_batch), ADDING the gradient of the mean
+  /// total loss to `grads` if given.
+  Losses run(const float* params, float* grads, const Batch<float>& batch);
+  void set_waypoint_weight(double weight);
+  int shards() const { return int(graphs_.size()); }
+
+ private:
+  ModelConfig config_;
+  std::vector<std::unique_ptr<Graph<float>>> graphs_;
+  std::vector<Batch<float>> parts_;
+  std::vector<AlignedVector<float>> part_grads_;  // [shards][n_params]
 };
 
 struct StepLog {

@@ -429,6 +429,42 @@ TEST(ModelGradient, WaypointLossIsWeightedIntoTheTotal) {
   EXPECT_NEAR(one.total - one.action(), one.waypoint, 1e-6);
 }
 
+// Data parallelism changes how the batch is computed, not what: a batch of 5 split into 3 + 2
+// or 2 + 2 + 1 gives the whole batch's losses and gradient up to float rounding.
+TEST(Training, ShardedGraphEqualsOneGraph) {
+  auto c = tiny_config();
+  c.waypoint_head = true;
+  c.keypoints = 3;
+  c.stem_channels = 2;
+  const auto vocab = tiny_vocab();
+  const auto w = qm::Weights::init(c, vocab, 5);
+  qm::Rng rng(6);
+  const int B = 5;
+  const auto batch = random_batch<float>(c, B, vocab.size(), rng);
+  qm::Graph<float> one(c, w.tensors, B);
+  std::vector<float> g1(w.data.size(), 0.0f);
+  const qm::Losses l1 = one.run(w.data.data(), g1.data(), batch);
+  for (int shards : {2, 3}) {
+    qm::ShardedGraph sharded(c, w.tensors, B, shards);
+    EXPECT_EQ(sharded.shards(), shards);
+    std::vector<float> gs(w.data.size(), 1.0f);  // run() adds to what is there
+    const qm::Losses ls = sharded.run(w.data.data(), gs.data(), batch);
+    EXPECT_NEAR(ls.total, l1.total, 1e-5 * l1.total) << shards;
+    EXPECT_NEAR(ls.flow, l1.flow, 1e-5 * l1.flow) << shards;
+    EXPECT_NEAR(ls.l1, l1.l1, 1e-5 * l1.l1) << shards;
+    EXPECT_NEAR(ls.waypoint, l1.waypoint, 1e-5 * l1.waypoint) << shards;
+    double worst = 0, scale = 0;
+    for (std::size_t i = 0; i < g1.size(); ++i) {
+      worst = std::max(worst, double(std::abs(gs[i] - 1.0f - g1[i])));
+      scale = std::max(scale, double(std::abs(g1[i])));
+    }
+    EXPECT_GT(scale, 0.0);
+    EXPECT_LE(worst, 1e-5 * scale) << shards;
+    // Without a gradient buffer it is a pure evaluation.
+    EXPECT_NEAR(sharded.run(w.data.data(), nullptr, batch).total, l1.total, 1e-5 * l1.total);
+  }
+}
+
 TEST(Training, WaypointSquashIsInvertibleAndBounded) {
   for (const std::array<float, 3> o :
        {std::array<float, 3>{0.01f, -0.02f, 0.005f}, {0.3f, 0.1f, -0.2f}, {0.f, 0.f, 0.f}}) {

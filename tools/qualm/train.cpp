@@ -55,9 +55,9 @@ void run_train(const TrainOptions& o) {
   mc.image_size = demos.front().image_width;
   std::fprintf(stderr,
                "qualm train: %zu demos, %zu samples, images %dx%d; patch %d, keypoints %d, width "
-               "%d, %d layers, batch %d, %d steps, %d thread(s)\n",
+               "%d, %d layers, batch %d, %d steps, %d thread(s), %d shard(s)\n",
                demos.size(), steps, mc.image_size, mc.image_size, mc.patch, mc.keypoints, mc.width,
-               mc.layers, o.train.batch, o.train.steps, model::threads());
+               mc.layers, o.train.batch, o.train.steps, model::threads(), o.train.shards);
 
   model::TrainConfig tc = o.train;
   tc.log = [](const std::string& line) { std::fprintf(stderr, "%s\n", line.c_str()); };
@@ -75,6 +75,7 @@ void run_train(const TrainOptions& o) {
   if (mc.keypoints > 0)
     cmd << " --keypoints " << mc.keypoints << " --stem-channels " << mc.stem_channels;
   if (mc.waypoint_head) cmd << " --waypoint-loss " << tc.waypoint_weight;
+  if (tc.shards > 1) cmd << " --shards " << tc.shards;
   if (!tc.init.empty()) cmd << " --init " << tc.init;
   nlohmann::json meta = {{"dataset", o.dataset},
                          {"demos", demos.size()},
@@ -83,6 +84,7 @@ void run_train(const TrainOptions& o) {
                          {"batch", tc.batch},
                          {"seed", tc.seed},
                          {"threads", model::threads()},
+                         {"shards", tc.shards},
                          {"train_seconds", r.seconds},
                          {"samples_per_s", r.samples_per_s},
                          {"val_loss", r.val_loss},
@@ -112,10 +114,14 @@ void add_train(CLI::App& app) {
   o->train.waypoint_weight = 0;  // off unless asked for: older datasets have no waypoints
   app.add_option("--dataset", o->dataset, "dataset file from `qualm dataset`")
       ->capture_default_str();
-  app.add_option("--flow-out", o->flow_out, "weights of the flow variant ('' = skip)")
-      ->capture_default_str();
-  app.add_option("--l1-out", o->l1_out, "weights of the L1 variant ('' = skip)")
-      ->capture_default_str();
+  auto* flow_out = app.add_option("--flow-out", o->flow_out,
+                                  "weights of the flow variant ('' = skip; naming only "
+                                  "--l1-out skips it too)")
+                       ->capture_default_str();
+  auto* l1_out = app.add_option("--l1-out", o->l1_out,
+                                "weights of the L1 variant ('' = skip; naming only --flow-out "
+                                "skips it too)")
+                     ->capture_default_str();
   app.add_option("--heads", o->heads, "heads to train: flow,l1 | flow | l1")->capture_default_str();
   app.add_option("--steps", o->train.steps, "optimizer steps")
       ->capture_default_str()
@@ -170,8 +176,18 @@ void add_train(CLI::App& app) {
       ->capture_default_str();
   app.add_option("--max-words", o->model.max_words, "instruction tokens")->capture_default_str();
   app.add_option("--threads", o->threads, "model threads (default: QUALM_MODEL_THREADS or 1)");
+  app.add_option("--shards", o->train.shards,
+                 "data parallelism: split each batch over this many threads, one part each "
+                 "(faster than --threads alone on 2 cores; weights depend on it)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--max-demos", o->max_demos, "use only the first N demos (quick runs)");
-  app.callback([o] { run_train(*o); });
+  app.callback([o, flow_out, l1_out] {
+    // A run that names one output must not overwrite the other head's shipped default.
+    if (flow_out->count() > 0 && l1_out->count() == 0) o->l1_out.clear();
+    if (l1_out->count() > 0 && flow_out->count() == 0) o->flow_out.clear();
+    run_train(*o);
+  });
 }
 
 VerbRegistrar reg{"train", "Train the reference VLA (flow and L1 heads) on expert demos",
