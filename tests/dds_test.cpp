@@ -5,6 +5,7 @@
 #include "services/common/dispatcher.hpp"
 #include "services/common/service_flags.hpp"
 #include "services/uncertainty/service.hpp"
+#include "tests/topic_samples.hpp"
 #include "uq/uncertainty.hpp"
 
 #include <gtest/gtest.h>
@@ -29,41 +30,10 @@ dds::Participant make_participant(int domain, const std::string& name) {
   return dds::Participant(options);
 }
 
-topics::EpisodeEvent start_event(const std::string& robot, const std::string& episode,
-                                 std::uint32_t max_steps) {
-  topics::EpisodeEvent e;
-  e.robot_id(robot);
-  e.version(topics::TOPIC_VERSION);
-  e.episode_id(episode);
-  e.phase(topics::EPISODE_START);
-  e.suite("goal");
-  e.max_steps(max_steps);
-  e.stamp_ns(dds::now_ns());
-  return e;
-}
-
 // Chunks whose spread grows with `scale`, so the episode has a rising score.
 topics::PolicyOutput make_output(const std::string& robot, const std::string& episode,
                                  std::uint32_t step, float scale, std::mt19937_64& rng) {
-  std::normal_distribution<float> noise(0.f, 1.f);
-  topics::PolicyOutput o;
-  o.robot_id(robot);
-  o.version(topics::TOPIC_VERSION);
-  o.episode_id(episode);
-  o.step(step);
-  o.stamp_ns(dds::now_ns());
-  o.model_id("test");
-  o.head("flow");
-  o.horizon(H);
-  o.action_dim(D);
-  o.samples(K);
-  o.sigma(0.25f);
-  o.nominal().assign(H * D, 0.1f);
-  o.perturbed().resize(K * H * D);
-  for (auto& x : o.perturbed()) x = 0.1f + scale * noise(rng);
-  o.sampled().resize(K * H * D);
-  for (auto& x : o.sampled()) x = 0.1f + 0.5f * scale * noise(rng);
-  return o;
+  return test::policy_output(robot, episode, step, K, {0.1f, scale, 0.5f * scale}, rng);
 }
 
 template <typename T>
@@ -143,7 +113,8 @@ TEST(UncertaintyServiceDds, TwoRobotsScoresEqualBatchAndAlertAtRightStep) {
 
   const std::vector<std::string> robots = {"robot-a", "robot-b"};
   std::map<std::string, std::vector<topics::PolicyOutput>> sent;
-  for (const auto& r : robots) ASSERT_TRUE(peer.events.write(start_event(r, r + "-ep1", 300)));
+  for (const auto& r : robots)
+    ASSERT_TRUE(peer.events.write(test::episode_event(r, r + "-ep1", topics::EPISODE_START, 300)));
   std::mt19937_64 rng(99);
   const int queries = 20;
   std::vector<topics::Uncertainty> received;
@@ -221,8 +192,9 @@ TEST(UncertaintyServiceDds, MalformedMessagesAreCountedAndDoNotDisturbTheOtherRo
   ServiceFixture service(kDomain, config);
   Peer peer(kDomain);
   ASSERT_TRUE(peer.ready());
-  ASSERT_TRUE(peer.events.write(start_event("good", "good-ep", 300)));
-  ASSERT_TRUE(peer.events.write(start_event("bad", "bad-ep", 300)));
+  ASSERT_TRUE(
+      peer.events.write(test::episode_event("good", "good-ep", topics::EPISODE_START, 300)));
+  ASSERT_TRUE(peer.events.write(test::episode_event("bad", "bad-ep", topics::EPISODE_START, 300)));
   std::mt19937_64 rng(5);
   int good_sent = 0;
   auto send_good = [&] {

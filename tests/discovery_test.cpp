@@ -5,6 +5,7 @@
 // and a participant using multicast discovery on the same domain never sees them.
 #include "services/common/dds.hpp"
 #include "services/uncertainty/service.hpp"
+#include "tests/topic_samples.hpp"
 
 #include <gtest/gtest.h>
 
@@ -127,40 +128,6 @@ bool wait_until(const std::function<bool()>& done, std::chrono::milliseconds tim
   return true;
 }
 
-topics::EpisodeEvent start_event(const std::string& robot, const std::string& episode) {
-  topics::EpisodeEvent e;
-  e.robot_id(robot);
-  e.version(topics::TOPIC_VERSION);
-  e.episode_id(episode);
-  e.phase(topics::EPISODE_START);
-  e.suite("goal");
-  e.max_steps(300);
-  e.stamp_ns(dds::now_ns());
-  return e;
-}
-
-topics::PolicyOutput output(const std::string& robot, const std::string& episode,
-                            std::uint32_t step, std::mt19937_64& rng) {
-  constexpr int H = 8, D = 7, K = 4;
-  std::normal_distribution<float> noise(0.f, 0.1f);
-  topics::PolicyOutput o;
-  o.robot_id(robot);
-  o.version(topics::TOPIC_VERSION);
-  o.episode_id(episode);
-  o.step(step);
-  o.stamp_ns(dds::now_ns());
-  o.model_id("test");
-  o.head("l1");
-  o.horizon(H);
-  o.action_dim(D);
-  o.samples(K);
-  o.sigma(0.25f);
-  o.nominal().assign(H * D, 0.f);
-  o.perturbed().resize(K * H * D);
-  for (auto& x : o.perturbed()) x = noise(rng);
-  return o;
-}
-
 TEST(DiscoveryServer, ClientsFindEachOtherOnlyThroughTheServerAndScoresFlow) {
   constexpr int kDomain = 83;
   const auto command = server_command();
@@ -221,10 +188,12 @@ TEST(DiscoveryServer, ClientsFindEachOtherOnlyThroughTheServerAndScoresFlow) {
 
   constexpr int kQueries = 10;
   std::mt19937_64 rng(5);
-  ASSERT_TRUE(events.write(start_event("robot-1", "robot-1-ep")));
+  ASSERT_TRUE(
+      events.write(test::episode_event("robot-1", "robot-1-ep", topics::EPISODE_START, 300)));
   std::vector<topics::Uncertainty> received;
   for (int q = 0; q < kQueries; ++q) {
-    ASSERT_TRUE(outputs.write(output("robot-1", "robot-1-ep", std::uint32_t(4 * q), rng)));
+    ASSERT_TRUE(outputs.write(test::policy_output("robot-1", "robot-1-ep", std::uint32_t(4 * q), 4,
+                                                  {0.f, 0.1f, -1.f}, rng, "l1")));
     // Lock-step, as a robot is: the next query after this one's score.
     ASSERT_TRUE(wait_until(
         [&] {

@@ -137,7 +137,8 @@ struct Observer {
 
 // DISABLED: hung once for 300 s in a clean-clone CI run (2026-12-14, after passing three runs);
 // to be made robust before it is switched back on (run with --gtest_also_run_disabled_tests).
-TEST(StorageRestart, DISABLED_KilledMidRunAndRestartedLosesNoEventOrAlertAndCountsMissedStreamSamples) {
+TEST(StorageRestart,
+     DISABLED_KilledMidRunAndRestartedLosesNoEventOrAlertAndCountsMissedStreamSamples) {
   const fs::path dir =
       fs::temp_directory_path() / ("qualm-storage-restart-" + std::to_string(::getpid()));
   fs::remove_all(dir);

@@ -3,6 +3,7 @@
 #include "uq/uncertainty.hpp"
 #include "services/uncertainty/calibration.hpp"
 #include "services/uncertainty/tracker.hpp"
+#include "tests/topic_samples.hpp"
 
 #include <gtest/gtest.h>
 
@@ -18,37 +19,15 @@ constexpr int H = 8, D = 7;
 
 topics::EpisodeEvent event(const std::string& robot, const std::string& episode,
                            topics::EpisodePhase phase, std::uint32_t max_steps = 220) {
-  topics::EpisodeEvent e;
-  e.robot_id(robot);
-  e.version(topics::TOPIC_VERSION);
-  e.episode_id(episode);
-  e.phase(phase);
-  e.max_steps(max_steps);
-  return e;
+  return test::episode_event(robot, episode, phase, max_steps);
 }
 
+// Chunks around 0: perturbed spread `spread`, sampled spread / 10 (none unless `sampled`).
 topics::PolicyOutput output(const std::string& robot, const std::string& episode,
                             std::uint32_t step, int k, float spread, bool sampled,
                             std::mt19937_64& rng) {
-  std::normal_distribution<float> noise(0.f, 1.f);
-  topics::PolicyOutput o;
-  o.robot_id(robot);
-  o.version(topics::TOPIC_VERSION);
-  o.episode_id(episode);
-  o.step(step);
-  o.model_id("m1");
-  o.horizon(H);
-  o.action_dim(D);
-  o.samples(std::uint16_t(k));
-  o.sigma(0.25f);
-  o.nominal().assign(H * D, 0.f);
-  o.perturbed().resize(std::size_t(k) * H * D);
-  for (auto& x : o.perturbed()) x = spread * noise(rng);
-  if (sampled) {
-    o.sampled().resize(std::size_t(k) * H * D);
-    for (auto& x : o.sampled()) x = 0.1f * spread * noise(rng);
-  }
-  return o;
+  return test::policy_output(robot, episode, step, k, {0.f, spread, sampled ? 0.1f * spread : -1.f},
+                             rng);
 }
 
 std::string temp_path(const std::string& name) {
