@@ -18,6 +18,7 @@
 // it with OpenBLAS (docs/model.md, Benchmarks: LD_LIBRARY_PATH, OPENBLAS_CORETYPE).
 #include "model/layers.hpp"
 #include "model/rng.hpp"
+#include "model/trainer.hpp"
 #include "model/vla.hpp"
 #include "model/weights.hpp"
 
@@ -478,7 +479,10 @@ int main(int argc, char** argv) {
     batch.time.resize(B);
     for (auto& t : batch.time) t = float(r.uniform());
   }
-  qm::Graph<float> graph(jc, joint.tensors, B);
+  // Each side's training step at its best for the thread count: torch splits each op over
+  // its intra-op threads, Qualm splits the batch (one shard per thread, as `qualm train
+  // --shards`); with one thread both are a plain graph.
+  qm::ShardedGraph graph(jc, joint.tensors, B, nthreads);
   qm::AlignedVector<float> grads(joint.data.size());
   const TorchVla t_joint(joint, true);
   const Tensor b_patches = torch::from_blob(batch.patches.data(), {B, CP, pd}, torch::kFloat);
@@ -512,7 +516,10 @@ int main(int argc, char** argv) {
   {
     const qm::Losses L = qualm_step();
     torch_step();
-    std::printf("\ntraining step (batch %d, flow + L1 loss, weights of both files):\n", B);
+    std::printf(
+        "\ntraining step (batch %d, flow + L1 loss, weights of both files; qualm %d "
+        "shard(s)):\n",
+        B, graph.shards());
     std::printf("  losses: qualm flow %.6f l1 %.6f | torch flow %.6f l1 %.6f\n", L.flow, L.l1,
                 t_flow_loss.item<double>(), t_l1_loss.item<double>());
     verdict("flow loss", std::abs(L.flow - t_flow_loss.item<double>()), 1e-4);
