@@ -105,8 +105,7 @@ void slice_batch(const Batch<float>& b, int from, int count, Batch<float>& out) 
 }  // namespace
 
 ShardedGraph::ShardedGraph(const ModelConfig& config, const std::vector<TensorInfo>& layout,
-                           int max_batch, int shards)
-    : config_(config) {
+                           int max_batch, int shards) {
   if (shards < 1 || max_batch < 1)
     throw std::runtime_error("ShardedGraph: shards and batch must be >= 1");
   shards = std::min(shards, max_batch);

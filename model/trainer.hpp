@@ -72,7 +72,6 @@ class ShardedGraph {
   int shards() const { return int(graphs_.size()); }
 
  private:
-  ModelConfig config_;
   std::vector<std::unique_ptr<Graph<float>>> graphs_;
   std::vector<Batch<float>> parts_;
   std::vector<AlignedVector<float>> part_grads_;  // [shards][n_params]

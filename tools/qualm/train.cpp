@@ -104,6 +104,10 @@ void run_train(const TrainOptions& o) {
   };
   if (mc.flow_head) write(o.flow_out, true, false);
   if (mc.l1_head) write(o.l1_out, false, true);
+  if (mc.flow_head && o.flow_out.empty())
+    std::fprintf(stderr, "qualm train: the flow variant is not written (no --flow-out)\n");
+  if (mc.l1_head && o.l1_out.empty())
+    std::fprintf(stderr, "qualm train: the L1 variant is not written (no --l1-out)\n");
   std::fprintf(stderr, "qualm train: %.0f s, %.1f samples/s, validation loss %.4f\n", r.seconds,
                r.samples_per_s, r.val_loss);
 }
