@@ -17,11 +17,6 @@ namespace {
 
 constexpr int H = 8, D = 7;
 
-topics::EpisodeEvent event(const std::string& robot, const std::string& episode,
-                           topics::EpisodePhase phase, std::uint32_t max_steps = 220) {
-  return test::episode_event(robot, episode, phase, max_steps);
-}
-
 // Chunks around 0: perturbed spread `spread`, sampled spread / 10 (none unless `sampled`).
 topics::PolicyOutput output(const std::string& robot, const std::string& episode,
                             std::uint32_t step, int k, float spread, bool sampled,
@@ -41,7 +36,7 @@ TEST(Tracker, EarlyScoreAndFirstAlertStepMatchTheMonitor) {
   config.perturbation_threshold = 0.5;
   UncertaintyTracker tracker(config);
   std::optional<DropReason> refused;
-  tracker.on_episode_event(event("r", "e", topics::EPISODE_START, 20), &refused);
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START, 20), &refused);
   ASSERT_FALSE(refused);
   std::mt19937_64 rng(1);
   uq::EpisodeMonitor reference({5, 20, 0.7, 0.5});
@@ -63,7 +58,7 @@ TEST(Tracker, EarlyScoreAndFirstAlertStepMatchTheMonitor) {
 
 TEST(Tracker, DeterministicHeadHasNoSamplingScore) {
   UncertaintyTracker tracker({});
-  tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
   std::mt19937_64 rng(2);
   const auto out = tracker.on_policy_output(output("r", "e", 0, 3, 0.1f, false, rng));
   ASSERT_TRUE(out.uncertainty);
@@ -77,9 +72,9 @@ TEST(Tracker, EndForgetsTheEpisodeAfterGraceAndLaterOutputsAreUnknown) {
   config.keep_ended = std::chrono::milliseconds(0);
   UncertaintyTracker tracker(config);
   std::mt19937_64 rng(3);
-  tracker.on_episode_event(event("r", "e1", topics::EPISODE_START));
+  tracker.on_episode_event(test::episode_event("r", "e1", topics::EPISODE_START));
   EXPECT_TRUE(tracker.on_policy_output(output("r", "e1", 0, 2, 0.1f, true, rng)).uncertainty);
-  tracker.on_episode_event(event("r", "e1", topics::EPISODE_END));
+  tracker.on_episode_event(test::episode_event("r", "e1", topics::EPISODE_END));
   EXPECT_EQ(tracker.open_episodes(), 0u);
   // Within the grace, an output that crossed the end on the wire still counts.
   EXPECT_TRUE(tracker.on_policy_output(output("r", "e1", 4, 2, 0.1f, true, rng)).uncertainty);
@@ -87,12 +82,12 @@ TEST(Tracker, EndForgetsTheEpisodeAfterGraceAndLaterOutputsAreUnknown) {
   const auto late = tracker.on_policy_output(output("r", "e1", 8, 2, 0.1f, true, rng));
   EXPECT_EQ(late.dropped, DropReason::kUnknownEpisode);
   // Restarting an ended id begins it afresh.
-  tracker.on_episode_event(event("r", "e1", topics::EPISODE_START));
+  tracker.on_episode_event(test::episode_event("r", "e1", topics::EPISODE_START));
   EXPECT_EQ(tracker.on_policy_output(output("r", "e1", 0, 2, 0.1f, true, rng)).uncertainty->query(),
             0u);
-  tracker.on_episode_event(event("r", "e1", topics::EPISODE_END));
+  tracker.on_episode_event(test::episode_event("r", "e1", topics::EPISODE_END));
   // A new episode starts with a fresh window and step counter.
-  tracker.on_episode_event(event("r", "e2", topics::EPISODE_START));
+  tracker.on_episode_event(test::episode_event("r", "e2", topics::EPISODE_START));
   const auto first = tracker.on_policy_output(output("r", "e2", 0, 2, 0.1f, true, rng));
   ASSERT_TRUE(first.uncertainty);
   EXPECT_EQ(first.uncertainty->query(), 0u);
@@ -102,7 +97,7 @@ TEST(Tracker, EndForgetsTheEpisodeAfterGraceAndLaterOutputsAreUnknown) {
 TEST(Tracker, DropsAreCountedByReasonAndChangeNothingElse) {
   UncertaintyTracker tracker({});
   std::mt19937_64 rng(4);
-  tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
   auto ok = tracker.on_policy_output(output("r", "e", 8, 2, 0.1f, true, rng));
   ASSERT_TRUE(ok.uncertainty);
   const double window = ok.uncertainty->perturbation().window();
@@ -118,7 +113,7 @@ TEST(Tracker, DropsAreCountedByReasonAndChangeNothingElse) {
   auto zero_k = output("r", "e", 12, 2, 0.1f, true, rng);
   zero_k.samples(0);
   EXPECT_EQ(tracker.on_policy_output(zero_k).dropped, DropReason::kSizeMismatch);
-  auto malformed = event("", "e", topics::EPISODE_START);
+  auto malformed = test::episode_event("", "e", topics::EPISODE_START);
   std::optional<DropReason> refused;
   tracker.on_episode_event(malformed, &refused);
   EXPECT_EQ(refused, DropReason::kMalformedEvent);
@@ -141,7 +136,8 @@ TEST(Tracker, OutputsThatOvertakeTheirStartAreHeldThenScoredInOrder) {
     early.push_back(output("r", "e", std::uint32_t(4 * q), 3, 0.1f, true, rng));
   for (const auto& o : early) EXPECT_TRUE(tracker.on_policy_output(o).held);
   EXPECT_TRUE(tracker.on_policy_output(output("r", "other", 0, 3, 0.1f, true, rng)).held);
-  const auto replayed = tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  const auto replayed =
+      tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
   ASSERT_EQ(replayed.size(), 3u);
   for (int q = 0; q < 3; ++q) {
     ASSERT_TRUE(replayed[q].uncertainty);
@@ -177,7 +173,7 @@ TEST(Calibration, RoundTripsAndSelectsByMethodKSigmaAlpha) {
   TrackerConfig config;
   config.calibration = back;
   UncertaintyTracker tracker(config);
-  tracker.on_episode_event(event("r", "e", topics::EPISODE_START));
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
   std::mt19937_64 rng(5);
   auto o = output("r", "e", 0, 5, 0.1f, true, rng);
   o.model_id("flow-v1");
