@@ -126,12 +126,10 @@ Losses ShardedGraph::run(const float* params, float* grads, const Batch<float>& 
   if (graphs_.size() == 1) return graphs_[0]->run(params, grads, batch);
   // Near-equal parts: the first B % S get one sample more.
   const int S = std::min(int(graphs_.size()), batch.B), base = batch.B / S, extra = batch.B % S;
-  std::vector<int> from(S), count(S);
-  for (int s = 0, at = 0; s < S; ++s) {
-    from[s] = at;
+  std::vector<int> count(S);
+  for (int s = 0, from = 0; s < S; from += count[s], ++s) {
     count[s] = base + (s < extra ? 1 : 0);
-    at += count[s];
-    slice_batch(batch, from[s], count[s], parts_[s]);
+    slice_batch(batch, from, count[s], parts_[s]);
   }
   std::vector<Losses> losses(S);
 #pragma omp parallel for schedule(static, 1) num_threads(S)
