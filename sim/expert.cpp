@@ -407,6 +407,19 @@ struct Expert::Impl {
     }
   }
 
+  void take_over(const World& w) {
+    plan(w);
+    planned = true;
+    while (stage < stages.size() && w.holds(stages[stage].goal)) ++stage;
+    if (stage >= stages.size()) return;
+    const Stage& g = stages[stage];
+    const std::string& held = w.state().grasped;
+    if (held.empty()) return;
+    const std::string& target = g.kind == Kind::PickPlace ? w.scene().objects[g.object].name
+                                                          : w.scene().fixtures[g.fixture].name;
+    if (held == target) next_phase(3);  // lift (pick and place) or pull / push (drawers)
+  }
+
   Action act(const World& w) {
     if (!planned) {
       plan(w);
@@ -472,5 +485,6 @@ const Action& Expert::last_clean_action() const { return impl_->clean; }
 const std::array<float, 3>& Expert::last_waypoint() const { return impl_->waypoint; }
 
 Action Expert::act(const World& world) { return impl_->act(world); }
+void Expert::take_over(const World& world) { impl_->take_over(world); }
 
 }  // namespace qualm::sim

@@ -59,6 +59,14 @@ class Expert {
 
   /// The next action for this world (plans on the first call), with its seeded noise.
   Action act(const World& world);
+  /// Plans from the world as it is now, for an expert that takes over an episode a learned
+  /// policy has been driving (`qualm dataset --takeover-model`): stages whose goals already
+  /// hold are skipped, pick-and-place ones too (a fresh plan would pick up an object the
+  /// policy has already put down), and a grasp the policy holds on the first open stage's
+  /// object or drawer knob is kept, that stage starting at its lift or pull (a fresh plan
+  /// would open the fingers and let go). Call before the first act(); an ordinary episode
+  /// never calls it, so demonstrations are unchanged.
+  void take_over(const World& world);
   /// The last act()'s action without the noise: the label a demonstration records while
   /// the noisy action is executed (DART: the noise shows the learner off-path states,
   /// the clean label says how to recover from them).

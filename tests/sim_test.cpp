@@ -429,6 +429,64 @@ TEST(Expert, AMissedGraspClosesOnNothingThenReopensAndRises) {
   }
 }
 
+// An expert that takes over from another (as from a policy) keeps the grasp it finds on
+// its first stage's object instead of opening the fingers as a fresh plan does.
+TEST(Expert, TakeOverKeepsTheGraspItFindsOnItsObject) {
+  const Scene scene = library().scene("object", 0);
+  const std::uint64_t seed = 3;
+  World world(scene, seed);
+  Expert first(seed);
+  int held_for = 0;
+  for (int n = 0; n < scene.max_steps && held_for < 5; ++n) {
+    world.step(first.act(world));
+    held_for = world.state().grasped.empty() ? 0 : held_for + 1;
+  }
+  ASSERT_EQ(held_for, 5) << "the first expert never held the object";
+  const std::string object = world.state().grasped;
+
+  Expert fresh(seed + 1);
+  EXPECT_LT(fresh.act(world)[6], 0.f) << "a fresh plan opens the fingers";
+  Expert taking_over(seed + 1);
+  taking_over.take_over(world);
+  for (int n = 0; n < 10; ++n) {
+    const Action a = taking_over.act(world);
+    EXPECT_GT(a[6], 0.f) << "step " << n;
+    world.step(a);
+    EXPECT_EQ(world.state().grasped, object) << "step " << n;
+  }
+  for (int n = 0; n < scene.max_steps && !world.success(); ++n) world.step(taking_over.act(world));
+  EXPECT_TRUE(world.success());
+}
+
+// An expert that takes over after the first of two pick-and-place goals holds goes on with
+// the second instead of picking the first object up again.
+TEST(Expert, TakeOverSkipsPickAndPlaceGoalsThatAlreadyHold) {
+  const Scene scene = library().scene("long", 2);  // red cube on the plate, blue can in the bowl
+  ASSERT_EQ(scene.goal.size(), 2u);
+  const std::string first_object = scene.goal[0].a;
+  for (std::uint64_t seed : {4u, 5u}) {
+    World world(scene, seed);
+    Expert first(seed);
+    int n = 0;
+    for (; n < scene.max_steps; ++n) {
+      world.step(first.act(world));
+      if (world.holds(scene.goal[0]) && world.state().grasped.empty() &&
+          world.state().tcp.z() > 0.15f)
+        break;
+    }
+    ASSERT_LT(n, scene.max_steps) << "seed " << seed << ": the first goal never held";
+    Expert taking_over(seed + 1);
+    taking_over.take_over(world);
+    bool regrasped_first = false;
+    for (int k = 0; k < scene.max_steps && !world.success(); ++k) {
+      world.step(taking_over.act(world));
+      regrasped_first |= world.state().grasped == first_object;
+    }
+    EXPECT_FALSE(regrasped_first) << "seed " << seed;
+    EXPECT_TRUE(world.success()) << "seed " << seed;
+  }
+}
+
 // Frames written as PNGs go into the directory named, created if it does not exist.
 TEST(Media, VideoAsFramesCreatesItsDirectory) {
   namespace fs = std::filesystem;
