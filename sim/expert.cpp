@@ -207,7 +207,8 @@ struct Expert::Impl {
     Eigen::Vector3f ax = st.objects[oi].orientation * Eigen::Vector3f::UnitX();
     float theta = std::atan2(ax.y(), ax.x());
     float yaw = o.size.y() <= o.size.x() ? theta : theta + kPi / 2;
-    return nearest_mod_pi(yaw, st.yaw);
+    return nearest_mod_pi(yaw,
+                          config.canonical_grasp_yaw ? ExpertConfig::kGraspYawReference : st.yaw);
   }
 
   // TCP height for grasping: the object's centre, but high enough that the palm clears

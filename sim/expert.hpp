@@ -48,6 +48,17 @@ struct ExpertConfig {
   float miss_rate = 0.f;
   float miss_min = 0.025f;
   float miss_max = 0.045f;
+  // Which of the two equivalent gripper yaws (they differ by pi) grasps a box. Off: the
+  // one nearest the gripper's current yaw. A box grasped across its x side (the green
+  // block: its narrow side is x) needs a quarter turn from the start yaw 0, and with its
+  // own yaw drawn in +-0.4 rad "nearest" turns one way when the box leans left and the
+  // other when it leans right: two opposite answers for nearly the same image, which a
+  // learned policy averages to no turn and grasps across the wide side. On: the yaw
+  // nearest kGraspYawReference, so the turn's direction is the same in every episode and
+  // the target a continuous function of the box's yaw. Off by default: older datasets
+  // are reproduced as they were.
+  bool canonical_grasp_yaw = false;
+  static constexpr float kGraspYawReference = 0.5f;  // radians, between 0 and the turn
 };
 
 class Expert {

@@ -429,6 +429,35 @@ TEST(Expert, AMissedGraspClosesOnNothingThenReopensAndRises) {
   }
 }
 
+// The green block is grasped across its narrow x side: a quarter turn from the start yaw.
+// Turning to the nearest equivalent yaw goes either way with the block's small random yaw;
+// the canonical grasp yaw turns the same way in every episode.
+TEST(Expert, CanonicalGraspYawTurnsTheSameWayInEveryEpisode) {
+  const Scene scene = library().scene("object", 2);  // the green block into the basket
+  auto grasp_yaws = [&](bool canonical) {
+    std::vector<float> yaws;
+    for (std::uint64_t seed = 0; seed < 8; ++seed) {
+      World world(scene, seed);
+      ExpertConfig config{0.f, 0.f};
+      config.canonical_grasp_yaw = canonical;
+      Expert expert(seed, config);
+      for (int n = 0; n < scene.max_steps && world.state().grasped.empty(); ++n)
+        world.step(expert.act(world));
+      EXPECT_EQ(world.state().grasped, "green_block") << "seed " << seed;
+      yaws.push_back(world.state().yaw);
+    }
+    return yaws;
+  };
+  const std::vector<float> nearest = grasp_yaws(false), canonical = grasp_yaws(true);
+  const auto positive = [](float y) { return y > 0.f; };
+  EXPECT_TRUE(std::any_of(nearest.begin(), nearest.end(), positive));
+  EXPECT_FALSE(std::all_of(nearest.begin(), nearest.end(), positive));
+  for (float y : canonical) {
+    EXPECT_GT(y, 0.9f);
+    EXPECT_LT(y, 2.2f);
+  }
+}
+
 // An expert that takes over from another (as from a policy) keeps the grasp it finds on
 // its first stage's object instead of opening the fingers as a fresh plan does.
 TEST(Expert, TakeOverKeepsTheGraspItFindsOnItsObject) {

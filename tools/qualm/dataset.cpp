@@ -429,6 +429,10 @@ void add_dataset(CLI::App& app) {
   app.add_option("--miss-max", o->expert.miss_max, "Largest miss, metres")
       ->check(CLI::Range(0.0, 0.2))
       ->capture_default_str();
+  app.add_flag("--canonical-grasp-yaw", o->expert.canonical_grasp_yaw,
+               "Grasp a box at the one of its two equivalent yaws nearest 0.5 rad, not the one "
+               "nearest the gripper's yaw: the same turn direction in every episode "
+               "(sim/expert.hpp says why)");
   app.add_option("--label", o->label,
                  "Recorded action: clean (the expert's action before its noise; the noisy one is "
                  "executed) or executed")
