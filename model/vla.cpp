@@ -849,6 +849,8 @@ InferenceState::InferenceState(const Weights& weights, const QueryConfig& config
   const int end = config.site_end < 0 ? c.layers : config.site_end;
   if (config.K < 1 || config.K > 64) throw std::invalid_argument("K must be 1..64");
   if (!(config.sigma >= 0)) throw std::invalid_argument("sigma must be >= 0");
+  if (!(config.start_noise_scale >= 0))
+    throw std::invalid_argument("start_noise_scale must be >= 0");
   if (config.site_begin < 0 || end > c.layers || config.site_begin >= end)
     throw std::invalid_argument("perturbation layers [" + std::to_string(config.site_begin) + ", " +
                                 std::to_string(end) + ") outside the backbone's 0.." +
@@ -950,7 +952,8 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   if (s.q.head == Head::flow) {
     // Start noise: one x0 for the nominal and the K perturbed chunks, then K more for the
     // sampled chunks, drawn from the episode's stream in that order.
-    for (auto& v : s.start) v = float(s.rng.normal());
+    // Scaled after the draw, so the stream (and every later draw) does not depend on it.
+    for (auto& v : s.start) v = s.q.start_noise_scale * float(s.rng.normal());
     for (int j = 0; j <= K; ++j)
       std::memcpy(s.x.data() + std::size_t(j) * Hd, s.start.data(), sizeof(float) * Hd);
     for (int j = K + 1; j < s.Bh; ++j)

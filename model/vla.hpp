@@ -57,7 +57,17 @@ struct QueryConfig {
   int site_begin = 0;    // perturbed layers: [site_begin, site_end) of the backbone
   int site_end = -1;     // -1: through the last layer
   bool sampling = true;  // also compute K sampled chunks (flow head only)
+  // Flow head: std of the start noise x0 shared by the nominal and the K perturbed
+  // chunks. 1 is the prior the head was trained from; below 1 the executed chunk moves
+  // toward the middle of the flow's action distribution (0: deterministic). The sampled
+  // chunks always start from N(0, I): they measure the flow's own spread.
+  float start_noise_scale = 1.0f;
 };
+
+/// The flow start-noise scale Qualm's tools and services run the flow head with
+/// (QueryConfig::start_noise_scale). On the calibration seeds 0.5 lifted flow-kp from
+/// 84 / 59 % to 92 / 81 % on goal / long (docs/model.md, "Start noise").
+inline constexpr float kDeployedStartNoise = 0.5f;
 
 /// Named intermediate tensors, as llama.cpp's cb(cur, name, il): "inp_embd",
 /// "backbone.mlp.hidden" (GELU output before fc2, unperturbed: the noise enters as the

@@ -15,6 +15,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <filesystem>
+#include <fstream>
 #include <thread>
 
 namespace qualm {
@@ -29,6 +30,34 @@ dds::ParticipantOptions options(int domain, const std::string& name) {
   o.domain_id = domain;
   o.name = name;
   return o;
+}
+
+TEST(PolicyConfig, RobotConfigFileOverridesDefaultsPerRobotAndNamesBadValues) {
+  const fs::path path =
+      fs::temp_directory_path() / ("qualm-robot-config-" + std::to_string(::getpid()) + ".json");
+  const auto load = [&](const std::string& text) {
+    std::ofstream(path) << text;
+    policy::PolicyConfig c;
+    c.defaults.query.start_noise_scale = model::kDeployedStartNoise;
+    policy::load_robot_config(path.string(), c);
+    return c;
+  };
+  const auto c = load(R"({"defaults": {"K": 3, "start_noise": 0.3},
+                          "robots": {"robot-1": {"start_noise": 1.0}, "robot-2": {"K": 2}}})");
+  EXPECT_EQ(c.defaults.query.K, 3);
+  EXPECT_FLOAT_EQ(c.defaults.query.start_noise_scale, 0.3f);
+  EXPECT_FLOAT_EQ(c.per_robot.at("robot-1").query.start_noise_scale, 1.0f);
+  EXPECT_EQ(c.per_robot.at("robot-1").query.K, 3);  // the file's defaults carry over
+  EXPECT_FLOAT_EQ(c.per_robot.at("robot-2").query.start_noise_scale, 0.3f);
+  EXPECT_EQ(c.per_robot.at("robot-2").query.K, 2);
+  try {
+    load(R"({"robots": {"robot-3": {"start_noise": -1}}})");
+    ADD_FAILURE() << "a negative start noise was accepted";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("robots.robot-3.start_noise"), std::string::npos)
+        << e.what();
+  }
+  fs::remove(path);
 }
 
 TEST(Fleet, TwoRobotsThreeEpisodesEachLandInSqliteOnceWithMatchingScores) {

@@ -654,6 +654,29 @@ TEST(Query, SigmaZeroEqualsNominal) {
   }
 }
 
+TEST(Query, StartNoiseScaleMovesOnlyTheSharedStart) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 3;
+  q.sigma = 0.3f;
+  qm::QueryConfig q0 = q;
+  q0.start_noise_scale = 0.0f;
+  qm::InferenceState full(f.w, q, 9), zero_a(f.w, q0, 9), zero_b(f.w, q0, 10);
+  qm::QueryResult rf, ra, rb;
+  qm::query(f.w, full, f.obs, rf);
+  qm::query(f.w, zero_a, f.obs, ra);
+  qm::query(f.w, zero_b, f.obs, rb);
+  // x0 = 0: the nominal chunk no longer depends on the episode's random stream ...
+  EXPECT_EQ(ra.nominal, rb.nominal);
+  EXPECT_GT(max_abs_diff(ra.nominal, rf.nominal), 1e-4f);
+  // ... the perturbed chunks still differ from it by the activation noise alone ...
+  EXPECT_GT(max_abs_diff(ra.perturbed, rb.perturbed), 1e-5f);
+  // ... and the sampled chunks keep N(0, I) starts drawn from the same stream.
+  EXPECT_EQ(ra.sampled, rf.sampled);
+  q0.start_noise_scale = -0.5f;
+  EXPECT_THROW(qm::InferenceState(f.w, q0, 9), std::invalid_argument);
+}
+
 TEST(Query, NoiseReusedWithinEpisodeAndRedrawnAcrossEpisodes) {
   QueryFixture f;
   qm::QueryConfig q;

@@ -18,7 +18,7 @@ int main(int argc, char** argv) {
   CLI::App app{
       "qualm-policy: answers each Observation with a PolicyOutput: the nominal action chunk,\n"
       "K chunks under per-episode activation perturbations and K sampled chunks."};
-  std::string model_path = "models/flow.qvla", model_id, head, robots, robot_config;
+  std::string model_path = "models/flow-kp2.qvla", model_id, head, robots, robot_config;
   qualm::dds::ServiceFlags flags;
   int threads = 1;
   qualm::policy::PolicyConfig config;
@@ -37,6 +37,12 @@ int main(int argc, char** argv) {
                  "one past the last perturbed layer (-1: through the last)")
       ->capture_default_str();
   app.add_flag("!--no-sampling", q.sampling, "skip the K sampled chunks (flow head)");
+  q.start_noise_scale = qualm::model::kDeployedStartNoise;
+  app.add_option("--start-noise", q.start_noise_scale,
+                 "flow head: std of the executed chunk's start noise (1: as trained, 0: "
+                 "deterministic); sampled chunks keep 1")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 4.0));
   app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)");
   app.add_option("--robot-config", robot_config,
                  "per-robot settings JSON (see deploy/robot-config.json)")
@@ -62,8 +68,9 @@ int main(int argc, char** argv) {
     qualm::dds::Participant participant(options);
     qualm::policy::PolicyService s(participant, weights, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
-    spdlog::info("qualm-policy: {} ({} head, K={}, sigma={}) on domain {}", config.model_id,
-                 qualm::model::head_name(q.head), q.K, q.sigma, options.domain_id);
+    spdlog::info("qualm-policy: {} ({} head, K={}, sigma={}, start noise {}) on domain {}",
+                 config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
+                 q.start_noise_scale, options.domain_id);
     s.run();
     spdlog::info("qualm-policy: stopped after {} queries", s.answered());
   } catch (const std::exception& e) {

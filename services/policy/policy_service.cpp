@@ -23,11 +23,14 @@ void apply(const nlohmann::json& j, RobotPolicyConfig& c, const std::string& pat
     if (j.contains("site_begin")) c.query.site_begin = j.at("site_begin").get<int>();
     if (j.contains("site_end")) c.query.site_end = j.at("site_end").get<int>();
     if (j.contains("sampling")) c.query.sampling = j.at("sampling").get<bool>();
+    if (j.contains("start_noise")) c.query.start_noise_scale = j.at("start_noise").get<float>();
   } catch (const std::exception& e) {
     throw std::runtime_error(path + ": " + where + ": " + e.what());
   }
   if (c.query.K < 1) throw std::runtime_error(path + ": " + where + ".K: must be >= 1");
   if (c.query.sigma < 0) throw std::runtime_error(path + ": " + where + ".sigma: must be >= 0");
+  if (c.query.start_noise_scale < 0)
+    throw std::runtime_error(path + ": " + where + ".start_noise: must be >= 0");
 }
 
 }  // namespace

@@ -32,7 +32,8 @@ struct PolicyConfig {
 };
 
 /// Reads a per-robot config file: {"defaults": {...}, "robots": {"robot-1": {...}}} where
-/// each object may set "head", "K", "sigma", "site_begin", "site_end", "sampling".
+/// each object may set "head", "K", "sigma", "site_begin", "site_end", "sampling",
+/// "start_noise" (QueryConfig::start_noise_scale).
 /// Throws std::runtime_error naming the file, field and reason.
 void load_robot_config(const std::string& path, PolicyConfig& config);
 

@@ -78,6 +78,7 @@ class NominalPolicy {
     q.K = 1;
     q.sigma = 0.f;
     q.sampling = false;
+    q.start_noise_scale = 1.0f;  // as trained, as the takeover rounds of docs/results.md ran
     return q;
   }
   const qualm::model::Weights& weights_;

@@ -33,7 +33,7 @@ std::vector<std::string> split_list(const std::string& s) {
 }
 
 struct RunOptions {
-  std::string model_path = "models/flow.qvla";
+  std::string model_path = "models/flow-kp2.qvla";
   std::string suites = "goal";
   int episodes = 200;
   bool quick = false;
@@ -43,6 +43,7 @@ struct RunOptions {
   std::string head;  // default: flow if the model has it
   int site_begin = 0, site_end = -1;
   int open_loop = 4;
+  float start_noise = model::kDeployedStartNoise;
   int threads = 2;
   std::string seeds = "test";
   std::string out;
@@ -194,6 +195,7 @@ void run(RunOptions o) {
   rc.site_begin = o.site_begin;
   rc.site_end = o.site_end;
   rc.open_loop = o.open_loop;
+  rc.start_noise_scale = o.start_noise;
   rc.image_size = weights.config.image_size;
 
   std::vector<eval::EpisodeSpec> specs;
@@ -218,6 +220,8 @@ void run(RunOptions o) {
                            {"window", rc.window},
                            {"site_begin", o.site_begin},
                            {"site_end", o.site_end}};
+  // Absent means 1 (run directories made before the option).
+  if (o.start_noise != 1.0f) config["start_noise"] = o.start_noise;
   const std::string config_path = (fs::path(o.out) / "run.json").string();
   if (fs::exists(config_path)) {
     std::ifstream in(config_path);
@@ -368,6 +372,11 @@ void add_eval(CLI::App& verb) {
   r->add_option("--site-end", ro->site_end, "one past the last perturbed layer (-1: all)")
       ->capture_default_str();
   r->add_option("--open-loop", ro->open_loop, "actions executed per query")->capture_default_str();
+  r->add_option("--start-noise", ro->start_noise,
+                "flow head: std of the executed chunk's start noise (1: as trained, 0: "
+                "deterministic); sampled chunks keep 1")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 4.0));
   r->add_option("--threads", ro->threads, "episodes in parallel")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));

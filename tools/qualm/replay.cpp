@@ -61,6 +61,7 @@ struct ReplayOptions {
   bool no_sampling = false;
   int threads = 1;
   int open_loop = 4;
+  float start_noise = model::kDeployedStartNoise;
   std::string scenes;
   // scoring
   std::string calibration;
@@ -101,6 +102,7 @@ model::QueryConfig query_for(const ReplayOptions& o, const model::Weights& weigh
   q.sigma = o.sigma.value_or(rec.K > 0 ? float(rec.sigma) : 0.25f);
   q.site_begin = o.site_begin;
   q.site_end = o.site_end;
+  q.start_noise_scale = o.start_noise;  // not recorded: qualm-policy's default unless given
   // The sampled chunks draw from the same random stream: sampling on or off must match
   // the recording for its scores to be reproduced.
   q.sampling = q.head == model::Head::flow && !o.no_sampling && (rec.sampling || rec.head.empty());
@@ -142,6 +144,7 @@ nlohmann::json config_json(const ReplayOptions& o) {
     j["loops"] = o.loops;
   }
   if (o.resim) j["open_loop"] = o.open_loop;
+  if (o.offline || o.resim) j["start_noise"] = o.start_noise;
   if (!o.calibration.empty()) j["calibration"] = o.calibration;
   return j;
 }
@@ -253,6 +256,7 @@ void run_replay(ReplayOptions& o) {
     rc.rollout.site_begin = q.site_begin;
     rc.rollout.site_end = q.site_end;
     rc.rollout.open_loop = o.open_loop;
+    rc.rollout.start_noise_scale = q.start_noise_scale;
     rc.rollout.window = o.window;
     rc.rollout.early_fraction = o.early_fraction;
     rc.rollout.image_size = weights.config.image_size;
@@ -391,7 +395,8 @@ void add_replay(CLI::App& verb) {
       "              the report adds the new outcome.\n"
       "K, sigma and head default to what each episode was recorded with.\n\n"
       "Examples:\n"
-      "  qualm replay --db data/demo.db --outcome failure --offline --model models/flow.qvla --K "
+      "  qualm replay --db data/demo.db --outcome failure --offline --model models/flow-kp2.qvla "
+      "--K "
       "2\n"
       "  qualm replay --db data/demo.db --suite goal-env --compare --rate 0 --report r.json\n"
       "  qualm replay --db data/demo.db --episode robot-1-1765-3 --resim --model new.qvla\n"
@@ -451,6 +456,10 @@ void add_replay(CLI::App& verb) {
   verb.add_option("--site-end", o->site_end, "one past the last perturbed layer (-1: last)")
       ->capture_default_str();
   verb.add_flag("--no-sampling", o->no_sampling, "skip the sampled chunks (flow head)");
+  verb.add_option("--start-noise", o->start_noise,
+                  "flow head: std of the executed chunk's start noise (default: qualm-policy's)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 4.0));
   verb.add_option("--threads", o->threads,
                   "model threads (qualm-policy's default is 1; results depend on it)")
       ->capture_default_str()

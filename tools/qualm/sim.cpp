@@ -33,6 +33,7 @@ struct SimOptions {
   int open_loop = 4;  // actions of the model's chunk executed per query
   int K = 5;          // as `qualm eval run`
   float sigma = 0.25f;
+  float start_noise = qualm::model::kDeployedStartNoise;
   bool trace = false;
   std::string video;
   std::string strip;
@@ -79,12 +80,14 @@ void list(const SceneLibrary& lib) {
 // A learned policy: executes the nominal chunk of the model, `open_loop` actions per query
 // (as qualm-robot and qualm eval do). The query computes K perturbed and sampled chunks
 // like `qualm eval run` (same defaults), because they draw from the episode's random
-// stream: with the same K and sigma, an episode here is the evaluation's episode.
+// stream: with the same K, sigma and start noise, an episode here is the evaluation's
+// episode.
 class ModelPolicy {
  public:
-  ModelPolicy(const std::string& path, int open_loop, int K, float sigma, std::uint64_t seed)
+  ModelPolicy(const std::string& path, int open_loop, int K, float sigma, float start_noise,
+              std::uint64_t seed)
       : weights_(qualm::model::Weights::load(path)),
-        state_(weights_, query_config(weights_, K, sigma), seed),
+        state_(weights_, query_config(weights_, K, sigma, start_noise), seed),
         open_loop_(open_loop) {
     if (open_loop < 1 || open_loop > weights_.config.horizon)
       throw std::invalid_argument("--open-loop must be in 1.." +
@@ -111,12 +114,14 @@ class ModelPolicy {
       if (trace) {
         const WorldState st = ep.world().state();
         const float* a = result_.nominal.data();
-        // The first goal's object, if it is one (drawer goals name a fixture): how far the
-        // gripper is from what it should pick is the first thing a failure asks.
+        // The object of the first goal that names one (drawer goals name a fixture): how
+        // far the gripper is from what it should pick is the first thing a failure asks.
         Eigen::Vector3f target = Eigen::Vector3f::Constant(NAN);
-        const auto& goal = ep.world().scene().goal;
-        for (const auto& o : st.objects)
-          if (!goal.empty() && o.name == goal.front().a) target = o.position;
+        for (const auto& g : ep.world().scene().goal) {
+          for (const auto& o : st.objects)
+            if (o.name == g.a) target = o.position;
+          if (!std::isnan(target.x())) break;
+        }
         std::printf(
             "step %3d tcp %6.3f %6.3f %6.3f yaw %5.2f fingers %.3f %.3f grasped %-10s "
             "target %6.3f %6.3f %6.3f a0 %5.2f %5.2f %5.2f %5.2f g %5.2f\n",
@@ -139,12 +144,13 @@ class ModelPolicy {
   }
 
  private:
-  static qualm::model::QueryConfig query_config(const qualm::model::Weights& w, int K,
-                                                float sigma) {
+  static qualm::model::QueryConfig query_config(const qualm::model::Weights& w, int K, float sigma,
+                                                float start_noise) {
     qualm::model::QueryConfig q;
     q.head = w.config.flow_head ? qualm::model::Head::flow : qualm::model::Head::l1;
     q.K = K;
     q.sigma = sigma;
+    q.start_noise_scale = start_noise;
     q.sampling = q.head == qualm::model::Head::flow;
     return q;
   }
@@ -160,7 +166,8 @@ void run_one(const SceneLibrary& lib, const SimOptions& o) {
   if (o.policy == "model") {
     if (o.model.empty()) throw qualm::tools::UsageError("--policy model needs --model FILE");
     try {
-      model = std::make_unique<ModelPolicy>(o.model, o.open_loop, o.K, o.sigma, o.seed);
+      model =
+          std::make_unique<ModelPolicy>(o.model, o.open_loop, o.K, o.sigma, o.start_noise, o.seed);
     } catch (const std::runtime_error& e) {
       throw qualm::tools::UsageError(e.what());
     }
@@ -276,6 +283,11 @@ void add_sim(CLI::App& app) {
       ->check(CLI::Range(1, 64));
   app.add_option("--sigma", o->sigma, "With --policy model: perturbation scale (as eval)")
       ->check(CLI::Range(0.0, 10.0));
+  app.add_option(
+         "--start-noise", o->start_noise,
+         "With --policy model, flow head: std of the executed chunk's start noise (as eval)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 4.0));
   app.add_flag("--trace", o->trace,
                "With --policy model: print the state and action at each query");
   app.add_option("--video", o->video,
