@@ -6,7 +6,7 @@
 // and K sampled chunks, both detectors) without DDS, in N threads of this process
 // (eval::run_rollout). ratio = fleet q/s / direct q/s: what the services and DDS cost.
 //
-//   bench_fleet [--robots 4,8] [--seconds 10] [--model models/flow-kp2.qvla] [--domain 90]
+//   bench_fleet [--robots 4,8] [--seconds 10] [--model models/flow-kp3.qvla] [--domain 90]
 //
 // A query is counted when its Uncertainty sample reaches this process (one per query).
 #include "eval/rollout.hpp"
@@ -215,7 +215,7 @@ int main(int argc, char** argv) {
   CLI::App app{"Fleet queries/s and CPU per service over DDS, against the same loop without DDS"};
   std::vector<int> robot_counts = {4, 8};
   double seconds = 10;
-  std::string model = std::string(QUALM_SOURCE_DIR) + "/models/flow-kp2.qvla";
+  std::string model = std::string(QUALM_SOURCE_DIR) + "/models/flow-kp3.qvla";
   int domain = 90;
   app.add_option("--robots", robot_counts, "fleet sizes to measure")->delimiter(',');
   app.add_option("--seconds", seconds, "measured window per fleet size")->capture_default_str();

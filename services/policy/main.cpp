@@ -18,7 +18,7 @@ int main(int argc, char** argv) {
   CLI::App app{
       "qualm-policy: answers each Observation with a PolicyOutput: the nominal action chunk,\n"
       "K chunks under per-episode activation perturbations and K sampled chunks."};
-  std::string model_path = "models/flow-kp2.qvla", model_id, head, robots, robot_config;
+  std::string model_path = "models/flow-kp3.qvla", model_id, head, robots, robot_config;
   qualm::dds::ServiceFlags flags;
   int threads = 1;
   qualm::policy::PolicyConfig config;

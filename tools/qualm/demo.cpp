@@ -25,7 +25,7 @@ using namespace std::chrono_literals;
 
 struct DemoOptions {
   int robots = 2;
-  std::string model = "models/flow-kp2.qvla";
+  std::string model = "models/flow-kp3.qvla";
   std::string calibration;  // default: <model>.calibration.json when present
   std::string db = "data/demo.db";
   std::string suites = "goal,goal-env,goal-pos";

@@ -33,7 +33,7 @@ std::vector<std::string> split_list(const std::string& s) {
 }
 
 struct RunOptions {
-  std::string model_path = "models/flow-kp2.qvla";
+  std::string model_path = "models/flow-kp3.qvla";
   std::string suites = "goal";
   int episodes = 200;
   bool quick = false;

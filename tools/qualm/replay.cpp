@@ -395,7 +395,7 @@ void add_replay(CLI::App& verb) {
       "              the report adds the new outcome.\n"
       "K, sigma and head default to what each episode was recorded with.\n\n"
       "Examples:\n"
-      "  qualm replay --db data/demo.db --outcome failure --offline --model models/flow-kp2.qvla "
+      "  qualm replay --db data/demo.db --outcome failure --offline --model models/flow-kp3.qvla "
       "--K "
       "2\n"
       "  qualm replay --db data/demo.db --suite goal-env --compare --rate 0 --report r.json\n"
