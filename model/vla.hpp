@@ -17,7 +17,8 @@
 // action tokens, cross-attention to the backbone tokens, MLP; then LN and a linear to d):
 //   flow: token h = action_in(x_t[h]) + gelu(time(sin/cos features of t)) + pos[h];
 //         predicts the velocity v(x_t, t) of the rectified flow x_t = (1−t)·x0 + t·a,
-//         trained on |v − (a − x0)|²; inference integrates 10 Euler steps from x0 ~ N(0, I).
+//         trained on |v − (a − x0)|²; inference integrates 10 Euler steps from x0 ~ N(0, I)
+//         (nominal and perturbed chunks: scaled by QueryConfig::start_noise_scale).
 //   l1:   token h = queries[h]; predicts the chunk directly; trained on |â − a|₁.
 // Auxiliary (config.waypoint_head, training only): a linear D → 3 on the proprio token's
 // final state predicts the expert's waypoint relative to the TCP (squash_waypoint).
@@ -90,7 +91,9 @@ struct QueryResult {
 ///  - at reset: eps[k, l] ~ N(0, sigma²), F32 [T, F] for k < K and perturbed layers l,
 ///    drawn once and reused every step; W2·eps [T, D] precomputed from it;
 ///  - per query (flow head): one start noise x0 [H, d] shared by the nominal and all K
-///    perturbed chunks, then K start noises for the sampled chunks, in that order.
+///    perturbed chunks, then K start noises for the sampled chunks, in that order. All are
+///    drawn from N(0, I); the shared x0 is then multiplied by start_noise_scale, so the
+///    stream does not depend on the scale.
 /// The same seed and the same sequence of queries give the same outputs, bit for bit
 /// (for a fixed OpenMP thread count).
 class InferenceState {

@@ -21,7 +21,7 @@
 namespace qualm::policy {
 
 struct RobotPolicyConfig {
-  model::QueryConfig query;  // head, K, sigma, site range, sampling
+  model::QueryConfig query;  // head, K, sigma, site range, sampling, start noise
 };
 
 struct PolicyConfig {
