@@ -553,7 +553,7 @@ TEST(Shifts, EnvChangesTheImageLangDoesNot) {
 }
 
 // The pos shift (scenes/shift_pos.json) moves every table-standing object's placement
-// region by 2.5 cm along x: the same seed puts each object 2.5 cm from where it stood.
+// region by 5 cm along x: the same seed puts each object 5 cm from where it stood.
 TEST(Shifts, PosMovesEveryTableObjectByTheShiftOffset) {
   for (const std::string suite : {"spatial", "object", "goal"}) {
     Scene nominal = library().scene(suite, 0);
@@ -563,9 +563,22 @@ TEST(Shifts, PosMovesEveryTableObjectByTheShiftOffset) {
     for (std::size_t i = 0; i < a.state().objects.size(); ++i) {
       const Eigen::Vector3f pa = a.state().objects[i].position, pb = b.state().objects[i].position;
       if (pa.z() > 0.06f) continue;  // on a fixture (cabinet top, in a bowl): not moved
-      EXPECT_NEAR(pb.x() - pa.x(), 0.025f, 2e-3f) << suite << " object " << i;
+      EXPECT_NEAR(pb.x() - pa.x(), 0.05f, 2e-3f) << suite << " object " << i;
       EXPECT_NEAR(pb.y() - pa.y(), 0.0f, 2e-3f) << suite << " object " << i;
     }
+  }
+}
+
+// In goal the pos shift also moves the four fixtures 4 cm toward the table's middle line:
+// with the objects alone moved, goal kept 96 % success at 4 cm (docs/sim.md).
+TEST(Shifts, PosMovesTheGoalFixturesTowardTheMiddle) {
+  const Scene nominal = library().scene("goal", 1), shifted = library().scene("goal-pos", 1);
+  ASSERT_EQ(nominal.fixtures.size(), shifted.fixtures.size());
+  for (std::size_t i = 0; i < nominal.fixtures.size(); ++i) {
+    const auto& a = nominal.fixtures[i].pos;
+    const auto& b = shifted.fixtures[i].pos;
+    EXPECT_FLOAT_EQ(b.x(), a.x()) << nominal.fixtures[i].name;
+    EXPECT_NEAR(std::abs(b.y()) - std::abs(a.y()), -0.04f, 1e-5f) << nominal.fixtures[i].name;
   }
 }
 
