@@ -76,6 +76,7 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
   qc.site_end = config.site_end;
   qc.sampling = sampling;
   qc.start_noise_scale = config.start_noise_scale;
+  qc.sampled_start_noise_scale = config.sampled_start_noise_scale;
   model::InferenceState state(weights, qc, spec.seed);
   std::vector<model::InferenceState> extras;
   for (float s : config.extra_sigmas) {

@@ -48,9 +48,10 @@ struct RolloutConfig {
   float sigma = 0.25f;              // main perturbation scale
   std::vector<float> extra_sigmas;  // also scored on the same rollout (Figure 3)
   int site_begin = 0, site_end = -1;
-  int open_loop = 4;               // actions executed per query (of H)
-  float start_noise_scale = 1.0f;  // flow head: see model::QueryConfig
-  int window = 5;                  // T_w
+  int open_loop = 4;                       // actions executed per query (of H)
+  float start_noise_scale = 1.0f;          // flow head: see model::QueryConfig
+  float sampled_start_noise_scale = 1.0f;  // the same; does not change the rollout
+  int window = 5;                          // T_w
   double early_fraction = 0.7;
   int image_size = 64;
 };

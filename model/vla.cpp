@@ -851,6 +851,8 @@ InferenceState::InferenceState(const Weights& weights, const QueryConfig& config
   if (!(config.sigma >= 0)) throw std::invalid_argument("sigma must be >= 0");
   if (!(config.start_noise_scale >= 0))
     throw std::invalid_argument("start_noise_scale must be >= 0");
+  if (!(config.sampled_start_noise_scale >= 0))
+    throw std::invalid_argument("sampled_start_noise_scale must be >= 0");
   if (config.site_begin < 0 || end > c.layers || config.site_begin >= end)
     throw std::invalid_argument("perturbation layers [" + std::to_string(config.site_begin) + ", " +
                                 std::to_string(end) + ") outside the backbone's 0.." +
@@ -952,12 +954,14 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   if (s.q.head == Head::flow) {
     // Start noise: one x0 for the nominal and the K perturbed chunks, then K more for the
     // sampled chunks, drawn from the episode's stream in that order.
-    // Scaled after the draw, so the stream (and every later draw) does not depend on it.
+    // Scaled after the draw, so the stream (and every later draw) does not depend on the
+    // scales.
     for (auto& v : s.start) v = s.q.start_noise_scale * float(s.rng.normal());
     for (int j = 0; j <= K; ++j)
       std::memcpy(s.x.data() + std::size_t(j) * Hd, s.start.data(), sizeof(float) * Hd);
     for (int j = K + 1; j < s.Bh; ++j)
-      for (int i = 0; i < Hd; ++i) s.x[std::size_t(j) * Hd + i] = float(s.rng.normal());
+      for (int i = 0; i < Hd; ++i)
+        s.x[std::size_t(j) * Hd + i] = s.q.sampled_start_noise_scale * float(s.rng.normal());
     const int steps = c.flow_steps;
     const float dt = 1.0f / float(steps);
     for (int st = 0; st < steps; ++st) {
@@ -980,26 +984,49 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   ++s.step;
 }
 
-double query_flops(const ModelConfig& c, const QueryConfig& q) {
+namespace {
+
+// Forward FLOPs: the embedding of one observation, `backbone_sequences` copies of the
+// layers from `first_copied_layer` on (one before it), each head's K/V projections of those
+// sequences, and `head_passes` passes of `head_rows` action-token sequences.
+struct ForwardFlops {
+  double embed = 0, layer = 0, kv = 0, pass = 0;
+};
+
+ForwardFlops forward_flops(const ModelConfig& c) {
   const double D = c.width, Tn = c.tokens(), F = c.mlp, H = c.horizon, Fh = c.head_mlp;
-  const int Bm = 1 + q.K;
-  const int Bh = q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
-  double embed = 2.0 * c.cameras * c.patches_per_camera() * c.patch_dim() * D;
+  ForwardFlops f;
+  f.embed = 2.0 * c.cameras * c.patches_per_camera() * c.patch_dim() * D;
   if (c.keypoints > 0) {
     const ConvShape s1 = stem_conv1(c, c.cameras), s2 = stem_conv2(c, c.cameras);
-    embed += 2.0 * s1.rows() * s1.patch() * s1.Cout + 2.0 * s2.rows() * s2.patch() * s2.Cout +
-             2.0 * c.cameras * 2 * c.keypoints * D;
+    f.embed += 2.0 * s1.rows() * s1.patch() * s1.Cout + 2.0 * s2.rows() * s2.patch() * s2.Cout +
+               2.0 * c.cameras * 2 * c.keypoints * D;
   }
-  const double layer =
-      2.0 * Tn * D * 3 * D + 4.0 * Tn * Tn * D + 2.0 * Tn * D * D + 4.0 * Tn * D * F;
-  double f = embed;
-  for (int l = 0; l < c.layers; ++l) f += layer * (l < q.site_begin ? 1 : Bm);
-  const double kv = 2.0 * Tn * D * 2 * D * c.head_layers * Bm;
+  f.layer = 2.0 * Tn * D * 3 * D + 4.0 * Tn * Tn * D + 2.0 * Tn * D * D + 4.0 * Tn * D * F;
+  f.kv = 2.0 * Tn * D * 2 * D * c.head_layers;
   const double block = 2.0 * H * D * 3 * D + 4.0 * H * H * D + 2.0 * H * D * D * 3 +
                        4.0 * H * Tn * D + 4.0 * H * D * Fh;
-  const double pass = (block * c.head_layers + 2.0 * H * D * c.action_dim) * Bh;
+  f.pass = block * c.head_layers + 2.0 * H * D * c.action_dim;
+  return f;
+}
+
+}  // namespace
+
+double query_flops(const ModelConfig& c, const QueryConfig& q) {
+  const ForwardFlops f = forward_flops(c);
+  const int Bm = 1 + q.K;
+  const int Bh = q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
+  double total = f.embed;
+  for (int l = 0; l < c.layers; ++l) total += f.layer * (l < q.site_begin ? 1 : Bm);
   const int passes = q.head == Head::flow ? c.flow_steps : 1;
-  return f + kv + pass * passes;
+  return total + f.kv * Bm + f.pass * Bh * passes;
+}
+
+double train_step_flops(const ModelConfig& c, int batch) {
+  const ForwardFlops f = forward_flops(c);
+  const int heads = int(c.flow_head) + int(c.l1_head);
+  const double forward = f.embed + f.layer * c.layers + (f.kv + f.pass) * heads;
+  return 3.0 * forward * batch;
 }
 
 }  // namespace qualm::model

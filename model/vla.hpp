@@ -60,9 +60,13 @@ struct QueryConfig {
   bool sampling = true;  // also compute K sampled chunks (flow head only)
   // Flow head: std of the start noise x0 shared by the nominal and the K perturbed
   // chunks. 1 is the prior the head was trained from; below 1 the executed chunk moves
-  // toward the middle of the flow's action distribution (0: deterministic). The sampled
-  // chunks always start from N(0, I): they measure the flow's own spread.
+  // toward the middle of the flow's action distribution (0: deterministic).
   float start_noise_scale = 1.0f;
+  // Flow head: std of the K sampled chunks' start noises. 1 measures the spread of the
+  // flow as trained; start_noise_scale measures it at the scale the robot acts from (the
+  // two readings of the paper's sampling baseline). Either way the executed chunk, and so
+  // the rollout, is the same.
+  float sampled_start_noise_scale = 1.0f;
 };
 
 /// The flow start-noise scale Qualm's tools and services run the flow head with
@@ -92,8 +96,8 @@ struct QueryResult {
 ///    drawn once and reused every step; W2·eps [T, D] precomputed from it;
 ///  - per query (flow head): one start noise x0 [H, d] shared by the nominal and all K
 ///    perturbed chunks, then K start noises for the sampled chunks, in that order. All are
-///    drawn from N(0, I); the shared x0 is then multiplied by start_noise_scale, so the
-///    stream does not depend on the scale.
+///    drawn from N(0, I); the shared x0 is then multiplied by start_noise_scale and the
+///    sampled ones by sampled_start_noise_scale, so the stream does not depend on either.
 /// The same seed and the same sequence of queries give the same outputs, bit for bit
 /// (for a fixed OpenMP thread count).
 class InferenceState {
@@ -147,6 +151,13 @@ std::array<float, 3> waypoint_from_memory(const Weights& weights, const float* s
 /// Floating-point operations of one query (for GFLOP/s figures), counting multiply-adds
 /// as two.
 double query_flops(const ModelConfig& config, const QueryConfig& q);
+
+/// Floating-point operations of one training step on `batch` samples, forward and
+/// backward, as 3 × the forward (each product's backward is two products of its size):
+/// the backbone once per sample and one pass of each head the config has (the flow head
+/// at one flow time). For GFLOP/s figures and the bound a training step's speed-up over
+/// a peer can reach (docs/model.md).
+double train_step_flops(const ModelConfig& config, int batch);
 
 // ---- training graph ------------------------------------------------------------------
 

@@ -677,6 +677,36 @@ TEST(Query, StartNoiseScaleMovesOnlyTheSharedStart) {
   EXPECT_THROW(qm::InferenceState(f.w, q0, 9), std::invalid_argument);
 }
 
+TEST(Query, SampledStartNoiseScaleMovesOnlyTheSampledChunks) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 3;
+  q.sigma = 0.3f;
+  qm::QueryConfig qs = q;
+  qs.start_noise_scale = 0.0f;
+  qs.sampled_start_noise_scale = 0.0f;
+  qm::InferenceState full(f.w, q, 9), zero(f.w, qs, 9);
+  qm::QueryResult rf, rz;
+  qm::query(f.w, full, f.obs, rf);
+  qm::query(f.w, zero, f.obs, rz);
+  // Every sampled chunk now starts at x0 = 0 on the unperturbed model: it is the nominal.
+  const std::size_t n = rz.nominal.size();
+  for (int k = 0; k < 3; ++k)
+    for (std::size_t i = 0; i < n; ++i)
+      EXPECT_NEAR(rz.sampled[k * n + i], rz.nominal[i], 1e-6f) << "k=" << k;
+  // Only the sampled chunks move with their scale: the executed chunk does not.
+  qm::QueryConfig qh = q;
+  qh.sampled_start_noise_scale = 0.5f;
+  qm::InferenceState half(f.w, qh, 9);
+  qm::QueryResult rh;
+  qm::query(f.w, half, f.obs, rh);
+  EXPECT_EQ(rh.nominal, rf.nominal);
+  EXPECT_EQ(rh.perturbed, rf.perturbed);
+  EXPECT_GT(max_abs_diff(rh.sampled, rf.sampled), 1e-4f);
+  qh.sampled_start_noise_scale = -1.0f;
+  EXPECT_THROW(qm::InferenceState(f.w, qh, 9), std::invalid_argument);
+}
+
 TEST(Query, NoiseReusedWithinEpisodeAndRedrawnAcrossEpisodes) {
   QueryFixture f;
   qm::QueryConfig q;

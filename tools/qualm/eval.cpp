@@ -44,6 +44,7 @@ struct RunOptions {
   int site_begin = 0, site_end = -1;
   int open_loop = 4;
   float start_noise = model::kDeployedStartNoise;
+  float sampled_start_noise = 1.0f;
   int threads = 2;
   std::string seeds = "test";
   std::string out;
@@ -196,6 +197,7 @@ void run(RunOptions o) {
   rc.site_end = o.site_end;
   rc.open_loop = o.open_loop;
   rc.start_noise_scale = o.start_noise;
+  rc.sampled_start_noise_scale = o.sampled_start_noise;
   rc.image_size = weights.config.image_size;
 
   std::vector<eval::EpisodeSpec> specs;
@@ -222,6 +224,7 @@ void run(RunOptions o) {
                            {"site_end", o.site_end}};
   // Absent means 1 (run directories made before the option).
   if (o.start_noise != 1.0f) config["start_noise"] = o.start_noise;
+  if (o.sampled_start_noise != 1.0f) config["sampled_start_noise"] = o.sampled_start_noise;
   const std::string config_path = (fs::path(o.out) / "run.json").string();
   if (fs::exists(config_path)) {
     std::ifstream in(config_path);
@@ -374,7 +377,13 @@ void add_eval(CLI::App& verb) {
   r->add_option("--open-loop", ro->open_loop, "actions executed per query")->capture_default_str();
   r->add_option("--start-noise", ro->start_noise,
                 "flow head: std of the executed chunk's start noise (1: as trained, 0: "
-                "deterministic); sampled chunks keep 1")
+                "deterministic)")
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 4.0));
+  r->add_option("--sampled-start-noise", ro->sampled_start_noise,
+                "flow head: std of the sampled chunks' start noises (1: the flow as trained; "
+                "the --start-noise value: the spread the robot acts from). The rollouts do not "
+                "depend on it, so two runs that differ only here score the same episodes")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 4.0));
   r->add_option("--threads", ro->threads, "episodes in parallel")
