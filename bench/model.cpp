@@ -135,12 +135,20 @@ void BM_TrainStep(benchmark::State& state) {
   b.time.assign(B, 0.5f);
   b.words.assign(std::size_t(B) * c.max_words, 2);
   qm::AlignedVector<float> grad(w.data.size());
+  const auto t0 = std::chrono::steady_clock::now();
   for (auto _ : state) {
     std::fill(grad.begin(), grad.end(), 0.0f);
     benchmark::DoNotOptimize(g.run(w.data.data(), grad.data(), b));
   }
+  const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   state.counters["samples/s"] =
       benchmark::Counter(B, benchmark::Counter::kIsIterationInvariantRate);
+  // 3 × forward (model/vla.hpp). Its fraction of the GEMM peak bounds how much faster any
+  // implementation of this step could run on this machine (docs/model.md, LibTorch peer).
+  const double flops = qm::train_step_flops(c, B);
+  state.counters["GFLOP/step"] = flops * 1e-9;
+  state.counters["frac_of_peak"] =
+      g_gemm_peak > 0 ? state.iterations() * flops * 1e-9 / secs / g_gemm_peak : 0;
   state.counters["threads"] = threads();
   state.counters["shards"] = g.shards();
 }

@@ -340,6 +340,45 @@ void report(const char* what, const Timing& q, const Timing& t, int reps, int n)
               t.best() / q.best() >= 3 ? "MEETS" : "BELOW");
 }
 
+// Best GFLOP/s of a 512^3 float GEMM: Eigen through Qualm's linear layer, and torch::mm.
+struct GemmPeak {
+  double qualm = 0, torch = 0;
+  double best() const { return std::max(qualm, torch); }
+};
+
+GemmPeak gemm_peak() {
+  const int n = 512;
+  const double flops = 2.0 * n * n * n;
+  qm::AlignedVector<float> a(std::size_t(n) * n), b(a.size()), c(a.size());
+  qm::Rng r(5);
+  for (auto& x : a) x = float(r.normal());
+  for (auto& x : b) x = float(r.normal());
+  const Tensor ta = torch::randn({n, n}), tb = torch::randn({n, n});
+  GemmPeak peak;
+  for (int rep = 0; rep < 6; ++rep) {
+    double t0 = wall_now();
+    for (int i = 0; i < 4; ++i)
+      qm::linear_forward<float>(c.data(), a.data(), b.data(), nullptr, n, n, n);
+    peak.qualm = std::max(peak.qualm, 4 * flops / (wall_now() - t0) * 1e-9);
+    t0 = wall_now();
+    for (int i = 0; i < 4; ++i) (void)torch::mm(ta, tb).data_ptr<float>();
+    peak.torch = std::max(peak.torch, 4 * flops / (wall_now() - t0) * 1e-9);
+  }
+  return peak;
+}
+
+// How far from the machine's limit the ratio is: at the better GEMM peak the work would
+// take flops / peak, so no implementation could beat this torch by more than
+// torch_best / (flops / peak).
+void report_bound(double flops, const GemmPeak& peak, const Timing& q, const Timing& t) {
+  const double floor_ms = flops / (peak.best() * 1e9) * 1e3;
+  std::printf(
+      "  work %.3f GFLOP: qualm %.1f GFLOP/s (%.0f %% of the GEMM peak), torch %.1f GFLOP/s; "
+      "at the peak %.2f ms, so the largest ratio any implementation could reach is %.2fx\n",
+      flops * 1e-9, flops / q.best() * 1e-6, 100 * flops / q.best() * 1e-6 / peak.best(),
+      flops / t.best() * 1e-6, floor_ms, t.best() / floor_ms);
+}
+
 std::string loaded_blas() {
   std::ifstream maps("/proc/self/maps");
   std::string line;
@@ -542,6 +581,9 @@ int main(int argc, char** argv) {
 
   // ---- speed ----------------------------------------------------------------------------
   std::printf("\nspeed (threads %d):\n", nthreads);
+  const GemmPeak peak = gemm_peak();
+  std::printf("GEMM peak, 512^3 float: qualm (Eigen) %.1f GFLOP/s, torch::mm %.1f GFLOP/s\n",
+              peak.qualm, peak.torch);
   {
     // Fresh states so the episode streams start where the torch side's start noise does.
     qm::InferenceState st(flow_w, qf, seed);
@@ -570,11 +612,13 @@ int main(int argc, char** argv) {
     report(inference_mode ? "query, flow, K 5, perturbation + sampling (torch: InferenceMode)"
                           : "query, flow, K 5, perturbation + sampling (torch: NoGradGuard)",
            tqualm, ttorch, query_reps, 5);
+    report_bound(qm::query_flops(c, qf), peak, tqualm, ttorch);
   }
   {
     Timing tqualm, ttorch;
     interleave([&] { (void)qualm_step(); }, torch_step, train_reps, 2, tqualm, ttorch);
     report("training step, batch 32, forward + backward, flow + L1", tqualm, ttorch, train_reps, 2);
+    report_bound(qm::train_step_flops(jc, B), peak, tqualm, ttorch);
   }
   std::printf("\nagreement: %s\n", pass ? "PASS" : "FAIL");
   return pass ? 0 : 1;
