@@ -6,6 +6,7 @@
 #include <limits>
 #include <set>
 #include <stdexcept>
+#include <tuple>
 
 namespace qualm::eval {
 namespace {
@@ -61,9 +62,16 @@ double method_auc(const std::vector<EpisodeOutcome>& episodes, const std::string
   return scores.empty() ? kNaN : uq::auc(scores, failure);
 }
 
-std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& episodes, const ReportConfig& c) {
+std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& unordered, const ReportConfig& c) {
+  // The bootstrap resamples by position, so the episodes go in one canonical order: a run's
+  // episodes.jsonl is in the order its threads finished, and the CIs must not depend on it.
+  std::vector<EpisodeOutcome> episodes = unordered;
+  std::stable_sort(episodes.begin(), episodes.end(), [](const auto& a, const auto& b) {
+    return std::tie(a.spec.suite, a.spec.task, a.spec.seed) <
+           std::tie(b.spec.suite, b.spec.task, b.spec.seed);
+  });
   std::vector<std::string> suites;
-  for (const auto& e : episodes) {
+  for (const auto& e : unordered) {
     if (std::find(suites.begin(), suites.end(), e.spec.suite) == suites.end())
       suites.push_back(e.spec.suite);
   }

@@ -986,9 +986,9 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
 
 namespace {
 
-// Forward FLOPs: the embedding of one observation, `backbone_sequences` copies of the
-// layers from `first_copied_layer` on (one before it), each head's K/V projections of those
-// sequences, and `head_passes` passes of `head_rows` action-token sequences.
+// Forward FLOPs of the parts a query or a training step repeats, each for one sequence:
+// the embedding of an observation, one backbone layer, one head's K/V projections of the
+// backbone tokens, and one head pass over the H action tokens.
 struct ForwardFlops {
   double embed = 0, layer = 0, kv = 0, pass = 0;
 };

@@ -9,6 +9,8 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
+
 #include <cmath>
 #include <cstdlib>
 #include <filesystem>
@@ -177,6 +179,29 @@ TEST_F(EvalTest, CsvAucsMatchAnIndependentPairCount) {
     // The bootstrap CI contains the point estimate.
     EXPECT_LE(row["perturbation"]["ci_full"][0].get<double>(), auc);
     EXPECT_GE(row["perturbation"]["ci_full"][1].get<double>(), auc);
+  }
+}
+
+// A run's episodes.jsonl is in the order its threads finished; the bootstrap CIs must
+// come out the same for any order of the same episodes.
+TEST_F(EvalTest, Table1DoesNotDependOnTheEpisodesOrder) {
+  const auto episodes = synthetic_outcomes(120, 8);
+  auto shuffled = episodes;
+  std::mt19937 rng(3);
+  std::shuffle(shuffled.begin(), shuffled.end(), rng);
+  std::stable_partition(shuffled.begin(), shuffled.end(),  // same suite first, as in `episodes`
+                        [](const EpisodeOutcome& e) { return e.spec.suite == "goal-pos"; });
+  ReportConfig c;
+  c.K = 2;
+  c.bootstrap = 200;
+  const auto a = table1(episodes, c), b = table1(shuffled, c);
+  ASSERT_EQ(a.size(), 3u);
+  ASSERT_EQ(b.size(), 3u);
+  for (std::size_t i = 0; i < a.size(); ++i) {
+    EXPECT_EQ(a[i].suite, b[i].suite);
+    EXPECT_EQ(a[i].perturbation.full.ci.low, b[i].perturbation.full.ci.low) << a[i].suite;
+    EXPECT_EQ(a[i].sampling.early.ci.high, b[i].sampling.early.ci.high) << a[i].suite;
+    EXPECT_EQ(a[i].paired_full.difference_ci.low, b[i].paired_full.difference_ci.low) << a[i].suite;
   }
 }
 

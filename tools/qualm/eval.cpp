@@ -80,12 +80,16 @@ void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval:
     auto cell = [](const eval::AucSummary& a) {
       return fmt(a.auc) + " [" + fmt(a.ci.low, "%.2f") + "," + fmt(a.ci.high, "%.2f") + "]";
     };
-    std::printf("%-16s %5d %6.1f%% | %-22s %-22s | %-22s %-22s | %s [%s,%s]\n", r.suite.c_str(),
-                r.episodes, 100 * r.success_rate, cell(r.sampling.full).c_str(),
-                cell(r.sampling.early).c_str(), cell(r.perturbation.full).c_str(),
-                cell(r.perturbation.early).c_str(), fmt(r.paired_full.difference, "%+.3f").c_str(),
-                fmt(r.paired_full.difference_ci.low, "%+.2f").c_str(),
-                fmt(r.paired_full.difference_ci.high, "%+.2f").c_str());
+    // No difference (one class only, or no sampled chunks: the L1 head) has no CI either.
+    const std::string difference = std::isfinite(r.paired_full.difference)
+                                       ? fmt(r.paired_full.difference, "%+.3f") + " [" +
+                                             fmt(r.paired_full.difference_ci.low, "%+.2f") + "," +
+                                             fmt(r.paired_full.difference_ci.high, "%+.2f") + "]"
+                                       : "  -";
+    std::printf("%-16s %5d %6.1f%% | %-22s %-22s | %-22s %-22s | %s\n", r.suite.c_str(), r.episodes,
+                100 * r.success_rate, cell(r.sampling.full).c_str(), cell(r.sampling.early).c_str(),
+                cell(r.perturbation.full).c_str(), cell(r.perturbation.early).c_str(),
+                difference.c_str());
   }
   const auto ks = eval::ks_of(episodes);
   if (ks.size() > 1) {
