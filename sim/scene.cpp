@@ -2,6 +2,8 @@
 #include "sim/scene.hpp"
 
 #include <algorithm>
+#include <cstdint>
+#include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
@@ -149,6 +151,14 @@ Lighting lighting(const json& j, const Where& w, Lighting base) {
   return base;
 }
 
+// FNV-1a of a scene file's content as parsed (so whitespace and key order do not count),
+// without its free-text "description", which changes no episode.
+std::uint64_t content_digest(json j, std::uint64_t h = 1469598103934665603ull) {
+  if (j.is_object()) j.erase("description");
+  for (const unsigned char c : j.dump()) h = (h ^ c) * 1099511628211ull;
+  return h;
+}
+
 json read_json(const std::filesystem::path& p) {
   std::ifstream in(p);
   if (!in) throw std::runtime_error(p.string() + ": cannot open file");
@@ -177,6 +187,7 @@ struct TaskDef {
 
 struct SuiteDef {
   std::string file;
+  std::uint64_t digest = 0;  // of the file's content (content_digest)
   std::string name;
   int max_steps = 300;
   std::vector<FixtureSpec> fixtures;
@@ -187,6 +198,7 @@ struct SuiteDef {
 
 struct ShiftDef {
   std::string file;
+  std::uint64_t digest = 0;
   std::string name, description;
   json default_ops;  // may be null
   std::map<std::string, json> suite_ops;
@@ -251,6 +263,7 @@ struct SceneLibrary::Impl {
   Environment environment;
   std::map<std::string, SuiteDef> suites;
   std::map<std::string, ShiftDef> shifts;
+  std::uint64_t catalog_digest = 0;
 
   void load_catalog(const std::filesystem::path& p);
   void load_suite(const std::filesystem::path& p);
@@ -261,6 +274,7 @@ struct SceneLibrary::Impl {
 
 void SceneLibrary::Impl::load_catalog(const std::filesystem::path& p) {
   json j = read_json(p);
+  catalog_digest = content_digest(j);
   Where w{p.string(), ""};
   check_keys(j, w, {"objects", "fixtures", "environment"});
   const json& objs = need(j, "objects", w);
@@ -301,6 +315,7 @@ void SceneLibrary::Impl::load_suite(const std::filesystem::path& p) {
   check_keys(j, w, {"suite", "max_steps", "fixtures", "objects", "regions", "tasks"});
   SuiteDef s;
   s.file = p.string();
+  s.digest = content_digest(j);
   s.name = string(need(j, "suite", w), w["suite"]);
   if (s.name.empty() || s.name.find_first_of("-+ ") != std::string::npos)
     w["suite"].fail("suite names must be non-empty and contain no '-', '+' or spaces");
@@ -579,6 +594,7 @@ void SceneLibrary::Impl::load_shift(const std::filesystem::path& p) {
   check_keys(j, w, {"shift", "description", "default", "suites"});
   ShiftDef s;
   s.file = p.string();
+  s.digest = content_digest(j);
   s.name = string(need(j, "shift", w), w["shift"]);
   if (s.name.empty() || s.name.find_first_of("-+ ") != std::string::npos)
     w["shift"].fail("shift names must be non-empty and contain no '-', '+' or spaces");
@@ -701,6 +717,21 @@ int SceneLibrary::num_tasks(const std::string& suite) const {
   auto it = impl_->suites.find(parse_suite_name(suite).base);
   if (it == impl_->suites.end()) throw std::invalid_argument("unknown suite '" + suite + "'");
   return static_cast<int>(it->second.tasks.size());
+}
+
+std::string SceneLibrary::digest(const std::string& suite_name) const {
+  const SuiteName sn = parse_suite_name(suite_name);
+  const auto it = impl_->suites.find(sn.base);
+  if (it == impl_->suites.end()) throw std::invalid_argument("unknown suite '" + sn.base + "'");
+  json parts = json::array({impl_->catalog_digest, it->second.digest});
+  for (const auto& name : sn.shifts) {
+    const auto sh = impl_->shifts.find(name);
+    if (sh == impl_->shifts.end()) throw std::invalid_argument("unknown shift '" + name + "'");
+    parts.push_back(sh->second.digest);
+  }
+  char hex[17];
+  std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(content_digest(parts)));
+  return hex;
 }
 
 Scene SceneLibrary::scene(const std::string& suite_name, int task) const {

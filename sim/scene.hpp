@@ -121,6 +121,11 @@ class SceneLibrary {
   int num_tasks(const std::string& suite) const;
   /// Throws std::invalid_argument for an unknown suite/shift or a task out of range.
   Scene scene(const std::string& suite_name, int task) const;
+  /// A fingerprint (16 hex digits) of the files that define `suite_name`: the catalogue,
+  /// its suite file and its shift files, as parsed, descriptions left out. Equal digests
+  /// mean the same scenes; `qualm eval run` keeps it in run.json so a resumed run cannot
+  /// mix episodes of two versions of a suite. Throws std::invalid_argument as scene().
+  std::string digest(const std::string& suite_name) const;
 
  private:
   struct Impl;

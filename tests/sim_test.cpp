@@ -10,6 +10,7 @@
 #include <unistd.h>
 
 #include <gtest/gtest.h>
+#include <nlohmann/json.hpp>
 
 #include "sim/dataset.hpp"
 #include "sim/episode.hpp"
@@ -89,6 +90,35 @@ TEST(SceneFiles, EverySuiteShiftAndTaskLoadsAndBuilds) {
   EXPECT_THROW(lib.scene("goal-nosuchshift", 0), std::invalid_argument);
   EXPECT_THROW(lib.scene("nosuchsuite", 0), std::invalid_argument);
   EXPECT_THROW(lib.scene("goal", 99), std::invalid_argument);
+}
+
+// A suite's digest follows the files that define it and nothing else: editing the pos
+// shift changes goal-pos, not goal or goal-env; a new description or new whitespace
+// changes nothing.
+TEST(SceneFiles, DigestFollowsOnlyTheFilesThatDefineTheSuite) {
+  TempDir dir;
+  for (const auto& e : fs::directory_iterator(default_scene_directory()))
+    fs::copy_file(e.path(), dir.path / e.path().filename());
+  const SceneLibrary before(dir.path.string());
+  EXPECT_EQ(before.digest("goal-pos"), library().digest("goal-pos"));
+  EXPECT_EQ(before.digest("goal-pos").size(), 16u);
+  EXPECT_NE(before.digest("goal"), before.digest("goal-pos"));
+  EXPECT_NE(before.digest("goal-pos+env"), before.digest("goal-env+pos"));
+  EXPECT_THROW(before.digest("goal-nosuchshift"), std::invalid_argument);
+
+  const fs::path pos = dir.path / "shift_pos.json";
+  nlohmann::json j = nlohmann::json::parse(std::ifstream(pos));
+  j["description"] = "reworded";
+  std::ofstream(pos) << j.dump(8);  // other indentation too
+  EXPECT_EQ(SceneLibrary(dir.path.string()).digest("goal-pos"), before.digest("goal-pos"));
+
+  j["default"]["offset_objects"] = {0.06, 0.0};
+  std::ofstream(pos) << j.dump();
+  const SceneLibrary after(dir.path.string());
+  EXPECT_NE(after.digest("goal-pos"), before.digest("goal-pos"));
+  EXPECT_NE(after.digest("spatial-pos+env"), before.digest("spatial-pos+env"));
+  EXPECT_EQ(after.digest("goal"), before.digest("goal"));
+  EXPECT_EQ(after.digest("goal-env"), before.digest("goal-env"));
 }
 
 // Copies the real catalog next to a hand-written suite file and expects the loader's

@@ -229,10 +229,32 @@ void run(RunOptions o) {
   // Absent means 1 (run directories made before the option).
   if (o.start_noise != 1.0f) config["start_noise"] = o.start_noise;
   if (o.sampled_start_noise != 1.0f) config["sampled_start_noise"] = o.sampled_start_noise;
+  // The scene files' digest per suite: a resumed run must not mix episodes of two
+  // versions of a suite (the shifts were retuned in session 10).
+  nlohmann::json scenes = nlohmann::json::object();
+  for (const auto& suite : split_list(o.suites)) scenes[suite] = library.digest(suite);
+  config["scenes"] = scenes;
   const std::string config_path = (fs::path(o.out) / "run.json").string();
   if (fs::exists(config_path)) {
     std::ifstream in(config_path);
-    const auto previous = nlohmann::json::parse(in);
+    auto previous = nlohmann::json::parse(in);
+    if (!previous.contains("scenes")) {
+      // Made before digests were recorded: the settings can be checked, the scenes cannot.
+      previous["scenes"] = scenes;
+      if (previous == config)
+        std::fprintf(stderr,
+                     "qualm eval: warning: %s predates scene digests; resuming it assumes the "
+                     "scene files are the ones it started with\n",
+                     config_path.c_str());
+    }
+    if (previous["scenes"] != scenes) {
+      std::string changed;
+      for (const auto& [suite, digest] : scenes.items())
+        if (previous["scenes"].value(suite, "") != digest) changed += " " + suite;
+      throw UsageError(o.out + " was started with other scene files for" + changed + " (" +
+                       config_path + "); its episodes would mix two versions of the suite. " +
+                       "Use another --out or delete it");
+    }
     if (previous != config) {
       throw UsageError(o.out + " holds a run with other settings (" + config_path +
                        "); use another --out or delete it");
