@@ -84,10 +84,12 @@ void list(const SceneLibrary& lib) {
 // episode.
 class ModelPolicy {
  public:
-  ModelPolicy(const std::string& path, int open_loop, int K, float sigma, float start_noise,
+  // `query` gives K, sigma and the start noise; its head and sampling follow the weights
+  // (the flow head when the model has one, as `qualm eval run`).
+  ModelPolicy(const std::string& path, int open_loop, const qualm::model::QueryConfig& query,
               std::uint64_t seed)
       : weights_(qualm::model::Weights::load(path)),
-        state_(weights_, query_config(weights_, K, sigma, start_noise), seed),
+        state_(weights_, for_weights(weights_, query), seed),
         open_loop_(open_loop) {
     if (open_loop < 1 || open_loop > weights_.config.horizon)
       throw std::invalid_argument("--open-loop must be in 1.." +
@@ -144,13 +146,9 @@ class ModelPolicy {
   }
 
  private:
-  static qualm::model::QueryConfig query_config(const qualm::model::Weights& w, int K, float sigma,
-                                                float start_noise) {
-    qualm::model::QueryConfig q;
+  static qualm::model::QueryConfig for_weights(const qualm::model::Weights& w,
+                                               qualm::model::QueryConfig q) {
     q.head = w.config.flow_head ? qualm::model::Head::flow : qualm::model::Head::l1;
-    q.K = K;
-    q.sigma = sigma;
-    q.start_noise_scale = start_noise;
     q.sampling = q.head == qualm::model::Head::flow;
     return q;
   }
@@ -166,8 +164,11 @@ void run_one(const SceneLibrary& lib, const SimOptions& o) {
   if (o.policy == "model") {
     if (o.model.empty()) throw qualm::tools::UsageError("--policy model needs --model FILE");
     try {
-      model =
-          std::make_unique<ModelPolicy>(o.model, o.open_loop, o.K, o.sigma, o.start_noise, o.seed);
+      qualm::model::QueryConfig query;
+      query.K = o.K;
+      query.sigma = o.sigma;
+      query.start_noise_scale = o.start_noise;
+      model = std::make_unique<ModelPolicy>(o.model, o.open_loop, query, o.seed);
     } catch (const std::runtime_error& e) {
       throw qualm::tools::UsageError(e.what());
     }
