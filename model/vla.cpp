@@ -796,12 +796,21 @@ struct InferenceState::Impl {
   AlignedVector<std::int32_t> words;
   V<float> x, t, start;  // [Bh, H, d], [Bh], [H, d]
   std::vector<int> kv_map, sample;
+  // With two or more threads a query runs as two halves side by side: the backbone's
+  // sequences [0, M1) in `net` and [M1, Bm) in `second_net`, the head's chunks [0, B1) in
+  // the head workspace of `net` and [B1, Bh) in `second_half`. Its products are too small
+  // to gain from splitting each one over the threads (docs/model.md, "Threads").
+  Net<float> second_net;
+  HeadWs<float> second_half;
 
   static int chunks(const QueryConfig& q) {
     return q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
   }
   Impl(const Weights& w, const QueryConfig& cfg)
-      : weights(&w), q(cfg), net(w.config, w.tensors, 1 + cfg.K, chunks(cfg), 1 + cfg.K, false) {
+      : weights(&w),
+        q(cfg),
+        net(w.config, w.tensors, 1 + cfg.K, chunks(cfg), 1 + cfg.K, false),
+        second_net(w.config, w.tensors, (1 + cfg.K) / 2, 1, 1, false) {
     const ModelConfig& c = w.config;
     l0 = q.site_begin;
     l1 = q.site_end < 0 ? c.layers : q.site_end;
@@ -818,6 +827,7 @@ struct InferenceState::Impl {
     start.resize(std::size_t(c.horizon) * c.action_dim);
     kv_map.resize(Bh);
     for (int j = 0; j < Bh; ++j) kv_map[j] = j <= q.K ? j : 0;  // sampled chunks read the nominal
+    net.alloc_head(second_half, q.head == Head::flow);
     sample.resize(Bm);
     for (int b = 0; b < Bm; ++b) sample[b] = b - 1;  // sequence 0 nominal, b → sample b − 1
   }
@@ -911,7 +921,31 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   HeadWs<float>& hw = s.q.head == Head::flow ? net.flow_ws : net.l1_ws;
 
   // Backbone for 1 + K sequences; then the head's cross-attention K/V, once per query.
-  if (!s.unbatched) {
+  // On two threads in halves (InferenceState::Impl), except with an observer: it sees
+  // every layer's rows of all sequences at once, so then the backbone runs whole.
+  const bool halves = !s.unbatched && threads() >= 2 && s.Bm >= 2;
+  if (halves && !observer) {
+    const int M1 = s.Bm - s.Bm / 2;
+    Perturb pert2 = pert;
+    pert2.sample = s.sample.data() + M1;
+    Net<float>& net2 = s.second_net;
+#pragma omp parallel sections num_threads(2)
+    {
+#pragma omp section
+      {
+        net.embed(P, 1, s.patches.data(), s.words.data(), s.proprio.data());
+        net.backbone(P, M1, true, s.l0, &pert);
+      }
+#pragma omp section
+      {
+        net2.embed(P, 1, s.patches.data(), s.words.data(), s.proprio.data());
+        net2.backbone(P, s.Bm - M1, true, s.l0, &pert2);
+      }
+    }
+    std::memcpy(net.mem.data() + std::size_t(M1) * Tn * c.width, net2.mem.data(),
+                sizeof(float) * std::size_t(s.Bm - M1) * Tn * c.width);
+    net.head_memory(P, hx, hw, net.mem.data(), s.Bm);
+  } else if (!s.unbatched) {
     net.embed(P, 1, s.patches.data(), s.words.data(), s.proprio.data());
     net.backbone(P, s.Bm, true, s.l0, &pert);
     net.head_memory(P, hx, hw, net.mem.data(), s.Bm);
@@ -936,7 +970,25 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   const bool sampled = s.q.head == Head::flow && s.q.sampling;
   out.sampled.resize(sampled ? std::size_t(K) * Hd : 0);
 
+  const int B1 = s.Bh - s.Bh / 2;  // chunks [0, B1) in hw, [B1, Bh) in second_half
+  if (halves)
+    for (int j = 0; j < c.head_layers; ++j)
+      std::memcpy(s.second_half.blocks[j].kv.data(), hw.blocks[j].kv.data(),
+                  sizeof(float) * std::size_t(s.Bm) * Tn * 2 * c.width);
   auto run_head = [&](const float* xt, const float* t) {
+    if (halves) {
+#pragma omp parallel sections num_threads(2)
+      {
+#pragma omp section
+        net.head(P, hx, hw, B1, s.kv_map.data(), xt, t);
+#pragma omp section
+        net.head(P, hx, s.second_half, s.Bh - B1, s.kv_map.data() + B1,
+                 xt ? xt + std::size_t(B1) * Hd : nullptr, t ? t + B1 : nullptr);
+      }
+      std::memcpy(hw.out.data() + std::size_t(B1) * Hd, s.second_half.out.data(),
+                  sizeof(float) * std::size_t(s.Bh - B1) * Hd);
+      return;
+    }
     if (!s.unbatched) {
       net.head(P, hx, hw, s.Bh, s.kv_map.data(), xt, t);
       return;

@@ -130,9 +130,11 @@ class InferenceState {
   std::unique_ptr<Impl> impl_;
 };
 
-/// One uncertainty query: nominal, K perturbed and (flow) K sampled chunks, batched.
-/// Throws std::invalid_argument when the observation's images have the wrong size or the
-/// state was made for other weights.
+/// One uncertainty query: nominal, K perturbed and (flow) K sampled chunks, batched. With
+/// two or more model threads (threads()) the batch runs as two halves side by side, the
+/// backbone's sequences and then the head's chunks (the backbone whole when an observer is
+/// given); the outputs equal one thread's to float rounding. Throws std::invalid_argument when the
+/// observation's images have the wrong size or the state was made for other weights.
 void query(const Weights& weights, InferenceState& state, const Observation& obs, QueryResult& out,
            const Observer& observer = {});
 

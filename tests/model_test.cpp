@@ -758,32 +758,43 @@ TEST(Query, SameSeedSameOutputsBitForBit) {
   EXPECT_GT(max_abs_diff(a.nominal, b.nominal), 1e-5f);
 }
 
+// On two threads the batched query runs as two halves side by side (backbone sequences
+// and head chunks); both layouts must equal one sequence at a time.
 TEST(Query, BatchOfOnePlusKEqualsSeparateCalls) {
   auto with_stem = tiny_config();
   with_stem.keypoints = 3;
   with_stem.stem_channels = 2;
-  for (const auto& config : {tiny_config(), with_stem}) {
-    QueryFixture f(21, config);
-    for (auto head : {qm::Head::flow, qm::Head::l1}) {
-      for (int begin : {0, 1}) {
-        qm::QueryConfig q;
-        q.head = head;
-        q.K = 4;
-        q.sigma = 0.4f;
-        q.site_begin = begin;
-        qm::InferenceState batched(f.w, q, 9), single(f.w, q, 9);
-        single.set_unbatched(true);
-        for (int step = 0; step < 2; ++step) {
-          qm::QueryResult a, b;
-          qm::query(f.w, batched, f.obs, a);
-          qm::query(f.w, single, f.obs, b);
-          EXPECT_LE(max_abs_diff(a.nominal, b.nominal), 1e-5f);
-          EXPECT_LE(max_abs_diff(a.perturbed, b.perturbed), 1e-5f);
-          EXPECT_LE(max_abs_diff(a.sampled, b.sampled), 1e-5f);
+  const int threads_before = qm::threads();
+  for (int threads : {1, 2}) {
+    qm::set_threads(threads);
+    for (const auto& config : {tiny_config(), with_stem}) {
+      QueryFixture f(21, config);
+      for (auto head : {qm::Head::flow, qm::Head::l1}) {
+        for (int begin : {0, 1}) {
+          for (int K : {1, 4}) {
+            qm::QueryConfig q;
+            q.head = head;
+            q.K = K;
+            q.sigma = 0.4f;
+            q.site_begin = begin;
+            qm::InferenceState batched(f.w, q, 9), single(f.w, q, 9);
+            single.set_unbatched(true);
+            for (int step = 0; step < 2; ++step) {
+              qm::QueryResult a, b;
+              qm::query(f.w, batched, f.obs, a);
+              qm::query(f.w, single, f.obs, b);
+              const std::string at = "threads " + std::to_string(threads) + " K " +
+                                     std::to_string(K) + " begin " + std::to_string(begin);
+              EXPECT_LE(max_abs_diff(a.nominal, b.nominal), 1e-5f) << at;
+              EXPECT_LE(max_abs_diff(a.perturbed, b.perturbed), 1e-5f) << at;
+              EXPECT_LE(max_abs_diff(a.sampled, b.sampled), 1e-5f) << at;
+            }
+          }
         }
       }
     }
   }
+  qm::set_threads(threads_before);
 }
 
 TEST(Query, PrecomputedW2EpsEqualsNoiseBeforeFc2) {
