@@ -238,27 +238,28 @@ void run(RunOptions o) {
   if (fs::exists(config_path)) {
     std::ifstream in(config_path);
     auto previous = nlohmann::json::parse(in);
-    if (!previous.contains("scenes")) {
-      // Made before digests were recorded: the settings can be checked, the scenes cannot.
-      previous["scenes"] = scenes;
-      if (previous == config)
-        std::fprintf(stderr,
-                     "qualm eval: warning: %s predates scene digests; resuming it assumes the "
-                     "scene files are the ones it started with\n",
-                     config_path.c_str());
-    }
-    if (previous["scenes"] != scenes) {
-      std::string changed;
-      for (const auto& [suite, digest] : scenes.items())
-        if (previous["scenes"].value(suite, "") != digest) changed += " " + suite;
-      throw UsageError(o.out + " was started with other scene files for" + changed + " (" +
-                       config_path + "); its episodes would mix two versions of the suite. " +
-                       "Use another --out or delete it");
-    }
+    // The settings first (a run.json made before digests has none to compare), then the
+    // scene files.
+    const bool has_digests = previous.contains("scenes");
+    const nlohmann::json previous_scenes = has_digests ? previous["scenes"] : scenes;
+    previous["scenes"] = scenes;
     if (previous != config) {
       throw UsageError(o.out + " holds a run with other settings (" + config_path +
                        "); use another --out or delete it");
     }
+    if (previous_scenes != scenes) {
+      std::string changed;
+      for (const auto& [suite, digest] : scenes.items())
+        if (previous_scenes.value(suite, "") != digest) changed += " " + suite;
+      throw UsageError(o.out + " was started with other scene files for" + changed + " (" +
+                       config_path + "); its episodes would mix two versions of the suite. " +
+                       "Use another --out or delete it");
+    }
+    if (!has_digests)
+      std::fprintf(stderr,
+                   "qualm eval: warning: %s predates scene digests; resuming it assumes the "
+                   "scene files are the ones it started with\n",
+                   config_path.c_str());
   } else {
     std::ofstream(config_path) << config.dump(2) << "\n";
   }
