@@ -47,7 +47,10 @@ int main(int argc, char** argv) {
   app.add_option("--robot-config", robot_config,
                  "per-robot settings JSON (see deploy/robot-config.json)")
       ->check(CLI::ExistingFile);
-  app.add_option("--threads", threads, "model threads per query")
+  app.add_option("--threads", threads,
+                 "model threads per query (2 or more: the query runs in two halves side by "
+                 "side, ~1.7x faster on two free cores; outputs differ from 1 thread's in the "
+                 "last bits, so replay with the same count)")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
   flags.add_to(app);
