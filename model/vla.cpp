@@ -799,18 +799,23 @@ struct InferenceState::Impl {
   // With two or more threads a query runs as two halves side by side: the backbone's
   // sequences [0, M1) in `net` and [M1, Bm) in `second_net`, the head's chunks [0, B1) in
   // the head workspace of `net` and [B1, Bh) in `second_half`. Its products are too small
-  // to gain from splitting each one over the threads (docs/model.md, "Threads").
-  Net<float> second_net;
+  // to gain from splitting each one over the threads (docs/model.md, "Threads"). Both are
+  // allocated by the first query that runs in halves, so one-thread states do not pay.
+  std::unique_ptr<Net<float>> second_net;
   HeadWs<float> second_half;
+
+  void allocate_halves() {
+    if (second_net) return;
+    second_net =
+        std::make_unique<Net<float>>(weights->config, weights->tensors, (1 + q.K) / 2, 1, 1, false);
+    net.alloc_head(second_half, q.head == Head::flow);
+  }
 
   static int chunks(const QueryConfig& q) {
     return q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
   }
   Impl(const Weights& w, const QueryConfig& cfg)
-      : weights(&w),
-        q(cfg),
-        net(w.config, w.tensors, 1 + cfg.K, chunks(cfg), 1 + cfg.K, false),
-        second_net(w.config, w.tensors, (1 + cfg.K) / 2, 1, 1, false) {
+      : weights(&w), q(cfg), net(w.config, w.tensors, 1 + cfg.K, chunks(cfg), 1 + cfg.K, false) {
     const ModelConfig& c = w.config;
     l0 = q.site_begin;
     l1 = q.site_end < 0 ? c.layers : q.site_end;
@@ -827,7 +832,6 @@ struct InferenceState::Impl {
     start.resize(std::size_t(c.horizon) * c.action_dim);
     kv_map.resize(Bh);
     for (int j = 0; j < Bh; ++j) kv_map[j] = j <= q.K ? j : 0;  // sampled chunks read the nominal
-    net.alloc_head(second_half, q.head == Head::flow);
     sample.resize(Bm);
     for (int b = 0; b < Bm; ++b) sample[b] = b - 1;  // sequence 0 nominal, b → sample b − 1
   }
@@ -924,11 +928,12 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   // On two threads in halves (InferenceState::Impl), except with an observer: it sees
   // every layer's rows of all sequences at once, so then the backbone runs whole.
   const bool halves = !s.unbatched && threads() >= 2 && s.Bm >= 2;
+  if (halves) s.allocate_halves();
   if (halves && !observer) {
     const int M1 = s.Bm - s.Bm / 2;
     Perturb pert2 = pert;
     pert2.sample = s.sample.data() + M1;
-    Net<float>& net2 = s.second_net;
+    Net<float>& net2 = *s.second_net;
 #pragma omp parallel sections num_threads(2)
     {
 #pragma omp section

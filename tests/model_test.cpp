@@ -606,6 +606,13 @@ struct QueryFixture {
     obs.proprio = {0.1f, -0.2f, 0.3f, 0, 0, 0.5f, 0.01f, 0.01f};
     obs.instruction = "pick up the red block";
   }
+  // The first query of a fresh episode with this config and seed.
+  qm::QueryResult first_query(const qm::QueryConfig& q, std::uint64_t seed) const {
+    qm::InferenceState state(w, q, seed);
+    qm::QueryResult r;
+    qm::query(w, state, obs, r);
+    return r;
+  }
 };
 
 float max_abs_diff(const std::vector<float>& x, const std::vector<float>& y) {
@@ -661,11 +668,7 @@ TEST(Query, StartNoiseScaleMovesOnlyTheSharedStart) {
   q.sigma = 0.3f;
   qm::QueryConfig q0 = q;
   q0.start_noise_scale = 0.0f;
-  qm::InferenceState full(f.w, q, 9), zero_a(f.w, q0, 9), zero_b(f.w, q0, 10);
-  qm::QueryResult rf, ra, rb;
-  qm::query(f.w, full, f.obs, rf);
-  qm::query(f.w, zero_a, f.obs, ra);
-  qm::query(f.w, zero_b, f.obs, rb);
+  const auto rf = f.first_query(q, 9), ra = f.first_query(q0, 9), rb = f.first_query(q0, 10);
   // x0 = 0: the nominal chunk no longer depends on the episode's random stream ...
   EXPECT_EQ(ra.nominal, rb.nominal);
   EXPECT_GT(max_abs_diff(ra.nominal, rf.nominal), 1e-4f);
@@ -685,10 +688,7 @@ TEST(Query, SampledStartNoiseScaleMovesOnlyTheSampledChunks) {
   qm::QueryConfig qs = q;
   qs.start_noise_scale = 0.0f;
   qs.sampled_start_noise_scale = 0.0f;
-  qm::InferenceState full(f.w, q, 9), zero(f.w, qs, 9);
-  qm::QueryResult rf, rz;
-  qm::query(f.w, full, f.obs, rf);
-  qm::query(f.w, zero, f.obs, rz);
+  const auto rf = f.first_query(q, 9), rz = f.first_query(qs, 9);
   // Every sampled chunk now starts at x0 = 0 on the unperturbed model: it is the nominal.
   const std::size_t n = rz.nominal.size();
   for (int k = 0; k < 3; ++k)
@@ -697,9 +697,7 @@ TEST(Query, SampledStartNoiseScaleMovesOnlyTheSampledChunks) {
   // Only the sampled chunks move with their scale: the executed chunk does not.
   qm::QueryConfig qh = q;
   qh.sampled_start_noise_scale = 0.5f;
-  qm::InferenceState half(f.w, qh, 9);
-  qm::QueryResult rh;
-  qm::query(f.w, half, f.obs, rh);
+  const auto rh = f.first_query(qh, 9);
   EXPECT_EQ(rh.nominal, rf.nominal);
   EXPECT_EQ(rh.perturbed, rf.perturbed);
   EXPECT_GT(max_abs_diff(rh.sampled, rf.sampled), 1e-4f);
