@@ -18,7 +18,7 @@ struct StemConv {
 inline constexpr StemConv kStemConv1{4, 4, 0};  // S → S/4: a 4-pixel patch embedding
 inline constexpr StemConv kStemConv2{3, 1, 1};  // S/4 → S/4
 
-/// Architecture of the reference VLA (DESIGN.md §4). Defaults are the design's defaults;
+/// Architecture of the reference VLA (docs/model.md). Defaults are the design's defaults;
 /// the shipped models' values are in their model cards (models/*.md).
 struct ModelConfig {
   int image_size = 64;  // square camera images, pixels

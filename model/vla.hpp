@@ -41,7 +41,7 @@ enum class Head { flow, l1 };
 Head parse_head(const std::string& name);  // "flow" | "l1"; throws std::invalid_argument
 const char* head_name(Head h);
 
-/// One control query's input (DESIGN.md §3 Observation, images already decoded).
+/// One control query's input (the Observation topic, idl/qualm.idl, images already decoded).
 struct Observation {
   const std::uint8_t* agentview = nullptr;  // U8 [S, S, 3], S = config.image_size
   const std::uint8_t* wrist = nullptr;      // U8 [S, S, 3]
