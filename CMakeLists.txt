@@ -27,6 +27,8 @@ find_package(Threads REQUIRED)
 # Warnings apply to Qualm's own targets only (generated DDS code is compiled quietly).
 set(QUALM_WARNINGS -Wall -Wextra)
 
+# First: every library and executable may ask where the shipped files are (qualm::install).
+add_subdirectory(install)
 add_subdirectory(idl)
 add_subdirectory(uq)
 add_subdirectory(services/common)
@@ -52,3 +54,6 @@ if(QUALM_BUILD_BENCH)
   find_package(benchmark REQUIRED)
   add_subdirectory(bench)
 endif()
+
+# Last: install() rules for the targets above, and the Debian package (cpack).
+include(QualmPackage)
