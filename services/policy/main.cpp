@@ -3,6 +3,8 @@
 
 #include "model/layers.hpp"
 
+#include "install/paths.hpp"
+#include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -18,7 +20,9 @@ int main(int argc, char** argv) {
   CLI::App app{
       "qualm-policy: answers each Observation with a PolicyOutput: the nominal action chunk,\n"
       "K chunks under per-episode activation perturbations and K sampled chunks."};
-  std::string model_path = "models/flow-kp3.qvla", model_id, head, robots, robot_config;
+  app.set_version_flag("--version", qualm::install::version_line("qualm-policy"));
+  std::string model_path = qualm::install::deployed_model_file(), model_id, head, robots,
+              robot_config;
   qualm::dds::ServiceFlags flags;
   int threads = 1;
   qualm::policy::PolicyConfig config;

@@ -2,6 +2,7 @@
 #include "services/common/dispatcher.hpp"
 #include "services/robot/robot_service.hpp"
 
+#include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -17,6 +18,7 @@ int main(int argc, char** argv) {
   CLI::App app{
       "qualm-robot: drives a simulated robot through a schedule of (suite, shift, task, seed)\n"
       "episodes, publishing EpisodeEvents and Observations and executing the policy's chunks."};
+  app.set_version_flag("--version", qualm::install::version_line("qualm-robot"));
   qualm::robot::RobotConfig config;
   std::string suites = "goal", schedule_file, scenes;
   int episodes = 3, timeout_ms = 5000;
@@ -46,7 +48,7 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   app.add_option("--model-id", config.model_id, "model id recorded in episode events");
   app.add_option("--scenes", scenes,
-                 "scene directory (default: $QUALM_SOURCE_DIR/scenes or ./scenes)");
+                 "scene directory (default: " + qualm::sim::default_scene_directory() + ")");
   flags.add_to(app);
   CLI11_PARSE(app, argc, argv);
 

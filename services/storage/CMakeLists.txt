@@ -5,4 +5,4 @@ qualm_library(storage_service SOURCES storage_service.cpp
 target_include_directories(qualm_storage_service PRIVATE ${OpenCV_INCLUDE_DIRS})
 add_executable(qualm-storage main.cpp)
 target_compile_options(qualm-storage PRIVATE ${QUALM_WARNINGS})
-target_link_libraries(qualm-storage PRIVATE qualm::storage_service CLI11::CLI11)
+target_link_libraries(qualm-storage PRIVATE qualm::storage_service qualm::install CLI11::CLI11)

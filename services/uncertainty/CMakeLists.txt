@@ -5,4 +5,4 @@ qualm_library(uncertainty_service SOURCES tracker.cpp service.cpp
               DEPS qualm::calibration qualm::dds qualm::uq spdlog::spdlog)
 add_executable(qualm-uncertainty main.cpp)
 target_compile_options(qualm-uncertainty PRIVATE ${QUALM_WARNINGS})
-target_link_libraries(qualm-uncertainty PRIVATE qualm::uncertainty_service CLI11::CLI11)
+target_link_libraries(qualm-uncertainty PRIVATE qualm::uncertainty_service qualm::install CLI11::CLI11)

@@ -1,4 +1,5 @@
 // qualm: the one command-line tool. Verbs register themselves (see verbs.hpp).
+#include "install/version.hpp"
 #include "tools/qualm/verbs.hpp"
 
 #include <spdlog/spdlog.h>
@@ -19,7 +20,7 @@ int main(int argc, char** argv) {
       "qualm: run-time failure detection for Vision-Language-Action policies.\n"
       "Perturbation-based epistemic uncertainty, as services, simulator and tools."};
   app.require_subcommand(1);
-  app.set_version_flag("--version", "qualm 0.1.0");
+  app.set_version_flag("--version", qualm::install::version_line("qualm"));
   app.get_formatter()->column_width(34);
 
   auto& all = qualm::tools::verbs();
