@@ -1,6 +1,8 @@
 // Scene files -> Scene. Every field is checked; errors name file, JSON path and reason.
 #include "sim/scene.hpp"
 
+#include "install/paths.hpp"
+
 #include <algorithm>
 #include <cstdint>
 #include <cstdio>
@@ -252,10 +254,7 @@ SuiteName parse_suite_name(const std::string& name) {
   return out;
 }
 
-std::string default_scene_directory() {
-  const char* src = std::getenv("QUALM_SOURCE_DIR");
-  return src ? std::string(src) + "/scenes" : std::string("scenes");
-}
+std::string default_scene_directory() { return install::scene_dir(); }
 
 struct SceneLibrary::Impl {
   std::map<std::string, CatalogObject> catalog;

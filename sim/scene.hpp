@@ -132,7 +132,8 @@ class SceneLibrary {
   std::unique_ptr<Impl> impl_;
 };
 
-/// Where the scene files are: $QUALM_SOURCE_DIR/scenes if set, else ./scenes.
+/// Where the shipped scene files are: install::scene_dir() (install/paths.hpp says the
+/// order: $QUALM_DATA_DIR, $QUALM_SOURCE_DIR, an installed prefix, the source tree).
 std::string default_scene_directory();
 
 }  // namespace qualm::sim
