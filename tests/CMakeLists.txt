@@ -38,3 +38,43 @@ if(TARGET qualm::replay AND TARGET qualm::robot_service AND TARGET qualm::policy
              DEPS qualm::replay qualm::robot_service qualm::policy_service qualm::storage_service
                   qualm::uncertainty_service qualm::storage)
 endif()
+
+# The installed programs. Every DDS test has its own domain: 77 staged install, 78 the
+# package, 79 the deploy/ units, 80 the camera bridge.
+set(QUALM_INSTALLED_TARGETS qualm qualm-policy qualm-uncertainty qualm-robot qualm-storage
+                            qualm-dashboard qualm-camera-bridge)
+if(TARGET qualm-robot AND TARGET qualm-camera-bridge)
+  # `cmake --install` into a temporary prefix, moved, run with the source tree hidden.
+  add_test(NAME install.staged_prefix
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/install/staged_install_test.sh
+                   ${CMAKE_COMMAND} ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+                   ${PROJECT_VERSION} 77)
+  # cpack's .deb, unpacked with dpkg -x and run from there (skips without web/node_modules).
+  add_test(NAME install.debian_package
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/install/package_test.sh
+                   ${CMAKE_CPACK_COMMAND} ${PROJECT_SOURCE_DIR} ${PROJECT_BINARY_DIR}
+                   ${PROJECT_VERSION} 78)
+  set_tests_properties(install.staged_prefix install.debian_package PROPERTIES
+                       TIMEOUT 120 SKIP_RETURN_CODE 77)
+
+  # deploy/'s unit files run as written (paths rewritten to a staged install) on a
+  # shifted suite: a FailureAlert must arrive.
+  qualm_test(deploy_units_test SOURCES deploy_units_test.cpp DEPS qualm::dds)
+  target_include_directories(deploy_units_test PRIVATE ${PROJECT_SOURCE_DIR})
+  target_compile_definitions(deploy_units_test PRIVATE
+    QUALM_SOURCE_TREE="${PROJECT_SOURCE_DIR}" QUALM_BUILD_TREE="${PROJECT_BINARY_DIR}"
+    QUALM_CMAKE="${CMAKE_COMMAND}")
+  # It installs the build tree: the binaries must be current.
+  add_dependencies(deploy_units_test ${QUALM_INSTALLED_TARGETS})
+
+  find_package(OpenCV REQUIRED COMPONENTS core imgproc videoio)
+  qualm_test(camera_bridge_test SOURCES camera_bridge_test.cpp DEPS ${OpenCV_LIBS})
+  target_include_directories(camera_bridge_test PRIVATE ${PROJECT_SOURCE_DIR}
+                                                        ${OpenCV_INCLUDE_DIRS})
+  target_compile_definitions(camera_bridge_test PRIVATE
+    QUALM_SOURCE_TREE="${PROJECT_SOURCE_DIR}"
+    QUALM_POLICY_BINARY="$<TARGET_FILE:qualm-policy>"
+    QUALM_UNCERTAINTY_BINARY="$<TARGET_FILE:qualm-uncertainty>"
+    QUALM_CAMERA_BRIDGE_BINARY="$<TARGET_FILE:qualm-camera-bridge>")
+  add_dependencies(camera_bridge_test qualm-policy qualm-uncertainty qualm-camera-bridge)
+endif()

@@ -1,0 +1,239 @@
+// deploy/'s systemd units, run as systemd would run them on a robot computer: the
+// ExecStart command lines of qualm-policy@.service and qualm-uncertainty@.service are read
+// from the unit files, %i becomes the robot id, /usr/... points into a staged install of
+// this build (`cmake --install --prefix <tmp>/usr`, the package's layout) and /etc/qualm/...
+// to copies of deploy/'s config, with QUALM_DOMAIN set in the copied qualm.env (the
+// units' EnvironmentFile) to this test's private domain. A qualm-robot from the same
+// install then runs episodes of a shifted suite the deployed policy almost always fails
+// (spatial-obj: 3 % success in models/flow-kp3.md), and a FailureAlert must arrive. The
+// services must then stop cleanly on SIGINT, the units' KillSignal.
+#include "services/common/dds.hpp"
+#include "tests/child_process.hpp"
+
+#include <gtest/gtest.h>
+
+#include <filesystem>
+#include <fstream>
+#include <map>
+#include <set>
+#include <sstream>
+
+namespace qualm {
+namespace {
+
+namespace fs = std::filesystem;
+using namespace std::chrono_literals;
+using test::ChildProcess;
+
+constexpr int kDomain = 79;
+// The robot the units are instantiated for (qualm-policy@robot-1, as in docs/deploy.md).
+// deploy/robot-config.json decides its K, sigma and window; the uncertainty unit refuses
+// to start if flow-kp3's calibration has no threshold for them, which fails this test.
+constexpr const char* kRobot = "robot-1";
+// Two episodes whose failure the perturbation detector flags (checked once; the chain is
+// deterministic: lock-step robot, seeded perturbations, one model thread).
+constexpr const char* kSuite = "spatial-obj";
+constexpr const char* kFirstSeed = "3000000";
+constexpr const char* kEpisodes = "2";
+
+struct TempDir {
+  TempDir() {
+    std::string pattern = (fs::temp_directory_path() / "qualm-units-test.XXXXXX").string();
+    path = mkdtemp(pattern.data());
+  }
+  ~TempDir() { fs::remove_all(path); }
+  fs::path path;
+};
+
+std::string read_file(const fs::path& file) {
+  std::ifstream in(file);
+  std::stringstream text;
+  text << in.rdbuf();
+  return text.str();
+}
+
+// The [Service] section's ExecStart= words and EnvironmentFile= paths. Continuation lines
+// (a trailing backslash) are joined, as systemd does; the units use no quoting, and the
+// test refuses one rather than split it wrongly.
+struct Unit {
+  std::vector<std::string> exec_start;
+  std::vector<std::string> environment_files;  // without systemd's "-" (optional) prefix
+  std::string kill_signal;
+};
+
+Unit read_unit(const fs::path& file) {
+  std::istringstream in(read_file(file));
+  std::vector<std::string> lines;
+  std::string joined;
+  for (std::string line; std::getline(in, line);) {
+    if (!line.empty() && line.back() == '\\') {
+      joined += line.substr(0, line.size() - 1) + " ";
+      continue;
+    }
+    lines.push_back(joined + line);
+    joined.clear();
+  }
+  Unit unit;
+  std::string section;
+  for (const auto& line : lines) {
+    if (line.empty() || line[0] == '#') continue;
+    if (line[0] == '[') {
+      section = line;
+      continue;
+    }
+    if (section != "[Service]") continue;
+    const auto eq = line.find('=');
+    const std::string key = line.substr(0, eq), value = line.substr(eq + 1);
+    if (key == "ExecStart") {
+      EXPECT_EQ(value.find('"'), std::string::npos) << file << ": quoted ExecStart";
+      std::istringstream words(value);
+      for (std::string w; words >> w;) unit.exec_start.push_back(w);
+    } else if (key == "EnvironmentFile") {
+      unit.environment_files.push_back(value[0] == '-' ? value.substr(1) : value);
+    } else if (key == "KillSignal") {
+      unit.kill_signal = value;
+    }
+  }
+  return unit;
+}
+
+// A deployed path in the staged tree: /usr/... under `usr`, /etc/qualm/... under `etc`.
+struct Staging {
+  fs::path usr, etc;
+  std::string rewrite(std::string word, const std::string& robot) const {
+    for (auto at = word.find("%i"); at != std::string::npos; at = word.find("%i"))
+      word.replace(at, 2, robot);
+    if (word.rfind("/usr/", 0) == 0) return (usr / word.substr(5)).string();
+    if (word.rfind("/etc/qualm/", 0) == 0) return (etc / word.substr(11)).string();
+    return word;
+  }
+};
+
+// KEY=VALUE lines of an environment file (comments and blank lines skipped).
+std::vector<std::string> read_environment_file(const fs::path& file) {
+  std::vector<std::string> env;
+  std::istringstream in(read_file(file));
+  for (std::string line; std::getline(in, line);) {
+    if (line.empty() || line[0] == '#' || line.find('=') == std::string::npos) continue;
+    env.push_back(line);
+  }
+  return env;
+}
+
+TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
+  TempDir dir;
+  const fs::path src = QUALM_SOURCE_TREE;
+  Staging staging{dir.path / "usr", dir.path / "etc" / "qualm"};
+
+  // The package's /usr, from this build.
+  {
+    ChildProcess install({QUALM_CMAKE, "--install", QUALM_BUILD_TREE, "--prefix",
+                          staging.usr.string()},
+                         {test::environment_without({}), "/", (dir.path / "install.log").string()});
+    const auto code = install.wait(60s);
+    ASSERT_TRUE(code && *code == 0) << install.output();
+  }
+  // /etc/qualm: deploy/'s files, with this test's domain in qualm.env.
+  fs::create_directories(staging.etc);
+  fs::copy_file(src / "deploy" / "robot-config.json", staging.etc / "robot-config.json");
+  {
+    std::istringstream in(read_file(src / "deploy" / "qualm.env"));
+    std::ofstream out(staging.etc / "qualm.env");
+    bool domain_set = false;
+    for (std::string line; std::getline(in, line);) {
+      if (line.rfind("QUALM_DOMAIN=", 0) == 0) {
+        line = "QUALM_DOMAIN=" + std::to_string(kDomain);
+        domain_set = true;
+      }
+      out << line << "\n";
+    }
+    ASSERT_TRUE(domain_set) << "deploy/qualm.env sets no QUALM_DOMAIN";
+  }
+
+  // What systemd would start: the unit's command line and its environment file, from /.
+  const auto command_of = [&](const std::string& unit_name, std::vector<std::string>& env) {
+    const Unit unit = read_unit(src / "deploy" / unit_name);
+    EXPECT_EQ(unit.kill_signal, "SIGINT") << unit_name;
+    std::vector<std::string> args;
+    for (const auto& w : unit.exec_start) {
+      args.push_back(staging.rewrite(w, kRobot));
+      // Every path the unit names must be in the package (or in /etc/qualm).
+      if (w[0] == '/') {
+        EXPECT_TRUE(fs::exists(args.back())) << unit_name << ": " << w;
+      }
+    }
+    for (const auto& file : unit.environment_files) {
+      for (auto& kv : read_environment_file(staging.rewrite(file, kRobot))) env.push_back(kv);
+    }
+    return args;
+  };
+  std::vector<std::string> env =
+      test::environment_without({"QUALM_DOMAIN", "QUALM_SOURCE_DIR", "QUALM_DATA_DIR",
+                                 "QUALM_QOS_FILE", "QUALM_DISCOVERY_SERVER",
+                                 "ROS_DISCOVERY_SERVER"});
+  std::vector<std::string> policy_env = env, uncertainty_env = env;
+  const auto policy_args = command_of("qualm-policy@.service", policy_env);
+  const auto uncertainty_args = command_of("qualm-uncertainty@.service", uncertainty_env);
+  ASSERT_FALSE(policy_args.empty());
+  ASSERT_FALSE(uncertainty_args.empty());
+  EXPECT_EQ(policy_args[0], (staging.usr / "bin" / "qualm-policy").string());
+  EXPECT_EQ(uncertainty_args[0], (staging.usr / "bin" / "qualm-uncertainty").string());
+  if (HasFailure()) return;
+
+  dds::ParticipantOptions observer_options;
+  observer_options.domain_id = kDomain;
+  observer_options.name = "units-test-observer";
+  dds::Participant observer(observer_options);
+  auto alerts = observer.make_reader<topics::FailureAlert>();
+  auto events = observer.make_reader<topics::EpisodeEvent>();
+
+  ChildProcess uncertainty(uncertainty_args,
+                           {uncertainty_env, "/", (dir.path / "uncertainty.log").string()});
+  ChildProcess policy(policy_args, {policy_env, "/", (dir.path / "policy.log").string()});
+  ChildProcess robot({(staging.usr / "bin" / "qualm-robot").string(), "--robot-id", kRobot,
+                      "--suites", kSuite, "--episodes", kEpisodes, "--first-seed", kFirstSeed,
+                      "--log-level", "warn"},
+                     {policy_env, "/", (dir.path / "robot.log").string()});
+  const auto logs = [&] {
+    return "\n--- uncertainty:\n" + uncertainty.output() + "\n--- policy:\n" + policy.output() +
+           "\n--- robot:\n" + robot.output();
+  };
+  const auto robot_code = robot.wait(75s);
+  ASSERT_TRUE(robot_code.has_value()) << "the robot did not finish in 75 s" << logs();
+  ASSERT_EQ(*robot_code, 0) << logs();
+  ASSERT_TRUE(uncertainty.running()) << "the uncertainty unit exited" << logs();
+
+  std::set<std::string> failed, episodes;
+  std::vector<topics::FailureAlert> received;
+  const auto deadline = std::chrono::steady_clock::now() + 5s;
+  while (std::chrono::steady_clock::now() < deadline && (received.empty() || failed.empty())) {
+    for (auto& a : alerts.take()) received.push_back(a);
+    for (const auto& e : events.take()) {
+      if (e.phase() != topics::EPISODE_END) continue;
+      episodes.insert(e.episode_id());
+      if (e.outcome() == topics::OUTCOME_FAILURE) failed.insert(e.episode_id());
+    }
+    std::this_thread::sleep_for(20ms);
+  }
+  EXPECT_FALSE(failed.empty()) << "no episode of " << kSuite << " failed" << logs();
+  ASSERT_FALSE(received.empty()) << "no FailureAlert from the units" << logs();
+  bool perturbation = false;
+  for (const auto& a : received) {
+    EXPECT_EQ(a.robot_id(), kRobot);
+    EXPECT_TRUE(a.method() == "perturbation" || a.method() == "sampling") << a.method();
+    EXPECT_GT(a.score(), a.threshold());
+    EXPECT_DOUBLE_EQ(a.alpha(), 0.1);  // the unit's --alpha
+    perturbation = perturbation || a.method() == "perturbation";
+    std::printf("alert: %s %s step %u: %s U=%.5f > %.5f\n", a.robot_id().c_str(),
+                a.episode_id().c_str(), a.step(), a.method().c_str(), a.score(), a.threshold());
+  }
+
+  // The deployed detector, not only the sampling baseline the calibration also covers.
+  EXPECT_TRUE(perturbation) << "no perturbation alert";
+
+  EXPECT_EQ(policy.stop(SIGINT, 15s), 0) << logs();
+  EXPECT_EQ(uncertainty.stop(SIGINT, 15s), 0) << logs();
+}
+
+}  // namespace
+}  // namespace qualm
