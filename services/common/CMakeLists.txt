@@ -2,6 +2,5 @@
 # QoS from services/qos/qualm.xml by profile name, typed readers and writers, a
 # WaitSet-driven dispatcher with clean SIGINT/SIGTERM shutdown).
 qualm_library(dds SOURCES dds.cpp dispatcher.cpp topics.cpp json_file.cpp
-              DEPS qualm::topics spdlog::spdlog nlohmann_json::nlohmann_json Threads::Threads)
-target_compile_definitions(qualm_dds PRIVATE
-  QUALM_SOURCE_QOS_FILE="${PROJECT_SOURCE_DIR}/services/qos/qualm.xml")
+              DEPS qualm::topics qualm::install spdlog::spdlog nlohmann_json::nlohmann_json
+                   Threads::Threads)
