@@ -8,13 +8,20 @@ qualm_library(model SOURCES ${QUALM_MODEL_SOURCES}
 # they can be compiled for the host's SIMD width without clashing (ODR) with the Eigen
 # code of other Qualm libraries linked into the same binary. Public headers expose no
 # Eigen types.
-option(QUALM_MODEL_NATIVE "Compile qualm::model for the build machine's CPU (-march=native)" ON)
-if(QUALM_MODEL_NATIVE)
-  target_compile_options(qualm_model PRIVATE -march=native)
+# QUALM_MODEL_ARCH is the -march it gets: "native" (the default: fastest on the build
+# machine, and its float results follow that CPU's instruction set), an x86-64 level
+# ("x86-64-v2", "x86-64-v3" = AVX2 + FMA, "x86-64-v4" = AVX-512) for a binary that runs
+# on every CPU of that level (scripts/test-isa builds one per level), or "" for the
+# compiler's default. The build records it (model::build_isa) with every result.
+set(QUALM_MODEL_ARCH "native" CACHE STRING
+    "-march for qualm::model: native, x86-64-v2, x86-64-v3, x86-64-v4, or empty")
+if(QUALM_MODEL_ARCH)
+  target_compile_options(qualm_model PRIVATE -march=${QUALM_MODEL_ARCH})
   # GCC 12 reports false "may be used uninitialized" inside its own avx512fintrin.h
   # when Eigen uses AVX-512 intrinsics; the warning is not about Qualm code.
   target_compile_options(qualm_model PRIVATE -Wno-maybe-uninitialized)
 endif()
+target_compile_definitions(qualm_model PRIVATE QUALM_MODEL_ARCH="${QUALM_MODEL_ARCH}")
 
 # Eigen's GEMM and the attention loops are threaded with OpenMP; results are bit-for-bit
 # deterministic for a given seed and thread count (no reductions across threads).
