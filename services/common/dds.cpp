@@ -1,5 +1,7 @@
 #include "services/common/dds.hpp"
 
+#include "install/paths.hpp"
+
 #include <fastdds/rtps/attributes/ServerAttributes.h>
 #include <fastdds/rtps/transport/UDPv4TransportDescriptor.h>
 #include <spdlog/spdlog.h>
@@ -88,11 +90,7 @@ int resolve_domain_id(std::optional<int> flag) {
   return id;
 }
 
-std::string resolve_qos_file(const std::string& flag) {
-  if (!flag.empty()) return flag;
-  if (const char* env = std::getenv("QUALM_QOS_FILE"); env && *env) return env;
-  return QUALM_SOURCE_QOS_FILE;
-}
+std::string resolve_qos_file(const std::string& flag) { return install::qos_file(flag); }
 
 Participant::Participant(const ParticipantOptions& options)
     : domain_id_(options.domain_id), qos_file_(resolve_qos_file(options.qos_file)) {

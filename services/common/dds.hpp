@@ -30,8 +30,9 @@ namespace qualm::dds {
 /// Throws std::runtime_error if the value is not an integer in [0, 232].
 int resolve_domain_id(std::optional<int> flag = std::nullopt);
 
-/// The QoS profile file: `flag` if non-empty, else $QUALM_QOS_FILE, else the
-/// services/qos/qualm.xml of the source tree this was built from.
+/// The QoS profile file: `flag` if non-empty, else $QUALM_QOS_FILE, else the shipped one
+/// (install::qos_file: an installed prefix's share/qualm/qos/qualm.xml, or the source
+/// tree's services/qos/qualm.xml).
 std::string resolve_qos_file(const std::string& flag = "");
 
 /// The Fast DDS discovery servers to use as a client: `flag` if non-empty, else

@@ -4,6 +4,7 @@
 // Header-only, like CLI11 itself, so qualm::dds does not link CLI11 for the services' mains.
 #pragma once
 
+#include "install/paths.hpp"
 #include "services/common/dds.hpp"
 
 #include <spdlog/spdlog.h>
@@ -28,7 +29,8 @@ struct ServiceFlags {
                    "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
                    "(default: $QUALM_DISCOVERY_SERVER)");
     app.add_option("--qos-file", qos_file,
-                   "QoS profile XML (default: $QUALM_QOS_FILE, else services/qos/qualm.xml)");
+                   "QoS profile XML (default: " + install::qos_file() +
+                       ": $QUALM_QOS_FILE if set, else the shipped file)");
     app.add_option("--log-level", log_level, "log verbosity")
         ->capture_default_str()
         ->check(CLI::IsMember({"trace", "debug", "info", "warn", "error"}));
