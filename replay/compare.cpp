@@ -9,6 +9,7 @@
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
+#include <set>
 
 namespace qualm::replay {
 namespace {
@@ -126,6 +127,74 @@ ActionDeviation action_deviation(const RecordedEpisode& recorded,
   return d;
 }
 
+std::string simd_of(const std::string& build_isa) {
+  const auto space = build_isa.rfind(' ');
+  return space == std::string::npos ? build_isa : build_isa.substr(space + 1);
+}
+
+namespace {
+
+// Whether the recorded and the replaying build compute the same floats, and how far the
+// episode scores moved (see kCrossIsaScoreTolerance).
+nlohmann::json reproduction_json(const ReportHeader& header,
+                                 const std::vector<EpisodeComparison>& episodes) {
+  std::set<std::string> recorded_isas, recorded_cpus;
+  std::set<int> recorded_threads;
+  double max_abs = 0, max_rel = 0;
+  bool comparable = header.baseline.model_id == header.candidate.model_id &&
+                    header.baseline.K == header.candidate.K &&
+                    std::abs(header.baseline.sigma - header.candidate.sigma) < 1e-6;
+  for (const auto& e : episodes) {
+    recorded_isas.insert(e.recorded->build_isa);
+    recorded_cpus.insert(e.recorded->cpu_model);
+    recorded_threads.insert(e.recorded->model_threads);
+    comparable = comparable && e.recorded->model_id == e.candidate.model_id &&
+                 e.recorded->K == e.candidate.K;
+    for (int m : {kPerturbation, kSampling}) {
+      const double a = e.baseline.score[m], b = e.candidate.score[m];
+      if (!std::isfinite(a) || !std::isfinite(b)) continue;
+      const double diff = std::abs(a - b);
+      max_abs = std::max(max_abs, diff);
+      if (std::max(std::abs(a), std::abs(b)) > 0) {
+        max_rel = std::max(max_rel, diff / std::max(std::abs(a), std::abs(b)));
+      }
+    }
+  }
+  const bool known = !recorded_isas.count("");
+  const bool same_build = known && recorded_isas.size() == 1 && recorded_threads.size() == 1 &&
+                          simd_of(*recorded_isas.begin()) == simd_of(header.replay_build.isa) &&
+                          *recorded_threads.begin() == header.replay_build.threads;
+  std::string verdict;
+  if (!comparable) {
+    verdict = "not comparable (other model or settings)";
+  } else if (max_abs == 0) {
+    verdict = "exact";
+  } else if (!same_build && max_rel <= kCrossIsaScoreTolerance) {
+    verdict = "within tolerance";
+  } else {
+    verdict = "beyond tolerance";
+  }
+  auto list = [](const auto& set) {
+    nlohmann::json j = nlohmann::json::array();
+    for (const auto& v : set) j.push_back(v);
+    return j;
+  };
+  return {{"recorded", {{"build_isa", list(recorded_isas)},
+                        {"cpu_model", list(recorded_cpus)},
+                        {"model_threads", list(recorded_threads)}}},
+          {"replay", {{"build_isa", header.replay_build.isa},
+                      {"cpu_model", header.replay_build.cpu},
+                      {"model_threads", header.replay_build.threads}}},
+          {"same_build", same_build},
+          {"build_known", known},
+          {"max_score_difference", max_abs},
+          {"max_relative_score_difference", max_rel},
+          {"tolerance", same_build ? 0.0 : kCrossIsaScoreTolerance},
+          {"verdict", verdict}};
+}
+
+}  // namespace
+
 nlohmann::json report_json(const ReportHeader& header,
                            const std::vector<EpisodeComparison>& episodes) {
   nlohmann::json list = nlohmann::json::array();
@@ -211,12 +280,15 @@ nlohmann::json report_json(const ReportHeader& header,
                              {{"mean", number(dev_steps ? dev_sum / dev_steps : std::nan(""))},
                               {"max", number(dev_steps ? dev_max : std::nan(""))}}}};
   if (header.mode == "resim") summary["outcomes_changed"] = outcome_changed;
-  return {{"source", {{"database", header.database}, {"episodes", n}, {"filter", header.filter}}},
-          {"mode", header.mode},
-          {"baseline", side_json(header.baseline)},
-          {"candidate", side_json(header.candidate)},
-          {"summary", summary},
-          {"episodes", list}};
+  nlohmann::json report = {
+      {"source", {{"database", header.database}, {"episodes", n}, {"filter", header.filter}}},
+      {"mode", header.mode},
+      {"baseline", side_json(header.baseline)},
+      {"candidate", side_json(header.candidate)},
+      {"summary", summary},
+      {"episodes", list}};
+  if (header.mode == "offline") report["reproduction"] = reproduction_json(header, episodes);
+  return report;
 }
 
 std::string report_table(const nlohmann::json& r) {
@@ -282,6 +354,21 @@ std::string report_table(const nlohmann::json& r) {
     out += fmt(s["outcomes_changed"]);
   }
   out += "\n";
+  if (r.contains("reproduction")) {
+    const auto& p = r["reproduction"];
+    std::snprintf(line, sizeof line,
+                  "reproduction: %s (largest score difference %.3g, relative %.3g; %s)\n",
+                  p["verdict"].get<std::string>().c_str(),
+                  p["max_score_difference"].get<double>(),
+                  p["max_relative_score_difference"].get<double>(),
+                  p["same_build"].get<bool>()
+                      ? "same instruction set and threads: must be exact"
+                      : ("recorded on " + p["recorded"]["build_isa"].dump() + ", replayed on " +
+                         p["replay"]["build_isa"].get<std::string>() + ": tolerance " +
+                         fmt(p["tolerance"], "%g"))
+                            .c_str());
+    out += line;
+  }
   return out;
 }
 

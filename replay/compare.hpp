@@ -83,15 +83,37 @@ struct Side {
   double sigma = 0;
 };
 
+/// The build a replay ran on, to tell an exact reproduction from a near one.
+struct BuildInfo {
+  std::string isa, cpu;  // model::build_isa(), model::cpu_model()
+  int threads = 0;       // model threads
+};
+
 struct ReportHeader {
   std::string database;  // file name shown on the page
   nlohmann::json filter = nlohmann::json::object();
   std::string mode;  // "open-loop" | "offline" | "resim"
   Side baseline, candidate;
+  BuildInfo replay_build;  // offline and re-simulation: this process's; open loop: empty
 };
 
+/// Largest relative difference of an episode score (Eq. 7) that still counts as the
+/// same result when a recording is re-scored on another instruction set with the same
+/// model and settings: float32 kernels that round differently (another SIMD width, FMA
+/// or not) move the chunks by ~1e-6 relative, and the chunk variance by at most a few
+/// 1e-5 of itself; 1e-3 leaves a margin of ten or more over what was measured
+/// (docs/replay.md, "Across instruction sets"). On the same instruction set and thread
+/// count the scores must be equal, with no tolerance.
+constexpr double kCrossIsaScoreTolerance = 1e-3;
+
+/// The instruction-set part of a build_isa string ("native avx512f+fma" -> "avx512f+fma").
+std::string simd_of(const std::string& build_isa);
+
 /// The report as replay_reports.report (docs/api.md) plus per-episode deviations,
-/// sampling scores, alert changes and (re-simulation) outcomes.
+/// sampling scores, alert changes, (re-simulation) outcomes and, offline, a
+/// "reproduction" object: the recorded and replaying builds, whether they are the same,
+/// the largest score difference and the verdict ("exact", "within tolerance",
+/// "beyond tolerance"; "not comparable" when model or settings differ).
 nlohmann::json report_json(const ReportHeader& header,
                            const std::vector<EpisodeComparison>& episodes);
 /// A text table of `report_json(...)` for stdout: one row per episode and a summary.

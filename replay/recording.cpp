@@ -117,8 +117,9 @@ Result<RecordedEpisode> load_episode(storage::EpisodeReader& reader, const stora
     auto& db = reader.database();
     // The recorded settings: the chunks say what the policy ran with.
     auto settings = db.prepare(
-        "SELECT head, samples, sigma, model_id FROM chunks WHERE episode_id = ?1 ORDER BY step "
-        "LIMIT 1");
+        "SELECT head, samples, sigma, model_id, coalesce(build_isa, ''), "
+        "coalesce(cpu_model, ''), coalesce(model_threads, 0) FROM chunks WHERE episode_id = ?1 "
+        "ORDER BY step LIMIT 1");
     settings.bind(1, id);
     ep.model_id = ep.row.model_id;
     if (settings.step()) {
@@ -126,6 +127,9 @@ Result<RecordedEpisode> load_episode(storage::EpisodeReader& reader, const stora
       ep.K = int(settings.int64(1));
       ep.sigma = settings.real(2);
       if (!settings.text(3).empty()) ep.model_id = settings.text(3);
+      ep.build_isa = settings.text(4);
+      ep.cpu_model = settings.text(5);
+      ep.model_threads = int(settings.int64(6));
     }
     std::map<int, storage::StepRow> scores;
     for (auto& s : detail.value().steps) {

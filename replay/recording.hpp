@@ -52,6 +52,9 @@ struct RecordedEpisode {
   int K = 0;
   double sigma = 0;
   bool sampling = false;  // the recording has sampled chunks (the flow head's baseline)
+  // The recording policy's build (model/build_info.hpp); "" / 0 when not recorded.
+  std::string build_isa, cpu_model;
+  int model_threads = 0;
   std::vector<RecordedQuery> queries;  // in step order, one per stored observation
   // Per method (0 perturbation, 1 sampling): the recorded alert and threshold.
   std::array<bool, 2> alerted{};

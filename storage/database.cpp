@@ -3,12 +3,19 @@
 #include <sqlite3.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <limits>
 #include <stdexcept>
 
 namespace qualm::storage {
+
+std::string default_database_path() {
+  const char* env = std::getenv("QUALM_DB");
+  return env && *env ? env : "data/qualm.db";
+}
+
 namespace {
 
 // Schema migrations, in order: migrations[i] takes user_version i to i + 1.
@@ -129,6 +136,19 @@ INSERT INTO ingest_counters SELECT 'missing_chunks', coalesce(sum(missing_chunks
   WHERE true ON CONFLICT(name) DO UPDATE SET value = excluded.value;
 INSERT INTO ingest_counters SELECT 'missing_observations', coalesce(sum(missing_observations), 0)
   FROM episodes WHERE true ON CONFLICT(name) DO UPDATE SET value = excluded.value;
+)sql",
+    // 2 -> 3: the policy's build with every chunk (model/build_info.hpp): floats are
+    // bit-identical only for the same instruction set and thread count, so a replay must
+    // know what it is comparing against. Older rows keep NULL (unknown).
+    R"sql(
+ALTER TABLE models ADD COLUMN build_isa TEXT;
+ALTER TABLE models ADD COLUMN cpu_model TEXT;
+ALTER TABLE chunks ADD COLUMN build_isa TEXT;
+ALTER TABLE chunks ADD COLUMN cpu_model TEXT;
+ALTER TABLE chunks ADD COLUMN model_threads INTEGER;
+ALTER TABLE episodes ADD COLUMN build_isa TEXT;
+ALTER TABLE episodes ADD COLUMN cpu_model TEXT;
+ALTER TABLE episodes ADD COLUMN model_threads INTEGER;
 )sql",
 };
 static_assert(std::size(kMigrations) == kSchemaVersion);

@@ -22,7 +22,13 @@ struct sqlite3_stmt;
 
 namespace qualm::storage {
 
-inline constexpr int kSchemaVersion = 2;
+inline constexpr int kSchemaVersion = 3;
+
+/// The episode database every Qualm program uses unless told otherwise: $QUALM_DB, else
+/// data/qualm.db (relative to the working directory). One definition, so `qualm demo`,
+/// qualm-storage, `qualm query`, `qualm replay`, `qualm eval --db` and qualm-dashboard
+/// meet in the same file.
+std::string default_database_path();
 
 enum class OpenMode { kReadWrite, kReadOnly };
 

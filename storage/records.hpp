@@ -51,6 +51,8 @@ struct ChunkRecord {
   double sigma = 0, inference_ms = 0;
   std::vector<float> nominal, perturbed, sampled;  // [H,d], [K,H,d], [K,H,d] or empty
   std::uint64_t stamp_ns = 0;
+  std::string build_isa, cpu_model;  // the policy's build (model/build_info.hpp); "" unknown
+  int model_threads = 0;
 };
 
 struct FrameRecord {

@@ -15,7 +15,9 @@ struct EpisodeWriter::Statements {
       : robot(
             db.prepare("INSERT INTO robots VALUES (?1, ?2, ?2) ON CONFLICT(robot_id) DO UPDATE SET "
                        "last_seen_ns = max(last_seen_ns, excluded.last_seen_ns)")),
-        model(db.prepare("INSERT OR IGNORE INTO models VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)")),
+        model(db.prepare(
+            "INSERT OR IGNORE INTO models (model_id, head, horizon, action_dim, samples, sigma, "
+            "first_seen_ns, build_isa, cpu_model) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)")),
         start(db.prepare(
             "INSERT INTO episodes (episode_id, robot_id, suite, shift, task, seed, instruction, "
             "max_steps, model_id, started_ns) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10) "
@@ -35,8 +37,10 @@ struct EpisodeWriter::Statements {
             "INSERT OR IGNORE INTO steps VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, "
             "?12, ?13, ?14, ?15)")),
         chunk(db.prepare(
-            "INSERT OR IGNORE INTO chunks VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, "
-            "?12)")),
+            "INSERT OR IGNORE INTO chunks (episode_id, step, model_id, head, horizon, action_dim, "
+            "samples, sigma, inference_ms, nominal, perturbed, sampled, build_isa, cpu_model, "
+            "model_threads) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, "
+            "?15)")),
         observation(db.prepare("INSERT OR IGNORE INTO observations VALUES (?1, ?2, ?3, ?4)")),
         frame(db.prepare("INSERT OR IGNORE INTO frames VALUES (?1, ?2, ?3, ?4, ?5, ?6)")),
         alert(db.prepare("INSERT OR IGNORE INTO alerts VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)")),
@@ -64,7 +68,13 @@ struct EpisodeWriter::Statements {
             "    WHERE c.episode_id = ?1 AND c.step = s.step)), "
             "missing_observations = (SELECT count(*) FROM steps s WHERE s.episode_id = ?1 "
             "  AND NOT EXISTS (SELECT 1 FROM observations o "
-            "    WHERE o.episode_id = ?1 AND o.step = s.step)) "
+            "    WHERE o.episode_id = ?1 AND o.step = s.step)), "
+            "build_isa = coalesce(build_isa, (SELECT build_isa FROM chunks "
+            "  WHERE episode_id = ?1 AND build_isa <> '' LIMIT 1)), "
+            "cpu_model = coalesce(cpu_model, (SELECT cpu_model FROM chunks "
+            "  WHERE episode_id = ?1 AND build_isa <> '' LIMIT 1)), "
+            "model_threads = coalesce(model_threads, (SELECT model_threads FROM chunks "
+            "  WHERE episode_id = ?1 AND build_isa <> '' LIMIT 1)) "
             "WHERE episode_id = ?1")),
         missing(db.prepare("SELECT missing_chunks, missing_observations FROM episodes "
                            "WHERE episode_id = ?1")) {}
@@ -224,6 +234,7 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
       } else if (const auto* r = std::get_if<ChunkRecord>(&record)) {
         s.model.bind(1, r->model_id).bind(2, r->head).bind(3, r->horizon).bind(4, r->action_dim);
         s.model.bind(5, r->samples).bind(6, r->sigma).bind(7, r->stamp_ns);
+        s.model.bind(8, r->build_isa).bind(9, r->cpu_model);
         s.model.run();
         s.chunk.bind(1, r->episode_id).bind(2, r->step).bind(3, r->model_id).bind(4, r->head);
         s.chunk.bind(5, r->horizon).bind(6, r->action_dim).bind(7, r->samples).bind(8, r->sigma);
@@ -231,6 +242,7 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
         bind_floats(s.chunk, 10, r->nominal);
         bind_floats(s.chunk, 11, r->perturbed);
         bind_floats(s.chunk, 12, r->sampled);
+        s.chunk.bind(13, r->build_isa).bind(14, r->cpu_model).bind(15, r->model_threads);
         fresh = changed(s.chunk);
         if (fresh) touched.insert(r->episode_id);
       } else if (const auto* r = std::get_if<ObservationRecord>(&record)) {

@@ -7,6 +7,8 @@
 // robot, policy, uncertainty and storage services (domain 75) and re-scores offline; one
 // replays the shared recording open loop to policy and uncertainty services (domain 76).
 // Both must reproduce the stored scores exactly.
+#include "model/build_info.hpp"
+#include "model/layers.hpp"
 #include "replay/compare.hpp"
 #include "replay/dds_replay.hpp"
 #include "replay/recording.hpp"
@@ -101,7 +103,8 @@ void record_episode(storage::EpisodeWriter& writer, const model::Weights& weight
     p.perturbed(r.perturbed);
     p.sampled(r.sampled);
     writer.put(storage::ChunkRecord{episode_id, robot, step, "tiny", "flow", r.H, r.d, r.K, kSigma,
-                                    1.0, r.nominal, r.perturbed, r.sampled, 3});
+                                    1.0, r.nominal, r.perturbed, r.sampled, 3,
+                                    model::build_isa(), model::cpu_model(), model::threads()});
     const auto t = tracker.on_policy_output(p);
     ASSERT_TRUE(t.uncertainty);
     const auto& u = *t.uncertainty;
@@ -194,6 +197,41 @@ void expect_reproduced(const replay::RecordedEpisode& rec, const replay::Candida
   EXPECT_EQ(c.early[1], rec.row.early_sampling);
   EXPECT_EQ(c.alerted[0], rec.alerted[0]);
   EXPECT_EQ(c.first_alert_step[0], rec.first_alert_step[0]);
+}
+
+// The report's "reproduction" verdict: exact on the same build, within a stated
+// tolerance across instruction sets, and no claim when model or settings differ.
+TEST(ReplayReproduction, SameBuildMustBeExactOtherInstructionSetsWithinTolerance) {
+  replay::RecordedEpisode rec;
+  rec.model_id = "m";
+  rec.K = 5;
+  rec.sigma = 0.25;
+  rec.build_isa = "native avx512f+fma";
+  rec.cpu_model = "recording CPU";
+  rec.model_threads = 1;
+  rec.row.outcome = "failure";
+  auto verdict = [&](double relative_change, const std::string& replay_isa, int K = 5) {
+    replay::EpisodeComparison c;
+    c.recorded = &rec;
+    c.baseline.score = {0.02, 0.03};
+    c.candidate.model_id = "m";
+    c.candidate.K = K;
+    c.candidate.sigma = 0.25;
+    c.candidate.score = {0.02 * (1 + relative_change), 0.03};
+    replay::ReportHeader header;
+    header.mode = "offline";
+    header.baseline = {"recorded", "m", "flow", 5, 0.25};
+    header.candidate = {"offline", "m", "flow", K, 0.25};
+    header.replay_build = {replay_isa, "replay CPU", 1};
+    const auto report = replay::report_json(header, {c});
+    return report.at("reproduction").at("verdict").get<std::string>();
+  };
+  EXPECT_EQ(verdict(0, "x86-64-v3 avx2+fma"), "exact");
+  EXPECT_EQ(verdict(1e-5, "x86-64-v3 avx2+fma"), "within tolerance");
+  EXPECT_EQ(verdict(1e-2, "x86-64-v3 avx2+fma"), "beyond tolerance");
+  // The same SIMD (another -march spelling of it) and threads: any difference is a bug.
+  EXPECT_EQ(verdict(1e-5, "x86-64-v4 avx512f+fma"), "beyond tolerance");
+  EXPECT_EQ(verdict(1e-5, "x86-64-v3 avx2+fma", 2), "not comparable (other model or settings)");
 }
 
 TEST_F(ReplayTest, LoadsTheRecordingWithFramesAndSettings) {

@@ -8,6 +8,7 @@
 #include <gtest/gtest.h>
 #include <sqlite3.h>
 
+#include <algorithm>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
@@ -74,6 +75,9 @@ std::vector<Record> episode_records(const std::string& robot, const std::string&
     c.sigma = 0.25;
     c.nominal.assign(56, float(q));
     c.perturbed.assign(112, 0.5f);
+    c.build_isa = "x86-64-v3 avx2+fma";
+    c.cpu_model = "Test CPU";
+    c.model_threads = 2;
     out.push_back(c);
     ObservationRecord o;
     o.episode_id = id;
@@ -124,6 +128,30 @@ TEST_F(StorageTest, RedeliveryChangesNothing) {
   EXPECT_EQ(stats->chunks, 10);
   EXPECT_EQ(stats->frames, 10);
   EXPECT_EQ(stats->alerts, 1);
+}
+
+TEST_F(StorageTest, EpisodesAndModelsCarryThePolicysBuild) {
+  // What a replay needs to know whether the stored floats can be reproduced exactly.
+  std::mt19937_64 rng(9);
+  auto records = episode_records("r1", "e1", 3, "success", 1000, rng);
+  // The first chunk may overtake the episode's start: the build still reaches the episode.
+  std::rotate(records.begin(), records.begin() + 2, records.begin() + 3);
+  auto w = EpisodeWriter::open(path_);
+  ASSERT_TRUE(w.ok());
+  for (const auto& r : records) w.value()->put(r);
+  ASSERT_TRUE(w.value()->flush().ok());
+  auto db = Database::open(path_, OpenMode::kReadOnly);
+  ASSERT_TRUE(db.ok());
+  auto e = db.value()->prepare(
+      "SELECT build_isa, cpu_model, model_threads FROM episodes WHERE episode_id = 'e1'");
+  ASSERT_TRUE(e.step());
+  EXPECT_EQ(e.text(0), "x86-64-v3 avx2+fma");
+  EXPECT_EQ(e.text(1), "Test CPU");
+  EXPECT_EQ(e.int64(2), 2);
+  auto m = db.value()->prepare("SELECT build_isa, cpu_model FROM models WHERE model_id = 'm1'");
+  ASSERT_TRUE(m.step());
+  EXPECT_EQ(m.text(0), "x86-64-v3 avx2+fma");
+  EXPECT_EQ(m.text(1), "Test CPU");
 }
 
 TEST_F(StorageTest, SummaryEqualsUqOnStoredSteps) {

@@ -1,9 +1,10 @@
 #include "services/policy/policy_service.hpp"
 
-#include <spdlog/spdlog.h>
-#include "services/common/json_file.hpp"
+#include "model/build_info.hpp"
+#include "model/layers.hpp"
+#include "services/common/robot_config.hpp"
 
-#include <nlohmann/json.hpp>
+#include <spdlog/spdlog.h>
 
 #include <chrono>
 #include <fstream>
@@ -13,38 +14,25 @@ namespace qualm::policy {
 
 namespace {
 
-void apply(const nlohmann::json& j, RobotPolicyConfig& c, const std::string& path,
-           const std::string& where) {
-  if (!j.is_object()) throw std::runtime_error(path + ": " + where + ": must be an object");
-  try {
-    if (j.contains("head")) c.query.head = model::parse_head(j.at("head").get<std::string>());
-    if (j.contains("K")) c.query.K = j.at("K").get<int>();
-    if (j.contains("sigma")) c.query.sigma = j.at("sigma").get<float>();
-    if (j.contains("site_begin")) c.query.site_begin = j.at("site_begin").get<int>();
-    if (j.contains("site_end")) c.query.site_end = j.at("site_end").get<int>();
-    if (j.contains("sampling")) c.query.sampling = j.at("sampling").get<bool>();
-    if (j.contains("start_noise")) c.query.start_noise_scale = j.at("start_noise").get<float>();
-  } catch (const std::exception& e) {
-    throw std::runtime_error(path + ": " + where + ": " + e.what());
-  }
-  if (c.query.K < 1) throw std::runtime_error(path + ": " + where + ".K: must be >= 1");
-  if (c.query.sigma < 0) throw std::runtime_error(path + ": " + where + ".sigma: must be >= 0");
-  if (c.query.start_noise_scale < 0)
-    throw std::runtime_error(path + ": " + where + ".start_noise: must be >= 0");
+void apply(const dds::RobotSettings& s, RobotPolicyConfig& c) {
+  if (s.head) c.query.head = model::parse_head(*s.head);
+  if (s.samples) c.query.K = *s.samples;
+  if (s.sigma) c.query.sigma = *s.sigma;
+  if (s.site_begin) c.query.site_begin = *s.site_begin;
+  if (s.site_end) c.query.site_end = *s.site_end;
+  if (s.sampling) c.query.sampling = *s.sampling;
+  if (s.start_noise) c.query.start_noise_scale = *s.start_noise;
 }
 
 }  // namespace
 
 void load_robot_config(const std::string& path, PolicyConfig& config) {
-  const nlohmann::json j = dds::read_json_file(path);
-  if (j.contains("defaults")) apply(j.at("defaults"), config.defaults, path, "defaults");
-  if (j.contains("robots")) {
-    if (!j.at("robots").is_object()) throw std::runtime_error(path + ": robots: must be an object");
-    for (const auto& [robot, value] : j.at("robots").items()) {
-      RobotPolicyConfig c = config.defaults;
-      apply(value, c, path, "robots." + robot);
-      config.per_robot[robot] = c;
-    }
+  const dds::RobotConfigFile file = dds::read_robot_config(path);
+  apply(file.defaults, config.defaults);
+  for (const auto& [robot, settings] : file.robots) {
+    RobotPolicyConfig c = config.defaults;
+    apply(settings, c);
+    config.per_robot[robot] = c;
   }
 }
 
@@ -52,6 +40,8 @@ PolicyService::PolicyService(dds::Participant& participant, const model::Weights
                              PolicyConfig config)
     : weights_(weights),
       config_(std::move(config)),
+      build_isa_(model::build_isa()),
+      cpu_model_(model::cpu_model()),
       events_(participant.make_reader<topics::EpisodeEvent>()),
       observations_(participant.make_reader<topics::Observation>()),
       outputs_(participant.make_writer<topics::PolicyOutput>()) {
@@ -158,6 +148,9 @@ void PolicyService::on_observation(const topics::Observation& o) {
   out.perturbed(result_.perturbed);
   out.sampled(result_.sampled);
   out.inference_ms(ms);
+  out.build_isa(build_isa_);
+  out.cpu_model(cpu_model_);
+  out.model_threads(std::uint16_t(model::threads()));
   if (!outputs_.write(out)) spdlog::warn("policy: DDS refused a PolicyOutput for {}", o.robot_id());
   ++answered_;
 }

@@ -31,10 +31,10 @@ struct PolicyConfig {
   std::set<std::string> robots;                        // serve only these (empty: every robot)
 };
 
-/// Reads a per-robot config file: {"defaults": {...}, "robots": {"robot-1": {...}}} where
-/// each object may set "head", "K", "sigma", "site_begin", "site_end", "sampling",
-/// "start_noise" (QueryConfig::start_noise_scale).
-/// Throws std::runtime_error naming the file, field and reason.
+/// Applies a per-robot config file (services/common/robot_config.hpp) on top of `config`:
+/// its defaults over config.defaults, each robot's entry over those. "window" is the
+/// uncertainty service's and ignored here. Throws std::runtime_error naming the file,
+/// field and reason.
 void load_robot_config(const std::string& path, PolicyConfig& config);
 
 class PolicyService {
@@ -56,6 +56,7 @@ class PolicyService {
 
   const model::Weights& weights_;
   PolicyConfig config_;
+  std::string build_isa_, cpu_model_;  // sent with every output (model/build_info.hpp)
   dds::Reader<topics::EpisodeEvent> events_;
   dds::Reader<topics::Observation> observations_;
   dds::Writer<topics::PolicyOutput> outputs_;

@@ -1,6 +1,8 @@
 // qualm-storage: records every Qualm topic of a domain into the SQLite episode database.
 #include "services/storage/storage_service.hpp"
+#include "storage/database.hpp"
 
+#include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -16,8 +18,9 @@ int main(int argc, char** argv) {
   CLI::App app{
       "qualm-storage: subscribes every Qualm topic and writes the SQLite episode database\n"
       "(episodes, steps with u_t/U_t per method, chunks, alerts, frames as PNG)."};
+  app.set_version_flag("--version", qualm::install::version_line("qualm-storage"));
   qualm::storage_service::StorageConfig config;
-  if (const char* env = std::getenv("QUALM_DB"); env && *env) config.db_path = env;
+  config.db_path = qualm::storage::default_database_path();
   qualm::dds::ServiceFlags flags;
   double status_seconds = 10.0;
   int batch_ms = 100;

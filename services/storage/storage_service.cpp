@@ -133,6 +133,9 @@ void StorageService::on_output(const topics::PolicyOutput& o) {
     c.sampled = o.sampled();
   }
   c.stamp_ns = o.stamp_ns();
+  c.build_isa = o.build_isa();
+  c.cpu_model = o.cpu_model();
+  c.model_threads = o.model_threads();
   writer_->put(std::move(c));
 }
 

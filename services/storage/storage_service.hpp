@@ -18,7 +18,7 @@
 namespace qualm::storage_service {
 
 struct StorageConfig {
-  std::string db_path = "data/qualm.db";
+  std::string db_path = storage::default_database_path();
   int frame_every = 1;       // store frames of every n-th observation (1 = all)
   bool store_chunks = true;  // the K perturbed / sampled chunks (needed for replay)
   storage::WriterOptions writer;

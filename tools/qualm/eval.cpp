@@ -4,7 +4,10 @@
 // metrics (text, results.json, episodes.csv, and the database); `calibrate` writes the
 // alert thresholds file the uncertainty service loads.
 #include "eval/report.hpp"
+#include "install/paths.hpp"
 #include "eval/runner.hpp"
+#include "model/build_info.hpp"
+#include "model/layers.hpp"
 #include "services/uncertainty/calibration.hpp"
 #include "storage/database.hpp"
 #include "tools/qualm/verbs.hpp"
@@ -33,7 +36,7 @@ std::vector<std::string> split_list(const std::string& s) {
 }
 
 struct RunOptions {
-  std::string model_path = "models/flow-kp3.qvla";
+  std::string model_path = install::deployed_model_file();
   std::string suites = "goal";
   int episodes = 200;
   bool quick = false;
@@ -230,14 +233,33 @@ void run(RunOptions o) {
   if (o.start_noise != 1.0f) config["start_noise"] = o.start_noise;
   if (o.sampled_start_noise != 1.0f) config["sampled_start_noise"] = o.sampled_start_noise;
   // The scene files' digest per suite: a resumed run must not mix episodes of two
-  // versions of a suite (the shifts were retuned in session 10).
+  // versions of a suite.
   nlohmann::json scenes = nlohmann::json::object();
   for (const auto& suite : split_list(o.suites)) scenes[suite] = library.digest(suite);
   config["scenes"] = scenes;
+  // The build: episodes are bit-identical across runs only on the same instruction set
+  // and model thread count (model/build_info.hpp). Not a setting: a run resumed on
+  // another machine goes on, with a warning, since its figures still hold to rounding.
+  const nlohmann::json build = {{"build_isa", model::build_isa()},
+                                {"cpu_model", model::cpu_model()},
+                                {"model_threads", model::threads()}};
   const std::string config_path = (fs::path(o.out) / "run.json").string();
   if (fs::exists(config_path)) {
     std::ifstream in(config_path);
     auto previous = nlohmann::json::parse(in);
+    const nlohmann::json previous_build = previous.value("build", nlohmann::json());
+    previous.erase("build");
+    if (!previous_build.is_null() &&
+        (previous_build.value("build_isa", "") != build["build_isa"] ||
+         previous_build.value("model_threads", 0) != build["model_threads"])) {
+      std::fprintf(stderr,
+                   "qualm eval: warning: %s was started on %s with %d model thread(s); this "
+                   "build is %s with %d: the episodes run here round differently (results agree "
+                   "to rounding, not bit for bit)\n",
+                   config_path.c_str(), previous_build.value("build_isa", "?").c_str(),
+                   previous_build.value("model_threads", 0),
+                   build["build_isa"].get<std::string>().c_str(), model::threads());
+    }
     // The settings first (a run.json made before digests has none to compare), then the
     // scene files.
     const bool has_digests = previous.contains("scenes");
@@ -261,7 +283,9 @@ void run(RunOptions o) {
                    "scene files are the ones it started with\n",
                    config_path.c_str());
   } else {
-    std::ofstream(config_path) << config.dump(2) << "\n";
+    nlohmann::json written = config;
+    written["build"] = build;
+    std::ofstream(config_path) << written.dump(2) << "\n";
   }
   std::fprintf(stderr,
                "qualm eval: %zu episodes (%s head, K=%d, sigma=%g%s) on %d threads into %s\n",
@@ -419,10 +443,17 @@ void add_eval(CLI::App& verb) {
   r->add_option("--seeds", ro->seeds, "test | calibration: disjoint seed ranges")
       ->capture_default_str();
   r->add_option("--out", ro->out, "run directory (resumes if it exists)")->required();
-  r->add_option("--db", ro->db, "also store the run in this episode database");
+  // `--db` alone stores in the default database, `--db FILE` in FILE.
+  auto* run_db = r->add_option("--db", ro->db,
+                               "also store the run in this episode database (without a value: "
+                               "$QUALM_DB, else data/qualm.db)")
+                     ->expected(0, 1);
   r->add_option("--scenes", ro->scenes,
                 "scene directory (default: $QUALM_SOURCE_DIR/scenes or ./scenes)");
-  r->callback([ro] { run(*ro); });
+  r->callback([ro, run_db] {
+    if (run_db->count() > 0 && ro->db.empty()) ro->db = storage::default_database_path();
+    run(*ro);
+  });
 
   auto po = std::make_shared<ReportOptions>();
   auto* p = verb.add_subcommand("report", "Tables, CSV and results.json from one or more runs");
@@ -433,9 +464,15 @@ void add_eval(CLI::App& verb) {
   p->add_option("--alphas", po->alphas, "target false-alarm rates")->capture_default_str();
   p->add_option("--out", po->out,
                 "where results.json and episodes.csv go (default: the first run)");
-  p->add_option("--db", po->db, "also store the report in this episode database");
+  auto* report_db = p->add_option("--db", po->db,
+                                  "also store the report in this episode database (without a "
+                                  "value: $QUALM_DB, else data/qualm.db)")
+                        ->expected(0, 1);
   p->add_option("--bootstrap", po->bootstrap, "bootstrap resamples")->capture_default_str();
-  p->callback([po] { report(*po); });
+  p->callback([po, report_db] {
+    if (report_db->count() > 0 && po->db.empty()) po->db = storage::default_database_path();
+    report(*po);
+  });
 
   auto co = std::make_shared<CalibrateOptions>();
   auto* c = verb.add_subcommand("calibrate",

@@ -13,13 +13,9 @@
 namespace qualm::tools {
 namespace {
 
-std::string default_db() {
-  const char* env = std::getenv("QUALM_DB");
-  return env && *env ? env : "data/qualm.db";
-}
 
 struct QueryOptions {
-  std::string db = default_db();
+  std::string db = storage::default_database_path();
   std::string format = "table";
   EpisodeFilterFlags filter;
   bool ascending = false;

@@ -9,6 +9,7 @@
 // The compare report (always offline / resim, with --compare over DDS) goes to stdout as
 // a table, to --report FILE as JSON and into the database's replay_reports table.
 // Progress and warnings go to stderr. Library: replay/ (qualm::replay).
+#include "model/build_info.hpp"
 #include "model/layers.hpp"
 #include "replay/compare.hpp"
 #include "replay/dds_replay.hpp"
@@ -16,6 +17,7 @@
 #include "replay/rescore.hpp"
 #include "services/common/dispatcher.hpp"
 #include "services/uncertainty/calibration.hpp"
+#include "storage/database.hpp"
 #include "tools/qualm/episode_filter.hpp"
 #include "tools/qualm/verbs.hpp"
 
@@ -30,6 +32,7 @@
 #include <fstream>
 #include <functional>
 #include <iostream>
+#include <set>
 
 namespace qualm::tools {
 namespace {
@@ -75,10 +78,6 @@ struct ReplayOptions {
   bool strict = false;
 };
 
-std::string default_db() {
-  const char* env = std::getenv("QUALM_DB");
-  return env && *env ? env : "data/qualm.db";
-}
 
 std::string mode_of(const ReplayOptions& o) {
   return o.offline ? "offline" : o.resim ? "resim" : "open-loop";
@@ -203,6 +202,30 @@ void run_replay(ReplayOptions& o) {
   std::fprintf(stderr, "qualm replay: %zu episode%s from %s (%s)\n", rows.value().size(),
                rows.value().size() == 1 ? "" : "s", o.db.c_str(), mode_of(o).c_str());
 
+  // Said once per recorded build: on another instruction set or thread count the floats
+  // round differently, so "exact" is not the claim any more (replay/compare.hpp).
+  std::set<std::string> warned_builds;
+  const std::string here = model::build_isa();
+  auto warn_if_other_build = [&](const replay::RecordedEpisode& ep) {
+    const std::string key = ep.build_isa + "|" + std::to_string(ep.model_threads);
+    if (!warned_builds.insert(key).second) return;
+    if (ep.build_isa.empty()) {
+      std::fprintf(stderr,
+                   "qualm replay: episode '%s' does not record its policy's build (recorded "
+                   "before builds were stored): scores are compared as if on this build (%s)\n",
+                   ep.row.episode_id.c_str(), here.c_str());
+    } else if (replay::simd_of(ep.build_isa) != replay::simd_of(here) ||
+               ep.model_threads != model::threads()) {
+      std::fprintf(stderr,
+                   "qualm replay: episode '%s' was recorded on %s (%s, %d model thread%s); this "
+                   "build is %s with %d: floats round differently, so scores are compared within "
+                   "a relative tolerance of %g instead of exactly\n",
+                   ep.row.episode_id.c_str(), ep.build_isa.c_str(), ep.cpu_model.c_str(),
+                   ep.model_threads, ep.model_threads == 1 ? "" : "s", here.c_str(),
+                   model::threads(), replay::kCrossIsaScoreTolerance);
+    }
+  };
+
   // Episodes are loaded one at a time (decoded frames are large) and their frames freed
   // once replayed; the deque keeps the rest for the report at stable addresses.
   std::deque<replay::RecordedEpisode> recorded;
@@ -226,6 +249,7 @@ void run_replay(ReplayOptions& o) {
         return nullptr;
       }
     }
+    if (o.offline) warn_if_other_build(ep.value());
     recorded.push_back(std::move(ep).value());
     return &recorded.back();
   };
@@ -360,6 +384,9 @@ void run_replay(ReplayOptions& o) {
     label = buf;
   }
   header.candidate = {label, cand.model_id, cand.head, cand.K, cand.sigma};
+  if (o.offline || o.resim) {
+    header.replay_build = {model::build_isa(), model::cpu_model(), model::threads()};
+  }
   const auto json = replay::report_json(header, comparisons);
   std::cout << replay::report_table(json);
   std::cout.flush();
@@ -381,7 +408,7 @@ void run_replay(ReplayOptions& o) {
 
 void add_replay(CLI::App& verb) {
   auto o = std::make_shared<ReplayOptions>();
-  o->db = default_db();
+  o->db = storage::default_database_path();
   verb.footer(
       "Modes:\n"
       "  (default)   open loop over DDS: each selected episode is published as robot\n"
@@ -397,10 +424,10 @@ void add_replay(CLI::App& verb) {
       "is not recorded and defaults to qualm-policy's 0.5; recordings made before\n"
       "qualm-policy had --start-noise ran at 1.\n\n"
       "Examples:\n"
-      "  qualm replay --db data/demo.db --outcome failure --offline \\\n"
+      "  qualm replay --outcome failure --offline \\\n"
       "      --model models/flow-kp3.qvla --K 2\n"
-      "  qualm replay --db data/demo.db --suite goal-env --compare --rate 0 --report r.json\n"
-      "  qualm replay --db data/demo.db --episode robot-1-1765-3 --resim --model new.qvla\n"
+      "  qualm replay --suite goal-env --compare --rate 0 --report r.json\n"
+      "  qualm replay --episode robot-1-1765-3 --resim --model new.qvla\n"
       "Report shape: docs/api.md (replay_reports.report); guide: docs/replay.md");
 
   verb.add_option("--db", o->db, "episode database (default: $QUALM_DB, else data/qualm.db)")
