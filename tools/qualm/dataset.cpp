@@ -386,7 +386,7 @@ void run(const DatasetOptions& o) {
 void add_dataset(CLI::App& app) {
   auto o = std::make_shared<DatasetOptions>();
   app.add_option("--scenes", o->scenes,
-                 "Scene directory (default $QUALM_SOURCE_DIR/scenes or ./scenes)");
+                 "Scene directory (default " + default_scene_directory() + ")");
   app.add_option("--suite", o->suites, "Comma-separated nominal suites");
   app.add_option("--episodes-per-task", o->episodes_per_task, "Successful demos per task")
       ->check(CLI::Range(1, 100000));

@@ -270,7 +270,7 @@ void run_summary(const SceneLibrary& lib, const SimOptions& o) {
 void add_sim(CLI::App& app) {
   auto o = std::make_shared<SimOptions>();
   app.add_option("--scenes", o->scenes,
-                 "Scene directory (default $QUALM_SOURCE_DIR/scenes or ./scenes)");
+                 "Scene directory (default " + default_scene_directory() + ")");
   app.add_option("--suite", o->suite,
                  "Suite name, e.g. goal, goal-env, goal-pos+env (comma list with --summary)");
   app.add_option("--task", o->task, "Task index within the suite");
