@@ -7,14 +7,12 @@ find_package(ZLIB REQUIRED)
 qualm_library(dashboard SOURCES server.cpp api.cpp live.cpp dds_bridge.cpp fixture.cpp
               DEPS qualm::storage qualm::dds PkgConfig::HTTPLIB nlohmann_json::nlohmann_json
                    spdlog::spdlog Threads::Threads
-              PRIVATE_DEPS ZLIB::ZLIB)
-target_compile_definitions(qualm_dashboard PRIVATE
-  QUALM_SOURCE_WEB_ROOT="${PROJECT_SOURCE_DIR}/web")
+              PRIVATE_DEPS ZLIB::ZLIB qualm::install)
 
 add_executable(qualm-dashboard main.cpp)
 target_compile_options(qualm-dashboard PRIVATE ${QUALM_WARNINGS})
-target_link_libraries(qualm-dashboard PRIVATE qualm::dashboard CLI11::CLI11)
+target_link_libraries(qualm-dashboard PRIVATE qualm::dashboard qualm::install CLI11::CLI11)
 
 add_executable(qualm-dashboard-fixture fixture_main.cpp)
 target_compile_options(qualm-dashboard-fixture PRIVATE ${QUALM_WARNINGS})
-target_link_libraries(qualm-dashboard-fixture PRIVATE qualm::dashboard CLI11::CLI11)
+target_link_libraries(qualm-dashboard-fixture PRIVATE qualm::dashboard qualm::install CLI11::CLI11)

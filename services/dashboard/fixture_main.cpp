@@ -1,5 +1,6 @@
 // qualm-dashboard-fixture: writes a synthetic episode database for the dashboard's
 // tests, benchmark and screenshots (see fixture.hpp).
+#include "install/version.hpp"
 #include "services/dashboard/fixture.hpp"
 
 #include <CLI/CLI.hpp>
@@ -12,6 +13,7 @@ int main(int argc, char** argv) {
       "qualm-dashboard-fixture: writes a synthetic episode database (robots, episodes of\n"
       "every suite and shift, both methods' scores, frames, alerts, an eval run and a\n"
       "replay report) through the storage library."};
+  app.set_version_flag("--version", qualm::install::version_line("qualm-dashboard-fixture"));
   std::string out;
   qualm::dashboard::FixtureOptions o;
   app.add_option("out", out, "database to create (must not exist)")->required();

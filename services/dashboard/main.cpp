@@ -1,5 +1,6 @@
 // qualm-dashboard: the fleet dashboard (HTTP + JSON API + live updates + web pages).
 #include "services/common/dispatcher.hpp"
+#include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 #include "services/dashboard/server.hpp"
 
@@ -17,6 +18,7 @@ int main(int argc, char** argv) {
       "qualm-dashboard: the fleet dashboard. Serves the web pages (web/), a JSON API over the\n"
       "episode database (read-only; see docs/api.md) and live updates by server-sent events\n"
       "from DDS (EpisodeEvent, Uncertainty, FailureAlert)."};
+  app.set_version_flag("--version", qualm::install::version_line("qualm-dashboard"));
   qualm::dashboard::DashboardConfig config;
   qualm::dds::ServiceFlags flags;  // --domain, --discovery-server, --qos-file, --log-level
   bool no_dds = false;

@@ -5,6 +5,7 @@
 
 #include "services/dashboard/api.hpp"
 #include "services/dashboard/dds_bridge.hpp"
+#include "install/paths.hpp"
 
 #include <httplib.h>
 #include <spdlog/spdlog.h>
@@ -96,7 +97,7 @@ std::variant<fs::path, std::pair<int, std::string>> resolve_static(const fs::pat
 
 }  // namespace
 
-std::string default_web_root() { return QUALM_SOURCE_WEB_ROOT; }
+std::string default_web_root() { return install::web_root(); }
 
 struct DashboardServer::Impl {
   explicit Impl(DashboardConfig c) : config(std::move(c)), readers(config.db_path) {}

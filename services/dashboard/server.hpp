@@ -23,14 +23,15 @@ struct DashboardConfig {
   std::string web_root;                       // empty: the source tree's web/
   bool live = true;                           // subscribe to DDS for live updates
   std::optional<int> domain;                  // nullopt: $QUALM_DOMAIN, else 0
-  std::string qos_file;                       // empty: the source tree's QoS profiles
+  std::string qos_file;                       // empty: install::qos_file()
   std::string discovery_server;               // empty: $QUALM_DISCOVERY_SERVER, else multicast
   int max_sse_clients = 16;                   // beyond: 503
   int api_threads = 8;                        // HTTP workers besides those SSE streams hold
   std::chrono::milliseconds heartbeat{2000};  // SSE comment lines keep proxies and us honest
 };
 
-/// The web/ folder of the source tree this was built from.
+/// The shipped web pages: install::web_root() (an installed prefix's share/qualm/web, or
+/// the source tree's web/; install/paths.hpp says the order).
 std::string default_web_root();
 
 class DashboardServer {
