@@ -4,6 +4,7 @@
 #include <cmath>
 #include <fstream>
 #include <limits>
+#include <map>
 #include <set>
 #include <stdexcept>
 #include <tuple>
@@ -225,21 +226,24 @@ uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nom
                                           const std::string& model_id) {
   uncertainty::Calibration c;
   c.model_id = model_id;
-  for (const std::string method : {"perturbation", "sampling"}) {
-    std::vector<double> scores;
-    int K = 0;
-    double sigma = 0;
-    for (const auto& e : nominal) {
-      const auto& w = method == "perturbation" ? e.window_perturbation : e.window_sampling;
-      if (!e.success || w.empty()) continue;
-      scores.push_back(*std::max_element(w.begin(), w.end()));
-      K = e.K;
-      sigma = method == "sampling" ? 0.0 : double(e.sigma);
+  // Every (method, K, sigma) the run scored on the same rollouts: a deployment may run
+  // any K <= K_max or a swept sigma, and each needs its own threshold. The executed
+  // chunk does not depend on them, so the successes are the same episodes for all.
+  std::map<std::tuple<int, int, float>, std::vector<double>> scores;  // (method, K, sigma)
+  for (const auto& e : nominal) {
+    if (!e.success) continue;
+    for (const auto& s : e.scores) {
+      if (!std::isfinite(s.full)) continue;
+      const int method = s.method == "perturbation" ? 0 : 1;
+      scores[{method, s.K, method == 0 ? s.sigma : 0.f}].push_back(s.full);
     }
-    if (scores.empty()) continue;
+  }
+  for (const auto& [key, list] : scores) {
+    const auto& [method, K, sigma] = key;
     for (double alpha : alphas) {
-      const auto t = uq::conformal_threshold(scores, alpha);
-      c.thresholds.push_back({method, K, sigma, window, alpha, t.delta, t.n});
+      const auto t = uq::conformal_threshold(list, alpha);
+      c.thresholds.push_back(
+          {method == 0 ? "perturbation" : "sampling", K, double(sigma), window, alpha, t.delta, t.n});
     }
   }
   return c;

@@ -82,7 +82,8 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
                const std::map<std::string, double>& thresholds = {});
 
 /// Alert thresholds for the uncertainty service from a nominal run's successes (all of
-/// them), at K_max and the main sigma, one entry per (method, alpha).
+/// them): one entry per (method, K, sigma, alpha) the run scored — every K <= K_max,
+/// the main sigma and each swept one (sampling: sigma 0) — sorted by method, K, sigma.
 uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
                                           const std::vector<double>& alphas, int window,
                                           const std::string& model_id);

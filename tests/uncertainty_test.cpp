@@ -8,9 +8,11 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <random>
+#include <set>
 
 namespace qualm::uncertainty {
 namespace {
@@ -180,6 +182,150 @@ TEST(Calibration, RoundTripsAndSelectsByMethodKSigmaAlpha) {
   const auto out = tracker.on_policy_output(o);
   EXPECT_DOUBLE_EQ(out.uncertainty->perturbation().threshold(), 0.02);
   EXPECT_DOUBLE_EQ(out.uncertainty->sampling().threshold(), 0.01);
+}
+
+// A calibration for model "flow-v1" at K = 5, sigma = 0.25, T_w = 5, alpha = 0.1 only.
+Calibration one_setting_calibration() {
+  Calibration c;
+  c.model_id = "flow-v1";
+  c.thresholds = {{"perturbation", 5, 0.25, 5, 0.1, 0.02, 100},
+                  {"sampling", 5, 0.0, 5, 0.1, 0.01, 100}};
+  return c;
+}
+
+TEST(Calibration, AThresholdOnlyAppliesToTheWindowItWasCalibratedWith) {
+  const Calibration c = one_setting_calibration();
+  EXPECT_TRUE(c.find("perturbation", 5, 0.25, 0.1, "flow-v1", 5));
+  EXPECT_FALSE(c.find("perturbation", 5, 0.25, 0.1, "flow-v1", 10));
+  EXPECT_TRUE(c.find("perturbation", 5, 0.25, 0.1, "flow-v1"));  // window not asked
+}
+
+TEST(Deployment, RefusesAnotherModelsCalibrationAndSettingsWithoutAThreshold) {
+  TrackerConfig config;
+  config.calibration = one_setting_calibration();
+  const std::string path = temp_path("robots.json");
+  std::ofstream(path) << R"({"defaults": {"K": 5, "sigma": 0.25},
+                            "robots": {"robot-1": {"K": 2}, "robot-2": {"window": 10},
+                                       "robot-3": {}}})";
+  const auto robots = dds::read_robot_config(path);
+  std::filesystem::remove(path);
+  auto refusal = [&](const std::string& model, const std::set<std::string>& served) {
+    try {
+      check_deployment(config, model, &robots, served);
+    } catch (const std::runtime_error& e) {
+      return std::string(e.what());
+    }
+    return std::string();
+  };
+  // Another model's file: nothing in it could apply.
+  EXPECT_NE(refusal("flow-kp3", {"robot-3"}).find("'flow-v1'"), std::string::npos);
+  // K = 2 and T_w = 10 have no threshold; both robots are named, robot-3 is not.
+  const std::string why = refusal("flow-v1", {});
+  EXPECT_NE(why.find("robot-1 (K=2 sigma=0.25 T_w=5)"), std::string::npos) << why;
+  EXPECT_NE(why.find("robot-2 (K=5 sigma=0.25 T_w=10)"), std::string::npos) << why;
+  EXPECT_EQ(why.find("robot-3"), std::string::npos) << why;
+  // A service that serves only calibrated robots starts.
+  EXPECT_EQ(refusal("flow-v1", {"robot-3"}), "");
+  EXPECT_EQ(refusal("", {"robot-3", "robot-9"}), "");  // robot-9: the defaults
+  // An explicit threshold covers every setting; no calibration: nothing to check.
+  TrackerConfig flagged = config;
+  flagged.perturbation_threshold = 0.05;
+  EXPECT_NO_THROW(check_deployment(flagged, "flow-v1", &robots, {}));
+  EXPECT_NO_THROW(check_deployment(TrackerConfig{}, "flow-v1", &robots, {}));
+}
+
+TEST(Deployment, ShippedUnitsConfigAndCalibrationAgree) {
+  // deploy/robot-config.json with the calibration of the model the policy unit serves:
+  // every robot it configures must be able to alert.
+  const std::string src = std::getenv("QUALM_SOURCE_DIR") ? std::getenv("QUALM_SOURCE_DIR") : ".";
+  TrackerConfig config;
+  config.calibration = load_calibration(src + "/models/flow-kp3.calibration.json");
+  const auto robots = dds::read_robot_config(src + "/deploy/robot-config.json");
+  EXPECT_NO_THROW(check_deployment(config, "flow-kp3", &robots, {}));
+  EXPECT_TRUE(check_deployment(config, "flow-kp3", &robots, {}).empty())
+      << "every robot of the shipped config sets K and sigma, so all are checked";
+}
+
+TEST(Health, ErrorWhileOutputsArriveThatNoThresholdCoversThenOkAgain) {
+  TrackerConfig config;
+  config.calibration = one_setting_calibration();
+  UncertaintyTracker tracker(config);
+  EXPECT_EQ(tracker.take_health().state, "ok");
+  std::mt19937_64 rng(3);
+  tracker.on_episode_event(test::episode_event("robot-1", "e1", topics::EPISODE_START));
+  auto o = output("robot-1", "e1", 0, 2, 0.1f, true, rng);  // K = 2: not calibrated
+  o.model_id("flow-v1");
+  ASSERT_TRUE(tracker.on_policy_output(o).uncertainty);
+  const Health h = tracker.take_health();
+  EXPECT_EQ(h.state, "error");
+  EXPECT_NE(h.detail.find("robot-1 perturbation K=2 sigma=0.25 T_w=5 model=flow-v1"),
+            std::string::npos)
+      << h.detail;
+  EXPECT_EQ(h.robots, std::set<std::string>{"robot-1"});
+  // Said every period while such outputs keep coming, not once.
+  o.step(4);
+  tracker.on_policy_output(o);
+  EXPECT_EQ(tracker.take_health().state, "error");
+  // A period without them is ok; a calibrated robot never raises it.
+  EXPECT_EQ(tracker.take_health().state, "ok");
+  tracker.on_episode_event(test::episode_event("robot-2", "e2", topics::EPISODE_START));
+  auto good = output("robot-2", "e2", 0, 5, 0.1f, true, rng);
+  good.model_id("flow-v1");
+  tracker.on_policy_output(good);
+  EXPECT_EQ(tracker.take_health().state, "ok");
+  // Another model's outputs cannot alert either.
+  tracker.on_episode_event(test::episode_event("robot-3", "e3", topics::EPISODE_START));
+  auto other = output("robot-3", "e3", 0, 5, 0.1f, true, rng);
+  other.model_id("synthetic");
+  tracker.on_policy_output(other);
+  EXPECT_EQ(tracker.take_health().state, "error");
+}
+
+TEST(Health, DegradedWithoutAnyThresholdAndPerRobotWindow) {
+  TrackerConfig config;
+  config.window_per_robot["slow"] = 2;
+  UncertaintyTracker tracker(config);
+  EXPECT_EQ(tracker.take_health().state, "degraded");
+  EXPECT_EQ(tracker.window_for("slow"), 2);
+  EXPECT_EQ(tracker.window_for("other"), 5);
+  // The window is the robot's: U_t is the mean of the last 2 u_t for "slow".
+  tracker.on_episode_event(test::episode_event("slow", "e", topics::EPISODE_START));
+  std::mt19937_64 rng(4);
+  std::vector<double> u;
+  for (int q = 0; q < 3; ++q) {
+    const auto out = tracker.on_policy_output(output("slow", "e", std::uint32_t(q), 5,
+                                                     0.1f * float(q + 1), false, rng));
+    u.push_back(out.uncertainty->perturbation().chunk());
+    if (q == 2) {
+      EXPECT_DOUBLE_EQ(out.uncertainty->perturbation().window(), (u[1] + u[2]) / 2);
+    }
+  }
+}
+
+TEST(RobotConfig, NamesTheFileFieldAndReasonOfABadValue) {
+  const std::string path = temp_path("robots-bad.json");
+  auto error_of = [&](const std::string& text) {
+    std::ofstream(path) << text;
+    try {
+      dds::read_robot_config(path);
+    } catch (const std::runtime_error& e) {
+      return std::string(e.what());
+    }
+    return std::string();
+  };
+  EXPECT_NE(error_of(R"({"robots": {"r": {"K": 0}}})").find("robots.r.K"), std::string::npos);
+  EXPECT_NE(error_of(R"({"defaults": {"sigmaa": 0.1}})").find("defaults.sigmaa: unknown field"),
+            std::string::npos);
+  EXPECT_NE(error_of(R"({"defaults": {"window": "5"}})").find("defaults.window: has the wrong type"),
+            std::string::npos);
+  EXPECT_NE(error_of(R"({"robot": {}})").find("robot: unknown field"), std::string::npos);
+  EXPECT_NE(error_of("[1, 2]").find("must be a JSON object"), std::string::npos);
+  EXPECT_EQ(error_of(R"({"defaults": {"K": 3}, "robots": {"r": {"sigma": 0.1}}})"), "");
+  const auto c = dds::read_robot_config(path);
+  EXPECT_EQ(*c.settings_for("r").samples, 3);  // the defaults carry over
+  EXPECT_FLOAT_EQ(*c.settings_for("r").sigma, 0.1f);
+  EXPECT_FALSE(c.settings_for("other").sigma);
+  std::filesystem::remove(path);
 }
 
 TEST(Calibration, BadFilesNameTheFieldAndReason) {

@@ -66,6 +66,19 @@ nlohmann::json to_json(const topics::EpisodeEvent& e) {
           {"reason", e.reason()}};
 }
 
+nlohmann::json to_json(const topics::ServiceStatus& s) {
+  nlohmann::json dropped = nlohmann::json::object();
+  for (const auto& d : s.dropped()) dropped[d.reason()] = d.count();
+  return {{"service_id", s.service_id()},
+          {"stamp_ns", s.stamp_ns()},
+          {"received", s.received()},
+          {"published", s.published()},
+          {"dropped", std::move(dropped)},
+          {"state", s.state().empty() ? std::string("ok") : s.state()},
+          {"detail", s.detail()},
+          {"robots", s.robots()}};
+}
+
 }  // namespace
 
 struct DdsBridge::Impl {
@@ -80,7 +93,8 @@ struct DdsBridge::Impl {
         }()),
         events(participant.make_reader<topics::EpisodeEvent>()),
         scores(participant.make_reader<topics::Uncertainty>()),
-        alerts(participant.make_reader<topics::FailureAlert>()) {
+        alerts(participant.make_reader<topics::FailureAlert>()),
+        statuses(participant.make_reader<topics::ServiceStatus>()) {
     LiveHub* h = &hub;
     FleetState* f = &fleet;
     // Alerts first: when an alert and the scores that caused it arrive together, the
@@ -106,6 +120,13 @@ struct DdsBridge::Impl {
       f->on_uncertainty(j);
       h->publish("uncertainty", j);
     });
+    dispatcher.on<topics::ServiceStatus>(statuses, [this, h, f](topics::ServiceStatus& st) {
+      if (!dds::has_current_version(st)) return void(++dropped);
+      ++count;
+      auto j = to_json(st);
+      f->on_status(j);
+      h->publish("status", j);
+    });
     thread = std::thread([this] {
       try {
         dispatcher.run();
@@ -123,6 +144,7 @@ struct DdsBridge::Impl {
   dds::Reader<topics::EpisodeEvent> events;
   dds::Reader<topics::Uncertainty> scores;
   dds::Reader<topics::FailureAlert> alerts;
+  dds::Reader<topics::ServiceStatus> statuses;
   dds::Dispatcher dispatcher;
   std::atomic<std::uint64_t> count{0}, dropped{0};
   std::thread thread;

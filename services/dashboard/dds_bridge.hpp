@@ -1,5 +1,5 @@
 // Subscribes the topics the dashboard shows live (EpisodeEvent, Uncertainty,
-// FailureAlert) and feeds them, as JSON, to a FleetState and a LiveHub. Runs a
+// FailureAlert, ServiceStatus) and feeds them, as JSON, to a FleetState and a LiveHub. Runs a
 // Dispatcher on its own thread. The JSON forms are in docs/api.md ("Live events").
 //
 // Ownership: owns its Participant. Thread-safety: construct and destroy on one thread;

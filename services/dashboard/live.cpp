@@ -1,5 +1,7 @@
 #include "services/dashboard/live.hpp"
 
+#include <algorithm>
+
 #include <array>
 #include <cmath>
 
@@ -104,10 +106,47 @@ void FleetState::on_alert(const nlohmann::json& a) {
   }
 }
 
+void FleetState::on_status(const nlohmann::json& status) {
+  std::lock_guard lock(mutex_);
+  const std::string id = status.value("service_id", "");
+  if (!services_.count(id) && services_.size() >= kMaxServices) {
+    auto oldest = std::min_element(services_.begin(), services_.end(), [](const auto& a,
+                                                                           const auto& b) {
+      return a.second.heard < b.second.heard;
+    });
+    services_.erase(oldest);
+  }
+  services_[id] = {status, std::chrono::steady_clock::now()};
+}
+
+nlohmann::json FleetState::services() const {
+  std::lock_guard lock(mutex_);
+  const auto now = std::chrono::steady_clock::now();
+  nlohmann::json out = nlohmann::json::array();
+  for (const auto& [id, s] : services_) {
+    nlohmann::json j = s.status;
+    j["seconds_since_heard"] = std::chrono::duration<double>(now - s.heard).count();
+    out.push_back(std::move(j));
+  }
+  return out;
+}
+
 std::map<std::string, nlohmann::json> FleetState::snapshot() const {
   std::lock_guard lock(mutex_);
   std::map<std::string, nlohmann::json> out;
   const auto now = std::chrono::steady_clock::now();
+  // robot -> the fresh statuses that are not "ok" and name it.
+  std::map<std::string, nlohmann::json> problems;
+  for (const auto& [id, s] : services_) {
+    if (s.status.value("state", "ok") == "ok") continue;
+    if (std::chrono::duration<double>(now - s.heard).count() > kStatusFreshSeconds) continue;
+    for (const auto& robot : s.status.value("robots", nlohmann::json::array())) {
+      if (!robot.is_string()) continue;
+      problems[robot.get<std::string>()].push_back({{"service_id", id},
+                                                    {"state", s.status.value("state", "")},
+                                                    {"detail", s.status.value("detail", "")}});
+    }
+  }
   for (const auto& [id, r] : robots_) {
     nlohmann::json history = nlohmann::json::array();
     for (const auto& h : r.history) {
@@ -124,7 +163,15 @@ std::map<std::string, nlohmann::json> FleetState::snapshot() const {
         {"history", std::move(history)},
         {"alert", r.alert},
         {"seconds_since_heard", std::chrono::duration<double>(now - r.heard).count()},
+        {"problems", problems.count(id) ? problems.at(id) : nlohmann::json::array()},
     };
+  }
+  // A robot named only by a status (no episode heard yet) still gets its banner.
+  for (auto& [id, list] : problems) {
+    if (out.count(id)) continue;
+    out[id] = {{"episode", nullptr}, {"running", false},   {"outcome", nullptr},
+               {"step", 0},          {"last", nullptr},    {"history", nlohmann::json::array()},
+               {"alert", nullptr},   {"seconds_since_heard", nullptr}, {"problems", list}};
   }
   return out;
 }

@@ -1,8 +1,8 @@
 // The dashboard's live side, independent of DDS and HTTP: a LiveHub that numbers events
 // and lets server-sent-event streams wait for the next ones, and a FleetState that keeps
-// each robot's current episode and recent windowed uncertainty for the Fleet page.
-// The DDS bridge (dds_bridge.hpp) feeds both from EpisodeEvent, Uncertainty and
-// FailureAlert samples, already converted to JSON (see docs/api.md, "Live events").
+// each robot's current episode and recent windowed uncertainty for the Fleet page, and
+// each service's last ServiceStatus. The DDS bridge (dds_bridge.hpp) feeds both from
+// EpisodeEvent, Uncertainty, FailureAlert and ServiceStatus samples, already converted to JSON (see docs/api.md, "Live events").
 //
 // Thread-safety: every method of LiveHub and FleetState is thread-safe.
 #pragma once
@@ -22,7 +22,7 @@ namespace qualm::dashboard {
 
 struct LiveEvent {
   std::uint64_t id = 0;  // 1, 2, ... in publication order (the SSE `id:`)
-  std::string type;      // "episode" | "uncertainty" | "alert"
+  std::string type;      // "episode" | "uncertainty" | "alert" | "status"
   std::string data;      // one line of JSON
 };
 
@@ -58,9 +58,18 @@ class FleetState {
   void on_episode(const nlohmann::json& event);
   void on_uncertainty(const nlohmann::json& sample);
   void on_alert(const nlohmann::json& alert);
+  /// A ServiceStatus: kept per service_id (at most kMaxServices; the oldest heard goes).
+  void on_status(const nlohmann::json& status);
 
-  /// robot_id -> live JSON (see docs/api.md, GET /api/robots, `live`).
+  /// robot_id -> live JSON (see docs/api.md, GET /api/robots, `live`); `problems` lists
+  /// the recent statuses that are not "ok" and name the robot.
   std::map<std::string, nlohmann::json> snapshot() const;
+  /// Every service's last ServiceStatus with `seconds_since_heard` (GET /api/status).
+  nlohmann::json services() const;
+
+  /// A status older than this no longer marks a robot (its service stopped sending).
+  static constexpr double kStatusFreshSeconds = 30.0;
+  static constexpr std::size_t kMaxServices = 256;
 
  private:
   struct Robot {
@@ -73,9 +82,14 @@ class FleetState {
     nlohmann::json alert;                       // this episode's first alert, or null
     std::chrono::steady_clock::time_point heard;
   };
+  struct Service {
+    nlohmann::json status;
+    std::chrono::steady_clock::time_point heard;
+  };
   Robot& robot(const std::string& id);
   mutable std::mutex mutex_;
   std::map<std::string, Robot> robots_;
+  std::map<std::string, Service> services_;
 };
 
 }  // namespace qualm::dashboard

@@ -3,6 +3,7 @@
 #include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 #include "services/dashboard/server.hpp"
+#include "storage/database.hpp"
 
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
@@ -22,10 +23,11 @@ int main(int argc, char** argv) {
   qualm::dashboard::DashboardConfig config;
   qualm::dds::ServiceFlags flags;  // --domain, --discovery-server, --qos-file, --log-level
   bool no_dds = false;
+  config.db_path = qualm::storage::default_database_path();
   app.add_option("--db", config.db_path,
                  "episode database (SQLite, opened read-only; it may appear later, written by "
-                 "qualm-storage)")
-      ->required();
+                 "qualm-storage; default: $QUALM_DB, else data/qualm.db)")
+      ->capture_default_str();
   app.add_option("--host", config.host,
                  "address to listen on; 127.0.0.1 keeps the dashboard local, 0.0.0.0 shares it")
       ->capture_default_str();

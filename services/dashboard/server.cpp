@@ -255,13 +255,14 @@ json DashboardServer::Impl::status() {
                {"last_event_id", hub.last_id()},
                {"sse_clients", sse_clients.load()},
                {"max_sse_clients", config.max_sse_clients}};
-  return {
-      {"service", "qualm-dashboard"}, {"now_ns", now_ns()}, {"database", database}, {"live", live}};
+  return {{"service", "qualm-dashboard"}, {"now_ns", now_ns()},
+          {"database", database},         {"live", live},
+          {"services", fleet.services()}};
 }
 
 void DashboardServer::Impl::serve_events(const httplib::Request& req, httplib::Response& res) {
   check_params(req.params, {"topics"});
-  std::set<std::string> topics = {"episode", "uncertainty", "alert"};
+  std::set<std::string> topics = {"episode", "uncertainty", "alert", "status"};
   if (req.has_param("topics") && !req.get_param_value("topics").empty()) {
     std::set<std::string> wanted;
     std::istringstream in(req.get_param_value("topics"));
@@ -269,7 +270,7 @@ void DashboardServer::Impl::serve_events(const httplib::Request& req, httplib::R
       if (!topics.count(t)) {
         throw ApiError(400,
                        "topics must be a comma-separated subset of episode, uncertainty, "
-                       "alert; not '" +
+                       "alert, status; not '" +
                            t + "'");
       }
       wanted.insert(t);

@@ -13,15 +13,24 @@ using nlohmann::json;
 
 std::optional<ThresholdEntry> Calibration::find(const std::string& method, int samples,
                                                 double sigma, double alpha,
-                                                const std::string& for_model) const {
+                                                const std::string& for_model,
+                                                std::optional<int> window) const {
   if (!model_id.empty() && !for_model.empty() && model_id != for_model) return std::nullopt;
   for (const auto& t : thresholds) {
     if (t.method != method || t.samples != samples) continue;
+    if (window && t.window != *window) continue;
     if (method != "sampling" && std::abs(t.sigma - sigma) > 1e-6) continue;
     if (std::abs(t.alpha - alpha) > 1e-9) continue;
     return t;
   }
   return std::nullopt;
+}
+
+bool Calibration::has_method(const std::string& method) const {
+  for (const auto& t : thresholds) {
+    if (t.method == method) return true;
+  }
+  return false;
 }
 
 namespace {

@@ -29,10 +29,15 @@ struct Calibration {
   std::string model_id;  // empty: applies to any model
   std::vector<ThresholdEntry> thresholds;
 
-  /// The entry for (method, K, sigma, alpha), if any. sigma is compared to 1e-6 and
-  /// not at all for "sampling"; a non-empty model_id must equal this file's.
+  /// The entry for (method, K, sigma, alpha[, window]), if any. sigma is compared to 1e-6
+  /// and not at all for "sampling"; a non-empty model_id must equal this file's; a
+  /// threshold is only valid for the window T_w its scores were computed with, so a
+  /// given `window` must match too.
   std::optional<ThresholdEntry> find(const std::string& method, int samples, double sigma,
-                                     double alpha, const std::string& model_id) const;
+                                     double alpha, const std::string& model_id,
+                                     std::optional<int> window = std::nullopt) const;
+  /// Whether any entry is for `method`.
+  bool has_method(const std::string& method) const;
 };
 
 /// Parses a calibration file. Throws std::runtime_error naming the file, the field and

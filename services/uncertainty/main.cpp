@@ -1,6 +1,7 @@
 // qualm-uncertainty: the per-robot (or per-fleet) uncertainty service.
 #include "services/uncertainty/service.hpp"
 
+#include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -16,6 +17,7 @@ int main(int argc, char** argv) {
       "qualm-uncertainty: scores every PolicyOutput with perturbation- and sampling-based\n"
       "uncertainty (chunk disagreement, windowed, running max) and alerts at the first\n"
       "threshold crossing of an episode."};
+  app.set_version_flag("--version", qualm::install::version_line("qualm-uncertainty"));
   qualm::dds::ServiceFlags flags;
   std::string calibration_file;
   qualm::uncertainty::ServiceConfig config;
@@ -39,8 +41,16 @@ int main(int argc, char** argv) {
                  "early cut as a fraction of the episode's max steps")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 1.0));
-  std::string robots;
+  std::string robots, model_id, robot_config;
   app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)");
+  app.add_option("--model-id", model_id,
+                 "the model the policy service serves (its --model-id, default the weights "
+                 "file's stem); refuses to start when the calibration is another model's");
+  app.add_option("--robot-config", robot_config,
+                 "the per-robot settings JSON the policy service reads (deploy/robot-config.json): "
+                 "per-robot window, and refuses to start when a served robot's K / sigma / window "
+                 "has no threshold")
+      ->check(CLI::ExistingFile);
   app.add_option("--service-id", config.service_id, "id in ServiceStatus and logs")
       ->capture_default_str();
   app.add_option("--status-period", status_seconds,
@@ -58,6 +68,19 @@ int main(int argc, char** argv) {
     }
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
     config.robots = qualm::dds::parse_robot_list(robots);
+    std::optional<qualm::dds::RobotConfigFile> per_robot;
+    if (!robot_config.empty()) {
+      per_robot = qualm::dds::read_robot_config(robot_config);
+      for (const auto& [robot, s] : per_robot->robots) {
+        if (s.window) config.tracker.window_per_robot[robot] = *s.window;
+      }
+      if (per_robot->defaults.window) config.tracker.window = *per_robot->defaults.window;
+    }
+    // Before any DDS entity: a deployment that could never alert must not look healthy.
+    for (const auto& why : qualm::uncertainty::check_deployment(
+             config.tracker, model_id, per_robot ? &*per_robot : nullptr, config.robots)) {
+      spdlog::warn("qualm-uncertainty: {}", why);
+    }
     qualm::dds::Participant participant(options);
     qualm::uncertainty::UncertaintyService s(participant, config);
     auto stopping = signals.stop_with([&] { s.stop(); });

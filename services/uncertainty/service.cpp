@@ -60,7 +60,21 @@ void UncertaintyService::publish_status() {
     d.count(tracker_.dropped(reason));
     s.dropped().push_back(d);
   }
+  const Health health = tracker_.take_health();
+  s.state(health.state);
+  s.detail(health.detail);
+  s.robots().assign(health.robots.begin(), health.robots.end());
+  // A service-wide state concerns exactly the robots it serves, when it serves a list.
+  if (health.state != "ok" && health.robots.empty()) {
+    s.robots().assign(config_.robots.begin(), config_.robots.end());
+  }
   if (!status_.write(s)) ++write_failures_;
+  if (health.state == "error") {
+    spdlog::error("uncertainty: state error: {}", health.detail);
+  } else if (health.state == "degraded" && !said_degraded_) {
+    spdlog::warn("uncertainty: state degraded: {}", health.detail);
+    said_degraded_ = true;  // a chosen mode (no calibration given), not news every period
+  }
   spdlog::info(
       "uncertainty: received={} published={} dropped={} open_episodes={} "
       "write_failures={}",

@@ -1,6 +1,7 @@
 // qualm-uncertainty as a class: subscribes PolicyOutput and EpisodeEvent, publishes
 // Uncertainty for every policy query, a FailureAlert at the first threshold crossing
-// of an episode (per method), and a periodic ServiceStatus with its drop counters.
+// of an episode (per method), and a periodic ServiceStatus with its drop counters and its
+// health: "error" while outputs arrive that no threshold covers (see UncertaintyTracker).
 // Owns no participant: the caller's Participant must outlive it.
 // Thread-safety: run() on one thread; stop() from any thread.
 #pragma once
@@ -42,6 +43,7 @@ class UncertaintyService {
   dds::Writer<topics::ServiceStatus> status_;
   dds::Dispatcher dispatcher_;
   std::uint64_t write_failures_ = 0;
+  bool said_degraded_ = false;
 };
 
 }  // namespace qualm::uncertainty

@@ -161,20 +161,54 @@ void UncertaintyTracker::expire_held() {
   }
 }
 
+int UncertaintyTracker::window_for(const std::string& robot) const {
+  auto it = config_.window_per_robot.find(robot);
+  return it == config_.window_per_robot.end() ? config_.window : it->second;
+}
+
+bool UncertaintyTracker::expects_threshold(const std::string& method) const {
+  if (!has_thresholds()) return false;
+  if (method == "perturbation") return true;
+  return config_.sampling_threshold ||
+         (config_.calibration && config_.calibration->has_method("sampling"));
+}
+
+Health UncertaintyTracker::take_health() {
+  Health h;
+  if (!uncovered_.empty()) {
+    h.state = "error";
+    h.detail = "no alert threshold at alpha " + fmt::format("{:g}", config_.alpha) + " for:";
+    for (const auto& key : uncovered_) h.detail += " [" + key + "]";
+    h.detail += "; these episodes are scored but cannot alert (calibrate these settings, or "
+                "serve calibrated ones)";
+    h.robots = uncovered_robots_;
+  } else if (!has_thresholds()) {
+    h.state = "degraded";
+    h.detail = "no calibration file or threshold: scores only, no alerts";
+  }
+  uncovered_.clear();
+  uncovered_robots_.clear();
+  return h;
+}
+
 std::optional<double> UncertaintyTracker::threshold_for(const std::string& method,
-                                                        const topics::PolicyOutput& o) {
+                                                        const topics::PolicyOutput& o,
+                                                        int window) {
   const auto& flag =
       method == "perturbation" ? config_.perturbation_threshold : config_.sampling_threshold;
   if (flag) return flag;
   if (!config_.calibration) return std::nullopt;
-  if (auto entry =
-          config_.calibration->find(method, o.samples(), o.sigma(), config_.alpha, o.model_id())) {
+  if (auto entry = config_.calibration->find(method, o.samples(), o.sigma(), config_.alpha,
+                                             o.model_id(), window)) {
     return entry->delta;
   }
-  const std::string key = method + " K=" + std::to_string(o.samples()) +
-                          " sigma=" + std::to_string(o.sigma()) + " model=" + o.model_id();
+  const std::string key = method + " K=" + std::to_string(o.samples()) + " sigma=" +
+                          fmt::format("{:g}", o.sigma()) + " T_w=" + std::to_string(window) +
+                          " model=" + o.model_id();
   if (warned_uncalibrated_.insert(key).second) {
-    spdlog::warn("uncertainty: calibration has no threshold for {} at alpha={}: no alerts for it",
+    spdlog::warn("uncertainty: calibration ({}) has no threshold for {} at alpha={}: no alerts "
+                 "for it (ServiceStatus reports state error while such outputs arrive)",
+                 config_.calibration->model_id.empty() ? "any model" : config_.calibration->model_id,
                  key, config_.alpha);
   }
   return std::nullopt;
@@ -258,13 +292,13 @@ TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& 
   Episode* episode = &ep;
   if (!episode->methods) {
     uq::MonitorConfig base;
-    base.window = config_.window;
+    base.window = window_for(o.robot_id());
     base.max_steps = episode->max_steps;
     base.early_fraction = config_.early_fraction;
     std::array<Method, 2> methods;
     for (int m = 0; m < 2; ++m) {
       uq::MonitorConfig mc = base;
-      mc.threshold = threshold_for(kMethodNames[m], o);
+      mc.threshold = threshold_for(kMethodNames[m], o, base.window);
       methods[m] = Method{uq::EpisodeMonitor(mc), false, mc.threshold.value_or(kInf)};
     }
     episode->methods = methods;
@@ -284,6 +318,15 @@ TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& 
     uq::MonitorUpdate update;
     method.valid = !chunks[m]->empty();
     if (method.valid) update = method.monitor.push(int(o.step()), *chunks[m], shape);
+    // Bounded: a peer sending ever new robot ids or settings must not grow the report.
+    if (method.valid && !std::isfinite(method.threshold) && expects_threshold(kMethodNames[m]) &&
+        uncovered_.size() < 16) {
+      uncovered_.insert(o.robot_id() + " " + kMethodNames[m] + " K=" +
+                        std::to_string(o.samples()) + " sigma=" + fmt::format("{:g}", o.sigma()) +
+                        " T_w=" + std::to_string(window_for(o.robot_id())) +
+                        " model=" + o.model_id());
+      uncovered_robots_.insert(o.robot_id());
+    }
     (m == 0 ? u.perturbation() : u.sampling()) = to_message(update, method.valid, method.threshold);
     if (update.first_alert) {
       topics::FailureAlert a;
@@ -306,6 +349,49 @@ TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& 
   published_ += 1 + out.alerts.size();
   out.uncertainty = std::move(u);
   return out;
+}
+
+std::vector<std::string> check_deployment(const TrackerConfig& config,
+                                          const std::string& served_model,
+                                          const dds::RobotConfigFile* robots,
+                                          const std::set<std::string>& served_robots) {
+  std::vector<std::string> unchecked;
+  if (!config.calibration) return unchecked;
+  const Calibration& c = *config.calibration;
+  if (!served_model.empty() && !c.model_id.empty() && c.model_id != served_model) {
+    throw std::runtime_error("the calibration is for model '" + c.model_id +
+                             "', but this service is told to serve '" + served_model +
+                             "': no threshold would ever apply (use that model's "
+                             "<model>.calibration.json)");
+  }
+  if (config.perturbation_threshold || !robots) return unchecked;
+  std::vector<std::pair<std::string, dds::RobotSettings>> check;
+  if (served_robots.empty()) {
+    check.emplace_back("defaults", robots->defaults);
+    for (const auto& [robot, s] : robots->robots) check.emplace_back(robot, s);
+  } else {
+    for (const auto& robot : served_robots) check.emplace_back(robot, robots->settings_for(robot));
+  }
+  std::string missing;
+  for (const auto& [robot, s] : check) {
+    if (!s.samples || !s.sigma) {
+      unchecked.push_back(robot + ": K or sigma not set in the robot config, so its threshold "
+                                  "cannot be checked before its first output");
+      continue;
+    }
+    const int window = s.window.value_or(config.window);
+    if (!c.find("perturbation", *s.samples, *s.sigma, config.alpha, served_model, window)) {
+      missing += fmt::format("{}{} (K={} sigma={:g} T_w={})", missing.empty() ? "" : ", ", robot,
+                             *s.samples, *s.sigma, window);
+    }
+  }
+  if (!missing.empty()) {
+    throw std::runtime_error("the calibration has no perturbation threshold at alpha " +
+                             fmt::format("{:g}", config.alpha) + " for " + missing +
+                             ": those robots could never alert (calibrate these settings with "
+                             "`qualm eval calibrate`, or configure calibrated ones)");
+  }
+  return unchecked;
 }
 
 }  // namespace qualm::uncertainty

@@ -14,6 +14,7 @@
 // Not thread-safe: the service calls it from its one dispatcher thread.
 #pragma once
 
+#include "services/common/robot_config.hpp"
 #include "services/common/topics.hpp"
 #include "services/uncertainty/calibration.hpp"
 #include "uq/uncertainty.hpp"
@@ -45,7 +46,8 @@ inline constexpr int kDropReasonCount = 6;
 const char* drop_reason_name(DropReason reason);
 
 struct TrackerConfig {
-  int window = 5;               // T_w (Eq. 6)
+  int window = 5;                             // T_w (Eq. 6)
+  std::map<std::string, int> window_per_robot;  // overrides of T_w (robot config file)
   double early_fraction = 0.7;  // early cut of the episode score
   double alpha = 0.1;           // which calibrated threshold to use
   std::optional<Calibration> calibration;
@@ -55,6 +57,15 @@ struct TrackerConfig {
   std::chrono::milliseconds hold_unknown{2000};  // how long an early output waits for its start
   std::size_t max_held = 64;                     // per robot
   std::chrono::milliseconds keep_ended{5000};    // late outputs of an ended episode still count
+};
+
+/// A service's health for ServiceStatus: "ok", "degraded" (scores only: nothing to
+/// alert with) or "error" (outputs arrived that no threshold covers, so alerts that the
+/// deployment expects cannot fire), with a sentence for the operator.
+struct Health {
+  std::string state = "ok";
+  std::string detail;
+  std::set<std::string> robots;  // the robots it concerns (empty: the whole service)
 };
 
 /// What one PolicyOutput produced.
@@ -90,6 +101,14 @@ class UncertaintyTracker {
   }
   /// Whether any threshold can ever fire (false: scores only, no alerts).
   bool has_thresholds() const;
+  /// The health since the last call, and starts a new period: "error" if an output since
+  /// then had a method without a threshold (perturbation always; sampling when anything
+  /// calibrates sampling), naming the robot and settings; else "degraded" without any
+  /// threshold; else "ok". The service calls it once per status period, so an error is
+  /// reported every period while such outputs keep arriving.
+  Health take_health();
+  /// T_w for `robot`.
+  int window_for(const std::string& robot) const;
 
  private:
   struct Method {
@@ -107,7 +126,9 @@ class UncertaintyTracker {
     std::optional<std::array<Method, 2>> methods;  // created at the first output
   };
 
-  std::optional<double> threshold_for(const std::string& method, const topics::PolicyOutput& o);
+  std::optional<double> threshold_for(const std::string& method, const topics::PolicyOutput& o,
+                                      int window);
+  bool expects_threshold(const std::string& method) const;
   std::optional<DropReason> validate(const topics::PolicyOutput& o, const Episode* episode) const;
   void count_drop(const std::string& robot, DropReason reason, const std::string& detail);
 
@@ -124,8 +145,22 @@ class UncertaintyTracker {
   std::array<std::uint64_t, kDropReasonCount> drops_{};
   std::set<std::pair<std::string, int>> logged_;  // (robot, reason) already logged
   std::set<std::string> warned_uncalibrated_;     // "method K sigma" already warned
+  std::set<std::string> uncovered_;               // since the last take_health()
+  std::set<std::string> uncovered_robots_;
   std::uint64_t received_ = 0;
   std::uint64_t published_ = 0;
 };
+
+/// Refuses, at start-up, a deployment that could never alert as configured. Throws
+/// std::runtime_error when the calibration names another model than `served_model`
+/// (when both are non-empty), or when a served robot's settings in `robots` (K, sigma,
+/// window; every robot of the file and its defaults when `served_robots` is empty) have
+/// no perturbation threshold at config.alpha. Returns what it could not check (a robot
+/// whose K or sigma the file leaves unset). Without a calibration there is nothing to
+/// check; an explicit perturbation threshold covers every setting.
+std::vector<std::string> check_deployment(const TrackerConfig& config,
+                                          const std::string& served_model,
+                                          const dds::RobotConfigFile* robots,
+                                          const std::set<std::string>& served_robots);
 
 }  // namespace qualm::uncertainty

@@ -187,6 +187,30 @@ test('the evaluation page shows Table I, ROC curves and the replay report', asyn
   await page.screenshot({ path: path.join(shots, 'eval.png') });
   await page.close();
 });
+// Runs last: its second uncertainty service scores robot-2 beside the first one.
+test('a robot whose uncertainty service cannot alert shows the service\'s error on its card', async () => {
+  await feed.catch(() => {});
+  // Calibrated for flow-kp3 only, while the synthetic robots claim model "synthetic".
+  const strict = start('qualm-uncertainty (flow-kp3 calibration)', bin.uncertainty, ['--domain', domain,
+    '--calibration', path.join(root, 'models/flow-kp3.calibration.json'), '--robots', 'robot-2',
+    '--service-id', 'uncertainty/robot-2', '--status-period', '1']);
+  await until('the calibrated qualm-uncertainty to serve', () => strict.output().includes('serving'), 15000);
+  const page = await context.newPage();
+  await page.goto(base + '/index.html');
+  await until('the live connection', () => page.locator('#live-text', { hasText: 'live' }).count());
+  feed = run(bin.qualm, ['feed', '--domain', domain, '--robots', '2', '--episodes', '1', '--queries', '60', '--rate', '25', '--seed', '13', '--quiet']);
+  feed.catch(() => {});
+  const banner = page.locator('.card[data-robot="robot-2"] [data-role="service-state"]');
+  await banner.first().waitFor({ timeout: 30000 });
+  const text = await banner.first().innerText();
+  assert(text.includes('uncertainty/robot-2') && text.includes('error') && text.includes('model=synthetic'),
+    `the banner does not name the service, its state and the uncovered model: ${text}`);
+  assert((await page.locator('.card[data-robot="robot-1"] [data-role="service-state"]').count()) === 0,
+    'robot-1, which that service does not serve, has a banner');
+  await page.locator('.card[data-robot="robot-2"]').screenshot({ path: path.join(shots, 'fleet-service-error.png') });
+  strict.kill('SIGINT');
+  await page.close();
+});
 
 async function main() {
   for (const [k, f] of Object.entries(bin)) if (!fs.existsSync(f)) throw new Error(`${k}: ${f} is not built`);

@@ -2,7 +2,9 @@
 // policy and uncertainty service, one storage service writing SQLite, and the dashboard;
 // one status line per robot; Ctrl-C stops everything in order (robots first, so their
 // last episodes end cleanly, storage last, so the database holds everything).
+#include "install/paths.hpp"
 #include "services/common/dds.hpp"
+#include "storage/database.hpp"
 #include "tools/qualm/verbs.hpp"
 
 #include <signal.h>
@@ -25,9 +27,9 @@ using namespace std::chrono_literals;
 
 struct DemoOptions {
   int robots = 2;
-  std::string model = "models/flow-kp3.qvla";
+  std::string model = install::deployed_model_file();
   std::string calibration;  // default: <model>.calibration.json when present
-  std::string db = "data/demo.db";
+  std::string db = storage::default_database_path();
   std::string suites = "goal,goal-env,goal-pos";
   int port = 8080;
   std::optional<int> domain;
@@ -41,8 +43,6 @@ struct DemoOptions {
 
 volatile sig_atomic_t g_stop = 0;
 void on_signal(int) { g_stop = 1; }
-
-fs::path binary_dir() { return fs::canonical("/proc/self/exe").parent_path().parent_path(); }
 
 struct Child {
   std::string name;
@@ -101,8 +101,8 @@ struct RobotView {
 void run_demo(const DemoOptions& o) {
   if (!fs::exists(o.model)) {
     throw UsageError("model " + o.model +
-                     " not found: the shipped models are in models/ (or train them with "
-                     "scripts/train-models)");
+                     " not found: the shipped models are in " + install::model_file("") +
+                     " (or train them with scripts/train-models)");
   }
   std::string calibration = o.calibration;
   if (calibration.empty()) {
@@ -110,12 +110,11 @@ void run_demo(const DemoOptions& o) {
     if (fs::exists(guess)) calibration = guess.string();
   }
   const int domain = dds::resolve_domain_id(o.domain);
-  const fs::path bin = binary_dir();
   const auto service = [&](const std::string& name) {
-    const auto path = bin / "services" / name / ("qualm-" + name);
+    const std::string path = install::service_binary(name);
     if (!fs::exists(path))
-      throw UsageError(path.string() + " is missing: build Qualm first (scripts/build)");
-    return path.string();
+      throw UsageError(path + " is missing: build Qualm first (scripts/build)");
+    return path;
   };
   if (const auto dir = fs::path(o.db).parent_path(); !dir.empty()) fs::create_directories(dir);
   const fs::path logs = fs::path(o.db).parent_path() / "demo-logs";
@@ -138,10 +137,10 @@ void run_demo(const DemoOptions& o) {
                           with_discovery({service("storage"), "--domain", d, "--db", o.db}),
                           (logs / "storage.log").string()));
   if (o.dashboard) {
-    const auto dash = bin / "services" / "dashboard" / "qualm-dashboard";
+    const std::string dash = install::service_binary("dashboard");
     if (fs::exists(dash)) {
       web.push_back(spawn("dashboard",
-                          with_discovery({dash.string(), "--domain", d, "--db", o.db, "--port",
+                          with_discovery({dash, "--domain", d, "--db", o.db, "--port",
                                           std::to_string(o.port)}),
                           (logs / "dashboard.log").string()));
     }
@@ -150,7 +149,12 @@ void run_demo(const DemoOptions& o) {
     const std::string id = "robot-" + std::to_string(r);
     std::vector<std::string> unc = {service("uncertainty"), "--domain",         d, "--robots", id,
                                     "--service-id",         "uncertainty/" + id};
-    if (!calibration.empty()) unc.insert(unc.end(), {"--calibration", calibration});
+    // The served model's id (qualm-policy's default: the weights file's stem), so a
+    // calibration made for another model is refused at start-up instead of never alerting.
+    if (!calibration.empty()) {
+      unc.insert(unc.end(), {"--calibration", calibration, "--model-id",
+                             fs::path(o.model).stem().string()});
+    }
     workers.push_back(spawn("uncertainty/" + id, with_discovery(unc),
                             (logs / ("uncertainty-" + id + ".log")).string()));
     workers.push_back(
@@ -267,7 +271,8 @@ void add_demo(CLI::App& verb) {
   verb.add_option("--model", o->model, "weights file")->capture_default_str();
   verb.add_option("--calibration", o->calibration,
                   "alert thresholds (default: <model>.calibration.json when it exists)");
-  verb.add_option("--db", o->db, "episode database")->capture_default_str();
+  verb.add_option("--db", o->db, "episode database (default: $QUALM_DB, else data/qualm.db)")
+      ->capture_default_str();
   verb.add_option("--suites", o->suites, "suites each robot cycles through")->capture_default_str();
   verb.add_option("--port", o->port, "dashboard port")->capture_default_str();
   verb.add_option("--domain", o->domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");

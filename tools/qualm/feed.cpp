@@ -12,6 +12,8 @@
 #include <cmath>
 #include <cstdio>
 #include <fstream>
+#include <limits>
+#include <map>
 #include <random>
 #include <thread>
 #include <variant>
@@ -31,6 +33,8 @@ struct FeedOptions {
   int episodes = 2;  // per robot (synthetic)
   int queries = 40;  // per episode (synthetic)
   int samples = 5;   // K (synthetic)
+  float sigma = 0.25f;                  // (synthetic)
+  std::string model_id = "synthetic";  // (synthetic) the model the outputs claim to be
   std::uint64_t seed = 7;
   double rate_hz = 50.0;  // queries per second per robot
   double reply_timeout_s = 5.0;
@@ -39,7 +43,7 @@ struct FeedOptions {
 
 topics::EpisodeEvent episode_event(const std::string& robot, const std::string& episode,
                                    topics::EpisodePhase phase, std::uint32_t length,
-                                   topics::Outcome outcome) {
+                                   topics::Outcome outcome, const std::string& model_id) {
   topics::EpisodeEvent e;
   e.robot_id(robot);
   e.version(topics::TOPIC_VERSION);
@@ -48,7 +52,7 @@ topics::EpisodeEvent episode_event(const std::string& robot, const std::string& 
   e.stamp_ns(dds::now_ns());
   e.suite("synthetic");
   e.max_steps(4 * 60);
-  e.model_id("synthetic");
+  e.model_id(model_id);
   e.step(phase == topics::EPISODE_START ? 0 : length);
   e.length(length);
   e.outcome(outcome);
@@ -70,19 +74,19 @@ std::vector<Message> synthetic(const FeedOptions& o) {
       const bool drifting = (r + e) % 2 == 1;
       const int onset = o.queries / 3 + int(rng() % std::uint64_t(std::max(1, o.queries / 3)));
       messages.push_back(
-          episode_event(robot, episode, topics::EPISODE_START, 0, topics::OUTCOME_NONE));
+          episode_event(robot, episode, topics::EPISODE_START, 0, topics::OUTCOME_NONE, o.model_id));
       for (int q = 0; q < o.queries; ++q) {
         topics::PolicyOutput p;
         p.robot_id(robot);
         p.version(topics::TOPIC_VERSION);
         p.episode_id(episode);
         p.step(std::uint32_t(4 * q));
-        p.model_id("synthetic");
+        p.model_id(o.model_id);
         p.head("flow");
         p.horizon(H);
         p.action_dim(D);
         p.samples(std::uint16_t(o.samples));
-        p.sigma(0.25f);
+        p.sigma(o.sigma);
         const float base = 0.02f;
         const float spread = drifting && q >= onset ? base * (1.f + 0.4f * float(q - onset)) : base;
         p.nominal().resize(H * D);
@@ -97,7 +101,7 @@ std::vector<Message> synthetic(const FeedOptions& o) {
       }
       messages.push_back(
           episode_event(robot, episode, topics::EPISODE_END, std::uint32_t(4 * o.queries),
-                        drifting ? topics::OUTCOME_FAILURE : topics::OUTCOME_SUCCESS));
+                        drifting ? topics::OUTCOME_FAILURE : topics::OUTCOME_SUCCESS, o.model_id));
     }
   }
   return messages;
@@ -122,7 +126,8 @@ std::vector<Message> read_recording(const std::string& path) {
         const bool start = j.at("phase") == "start";
         auto e = episode_event(j.at("robot_id"), j.at("episode_id"),
                                start ? topics::EPISODE_START : topics::EPISODE_END,
-                               j.value("length", 0u), topics::OUTCOME_NONE);
+                               j.value("length", 0u), topics::OUTCOME_NONE,
+                               j.value("model_id", std::string()));
         e.max_steps(j.value("max_steps", 300u));
         e.suite(j.value("suite", std::string()));
         const std::string outcome = j.value("outcome", std::string("none"));
@@ -169,6 +174,7 @@ void run_feed(const FeedOptions& o) {
   auto outputs = participant.make_writer<topics::PolicyOutput>();
   auto scores = participant.make_reader<topics::Uncertainty>();
   auto alerts = participant.make_reader<topics::FailureAlert>();
+  auto statuses = participant.make_reader<topics::ServiceStatus>();
 
   std::fprintf(stderr, "qualm feed: waiting for an uncertainty service on domain %d ...\n",
                options.domain_id);
@@ -185,9 +191,24 @@ void run_feed(const FeedOptions& o) {
   std::this_thread::sleep_for(200ms);  // let the service's readers match the event writer too
 
   std::size_t sent = 0, answered = 0, alerted = 0;
+  // What is needed to say why no alert came: the thresholds the service applied, the
+  // highest score it saw, and its own word on its state.
+  std::size_t uncalibrated = 0;
+  double max_score = 0, min_threshold = std::numeric_limits<double>::infinity();
+  std::map<std::string, topics::ServiceStatus> last_status;
+  // Scores and alerts are kept (transient-local) for late joiners, so this reader also
+  // gets an earlier feed's, under the same episode ids: count only those stamped since
+  // this feed began (the service's clock; on another host, as far as the clocks agree).
+  const std::uint64_t since_ns = dds::now_ns();
   auto print_replies = [&] {
+    for (auto& st : statuses.take()) last_status[st.service_id()] = st;
     for (const auto& u : scores.take()) {
+      if (u.stamp_ns() < since_ns) continue;
       ++answered;
+      const double threshold = u.perturbation().threshold();
+      if (!std::isfinite(threshold)) ++uncalibrated;
+      min_threshold = std::min(min_threshold, threshold);
+      max_score = std::max(max_score, u.perturbation().running_max());
       if (o.quiet) continue;
       std::printf("%-9s %-26s step %4u  U_pert %.5f (max %.5f)  U_samp %.5f%s\n",
                   u.robot_id().c_str(), u.episode_id().c_str(), u.step(), u.perturbation().window(),
@@ -195,6 +216,7 @@ void run_feed(const FeedOptions& o) {
                   u.perturbation().alert() ? "  [alerted]" : "");
     }
     for (const auto& a : alerts.take()) {
+      if (a.stamp_ns() < since_ns) continue;
       ++alerted;
       std::printf(">>> ALERT %s %s step %u: %s U=%.5f > delta=%.5f\n", a.robot_id().c_str(),
                   a.episode_id().c_str(), a.step(), a.method().c_str(), a.score(), a.threshold());
@@ -226,6 +248,26 @@ void run_feed(const FeedOptions& o) {
   }
   std::fprintf(stderr, "qualm feed: %zu policy outputs sent, %zu scored, %zu alerts\n", sent,
                answered, alerted);
+  if (alerted == 0 && answered > 0) {
+    if (uncalibrated > 0) {
+      std::fprintf(stderr,
+                   "qualm feed: no alerts because %zu of %zu scores had no threshold (model '%s', "
+                   "K=%d, sigma=%g): the service has no calibrated threshold for these settings\n",
+                   uncalibrated, answered, o.input.empty() ? o.model_id.c_str() : "as recorded",
+                   o.samples, double(o.sigma));
+    } else {
+      std::fprintf(stderr,
+                   "qualm feed: no alerts because no score crossed its threshold (highest "
+                   "U_pert %.5g, lowest threshold %.5g)\n",
+                   max_score, min_threshold);
+    }
+  }
+  for (const auto& [id, st] : last_status) {
+    if (!st.state().empty() && st.state() != "ok") {
+      std::fprintf(stderr, "qualm feed: %s reports state %s: %s\n", id.c_str(), st.state().c_str(),
+                   st.detail().c_str());
+    }
+  }
   if (answered < sent) throw std::runtime_error("the service scored fewer outputs than were sent");
 }
 
@@ -252,6 +294,13 @@ void add_feed(CLI::App& verb) {
   verb.add_option("--K", o->samples, "samples per method in synthetic outputs")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
+  verb.add_option("--sigma", o->sigma, "sigma the synthetic outputs claim")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  verb.add_option("--model-id", o->model_id,
+                  "model id the synthetic outputs claim (the deployed model's id, e.g. flow-kp3, "
+                  "to be scored against its calibration)")
+      ->capture_default_str();
   verb.add_option("--seed", o->seed, "seed of the synthetic episodes")->capture_default_str();
   verb.add_option("--rate", o->rate_hz, "policy outputs per second")
       ->capture_default_str()

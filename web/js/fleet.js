@@ -27,6 +27,11 @@ function view(r) {
   return { online, episode, running, history, alert, step, state, label };
 }
 
+// The services' statuses that are not "ok" and concern this robot (ServiceStatus).
+function problems(r) {
+  return (r.live && r.live.problems) || [];
+}
+
 function card(r) {
   const v = view(r);
   const e = v.episode || {};
@@ -42,6 +47,8 @@ function card(r) {
       <span class="badge ${v.state === 'alert' ? 'alert' : v.state}" data-role="state">${esc(v.label)}</span>
       <span class="muted" style="margin-left:auto;font-size:12px">${v.online ? 'heard now' : r.last_seen_ns ? 'seen ' + ago(r.last_seen_ns) : ''}</span>
     </div>
+    ${problems(r).map((p) => `<div class="service-banner ${esc(p.state)}" data-role="service-state" title="${esc(p.service_id)}">
+      <b>${esc(p.service_id)}: ${esc(p.state)}</b> ${esc(p.detail)}</div>`).join('')}
     <div class="episode">${e.episode_id ? episodeLink(e.episode_id) : '<span class="muted">no episode</span>'}
       ${e.suite !== undefined ? suiteTags(e.suite, e.shift) : ''}</div>
     <div class="instr" title="${esc(e.instruction || '')}">${esc(e.instruction || '')}</div>
@@ -146,6 +153,18 @@ live({
     const r = ensure(a.robot_id);
     if (!r.live.alert) r.live.alert = a;
     redraw(a.robot_id);
+  },
+  status: (st) => {
+    // A status replaces that service's earlier word on each robot it names.
+    for (const r of robots.values()) {
+      if (r.live && r.live.problems) r.live.problems = r.live.problems.filter((p) => p.service_id !== st.service_id);
+    }
+    if (st.state === 'ok') { for (const id of robots.keys()) redraw(id); return; }
+    for (const id of st.robots || []) {
+      const r = ensure(id);
+      r.live.problems = (r.live.problems || []).concat([{ service_id: st.service_id, state: st.state, detail: st.detail }]);
+      redraw(id);
+    }
   },
   episode: (e) => {
     const r = ensure(e.robot_id);
