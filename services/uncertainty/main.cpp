@@ -2,7 +2,6 @@
 #include "services/uncertainty/service.hpp"
 
 #include "install/version.hpp"
-#include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -18,7 +17,6 @@ int main(int argc, char** argv) {
       "qualm-uncertainty: scores every PolicyOutput with perturbation- and sampling-based\n"
       "uncertainty (chunk disagreement, windowed, running max) and alerts at the first\n"
       "threshold crossing of an episode."};
-  app.set_version_flag("--version", qualm::install::version_line("qualm-uncertainty"));
   app.set_version_flag("--version", qualm::install::version_line("qualm-uncertainty"));
   qualm::dds::ServiceFlags flags;
   std::string calibration_file;
