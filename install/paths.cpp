@@ -28,7 +28,8 @@ DataRoot resolve_root() {
   if (const fs::path exe = executable(); !exe.empty()) {
     std::error_code ec;
     const fs::path share = exe.parent_path() / QUALM_DATA_FROM_BIN;
-    if (fs::is_directory(share, ec)) return {fs::weakly_canonical(share).string(), false, "installed"};
+    if (fs::is_directory(share, ec))
+      return {fs::weakly_canonical(share).string(), false, "installed"};
   }
   return {QUALM_SOURCE_TREE, true, "build"};
 }

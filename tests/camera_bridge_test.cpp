@@ -62,9 +62,8 @@ TEST(CameraBridge, PrintsThePolicyOutputsAndScoresOfAVideoEpisode) {
   options.env.push_back("QUALM_DOMAIN=" + std::to_string(kDomain));
 
   options.log = (dir.path / "policy.log").string();
-  ChildProcess policy({QUALM_POLICY_BINARY, "--model", models + "flow-kp3.qvla", "--log-level",
-                       "warn"},
-                      options);
+  ChildProcess policy(
+      {QUALM_POLICY_BINARY, "--model", models + "flow-kp3.qvla", "--log-level", "warn"}, options);
   options.log = (dir.path / "uncertainty.log").string();
   ChildProcess uncertainty({QUALM_UNCERTAINTY_BINARY, "--calibration",
                             models + "flow-kp3.calibration.json", "--log-level", "warn"},
@@ -85,7 +84,8 @@ TEST(CameraBridge, PrintsThePolicyOutputsAndScoresOfAVideoEpisode) {
   EXPECT_EQ(count_matches(out, output_line), kFrames) << out;
   EXPECT_NE(out.find("step  140  policy"), std::string::npos) << out;  // the last frame's query
   EXPECT_GE(count_matches(out, std::regex(R"(step +\d+  uncertainty  U_pert \d\.\d{5})")), 1)
-      << out << "\nuncertainty:\n" << uncertainty.output();
+      << out << "\nuncertainty:\n"
+      << uncertainty.output();
   EXPECT_NE(out.find("ended after 144 steps (the video ended): 36 policy outputs"),
             std::string::npos)
       << out;

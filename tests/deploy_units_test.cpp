@@ -127,9 +127,9 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
 
   // The package's /usr, from this build.
   {
-    ChildProcess install({QUALM_CMAKE, "--install", QUALM_BUILD_TREE, "--prefix",
-                          staging.usr.string()},
-                         {test::environment_without({}), "/", (dir.path / "install.log").string()});
+    ChildProcess install(
+        {QUALM_CMAKE, "--install", QUALM_BUILD_TREE, "--prefix", staging.usr.string()},
+        {test::environment_without({}), "/", (dir.path / "install.log").string()});
     const auto code = install.wait(60s);
     ASSERT_TRUE(code && *code == 0) << install.output();
   }
@@ -167,10 +167,9 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
     }
     return args;
   };
-  std::vector<std::string> env =
-      test::environment_without({"QUALM_DOMAIN", "QUALM_SOURCE_DIR", "QUALM_DATA_DIR",
-                                 "QUALM_QOS_FILE", "QUALM_DISCOVERY_SERVER",
-                                 "ROS_DISCOVERY_SERVER"});
+  std::vector<std::string> env = test::environment_without(
+      {"QUALM_DOMAIN", "QUALM_SOURCE_DIR", "QUALM_DATA_DIR", "QUALM_QOS_FILE",
+       "QUALM_DISCOVERY_SERVER", "ROS_DISCOVERY_SERVER"});
   std::vector<std::string> policy_env = env, uncertainty_env = env;
   const auto policy_args = command_of("qualm-policy@.service", policy_env);
   const auto uncertainty_args = command_of("qualm-uncertainty@.service", uncertainty_env);
@@ -190,10 +189,10 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
   ChildProcess uncertainty(uncertainty_args,
                            {uncertainty_env, "/", (dir.path / "uncertainty.log").string()});
   ChildProcess policy(policy_args, {policy_env, "/", (dir.path / "policy.log").string()});
-  ChildProcess robot({(staging.usr / "bin" / "qualm-robot").string(), "--robot-id", kRobot,
-                      "--suites", kSuite, "--episodes", kEpisodes, "--first-seed", kFirstSeed,
-                      "--log-level", "warn"},
-                     {policy_env, "/", (dir.path / "robot.log").string()});
+  ChildProcess robot(
+      {(staging.usr / "bin" / "qualm-robot").string(), "--robot-id", kRobot, "--suites", kSuite,
+       "--episodes", kEpisodes, "--first-seed", kFirstSeed, "--log-level", "warn"},
+      {policy_env, "/", (dir.path / "robot.log").string()});
   const auto logs = [&] {
     return "\n--- uncertainty:\n" + uncertainty.output() + "\n--- policy:\n" + policy.output() +
            "\n--- robot:\n" + robot.output();

@@ -20,7 +20,7 @@ struct DashboardConfig {
   std::string db_path;                        // the episode database (opened read-only)
   std::string host = "127.0.0.1";             // loopback unless told otherwise
   int port = 8080;                            // 0: any free port (see port())
-  std::string web_root;                       // empty: the source tree's web/
+  std::string web_root;                       // empty: default_web_root()
   bool live = true;                           // subscribe to DDS for live updates
   std::optional<int> domain;                  // nullopt: $QUALM_DOMAIN, else 0
   std::string qos_file;                       // empty: install::qos_file()

@@ -227,9 +227,10 @@ int CameraBridge::run() {
   std::uint32_t step = 0;
   std::string reason;
   topics::Outcome outcome = parse_outcome(config_.outcome);
-  const auto period = config_.rate_hz > 0 ? std::chrono::duration_cast<Clock::duration>(
-                                                std::chrono::duration<double>(1.0 / config_.rate_hz))
-                                          : Clock::duration::zero();
+  const auto period = config_.rate_hz > 0
+                          ? std::chrono::duration_cast<Clock::duration>(
+                                std::chrono::duration<double>(1.0 / config_.rate_hz))
+                          : Clock::duration::zero();
   auto next_query = Clock::now();
   cv::Mat frame, wrist_frame;
   while (!stopping_ && step < config_.max_steps) {
@@ -289,9 +290,8 @@ int CameraBridge::run() {
                 outcome == topics::OUTCOME_ABORTED ? "camera bridge: " + reason : "");
   // The last query's score may still be on its way.
   const auto wait_end = Clock::now() + config_.reply_timeout;
-  const std::uint32_t last_query_step = step >= std::uint32_t(config_.open_loop)
-                                            ? step - std::uint32_t(config_.open_loop)
-                                            : 0;
+  const std::uint32_t last_query_step =
+      step >= std::uint32_t(config_.open_loop) ? step - std::uint32_t(config_.open_loop) : 0;
   while (answers_ > 0 && !stopping_ && Clock::now() < wait_end &&
          !(scored_any_ && last_scored_step_ >= last_query_step)) {
     std::this_thread::sleep_for(20ms);
@@ -396,8 +396,7 @@ int main(int argc, char** argv) {
     c.answer_timeout = std::chrono::milliseconds(answer_timeout_ms);
     c.discovery_timeout = std::chrono::milliseconds(discovery_timeout_ms);
     // First: it sets the log level everything after it logs at.
-    const qualm::dds::ParticipantOptions options =
-        flags.apply("qualm-camera-bridge/" + c.robot_id);
+    const qualm::dds::ParticipantOptions options = flags.apply("qualm-camera-bridge/" + c.robot_id);
     qualm::dds::Participant participant(options);
     qualm::bridge::CameraBridge bridge(participant, c);
     auto stopping = signals.stop_with([&] { bridge.stop(); });

@@ -449,7 +449,7 @@ void add_eval(CLI::App& verb) {
                                "$QUALM_DB, else data/qualm.db)")
                      ->expected(0, 1);
   r->add_option("--scenes", ro->scenes,
-                "scene directory (default: $QUALM_SOURCE_DIR/scenes or ./scenes)");
+                "scene directory (default: " + sim::default_scene_directory() + ")");
   r->callback([ro, run_db] {
     if (run_db->count() > 0 && ro->db.empty()) ro->db = storage::default_database_path();
     run(*ro);

@@ -281,7 +281,8 @@ void add_feed(CLI::App& verb) {
   verb.add_option("--discovery-server", o->discovery_server,
                   "Fast DDS discovery server(s) host:port[,...] to use instead of multicast "
                   "(default: $QUALM_DISCOVERY_SERVER)");
-  verb.add_option("--qos-file", o->qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
+  verb.add_option("--qos-file", o->qos_file,
+                  "QoS profile XML (default: " + dds::resolve_qos_file() + ")");
   verb.add_option("--robots", o->robots, "synthetic robots")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));

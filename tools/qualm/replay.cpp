@@ -448,7 +448,8 @@ void add_replay(CLI::App& verb) {
                 "report (always on offline / resim)");
 
   verb.add_option("--domain", o->domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
-  verb.add_option("--qos-file", o->qos_file, "QoS profile XML (default: services/qos/qualm.xml)");
+  verb.add_option("--qos-file", o->qos_file,
+                  "QoS profile XML (default: " + dds::resolve_qos_file() + ")");
   verb.add_option("--rate", o->rate_hz,
                   "observations per second; 0 = lock-step: wait for each PolicyOutput")
       ->capture_default_str()
@@ -495,7 +496,8 @@ void add_replay(CLI::App& verb) {
   verb.add_option("--open-loop", o->open_loop, "actions executed per query (--resim)")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
-  verb.add_option("--scenes", o->scenes, "scene directory (--resim; default: scenes/)");
+  verb.add_option("--scenes", o->scenes,
+                  "scene directory (--resim; default: " + sim::default_scene_directory() + ")");
 
   verb.add_option("--calibration", o->calibration,
                   "thresholds file for the candidate's alerts (default: the recorded thresholds)")
