@@ -1,6 +1,14 @@
 // Tests of qualm::model: layer and whole-model gradients against central finite
 // differences (float64), the weights file's strict loader, the uncertainty query's
 // randomness contract and batching, and that training overfits a tiny dataset.
+//
+// qualm::model is compiled for QUALM_MODEL_ARCH (native, x86-64-v2, -v3, -v4), and the
+// SIMD width and fused multiply-adds Eigen's kernels use change how float sums round. So
+// every tolerance here is one of: exact (counts, copies, and equalities within one build
+// where both sides run the same kernels on the same values in the same order); float
+// rounding, sized from the arithmetic and checked against what scripts/test-isa measured at
+// v2 / v3 / v4 / native; or a training / sampling outcome, with the measured values and
+// the margin they leave. Measurements were taken on an AMD EPYC (AVX-512) at all four.
 #include "model/layers.hpp"
 #include "model/rng.hpp"
 #include "model/trainer.hpp"
@@ -31,6 +39,10 @@ std::vector<double> randn(std::size_t n, qm::Rng& rng, double scale = 1.0) {
 
 // Checks d(loss)/d(x[i]) == analytic[i] by central differences (float64): relative error
 // |a − n| / max(|a| + |n|, 1e-6) ≤ rel_tol, or absolute error ≤ 1e-7.
+// Float64 with h = 1e-5: truncation O(h²) ≈ 1e-10 and cancellation ≈ 1e-16 / h ≈ 1e-11
+// relative to the loss, so a correct gradient agrees to ~1e-9 whatever the instruction set
+// (measured: every element within the 1e-7 absolute floor at v2 / v3 / v4 / native), while a
+// wrong one is off by O(1). rel_tol = 1e-4 sits far between the two.
 void expect_gradient(const char* what, std::vector<double>& x, const std::vector<double>& analytic,
                      const std::function<double()>& loss, double rel_tol = 1e-4,
                      std::size_t stride = 1) {
@@ -181,6 +193,7 @@ TEST(LayerGradient, EmbeddingPositionsPatch) {
   for (std::size_t i = 0; i < img.size(); ++i) img[i] = static_cast<std::uint8_t>(i * 37 % 256);
   std::vector<double> patches(4 * 48);
   qm::patchify(patches.data(), img.data(), 8, 8, 4);
+  // The same formula in double on values in [-1, 1]: at most an ulp apart (measured equal).
   EXPECT_NEAR(patches[0], img[0] * 2.0 / 255 - 1, 1e-12);
   EXPECT_NEAR(patches[48 + 1], img[4 * 3 + 1] * 2.0 / 255 - 1, 1e-12);  // 2nd patch, pixel (0,4)
   auto W = randn(48 * D, rng), b = randn(D, rng), Rp = randn(4 * D, rng);
@@ -232,7 +245,9 @@ TEST(LayerGradient, Conv2dStrideAndPadding) {
     return dot(out, R);
   };
   loss();
-  // The forward against the convolution's definition, with zero padding.
+  // The forward against the convolution's definition, with zero padding. Float64 sums of
+  // k²·Cin = 18 products of O(1) terms, in another order than the im2col GEMM: ~18 × 1e-16
+  // (measured ≤ 1.8e-15 at every level); 1e-12 leaves 500×.
   for (int n = 0; n < s.N; ++n)
     for (int oy = 0; oy < s.Ho(); ++oy)
       for (int ox = 0; ox < s.Wo(); ++ox)
@@ -272,13 +287,15 @@ TEST(LayerGradient, SpatialSoftmax) {
   expect_gradient("spatial softmax", z, dz, loss);
 
   // A single sharp peak at pixel (x 3, y 1) of channel 1 puts that keypoint on the
-  // pixel's centre: x = (2·3 + 1)/5 − 1, y = (2·1 + 1)/4 − 1.
+  // pixel's centre: x = (2·3 + 1)/5 − 1, y = (2·1 + 1)/4 − 1. Exact but for the other
+  // pixels' weight e^-50 ≈ 2e-22 and double rounding (measured ≤ 1.1e-16 at every level).
   std::vector<double> peak(std::size_t(H) * W * C, 0.0);
   peak[(std::size_t(1) * W + 3) * C + 1] = 50;
   qm::spatial_softmax_forward(out.data(), prob.data(), peak.data(), 1, H, W, C);
-  EXPECT_NEAR(out[2], 0.4, 1e-9);
-  EXPECT_NEAR(out[3], -0.25, 1e-9);
-  EXPECT_NEAR(out[0], 0.0, 1e-12);  // a flat channel averages to the image centre
+  EXPECT_NEAR(out[2], 0.4, 1e-12);
+  EXPECT_NEAR(out[3], -0.25, 1e-12);
+  // A flat channel averages symmetric coordinates to the image centre (measured ≤ 3.2e-17).
+  EXPECT_NEAR(out[0], 0.0, 1e-12);
   EXPECT_NEAR(out[1], 0.0, 1e-12);
 }
 
@@ -347,7 +364,9 @@ std::string temp_path(const std::string& name) {
 
 namespace {
 // Whole-model check: the gradient of the total loss w.r.t. every parameter tensor (up to
-// 40 elements of each, evenly spaced) against central differences, in float64.
+// 40 elements of each, evenly spaced) against central differences, in float64. The bound on
+// the relative error, 1e-3, is looser than a layer's 1e-4 for the larger O(h²) term of the
+// composed graph; measured worst 1.8e-7 at v2 / v3 / v4 / native, 5000× inside it.
 void check_whole_model(const qm::ModelConfig& c) {
   const auto vocab = tiny_vocab();
   const auto w = qm::Weights::init(c, vocab, 11);
@@ -380,8 +399,15 @@ void check_whole_model(const qm::ModelConfig& c) {
       sum_abs += std::abs(a);
     }
     EXPECT_LE(worst, 1e-3) << t.name;
-    if (t.name != "word.emb") {
-      EXPECT_GT(sum_abs, 0.0) << t.name << " receives no gradient";
+    if (t.name == "word.emb") continue;  // rows of words the batch lacks get exactly zero
+    if (t.name == "stem.conv2.b") {
+      // A per-channel bias before the spatial softmax shifts all of that channel's logits:
+      // its true gradient is zero, and float64 leaves ~1e-19 of rounding (measured).
+      EXPECT_LT(sum_abs, 1e-12) << t.name;
+    } else {
+      // Every other tensor's gradient sums to ≥ 1.6e-5 here (measured): far above the
+      // rounding residue a tensor without gradient would show (~1e-19, above).
+      EXPECT_GT(sum_abs, 1e-10) << t.name << " receives no gradient";
     }
   }
 }
@@ -424,13 +450,21 @@ TEST(ModelGradient, WaypointLossIsWeightedIntoTheTotal) {
   graph.set_waypoint_weight(3.0);
   const qm::Losses three = graph.run(w.data.data(), nullptr, batch);
   EXPECT_GT(one.waypoint, 0.0);
+  // The weight enters after the forward, which is the same kernels on the same values: the
+  // waypoint loss is bit-equal.
   EXPECT_DOUBLE_EQ(one.waypoint, three.waypoint);
-  EXPECT_NEAR(three.total - three.action(), 3.0 * one.waypoint, 1e-6);
-  EXPECT_NEAR(one.total - one.action(), one.waypoint, 1e-6);
+  // total = flow + l1 + weight · waypoint, three O(1) terms added in double: ~1e-16
+  // (measured ≤ 7e-17); a weight left out would be off by 2 × 0.12.
+  EXPECT_NEAR(three.total - three.action(), 3.0 * one.waypoint, 1e-12);
+  EXPECT_NEAR(one.total - one.action(), one.waypoint, 1e-12);
 }
 
 // Data parallelism changes how the batch is computed, not what: a batch of 5 split into 3 + 2
-// or 2 + 2 + 1 gives the whole batch's losses and gradient up to float rounding.
+// or 2 + 2 + 1 gives the whole batch's losses and gradient up to float rounding. The parts run
+// products of other shapes (other blocking, other summation order) and their float32 sums are
+// combined in another order: ~1e-7 relative per sum, growing with the graph's depth. Measured
+// at v2 / v3 / v4 / native: losses ≤ 2.1e-8 relative, gradients ≤ 3.3e-7 of the largest
+// gradient; the bound 1e-5 leaves 30× on the gradient.
 TEST(Training, ShardedGraphEqualsOneGraph) {
   auto c = tiny_config();
   c.waypoint_head = true;
@@ -472,9 +506,12 @@ TEST(Training, WaypointSquashIsInvertibleAndBounded) {
     const float n = std::sqrt(y[0] * y[0] + y[1] * y[1] + y[2] * y[2]);
     EXPECT_LT(n, 1.f);
     const auto back = qm::unsquash_waypoint(y);
+    // Float32 round trip: a few ulps of y, amplified by 1 / (1 − |y|) ≈ 8.5 at |y| = 0.88 in
+    // unsquash (measured ≤ 3e-7 on values ≤ 0.3); 1e-5 leaves 30×.
     for (int i = 0; i < 3; ++i) EXPECT_NEAR(back[i], o[i], 1e-5f);
   }
-  // Linear (x20) near the TCP: 1 cm is 0.2 of the unit.
+  // Linear (x20) near the TCP: 1 cm is 0.2 of the unit. One float division either way
+  // (measured equal); 1e-6 (~500 ulps of 0.0196) checks the slope, not the rounding.
   EXPECT_NEAR(qm::squash_waypoint({0.001f, 0.f, 0.f})[0], 0.001f / 0.051f, 1e-6f);
 }
 
@@ -622,6 +659,12 @@ float max_abs_diff(const std::vector<float>& x, const std::vector<float>& y) {
 }
 }  // namespace
 
+// Thresholds for "differs" (1e-4, 1e-5 below) sit between rounding and the effect: chunks
+// the same computation gives in another batch layout differ by ≤ 4.8e-7 (float rounding,
+// BatchOfOnePlusKEqualsSeparateCalls), while each difference asserted here measured ≥ 6.6e-3
+// at every level. "Equal" between two queries of one build is EXPECT_EQ where both run the
+// same kernels on the same rows (bit-equal by construction), and a float tolerance where
+// the rows sit elsewhere in the batch.
 TEST(Query, ShapesAndPerturbationChangesOutputs) {
   QueryFixture f;
   qm::QueryConfig q;
@@ -653,9 +696,11 @@ TEST(Query, SigmaZeroEqualsNominal) {
     qm::InferenceState st(f.w, q, 5);
     qm::QueryResult r;
     qm::query(f.w, st, f.obs, r);
+    // Zero noise: the perturbed rows compute the nominal's values at other rows of the batch,
+    // equal to float rounding as in BatchOfOnePlusKEqualsSeparateCalls (measured ≤ 2.4e-7).
     for (int k = 0; k < 4; ++k)
       for (std::size_t i = 0; i < r.nominal.size(); ++i)
-        EXPECT_NEAR(r.perturbed[k * r.nominal.size() + i], r.nominal[i], 1e-6f)
+        EXPECT_NEAR(r.perturbed[k * r.nominal.size() + i], r.nominal[i], 1e-5f)
             << qm::head_name(head) << " k=" << k;
     EXPECT_EQ(r.sampled.empty(), head == qm::Head::l1);
   }
@@ -689,11 +734,13 @@ TEST(Query, SampledStartNoiseScaleMovesOnlyTheSampledChunks) {
   qs.start_noise_scale = 0.0f;
   qs.sampled_start_noise_scale = 0.0f;
   const auto rf = f.first_query(q, 9), rz = f.first_query(qs, 9);
-  // Every sampled chunk now starts at x0 = 0 on the unperturbed model: it is the nominal.
+  // Every sampled chunk now starts at x0 = 0 on the unperturbed model: it is the nominal,
+  // computed at other rows of the batch (float rounding as in the batching test; measured
+  // ≤ 1.2e-7).
   const std::size_t n = rz.nominal.size();
   for (int k = 0; k < 3; ++k)
     for (std::size_t i = 0; i < n; ++i)
-      EXPECT_NEAR(rz.sampled[k * n + i], rz.nominal[i], 1e-6f) << "k=" << k;
+      EXPECT_NEAR(rz.sampled[k * n + i], rz.nominal[i], 1e-5f) << "k=" << k;
   // Only the sampled chunks move with their scale: the executed chunk does not.
   qm::QueryConfig qh = q;
   qh.sampled_start_noise_scale = 0.5f;
@@ -730,7 +777,9 @@ TEST(Query, NoiseReusedWithinEpisodeAndRedrawnAcrossEpisodes) {
   st.reset(100);
   qm::query(f.w, st, f.obs, r4);
   EXPECT_EQ(r4.perturbed, r1.perturbed);  // same episode seed, same noise
-  // Noise statistics: std ≈ sigma.
+  // Noise statistics: std ≈ sigma. A sampling outcome: 208 draws from qualm's seeded Rng
+  // (the same stream on every CPU, up to libm's last bits), so the estimate's standard error is
+  // 0.3 / sqrt(2 · 208) ≈ 0.015; measured 0.321 at every level (1.4 SE), the bound 3.4 SE.
   double s2 = 0;
   for (int i = 0; i < Tn * F; ++i) s2 += double(st.site_noise(0, 1)[i]) * st.site_noise(0, 1)[i];
   EXPECT_NEAR(std::sqrt(s2 / (Tn * F)), 0.3, 0.05);
@@ -757,7 +806,11 @@ TEST(Query, SameSeedSameOutputsBitForBit) {
 }
 
 // On two threads the batched query runs as two halves side by side (backbone sequences
-// and head chunks); both layouts must equal one sequence at a time.
+// and head chunks); both layouts must equal one sequence at a time. Float rounding: the
+// batched products have other row counts, so Eigen blocks them differently and sums round
+// differently (about an ulp per product, through every layer and flow step). Chunk values
+// reach |x| ≈ 4.5, where a float ulp is 4.8e-7: measured max 4.8e-7 (one ulp) at v2 / v3 /
+// v4 / native, at 1 and 2 threads; 1e-5 (20 ulps there) leaves 20×.
 TEST(Query, BatchOfOnePlusKEqualsSeparateCalls) {
   auto with_stem = tiny_config();
   with_stem.keypoints = 3;
@@ -805,6 +858,8 @@ TEST(Query, PrecomputedW2EpsEqualsNoiseBeforeFc2) {
   qm::QueryResult a, b;
   qm::query(f.w, fast, f.obs, a);
   qm::query(f.w, direct, f.obs, b);
+  // fc2(g) + W2·eps against fc2(g + eps): the same sum grouped differently, float rounding
+  // (measured ≤ 1.8e-7 at every level; 1e-5 leaves 55×).
   EXPECT_LE(max_abs_diff(a.perturbed, b.perturbed), 1e-5f);
   EXPECT_GT(max_abs_diff(a.perturbed, std::vector<float>(a.perturbed.size(), 0.0f)), 0.0f);
 }
@@ -886,14 +941,22 @@ TEST(Training, ChunkTargetsRepeatTheLastAction) {
   }
 }
 
+// A training outcome, so its bounds are set from measurements. Every instruction set takes
+// its own trajectory (rounding differences grow through training), so the run must converge
+// with room to spare, not just on one CPU. At 300 steps it did not: the chunk error was
+// 0.072 / 0.081 / 0.140 / 0.084 at v2 / v3 / v4 / native against the bound 0.1, and the L1
+// ratio reached 0.094 against 0.1. With 1000 steps (0.5-0.7 s), over seeds 1-10 at all four
+// levels: final L1 loss / first ≤ 0.034 (bound 0.1), final flow loss / first ≤ 0.17 (bound
+// 1/3), mean chunk error over the 12 training chunks ≤ 0.012 (bound 0.05; untrained ≈ 0.38).
+// For seed 1, the one run here: 0.016-0.028, 0.031-0.040 and 0.0044-0.0073.
 TEST(Training, TinyModelOverfitsTinyDataset) {
-  const auto demos = tiny_demos(2, 6);
+  const auto demos = tiny_demos(2, 6);  // the two demos of a task are identical
   auto c = tiny_config();
   c.width = 16;
   c.mlp = 32;
   c.head_mlp = 32;
   qm::TrainConfig t;
-  t.steps = 300;
+  t.steps = 1000;
   t.batch = 8;
   t.lr = 3e-3;
   t.warmup = 20;
@@ -907,21 +970,29 @@ TEST(Training, TinyModelOverfitsTinyDataset) {
   EXPECT_LT(last, first / 10) << "L1 loss " << first << " -> " << last;
   const double ffirst = result.history.front().flow, flast = result.history.back().flow;
   EXPECT_LT(flast, ffirst / 3) << "flow loss " << ffirst << " -> " << flast;
-  // The trained L1 head reproduces a training chunk.
+  // The trained L1 head reproduces the training chunks: mean absolute error over every
+  // (task, step).
   qm::QueryConfig q;
   q.head = qm::Head::l1;
   q.K = 1;
   q.sigma = 0;
   qm::InferenceState st(result.weights, q, 1);
-  const auto& s0 = demos[0].steps[1];
-  qm::Observation obs{s0.agentview.data(), s0.wrist.data(), 16, s0.proprio, demos[0].instruction};
-  qm::QueryResult r;
-  qm::query(result.weights, st, obs, r);
-  std::array<float, 21> want{};
-  qm::action_chunk(demos[0], 1, 3, want.data());
   double err = 0;
-  for (int i = 0; i < 21; ++i) err += std::abs(r.nominal[i] - want[i]) / 21;
-  EXPECT_LT(err, 0.1);
+  int chunks = 0;
+  for (int task = 0; task < 2; ++task) {
+    const auto& d = demos[task * 2];
+    for (int step = 0; step < int(d.steps.size()); ++step, ++chunks) {
+      const auto& s = d.steps[step];
+      qm::Observation obs{s.agentview.data(), s.wrist.data(), 16, s.proprio, d.instruction};
+      qm::QueryResult r;
+      qm::query(result.weights, st, obs, r);
+      std::array<float, 21> want{};
+      qm::action_chunk(d, step, 3, want.data());
+      for (int i = 0; i < 21; ++i) err += std::abs(r.nominal[i] - want[i]) / 21;
+    }
+  }
+  err /= chunks;
+  EXPECT_LT(err, 0.05) << "mean chunk error over " << chunks << " training chunks";
 }
 
 TEST(Training, CheckpointResumeContinuesTheSameRun) {
@@ -943,6 +1014,8 @@ TEST(Training, CheckpointResumeContinuesTheSameRun) {
   b.checkpoint = ckpt;
   b.resume = true;
   const auto resumed = qm::train(demos, c, b);
+  // Exact: one build, one thread count, and each step's batch and noise depend on (seed,
+  // step) only, so the resumed run repeats the same float operations.
   float md = 0;
   std::size_t mi = 0;
   for (std::size_t i = 0; i < full.weights.data.size(); ++i)
@@ -951,7 +1024,7 @@ TEST(Training, CheckpointResumeContinuesTheSameRun) {
   EXPECT_EQ(md, 0.0f) << "at " << mi << " full " << full.weights.data[mi] << " resumed "
                       << resumed.weights.data[mi];
   EXPECT_EQ(resumed.weights.data, full.weights.data);
-  EXPECT_GE(full.val_loss, 0.0);
+  EXPECT_GE(full.val_loss, 0.0);  // it was computed (-1 means none)
   std::filesystem::remove(ckpt);
   std::filesystem::remove(ckpt + ".opt");
 }
@@ -984,6 +1057,9 @@ TEST(Training, InitStartsFromTheGivenWeightsAndKeepsTheirNormalisation) {
   double max_diff = 0;
   for (std::size_t i = 0; i < base.weights.data.size(); ++i)
     max_diff = std::max(max_diff, double(std::abs(tuned.weights.data[i] - base.weights.data[i])));
+  // Adam moves each weight by at most about the step's lr (1e-12, less in the warm-up),
+  // below the float ulp of the weights: measured max_diff 0 at every level. 1e-6 would
+  // still catch a step at the normal lr (1e-3).
   EXPECT_LT(max_diff, 1e-6);
 
   auto other = demos;
@@ -999,7 +1075,8 @@ TEST(WeightsFile, HeadVariantsKeepTheSharedBackbone) {
   EXPECT_LT(flow.parameter_count(), f.w.parameter_count());
   for (const auto& t : flow.tensors) EXPECT_EQ(t.name.rfind("l1.", 0), std::string::npos) << t.name;
   EXPECT_THROW(flow.with_heads(false, true), std::invalid_argument);
-  // The variant answers exactly as the joint model does with that head.
+  // The variant answers exactly as the joint model does with that head: the same weights
+  // through the same kernels and batch layout, so bit-equal.
   for (const auto* v : {&flow, &l1}) {
     qm::QueryConfig q;
     q.head = v == &flow ? qm::Head::flow : qm::Head::l1;
