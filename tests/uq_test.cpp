@@ -1,6 +1,13 @@
 // Tests of qualm::uq: Eq. 5-7 on hand-computed cases, streaming vs batch, the early
 // cut, exact AUC against a brute-force pair count, bootstrap, conformal coverage and
 // detection metrics.
+//
+// qualm::uq computes in double, and its test data are small exact values or draws from
+// seeded std:: generators (the same numbers for every instruction set: an -march changes at
+// most their last bits, never an order or a count). Every value measured below was the same
+// at x86-64-v2, v3, v4 and native. Tolerances are exact for counts, ranks, copies and
+// halves; a few ulps of double where values are sums or quotients; and, for the
+// statistical tests, a margin in standard errors around a fixed-seed outcome.
 #include "uq/metrics.hpp"
 #include "uq/uncertainty.hpp"
 
@@ -13,6 +20,8 @@
 namespace qualm::uq {
 namespace {
 
+// Hand-computed cases: small exact floats, means and variances in double. DOUBLE_EQ (4 ulps)
+// and 1e-12 are a few ulps; measured exactly equal.
 TEST(ChunkDisagreement, HandComputedTwoSamples) {
   // K = 2, H = 1, d = 2. Entry 0: values 0 and 2 -> population variance 1.
   // Entry 1: values 1 and 1 -> 0. Mean over H*d = 2 entries: 0.5.
@@ -40,6 +49,7 @@ TEST(ChunkDisagreement, RejectsWrongSize) {
   EXPECT_THROW(chunk_disagreement(chunks, {0, 5, 2}), std::invalid_argument);
 }
 
+// Means of small integers, maxima and integer step limits: exact.
 TEST(WindowedScore, PartialWindowAtStartThenSliding) {
   WindowedScore w(3);
   EXPECT_DOUBLE_EQ(w.push(3.0), 3.0);  // mean of {3}
@@ -73,6 +83,8 @@ TEST(EarlyCut, ExactlySeventyPercentOfMaxSteps) {
   EXPECT_DOUBLE_EQ(early_episode_score(windowed, std::vector<int>{0, 154}, 220), 1.0);
 }
 
+// The monitor calls the same functions on the same values in the same order as the batch
+// path: bit-equal by construction.
 TEST(EpisodeMonitor, StreamingEqualsBatchOnRandomEpisodes) {
   std::mt19937_64 rng(42);
   std::uniform_real_distribution<float> value(-1.f, 1.f);
@@ -131,6 +143,8 @@ double brute_force_auc(const std::vector<double>& s, const std::vector<std::uint
   return wins / pairs;
 }
 
+// Both sides count wins in halves (exact in double) and divide by the same pair count:
+// equal to the last bit (measured 0 in all 200 trials); 1e-12 is a few ulps.
 TEST(Auc, EqualsBruteForcePairCountWithTies) {
   std::mt19937_64 rng(7);
   for (int trial = 0; trial < 200; ++trial) {
@@ -147,6 +161,7 @@ TEST(Auc, EqualsBruteForcePairCountWithTies) {
   }
 }
 
+// Exact: 4/4, 0/4 and 2/4 pairs.
 TEST(Auc, PerfectInvertedChanceAndDegenerate) {
   const std::vector<std::uint8_t> f = {1, 1, 0, 0};
   EXPECT_DOUBLE_EQ(auc(std::vector<double>{3, 4, 1, 2}, f), 1.0);
@@ -167,9 +182,12 @@ TEST(RocCurve, TrapezoidAreaEqualsAuc) {
   }
   const auto curve = roc_curve(scores, failure);
   ASSERT_GE(curve.size(), 2u);
+  // The ends are 0 / n and n / n: exact.
   EXPECT_EQ(curve.front().fpr, 0.0);
   EXPECT_EQ(curve.back().tpr, 1.0);
   EXPECT_EQ(curve.back().fpr, 1.0);
+  // A trapezoid sum of up to 300 terms in double, ~1e-16 each (measured 2.2e-16 off the
+  // AUC); 1e-12 leaves 4000×.
   double area = 0;
   for (std::size_t i = 1; i < curve.size(); ++i) {
     area += (curve[i].fpr - curve[i - 1].fpr) * (curve[i].tpr + curve[i - 1].tpr) / 2;
@@ -188,9 +206,12 @@ TEST(BootstrapAuc, IntervalContainsPointEstimateAndIsSeeded) {
   }
   const double point = auc(scores, failure);
   const Interval ci = bootstrap_auc_ci(scores, failure, 1000, 0.95, 5);
+  // A sampling outcome (fixed seeds): measured 0.594 < 0.669 < 0.743, width 0.148 against
+  // 0.3, as expected for 100 + 100 samples (AUC standard error ≈ 0.038).
   EXPECT_LT(ci.low, point);
   EXPECT_GT(ci.high, point);
   EXPECT_LT(ci.high - ci.low, 0.3);
+  // Same seed: the same integer resampling and the same arithmetic, so bit-equal.
   const Interval again = bootstrap_auc_ci(scores, failure, 1000, 0.95, 5);
   EXPECT_EQ(ci.low, again.low);
   EXPECT_EQ(ci.high, again.high);
@@ -209,15 +230,18 @@ TEST(PairedAuc, DetectsTheBetterDetector) {
     weak.push_back(shared + noise(rng) * 0.3 + (fail ? 0.3 : 0.0));
   }
   const auto cmp = compare_auc_paired(good, weak, failure, 1000, 0.95, 1);
+  // A sampling outcome (fixed seeds). The population AUCs are 0.845 and 0.580 (difference
+  // 0.265); measured difference 0.267 with bootstrap standard error ≈ 0.016, so 0.2 is 4 SE
+  // below; CI low 0.235 > 0; no resample with the weak detector ahead (p = 0 < 0.01).
   EXPECT_GT(cmp.difference, 0.2);
   EXPECT_GT(cmp.difference_ci.low, 0.0);
   EXPECT_LT(cmp.p_a_not_better, 0.01);
-  EXPECT_DOUBLE_EQ(cmp.difference, cmp.auc_a - cmp.auc_b);
+  EXPECT_DOUBLE_EQ(cmp.difference, cmp.auc_a - cmp.auc_b);  // the same subtraction
 }
 
 TEST(Conformal, RankAndTooFewSamples) {
   const std::vector<double> s = {5, 1, 4, 2, 3, 9, 8, 7, 6, 10};  // N = 10
-  // alpha = 0.2: rank ceil(11 * 0.8) = ceil(8.8) = 9 -> the 9th smallest = 9.
+  // alpha = 0.2: rank ceil(11 * 0.8) = ceil(8.8) = 9 -> the 9th smallest = 9 (a copy: exact).
   const auto t = conformal_threshold(s, 0.2);
   EXPECT_EQ(t.rank, 9);
   EXPECT_DOUBLE_EQ(t.delta, 9.0);
@@ -237,6 +261,9 @@ TEST(Conformal, RankAndTooFewSamples) {
 TEST(Conformal, FalseAlarmRateWithinAlphaOverManySeededDraws) {
   // Calibrate on N successes, test on fresh successes from the same distribution; over
   // 10 000 draws the false-alarm rate must not exceed alpha by more than 3 standard errors.
+  // Each draw alarms with probability exactly 1 − ceil((N+1)(1−alpha)) / (N+1) (0.039, 0.098,
+  // 0.196), so the rate is binomial. Measured (fixed seed) 0.0434, 0.1014, 0.1993: 6.0, 2.5
+  // and 3.2 SE inside the upper bound, and ≥ 7 SE above the lower one.
   std::mt19937_64 rng(2024);
   std::lognormal_distribution<double> score(0.0, 0.7);
   for (double alpha : {0.05, 0.1, 0.2}) {
@@ -266,6 +293,8 @@ TEST(DetectionMetrics, CountsAndDetectionTime) {
       {false, -1, 90},  // quiet success
   };
   const auto m = detection_metrics(episodes);
+  // Counts and ratios of counts are exact; the detection times' median and mean of 0.5 and
+  // 0.1 are within an ulp of 0.3 (measured 1 ulp and 0), inside DOUBLE_EQ's 4.
   EXPECT_EQ(m.true_positives, 2);
   EXPECT_EQ(m.false_negatives, 1);
   EXPECT_EQ(m.true_negatives, 2);
