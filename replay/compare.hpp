@@ -99,11 +99,13 @@ struct ReportHeader {
 
 /// Largest relative difference of an episode score (Eq. 7) that still counts as the
 /// same result when a recording is re-scored on another instruction set with the same
-/// model and settings: float32 kernels that round differently (another SIMD width, FMA
-/// or not) move the chunks by ~1e-6 relative, and the chunk variance by at most a few
-/// 1e-5 of itself; 1e-3 leaves a margin of ten or more over what was measured
-/// (docs/replay.md, "Across instruction sets"). On the same instruction set and thread
-/// count the scores must be equal, with no tolerance.
+/// model and settings. Float32 kernels that round differently (another SIMD width, FMA
+/// or not) move the chunks by ~1e-7 relative; the chunk variance of Eq. 5 is a small
+/// difference of such numbers, so a small score moves more. Measured on 252 demo
+/// episodes recorded at avx512f+fma and re-scored: x86-64-v3 median 2e-7, largest 1.2e-4
+/// (a score of 1.1e-3); x86-64-v2 (no FMA) largest 2.2e-4, so 1e-3 leaves a margin of
+/// 4.6 or more (docs/reproducibility.md). On the same instruction set and thread count
+/// the scores must be equal, with no tolerance.
 constexpr double kCrossIsaScoreTolerance = 1e-3;
 
 /// The instruction-set part of a build_isa string ("native avx512f+fma" -> "avx512f+fma").
