@@ -1,6 +1,12 @@
 // Tests of qualm::eval: a tiny end-to-end rollout with a small random model, resumable
 // runs, the CSV export against an independent AUC computation, bootstrap CIs and the
 // calibration file's round trip into the uncertainty service's tracker.
+//
+// Equalities between two runs here are exact: both run in this process on the same build,
+// and every query runs on one model thread (use_one_thread_per_query, as the eval workers
+// do), so the same kernels see the same values in the same order. The scores themselves
+// depend on qualm::model's instruction set, so the rollout test bounds them only from below,
+// against float rounding.
 #include "eval/report.hpp"
 #include "eval/runner.hpp"
 #include "services/uncertainty/calibration.hpp"
@@ -65,14 +71,20 @@ TEST_F(EvalTest, RolloutScoresEveryKAndSigmaAndIsDeterministic) {
   EXPECT_EQ(a.scores.size(), 3u * 3u);
   for (const auto& s : a.scores) {
     EXPECT_TRUE(std::isfinite(s.full)) << s.method << " K=" << s.K;
-    EXPECT_LE(s.early, s.full);
-    EXPECT_GT(s.full, 0.0) << "a random model's perturbed chunks should disagree";
+    EXPECT_LE(s.early, s.full);  // a max over a subset of the same values: exact
+    // The random model's near-zero output layer makes its chunks barely move: perturbation
+    // scores measured 2.3e-10 to 1.3e-9 at v2 / v3 / v4 / native (sampling ≈ 0.6). This
+    // rollout at sigma = 0 scores float rounding between rows of the batch, ≤ 1.6e-17. 1e-13
+    // sits 2000× below the first and 6000× above the second: "> 0" would pass on rounding.
+    EXPECT_GT(s.full, 1e-13) << s.method << " K=" << s.K
+                             << ": a random model's perturbed chunks should disagree";
   }
   const auto b = run_rollout(weights, library, spec, rc);
   EXPECT_EQ(a.window_perturbation, b.window_perturbation);
   EXPECT_EQ(a.window_sampling, b.window_sampling);
   EXPECT_EQ(a.length, b.length);
-  // JSON round trip (the resumable run's file format).
+  // JSON round trip (the resumable run's file format): doubles are written in their shortest
+  // round-trip form, so exact.
   const auto back = outcome_from_json(to_json(a));
   EXPECT_EQ(back.window_perturbation, a.window_perturbation);
   EXPECT_EQ(back.scores.size(), a.scores.size());
@@ -101,6 +113,7 @@ TEST_F(EvalTest, ResumedRunEqualsUninterruptedRun) {
   }
   ReportConfig c;
   c.K = 2;
+  // Exact: one model thread per query whatever the worker count, and the JSON round trip.
   EXPECT_EQ(results_json(resumed, c).dump(), results_json(whole, c).dump());
 }
 
@@ -175,8 +188,12 @@ TEST_F(EvalTest, CsvAucsMatchAnIndependentPairCount) {
       }
     }
     const double auc = row["perturbation"]["auc_full"].get<double>();
+    // The CSV's 9 significant digits keep the order of these continuous scores (a new tie
+    // would need two of them to agree to ~1e-9), and both sides count halves and divide by
+    // the same pair count: measured equal; 1e-12 is a few ulps.
     EXPECT_NEAR(auc, wins / pairs, 1e-12);
-    // The bootstrap CI contains the point estimate.
+    // The bootstrap CI contains the point estimate: a fixed-seed outcome, measured 0.04 to
+    // 0.09 inside each end (the same at every level).
     EXPECT_LE(row["perturbation"]["ci_full"][0].get<double>(), auc);
     EXPECT_GE(row["perturbation"]["ci_full"][1].get<double>(), auc);
   }
@@ -213,6 +230,9 @@ TEST_F(EvalTest, ConformalRowsUseCalibrationSeedsAndReportHeldOutFalseAlarms) {
   ASSERT_EQ(rows.size(), 2u);
   const auto& p = rows[0];
   EXPECT_EQ(p.method, "perturbation");
+  // Counts are exact. The held-out false-alarm rate is a fixed-seed sampling outcome on 100
+  // successes: measured 0.02 (the same at every level) against alpha + 3 SE = 0.19; the
+  // pooled TPR 0.23 against an FPR of 0.
   EXPECT_EQ(p.threshold.n, 100);  // even seeds calibrate
   EXPECT_EQ(p.heldout_n, 100);    // odd seeds are held out
   EXPECT_LE(p.heldout_false_alarm, 0.1 + 3 * std::sqrt(0.1 * 0.9 / 100));
@@ -255,6 +275,7 @@ TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   o.perturbed().assign(112, 0.f);
   const auto out = tracker.on_policy_output(o);
   ASSERT_TRUE(out.uncertainty);
+  // The tracker reports the loaded threshold: a copy.
   EXPECT_DOUBLE_EQ(out.uncertainty->perturbation().threshold(), entry->delta);
 }
 
