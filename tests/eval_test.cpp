@@ -12,6 +12,7 @@
 #include "services/uncertainty/calibration.hpp"
 #include "services/uncertainty/tracker.hpp"
 #include "tests/tiny_model.hpp"
+#include "uq/metrics.hpp"
 
 #include <gtest/gtest.h>
 
@@ -243,13 +244,24 @@ TEST_F(EvalTest, ConformalRowsUseCalibrationSeedsAndReportHeldOutFalseAlarms) {
 TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   auto nominal = synthetic_outcomes(60, 7);
   const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny");
-  ASSERT_EQ(c.thresholds.size(), 4u);
+  // Every (method, K <= K_max) the run scored, at each alpha: 2 x 2 x 2 (exact count).
+  ASSERT_EQ(c.thresholds.size(), 8u);
   const std::string path = (dir_ / "calibration.json").string();
   uncertainty::save_calibration(c, path);
   const auto loaded = uncertainty::load_calibration(path);
   const auto entry = loaded.find("perturbation", 2, 0.25, 0.1, "tiny");
   ASSERT_TRUE(entry);
-  EXPECT_DOUBLE_EQ(entry->delta, c.thresholds[0].delta);
+  // The K = 2 threshold is the conformal quantile of the K = 2 scores of the successes
+  // (the same arithmetic, so exactly equal).
+  std::vector<double> k2;
+  for (const auto& e : nominal) {
+    for (const auto& s : e.scores) {
+      if (e.success && s.method == "perturbation" && s.K == 2) k2.push_back(s.full);
+    }
+  }
+  EXPECT_DOUBLE_EQ(entry->delta, uq::conformal_threshold(k2, 0.1).delta);
+  EXPECT_TRUE(loaded.find("perturbation", 1, 0.25, 0.1, "tiny"));
+  EXPECT_TRUE(loaded.find("sampling", 1, 0.0, 0.2, "tiny"));
 
   uncertainty::TrackerConfig config;
   config.calibration = loaded;
