@@ -8,7 +8,7 @@ const ONLINE_SECONDS = 15;
 
 function view(r) {
   const l = r.live;
-  const online = l && l.seconds_since_heard < ONLINE_SECONDS;
+  const online = l && l.seconds_since_heard != null && l.seconds_since_heard < ONLINE_SECONDS;
   const dbCurrent = r.recent && r.recent[0] && r.recent[0].outcome === 'running' ? r.recent[0] : null;
   let episode = null, running = false, history = r.latest_history || [], alert = null, step = null;
   if (l && l.episode && l.episode.episode_id) {
@@ -155,6 +155,7 @@ live({
     redraw(a.robot_id);
   },
   status: (st) => {
+    onServiceStatus(st);
     // A status replaces that service's earlier word on each robot it names.
     for (const r of robots.values()) {
       if (r.live && r.live.problems) r.live.problems = r.live.problems.filter((p) => p.service_id !== st.service_id);
@@ -174,5 +175,55 @@ live({
   },
 });
 
+// service_id -> { status, heardAt }: the last ServiceStatus (GET /api/status, then live).
+const services = new Map();
+const servicesEl = document.getElementById('services');
+const STALE_SECONDS = 30;  // the dashboard's own freshness bound (FleetState::kStatusFreshSeconds)
+
+function heardSeconds(s) { return (Date.now() - s.heardAt) / 1000; }
+
+function renderServices() {
+  if (services.size === 0) {
+    servicesEl.innerHTML = '<tr><td colspan="6" class="empty">No ServiceStatus heard on DDS yet.</td></tr>';
+    return;
+  }
+  const ids = [...services.keys()].sort();
+  servicesEl.innerHTML = ids.map((id) => {
+    const s = services.get(id), st = s.status;
+    const state = st.state || 'ok';
+    const drops = Object.entries(st.dropped || {});
+    const age = heardSeconds(s);
+    return `<tr data-service="${esc(id)}" class="${age > STALE_SECONDS ? 'stale' : ''}">
+      <td class="mono">${esc(id)}</td>
+      <td><span class="badge ${esc(state)}" title="${esc(st.detail || '')}">${esc(state)}</span></td>
+      <td class="num">${esc(st.received ?? 0)}</td>
+      <td class="num">${esc(st.published ?? 0)}</td>
+      <td><span class="drops">${drops.length ? drops.map(([reason, n]) => `<span class="tag nocase" data-reason="${esc(reason)}">${esc(reason)} ${esc(n)}</span>`).join('') : '<span class="muted">none</span>'}</span></td>
+      <td class="num" title="seconds since its last status">${Math.round(age)} s</td></tr>`;
+  }).join('');
+}
+
+async function refreshServices() {
+  try {
+    const status = await api('status');
+    const now = Date.now();
+    for (const st of status.services || []) {
+      services.set(st.service_id, { status: st, heardAt: now - 1000 * (st.seconds_since_heard || 0) });
+    }
+    renderServices();
+  } catch (err) {
+    if (services.size === 0) servicesEl.innerHTML = `<tr><td colspan="6" class="error">${esc(err.message)}</td></tr>`;
+  }
+}
+
+function onServiceStatus(st) {
+  services.set(st.service_id, { status: st, heardAt: Date.now() });
+  renderServices();
+}
+
 refresh();
 setInterval(refresh, 10000);
+refreshServices();
+// Statuses arrive live; the poll only catches what came while the stream was down.
+setInterval(refreshServices, 30000);
+setInterval(renderServices, 1000);
