@@ -207,6 +207,11 @@ test('a robot whose uncertainty service cannot alert shows the service\'s error 
     `the banner does not name the service, its state and the uncovered model: ${text}`);
   assert((await page.locator('.card[data-robot="robot-1"] [data-role="service-state"]').count()) === 0,
     'robot-1, which that service does not serve, has a banner');
+  const row = page.locator('#services tr[data-service="uncertainty/robot-2"]');
+  await row.waitFor({ timeout: 15000 });
+  const cells = await row.innerText();
+  assert(cells.includes('error') && /\d+ s/.test(cells),
+    `the Services table's row does not show the service's state and when it was heard: ${cells}`);
   await page.locator('.card[data-robot="robot-2"]').screenshot({ path: path.join(shots, 'fleet-service-error.png') });
   strict.kill('SIGINT');
   await page.close();
