@@ -32,6 +32,16 @@ if(TARGET qualm::robot_service AND TARGET qualm::policy_service)
   target_compile_definitions(storage_restart_test PRIVATE
     QUALM_STORAGE_BINARY="$<TARGET_FILE:qualm-storage>")
   add_dependencies(storage_restart_test qualm-storage)
+  # Start-up readiness (ServiceStatus) of a robot; domains 91 and 93.
+  qualm_test(robot_test SOURCES robot_test.cpp
+             DEPS qualm::robot_service qualm::policy_service qualm::uncertainty_service)
+endif()
+if(TARGET qualm AND TARGET qualm-robot AND TARGET qualm-storage)
+  # `qualm demo` with its real children, its storage killed mid-run; domain 92.
+  qualm_test(demo_test SOURCES demo_test.cpp DEPS qualm::storage)
+  target_include_directories(demo_test PRIVATE ${PROJECT_SOURCE_DIR})
+  target_compile_definitions(demo_test PRIVATE QUALM_BINARY="$<TARGET_FILE:qualm>")
+  add_dependencies(demo_test qualm qualm-storage qualm-policy qualm-uncertainty qualm-robot)
 endif()
 if(TARGET qualm::replay AND TARGET qualm::robot_service AND TARGET qualm::policy_service)
   qualm_test(replay_test SOURCES replay_test.cpp

@@ -85,6 +85,8 @@ class ChildProcess {
     return exit_code();
   }
 
+  pid_t pid() const { return pid_; }
+
   /// What the child wrote so far (its log file).
   std::string output() const {
     std::ifstream in(log_);

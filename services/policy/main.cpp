@@ -25,6 +25,7 @@ int main(int argc, char** argv) {
               robot_config;
   qualm::dds::ServiceFlags flags;
   int threads = 1;
+  double status_seconds = 10;
   qualm::policy::PolicyConfig config;
   auto& q = config.defaults.query;
   app.add_option("--model", model_path, "weights file")->capture_default_str();
@@ -57,6 +58,13 @@ int main(int argc, char** argv) {
                  "last bits, so replay with the same count)")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
+  app.add_option("--service-id", config.service_id,
+                 "id in ServiceStatus (default: policy/<robots>, or policy when serving every "
+                 "robot)");
+  app.add_option("--status-period", status_seconds,
+                 "seconds between ServiceStatus messages (one also at start) and counter log lines")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   flags.add_to(app);
   CLI11_PARSE(app, argc, argv);
 
@@ -72,11 +80,12 @@ int main(int argc, char** argv) {
         model_id.empty() ? std::filesystem::path(model_path).stem().string() : model_id;
     if (!robot_config.empty()) qualm::policy::load_robot_config(robot_config, config);
     config.robots = qualm::dds::parse_robot_list(robots);
+    config.status_period = std::chrono::milliseconds(std::int64_t(status_seconds * 1000));
     qualm::dds::Participant participant(options);
     qualm::policy::PolicyService s(participant, weights, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
-    spdlog::info("qualm-policy: {} ({} head, K={}, sigma={}, start noise {}) on domain {}",
-                 config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
+    spdlog::info("qualm-policy {}: {} ({} head, K={}, sigma={}, start noise {}) on domain {}",
+                 s.service_id(), config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
                  q.start_noise_scale, options.domain_id);
     s.run();
     spdlog::info("qualm-policy: stopped after {} queries", s.answered());

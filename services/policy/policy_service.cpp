@@ -44,13 +44,20 @@ PolicyService::PolicyService(dds::Participant& participant, const model::Weights
       cpu_model_(model::cpu_model()),
       events_(participant.make_reader<topics::EpisodeEvent>()),
       observations_(participant.make_reader<topics::Observation>()),
-      outputs_(participant.make_writer<topics::PolicyOutput>()) {
+      outputs_(participant.make_writer<topics::PolicyOutput>()),
+      status_(participant.make_writer<topics::ServiceStatus>()) {
+  if (config_.service_id.empty()) {
+    config_.service_id = "policy";
+    for (const auto& r : config_.robots)
+      config_.service_id += (r == *config_.robots.begin() ? "/" : ",") + r;
+  }
   // Fail at start-up, not at the first episode, if a robot's settings cannot work.
   model::InferenceState(weights_, config_.defaults.query, 0);
   for (const auto& [robot, c] : config_.per_robot) model::InferenceState(weights_, c.query, 0);
   dispatcher_.on<topics::EpisodeEvent>(events_, [this](auto& e) { on_event(e); });
   dispatcher_.on<topics::Observation>(observations_, [this](auto& o) { on_observation(o); });
-  dispatcher_.every(std::chrono::seconds(10), [this] {
+  dispatcher_.every(config_.status_period, [this] {
+    publish_status();
     std::string drops;
     for (const auto& [reason, n] : drops_) drops += " " + reason + "=" + std::to_string(n);
     spdlog::info("policy: answered={} robots={}{}", answered_, robots_.size(),
@@ -58,7 +65,28 @@ PolicyService::PolicyService(dds::Participant& participant, const model::Weights
   });
 }
 
-void PolicyService::run() { dispatcher_.run(); }
+void PolicyService::run() {
+  publish_status();  // at once: robots wait for it before their first episode
+  dispatcher_.run();
+}
+
+void PolicyService::publish_status() {
+  topics::ServiceStatus s;
+  s.service_id(config_.service_id);
+  s.version(topics::TOPIC_VERSION);
+  s.stamp_ns(dds::now_ns());
+  s.received(received_);
+  s.published(answered_);
+  for (const auto& [reason, n] : drops_) {
+    topics::DropCount d;
+    d.reason(reason);
+    d.count(n);
+    s.dropped().push_back(d);
+  }
+  s.state("ok");
+  s.robots().assign(config_.robots.begin(), config_.robots.end());
+  if (!status_.write(s)) spdlog::warn("policy: DDS refused a ServiceStatus");
+}
 
 const RobotPolicyConfig& PolicyService::config_for(const std::string& robot) const {
   auto it = config_.per_robot.find(robot);
@@ -95,6 +123,7 @@ void PolicyService::on_event(const topics::EpisodeEvent& e) {
 
 void PolicyService::on_observation(const topics::Observation& o) {
   if (!config_.robots.empty() && !config_.robots.count(o.robot_id())) return;
+  ++received_;
   // Take pending episode events first, so a start sent just before this observation counts.
   for (auto& e : events_.take()) on_event(e);
   if (!dds::has_current_version(o)) return drop(o.robot_id(), "version_mismatch", "observation");

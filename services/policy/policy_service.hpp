@@ -2,7 +2,9 @@
 // each with its own InferenceState (per-episode perturbation noise, drawn at the
 // EpisodeEvent start from the episode's seed). Each Observation is answered with one
 // PolicyOutput: the nominal chunk, K perturbed chunks and (flow head) K sampled chunks,
-// and the inference time.
+// and the inference time. A ServiceStatus (state "ok", `robots` = the robots it serves,
+// empty for every robot, with its counters) goes out once at start and every status
+// period, so a robot can tell the policy that serves it is up before its first episode.
 //
 // Bad input is counted and dropped (wrong topic version, an observation without a start
 // event, images of the wrong size or encoding), logged once per robot and reason.
@@ -12,6 +14,7 @@
 #include "model/vla.hpp"
 #include "services/common/dispatcher.hpp"
 
+#include <chrono>
 #include <map>
 #include <optional>
 #include <set>
@@ -29,6 +32,8 @@ struct PolicyConfig {
   RobotPolicyConfig defaults;
   std::map<std::string, RobotPolicyConfig> per_robot;  // overrides by robot id
   std::set<std::string> robots;                        // serve only these (empty: every robot)
+  std::string service_id;  // ServiceStatus id; empty: "policy/<robots>", "policy" for every robot
+  std::chrono::milliseconds status_period{10000};  // ServiceStatus + one log line
 };
 
 /// Applies a per-robot config file (services/common/robot_config.hpp) on top of `config`:
@@ -40,8 +45,10 @@ void load_robot_config(const std::string& path, PolicyConfig& config);
 class PolicyService {
  public:
   PolicyService(dds::Participant& participant, const model::Weights& weights, PolicyConfig config);
+  /// Publishes a ServiceStatus, then serves until stop().
   void run();
   void stop() { dispatcher_.stop(); }
+  const std::string& service_id() const { return config_.service_id; }
   std::uint64_t answered() const { return answered_; }
 
  private:
@@ -53,6 +60,7 @@ class PolicyService {
   void on_observation(const topics::Observation& o);
   void drop(const std::string& robot, const std::string& reason, const std::string& detail);
   const RobotPolicyConfig& config_for(const std::string& robot) const;
+  void publish_status();
 
   const model::Weights& weights_;
   PolicyConfig config_;
@@ -60,10 +68,12 @@ class PolicyService {
   dds::Reader<topics::EpisodeEvent> events_;
   dds::Reader<topics::Observation> observations_;
   dds::Writer<topics::PolicyOutput> outputs_;
+  dds::Writer<topics::ServiceStatus> status_;
   dds::Dispatcher dispatcher_;
   std::map<std::string, Robot> robots_;
   std::map<std::string, std::uint64_t> drops_;
   std::set<std::pair<std::string, std::string>> logged_;
+  std::uint64_t received_ = 0;  // observations for the robots it serves
   std::uint64_t answered_ = 0;
   model::QueryResult result_;
 };

@@ -22,6 +22,7 @@ int main(int argc, char** argv) {
   qualm::robot::RobotConfig config;
   std::string suites = "goal", schedule_file, scenes;
   int episodes = 3, timeout_ms = 5000;
+  double wait_services_s = 30;
   std::uint64_t first_seed = 3'000'000;
   qualm::dds::ServiceFlags flags;
   app.add_option("--robot-id", config.robot_id, "this robot's id (the DDS key)")
@@ -41,9 +42,21 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
   app.add_flag("--realtime", config.realtime, "control at 20 Hz instead of lock-step");
-  app.add_option("--timeout-ms", timeout_ms,
-                 "abort the episode when the policy does not answer in time")
-      ->capture_default_str();
+  app.add_option("--answer-timeout-ms,--timeout-ms", timeout_ms,
+                 "answer deadline: abort the episode (the reason names the deadline) when the "
+                 "policy does not answer an observation within it; raise it for an overloaded "
+                 "machine")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  app.add_option("--wait-services", wait_services_s,
+                 "before the first episode, wait up to this many seconds for a ServiceStatus "
+                 "from a qualm-policy and a qualm-uncertainty serving this robot and for a "
+                 "policy matched on the topics; then go on without the statuses (a policy or "
+                 "uncertainty service that publishes none, not Qualm's, works this way), or "
+                 "exit 1 when no policy is matched. 0: do not wait for statuses, only for the "
+                 "match (up to 20 s)")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
   app.add_option("--image-size", config.image_size, "camera image side, pixels")
       ->capture_default_str();
   app.add_option("--model-id", config.model_id, "model id recorded in episode events");
@@ -56,6 +69,7 @@ int main(int argc, char** argv) {
     // First: it sets the log level everything after it logs at.
     const qualm::dds::ParticipantOptions options = flags.apply("qualm-robot/" + config.robot_id);
     config.answer_timeout = std::chrono::milliseconds(timeout_ms);
+    config.wait_services = std::chrono::milliseconds(std::int64_t(wait_services_s * 1000));
     qualm::sim::SceneLibrary library(scenes.empty() ? qualm::sim::default_scene_directory()
                                                     : scenes);
     if (!schedule_file.empty()) {
@@ -71,8 +85,9 @@ int main(int argc, char** argv) {
     qualm::dds::Participant participant(options);
     qualm::robot::RobotService s(participant, library, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
-    spdlog::info("qualm-robot {}: {} episodes{} on domain {}", config.robot_id,
-                 config.schedule.size(), config.loop ? " (looping)" : "", options.domain_id);
+    spdlog::info("qualm-robot {}: {} episodes{} on domain {}, policy answer deadline {} ms",
+                 config.robot_id, config.schedule.size(), config.loop ? " (looping)" : "",
+                 options.domain_id, timeout_ms);
     const auto done = s.run();
     int ok = 0;
     for (const auto& e : done) ok += e.outcome == qualm::topics::OUTCOME_SUCCESS;

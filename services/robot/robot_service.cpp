@@ -5,7 +5,10 @@
 
 #include <nlohmann/json.hpp>
 
+#include <algorithm>
+#include <cstdio>
 #include <fstream>
+#include <sstream>
 #include <stdexcept>
 #include <thread>
 
@@ -24,7 +27,32 @@ topics::Image image_of(const std::string& camera, const sim::Rgb8Image& img) {
   return out;
 }
 
+std::string seconds(std::chrono::milliseconds d) {
+  char text[32];
+  std::snprintf(text, sizeof text, "%.1f s", d.count() / 1000.0);
+  return text;
+}
+
 }  // namespace
+
+bool serves(const topics::ServiceStatus& status, const std::string& robot) {
+  const auto& list = status.robots();
+  if (!list.empty()) return std::find(list.begin(), list.end(), robot) != list.end();
+  const std::string& id = status.service_id();
+  const auto slash = id.find('/');
+  if (slash == std::string::npos) return true;
+  std::stringstream named(id.substr(slash + 1));
+  for (std::string r; std::getline(named, r, ',');) {
+    if (r == robot) return true;
+  }
+  return false;
+}
+
+bool is_policy_service(const std::string& service_id) { return service_id.rfind("policy", 0) == 0; }
+
+bool is_uncertainty_service(const std::string& service_id) {
+  return service_id.rfind("uncertainty", 0) == 0;
+}
 
 std::vector<EpisodePlan> make_schedule(const sim::SceneLibrary& library,
                                        const std::vector<std::string>& suites, int episodes,
@@ -60,7 +88,8 @@ RobotService::RobotService(dds::Participant& participant, const sim::SceneLibrar
       config_(std::move(config)),
       events_(participant.make_writer<topics::EpisodeEvent>()),
       observations_(participant.make_writer<topics::Observation>()),
-      outputs_(participant.make_reader<topics::PolicyOutput>()) {
+      outputs_(participant.make_reader<topics::PolicyOutput>()),
+      statuses_(participant.make_reader<topics::ServiceStatus>()) {
   if (config_.schedule.empty())
     throw std::runtime_error("robot " + config_.robot_id + ": empty schedule");
   if (config_.open_loop < 1) throw std::runtime_error("open_loop must be >= 1");
@@ -68,16 +97,67 @@ RobotService::RobotService(dds::Participant& participant, const sim::SceneLibrar
   for (const auto& p : config_.schedule) (void)library_.scene(p.suite, p.task);
 }
 
-bool RobotService::wait_for_peers() {
-  const auto deadline = clock::now() + config_.discovery_timeout;
-  while (!stopping_ && clock::now() < deadline) {
-    if (observations_.matched_readers() > 0 && outputs_.matched_writers() > 0 &&
-        events_.matched_readers() > 0) {
+bool RobotService::wait_until_ready() {
+  const std::string& id = config_.robot_id;
+  const bool want_status = config_.wait_services.count() > 0;
+  const auto timeout = want_status ? config_.wait_services : config_.discovery_timeout;
+  if (want_status) {
+    spdlog::info(
+        "robot {}: waiting for qualm-policy and qualm-uncertainty for {} (their "
+        "ServiceStatus) and a policy matched on its topics, up to {} ...",
+        id, id, seconds(timeout));
+  } else {
+    spdlog::info(
+        "robot {}: waiting for a policy matched on its topics, up to {} (not for "
+        "ServiceStatus) ...",
+        id, seconds(timeout));
+  }
+  std::string policy, uncertainty;  // the first serving service ids seen
+  const auto start = clock::now();
+  const auto matched = [this] {
+    return observations_.matched_readers() > 0 && outputs_.matched_writers() > 0 &&
+           events_.matched_readers() > 0;
+  };
+  for (;;) {
+    for (const auto& st : statuses_.take()) {
+      if (!dds::has_current_version(st) || !serves(st, id)) continue;
+      std::string* seen = is_policy_service(st.service_id())        ? &policy
+                          : is_uncertainty_service(st.service_id()) ? &uncertainty
+                                                                    : nullptr;
+      if (!seen || !seen->empty()) continue;
+      *seen = st.service_id();
+      spdlog::info("robot {}: {} is up (state {}{}{})", id, st.service_id(), st.state(),
+                   st.detail().empty() ? "" : ": ", st.detail());
+    }
+    const bool statuses = !want_status || (!policy.empty() && !uncertainty.empty());
+    if (statuses && matched()) {
+      spdlog::info(
+          "robot {}: ready after {}", id,
+          seconds(std::chrono::duration_cast<std::chrono::milliseconds>(clock::now() - start)));
       return true;
     }
+    if (stopping_) return false;
+    if (clock::now() - start >= timeout) break;
     std::this_thread::sleep_for(20ms);
   }
-  return false;
+  std::string missing;
+  const auto add = [&](const std::string& what) {
+    missing += (missing.empty() ? "" : ", ") + what;
+  };
+  if (observations_.matched_readers() == 0) add("a reader of its observations");
+  if (outputs_.matched_writers() == 0) add("a writer of policy outputs");
+  if (events_.matched_readers() == 0) add("a reader of its episode events");
+  if (!missing.empty()) {
+    throw std::runtime_error("robot " + id + ": no policy service matched within " +
+                             seconds(timeout) + ": missing " + missing);
+  }
+  if (want_status && policy.empty()) add("qualm-policy");
+  if (want_status && uncertainty.empty()) add("qualm-uncertainty");
+  spdlog::warn(
+      "robot {}: no ServiceStatus from {} for {} within {}; going on with the "
+      "services matched (a service that publishes none, not Qualm's, works this way)",
+      id, missing, id, seconds(timeout));
+  return true;
 }
 
 void RobotService::publish_event(const EpisodeSummary& s, const sim::Episode& ep,
@@ -143,10 +223,14 @@ EpisodeSummary RobotService::run_episode(const EpisodePlan& plan, int index) {
     }
     if (!answer) {
       s.outcome = topics::OUTCOME_ABORTED;
-      s.reason = stopping_
-                     ? "robot stopped"
-                     : "no policy answer within " + std::to_string(config_.answer_timeout.count()) +
-                           " ms at step " + std::to_string(ep.steps());
+      if (stopping_) {
+        s.reason = "robot stopped";
+      } else {
+        s.reason = "no policy answer within " + std::to_string(config_.answer_timeout.count()) +
+                   " ms (the answer deadline) at step " + std::to_string(ep.steps());
+        spdlog::warn("robot {}: {}: {}; aborting the episode", config_.robot_id, s.episode_id,
+                     s.reason);
+      }
       break;
     }
     const int d = answer->action_dim();
@@ -184,13 +268,7 @@ EpisodeSummary RobotService::run_episode(const EpisodePlan& plan, int index) {
 std::vector<EpisodeSummary> RobotService::run(
     const std::function<void(const EpisodeSummary&)>& on_end) {
   std::vector<EpisodeSummary> done;
-  if (!wait_for_peers()) {
-    if (stopping_) return done;
-    throw std::runtime_error("robot " + config_.robot_id +
-                             ": no policy service answered discovery within " +
-                             std::to_string(config_.discovery_timeout.count()) + " ms");
-  }
-  std::this_thread::sleep_for(200ms);  // let the remaining readers (storage, uncertainty) match too
+  if (!wait_until_ready()) return done;  // stopped while waiting
   int index = 0;
   std::uint64_t pass = 0;
   do {

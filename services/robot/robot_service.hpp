@@ -5,6 +5,15 @@
 // chunk; at the end an EpisodeEvent with the outcome (success, failure, or aborted with
 // the reason when no answer came within the timeout or the robot was stopped).
 // Lock-step by default (as fast as the policy answers); real time (20 Hz) on request.
+//
+// Before the first episode the robot waits until it is ready (wait_services): it has
+// seen a ServiceStatus from a policy and from an uncertainty service that serve it (see
+// serves()), its Observation writer and EpisodeEvent writer are matched with readers and
+// its PolicyOutput reader with a writer. Without that, the first episode's observations
+// go to services not yet there and come back aborted or unscored. A policy or
+// uncertainty service that publishes no ServiceStatus (not Qualm's) still works: after
+// wait_services the robot says what it did not see and goes on, as long as a policy is
+// matched; with nothing matched it throws.
 // Thread-safety: run() on one thread; stop() from any thread.
 #pragma once
 
@@ -34,13 +43,29 @@ std::vector<EpisodePlan> make_schedule(const sim::SceneLibrary& library,
 /// std::runtime_error naming the file, the entry and the field.
 std::vector<EpisodePlan> load_schedule(const std::string& path);
 
+/// Whether `status` says its service serves `robot`: its `robots` list names it; or the
+/// list is empty (the whole service) and its service id names no robots ("policy",
+/// "uncertainty") or names this one after the '/' ("uncertainty/robot-1",
+/// "policy/robot-1,robot-2", the per-robot ids of the deploy units and `qualm demo`).
+bool serves(const topics::ServiceStatus& status, const std::string& robot);
+/// Whether a service id is a policy's ("policy...") or an uncertainty service's
+/// ("uncertainty..."): the kind is the id's start, as the services' defaults spell it.
+bool is_policy_service(const std::string& service_id);
+bool is_uncertainty_service(const std::string& service_id);
+
 struct RobotConfig {
   std::string robot_id = "robot-1";
   std::vector<EpisodePlan> schedule;
   bool loop = false;      // start the schedule over when it ends
   int open_loop = 4;      // actions executed per policy answer
   bool realtime = false;  // 20 Hz control instead of lock-step
+  // Lock-step (and real time): how long to wait for the answer to one observation
+  // before the episode is aborted, with this deadline in its reason.
   std::chrono::milliseconds answer_timeout{5000};
+  // Start-up: how long to wait for the services' ServiceStatus and the topic matches
+  // before going on without the statuses; 0: wait only for the matches, up to
+  // discovery_timeout.
+  std::chrono::milliseconds wait_services{30000};
   std::chrono::milliseconds discovery_timeout{20000};
   int image_size = 64;
   std::string model_id;  // recorded in EpisodeEvent (informational)
@@ -63,7 +88,7 @@ class RobotService {
 
  private:
   EpisodeSummary run_episode(const EpisodePlan& plan, int index);
-  bool wait_for_peers();
+  bool wait_until_ready();
   void publish_event(const EpisodeSummary& s, const sim::Episode& ep, topics::EpisodePhase phase);
 
   const sim::SceneLibrary& library_;
@@ -71,6 +96,7 @@ class RobotService {
   dds::Writer<topics::EpisodeEvent> events_;
   dds::Writer<topics::Observation> observations_;
   dds::Reader<topics::PolicyOutput> outputs_;
+  dds::Reader<topics::ServiceStatus> statuses_;
   std::atomic<bool> stopping_{false};
 };
 

@@ -83,6 +83,7 @@ void UncertaintyService::publish_status() {
 }
 
 void UncertaintyService::run() {
+  publish_status();  // at once, not after a period: robots wait for it before an episode
   dispatcher_.run();
   publish_status();
 }

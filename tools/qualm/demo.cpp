@@ -1,12 +1,19 @@
 // `qualm demo`: a local fleet on one machine. N simulated robots, each with its own
 // policy and uncertainty service, one storage service writing SQLite, and the dashboard;
-// one status line per robot; Ctrl-C stops everything in order (robots first, so their
-// last episodes end cleanly, storage last, so the database holds everything).
+// one status line per robot. The demo supervises its children: a service (storage,
+// policy, uncertainty, dashboard) that exits while the demo runs is restarted with
+// exponential backoff, each restart logged on stderr and counted in the final summary; a
+// robot is not restarted (its run is its schedule of episodes), the others go on, and
+// the demo stops when no robot is left. No start-up sleep: each robot waits for its own
+// services' ServiceStatus (qualm-robot --wait-services). Ctrl-C stops everything in
+// order, without restarts (robots first, so their last episodes end cleanly, storage
+// last, so the database holds everything).
 #include "install/paths.hpp"
 #include "services/common/dds.hpp"
 #include "storage/database.hpp"
 #include "tools/qualm/verbs.hpp"
 
+#include <fcntl.h>
 #include <signal.h>
 #include <sys/wait.h>
 #include <unistd.h>
@@ -15,9 +22,13 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
+#include <cstring>
 #include <filesystem>
 #include <map>
+#include <optional>
+#include <string>
 #include <thread>
+#include <vector>
 
 namespace qualm::tools {
 namespace {
@@ -39,46 +50,122 @@ struct DemoOptions {
   bool realtime = false;
   int K = 5;
   double sigma = 0.25;
+  int answer_timeout_ms = 5000;  // each robot's policy answer deadline
+  double wait_services_s = 120;  // each robot's start-up wait for its services
 };
 
 volatile sig_atomic_t g_stop = 0;
 void on_signal(int) { g_stop = 1; }
 
+using Clock = std::chrono::steady_clock;
+
+// Restart backoff: the first restart after 0.5 s, doubling to 10 s while a child keeps
+// failing; a child that ran 30 s before it exited is treated as healthy again.
+constexpr std::chrono::milliseconds kFirstBackoff{500}, kMaxBackoff{10000};
+constexpr std::chrono::seconds kHealthyAfter{30};
+
 struct Child {
   std::string name;
+  std::vector<std::string> args;
+  std::string log;
+  bool restartable = true;  // services; robots are not
   pid_t pid = -1;
+  Clock::time_point started;
+  std::optional<Clock::time_point> restart_at;  // exited, restart pending
+  std::chrono::milliseconds backoff = kFirstBackoff;
+  int restarts = 0;
+  std::string last_exit;  // how it last ended, e.g. "killed by signal 9 (Killed)"
+  bool finished = false;  // exited and not to be restarted
 };
 
-Child spawn(const std::string& name, std::vector<std::string> args, const std::string& log) {
+// Starts (or restarts) `c`. Everything is prepared before fork: after a restart the demo
+// has DDS threads, and the child of a threaded process may only make async-signal-safe
+// calls until exec.
+void spawn(Child& c) {
+  std::vector<char*> argv;
+  for (auto& a : c.args) argv.push_back(a.data());
+  argv.push_back(nullptr);
+  const int log =
+      c.log.empty() ? -1 : ::open(c.log.c_str(), O_WRONLY | O_CREAT | O_APPEND | O_CLOEXEC, 0644);
+  const std::string failed = "qualm demo: cannot exec " + c.args[0] + "\n";
   const pid_t pid = fork();
-  if (pid < 0) throw std::runtime_error("fork failed for " + name);
+  if (pid < 0) {
+    if (log >= 0) ::close(log);
+    throw std::runtime_error("fork failed for " + c.name);
+  }
   if (pid == 0) {
     setpgid(0, 0);  // the terminal's Ctrl-C reaches the demo only; it stops children in order
-    if (!log.empty()) {
-      FILE* f = std::freopen(log.c_str(), "a", stdout);
-      if (f) dup2(fileno(stdout), fileno(stderr));
+    if (log >= 0) {
+      dup2(log, 1);
+      dup2(log, 2);
     }
-    std::vector<char*> argv;
-    for (auto& a : args) argv.push_back(a.data());
-    argv.push_back(nullptr);
     execv(argv[0], argv.data());
-    std::perror(("exec " + args[0]).c_str());
+    if (::write(2, failed.data(), failed.size()) < 0) {
+    }
     _exit(127);
   }
-  return {name, pid};
+  if (log >= 0) ::close(log);
+  c.pid = pid;
+  c.started = Clock::now();
+  c.restart_at.reset();
+}
+
+std::string describe_exit(int status) {
+  if (WIFEXITED(status)) return "exited with status " + std::to_string(WEXITSTATUS(status));
+  if (WIFSIGNALED(status)) {
+    const int sig = WTERMSIG(status);
+    return "killed by signal " + std::to_string(sig) + " (" + strsignal(sig) + ")";
+  }
+  return "ended (wait status " + std::to_string(status) + ")";
+}
+
+// Reaps the children of `group` that exited and restarts those due. Returns how many are
+// running or waiting for a restart.
+int supervise(std::vector<Child>& group) {
+  const auto now = Clock::now();
+  int alive = 0;
+  for (auto& c : group) {
+    int status = 0;
+    if (c.pid > 0 && waitpid(c.pid, &status, WNOHANG) == c.pid) {
+      c.pid = -1;
+      c.last_exit = describe_exit(status);
+      const double ran = std::chrono::duration<double>(now - c.started).count();
+      if (!c.restartable) {
+        c.finished = true;
+        std::fprintf(stderr, "qualm demo: %s %s after %.0f s; robots are not restarted (see %s)\n",
+                     c.name.c_str(), c.last_exit.c_str(), ran, c.log.c_str());
+      } else {
+        if (now - c.started >= kHealthyAfter) c.backoff = kFirstBackoff;
+        c.restart_at = now + c.backoff;
+        std::fprintf(stderr, "qualm demo: %s %s after %.1f s; restarting it in %.1f s (see %s)\n",
+                     c.name.c_str(), c.last_exit.c_str(), ran, c.backoff.count() / 1000.0,
+                     c.log.c_str());
+        c.backoff = std::min(c.backoff * 2, kMaxBackoff);
+      }
+    }
+    if (c.restart_at && now >= *c.restart_at) {
+      spawn(c);
+      ++c.restarts;
+      std::fprintf(stderr, "qualm demo: %s restarted (pid %d, restart %d)\n", c.name.c_str(),
+                   int(c.pid), c.restarts);
+    }
+    alive += !c.finished;
+  }
+  return alive;
 }
 
 void stop_all(std::vector<Child>& children, std::chrono::milliseconds grace) {
   for (auto& c : children) {
+    c.restart_at.reset();  // stopping: a child that exited stays down
     if (c.pid > 0) kill(c.pid, SIGINT);
   }
-  const auto deadline = std::chrono::steady_clock::now() + grace;
+  const auto deadline = Clock::now() + grace;
   for (auto& c : children) {
     while (c.pid > 0) {
       int status = 0;
       if (waitpid(c.pid, &status, WNOHANG) == c.pid) {
         c.pid = -1;
-      } else if (std::chrono::steady_clock::now() > deadline) {
+      } else if (Clock::now() > deadline) {
         std::fprintf(stderr, "qualm demo: %s did not stop in time; killing it\n", c.name.c_str());
         kill(c.pid, SIGKILL);
         waitpid(c.pid, nullptr, 0);
@@ -100,9 +187,8 @@ struct RobotView {
 
 void run_demo(const DemoOptions& o) {
   if (!fs::exists(o.model)) {
-    throw UsageError("model " + o.model +
-                     " not found: the shipped models are in " + install::model_file("") +
-                     " (or train them with scripts/train-models)");
+    throw UsageError("model " + o.model + " not found: the shipped models are in " +
+                     install::model_file("") + " (or train them with scripts/train-models)");
   }
   std::string calibration = o.calibration;
   if (calibration.empty()) {
@@ -133,16 +219,25 @@ void run_demo(const DemoOptions& o) {
   sigaction(SIGTERM, &sa, nullptr);
 
   std::vector<Child> robots, workers, storage, web;
-  storage.push_back(spawn("storage",
-                          with_discovery({service("storage"), "--domain", d, "--db", o.db}),
-                          (logs / "storage.log").string()));
+  const auto start_child = [&](std::vector<Child>& group, const std::string& name,
+                               std::vector<std::string> args, const std::string& log_name,
+                               bool restartable) {
+    Child c;
+    c.name = name;
+    c.args = with_discovery(std::move(args));
+    c.log = (logs / log_name).string();
+    c.restartable = restartable;
+    group.push_back(std::move(c));
+    spawn(group.back());
+  };
+  start_child(storage, "storage", {service("storage"), "--domain", d, "--db", o.db}, "storage.log",
+              true);
   if (o.dashboard) {
     const std::string dash = install::service_binary("dashboard");
     if (fs::exists(dash)) {
-      web.push_back(spawn("dashboard",
-                          with_discovery({dash, "--domain", d, "--db", o.db, "--port",
-                                          std::to_string(o.port)}),
-                          (logs / "dashboard.log").string()));
+      start_child(web, "dashboard",
+                  {dash, "--domain", d, "--db", o.db, "--port", std::to_string(o.port)},
+                  "dashboard.log", true);
     }
   }
   for (int r = 1; r <= o.robots; ++r) {
@@ -152,18 +247,18 @@ void run_demo(const DemoOptions& o) {
     // The served model's id (qualm-policy's default: the weights file's stem), so a
     // calibration made for another model is refused at start-up instead of never alerting.
     if (!calibration.empty()) {
-      unc.insert(unc.end(), {"--calibration", calibration, "--model-id",
-                             fs::path(o.model).stem().string()});
+      unc.insert(unc.end(),
+                 {"--calibration", calibration, "--model-id", fs::path(o.model).stem().string()});
     }
-    workers.push_back(spawn("uncertainty/" + id, with_discovery(unc),
-                            (logs / ("uncertainty-" + id + ".log")).string()));
-    workers.push_back(
-        spawn("policy/" + id,
-              with_discovery({service("policy"), "--domain", d, "--model", o.model, "--robots", id,
-                              "--K", std::to_string(o.K), "--sigma", std::to_string(o.sigma)}),
-              (logs / ("policy-" + id + ".log")).string()));
+    start_child(workers, "uncertainty/" + id, unc, "uncertainty-" + id + ".log", true);
+    start_child(
+        workers, "policy/" + id,
+        {service("policy"), "--domain", d, "--model", o.model, "--robots", id, "--service-id",
+         "policy/" + id, "--K", std::to_string(o.K), "--sigma", std::to_string(o.sigma)},
+        "policy-" + id + ".log", true);
   }
-  std::this_thread::sleep_for(1500ms);  // let the services discover each other before robots start
+  // No sleep for the services: each robot waits for its own policy's and uncertainty
+  // service's ServiceStatus before its first episode.
   for (int r = 1; r <= o.robots; ++r) {
     const std::string id = "robot-" + std::to_string(r);
     std::vector<std::string> args = {service("robot"),
@@ -179,9 +274,13 @@ void run_demo(const DemoOptions& o) {
                                      std::to_string(3'000'000 + 1000 * r),
                                      "--loop",
                                      "--model-id",
-                                     fs::path(o.model).stem().string()};
+                                     fs::path(o.model).stem().string(),
+                                     "--answer-timeout-ms",
+                                     std::to_string(o.answer_timeout_ms),
+                                     "--wait-services",
+                                     std::to_string(o.wait_services_s)};
     if (o.realtime) args.push_back("--realtime");
-    robots.push_back(spawn(id, with_discovery(args), (logs / (id + ".log")).string()));
+    start_child(robots, id, args, id + ".log", false);
   }
   std::fprintf(stderr,
                "qualm demo: %d robots on domain %d, model %s, %s\n  database %s, logs in %s/%s\n"
@@ -199,9 +298,19 @@ void run_demo(const DemoOptions& o) {
   auto events = participant.make_reader<topics::EpisodeEvent>();
   auto alerts = participant.make_reader<topics::FailureAlert>();
   std::map<std::string, RobotView> view;
-  const auto start = std::chrono::steady_clock::now();
+  const auto start = Clock::now();
+  auto next_report = start + 1s;
   while (!g_stop) {
-    std::this_thread::sleep_for(1s);
+    // Children are watched every 100 ms, so a restart's backoff is what it says.
+    std::this_thread::sleep_for(100ms);
+    if (g_stop) break;  // Ctrl-C: no restart from here on
+    for (auto* group : {&storage, &workers, &web}) supervise(*group);
+    if (supervise(robots) == 0) {
+      std::fprintf(stderr, "qualm demo: no robot is left running\n");
+      break;
+    }
+    if (Clock::now() < next_report) continue;
+    next_report += 1s;
     for (const auto& e : events.take()) {
       auto& v = view[e.robot_id()];
       if (e.phase() == topics::EPISODE_START) {
@@ -229,8 +338,7 @@ void run_demo(const DemoOptions& o) {
       std::printf("  ALERT %s %s step %u: %s U=%.4g > delta=%.4g\n", a.robot_id().c_str(),
                   a.episode_id().c_str(), a.step(), a.method().c_str(), a.score(), a.threshold());
     }
-    const double t =
-        std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+    const double t = std::chrono::duration<double>(Clock::now() - start).count();
     for (const auto& [robot, v] : view) {
       std::printf(
           "[%5.0fs] %-8s %-20s step %3u  U %.4g (max %.4g%s)%s  episodes %d (%d ok)  alerts %d\n",
@@ -242,24 +350,39 @@ void run_demo(const DemoOptions& o) {
     }
     std::fflush(stdout);
     if (o.duration_s > 0 && t >= o.duration_s) break;
-    for (auto* group : {&robots, &workers, &storage}) {
-      for (auto& c : *group) {
-        int status = 0;
-        if (c.pid > 0 && waitpid(c.pid, &status, WNOHANG) == c.pid) {
-          std::fprintf(stderr, "qualm demo: %s exited (status %d); see %s\n", c.name.c_str(),
-                       status, logs.c_str());
-          c.pid = -1;
-          g_stop = 1;
-        }
-      }
-    }
   }
+  const double ran = std::chrono::duration<double>(Clock::now() - start).count();
   std::fprintf(stderr, "qualm demo: stopping robots, then services, then storage ...\n");
   stop_all(robots, 10s);
   stop_all(workers, 10s);
   std::this_thread::sleep_for(500ms);  // the last uncertainty samples reach storage
   stop_all(storage, 20s);
   stop_all(web, 5s);
+
+  std::string restarts;
+  int total = 0;
+  for (const auto* group : {&storage, &workers, &web}) {
+    for (const auto& c : *group) {
+      if (c.restarts == 0) continue;
+      total += c.restarts;
+      restarts +=
+          "\n  " + c.name + ": " + std::to_string(c.restarts) + " (last " + c.last_exit + ")";
+    }
+  }
+  int robots_exited = 0;
+  std::string failed;  // robots that exited with an error or a signal
+  for (const auto& c : robots) {
+    robots_exited += c.finished;
+    if (c.finished && c.last_exit != "exited with status 0")
+      failed += (failed.empty() ? "" : ", ") + c.name + " " + c.last_exit;
+  }
+  std::fprintf(
+      stderr,
+      "qualm demo: ran %.0f s; service restarts: %d%s\n  robots: %d of %d ran to the end%s\n", ran,
+      total, restarts.c_str(), int(robots.size()) - robots_exited, int(robots.size()),
+      robots_exited ? " (the others exited on their own; see their logs)" : "");
+  // A robot's failure is the run's failure (exit 1), after the fleet stopped cleanly.
+  if (!failed.empty()) throw std::runtime_error("qualm demo: " + failed + "; see " + logs.string());
   std::fprintf(stderr, "qualm demo: stopped. Try: qualm query episodes --db %s\n", o.db.c_str());
 }
 
@@ -285,6 +408,16 @@ void add_demo(CLI::App& verb) {
   verb.add_flag("--realtime", o->realtime, "robots control at 20 Hz instead of lock-step");
   verb.add_option("--K", o->K, "perturbed / sampled chunks per query")->capture_default_str();
   verb.add_option("--sigma", o->sigma, "perturbation scale")->capture_default_str();
+  verb.add_option("--answer-timeout-ms", o->answer_timeout_ms,
+                  "each robot aborts its episode when the policy does not answer within this "
+                  "(raise it when many robots overload the machine)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  verb.add_option("--wait-services", o->wait_services_s,
+                  "seconds each robot waits for its policy and uncertainty services to be up "
+                  "before its first episode")
+      ->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
   verb.callback([o] { run_demo(*o); });
 }
 

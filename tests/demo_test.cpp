@@ -1,0 +1,128 @@
+// `qualm demo` supervises its children: its storage child killed with SIGKILL mid-run is
+// restarted (said on stderr, counted in the summary), the robot goes on, the demo runs to
+// its --duration and exits 0, and the database holds the robot's episodes from before and
+// after the kill. The real programs (qualm, qualm-storage, qualm-policy with the shipped
+// model, qualm-uncertainty, qualm-robot) on this test's own domain and database.
+#include "storage/query.hpp"
+#include "tests/child_process.hpp"
+
+#include <gtest/gtest.h>
+
+#include <signal.h>
+
+#include <chrono>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <sstream>
+#include <thread>
+
+namespace qualm {
+namespace {
+
+namespace fs = std::filesystem;
+using namespace std::chrono_literals;
+using Clock = std::chrono::steady_clock;
+
+constexpr int kDomain = 92;
+
+// The child of `parent` whose command is `program` (from /proc), or -1.
+pid_t child_running(pid_t parent, const std::string& program) {
+  for (const auto& entry : fs::directory_iterator("/proc")) {
+    const std::string name = entry.path().filename();
+    if (name.find_first_not_of("0123456789") != std::string::npos) continue;
+    std::ifstream stat(entry.path() / "stat");
+    std::string text((std::istreambuf_iterator<char>(stat)), {});
+    // pid (comm) state ppid ...: comm may hold spaces, so parse after the last ')'.
+    const auto close = text.rfind(')');
+    if (close == std::string::npos) continue;
+    std::istringstream rest(text.substr(close + 1));
+    std::string state;
+    pid_t ppid = 0;
+    rest >> state >> ppid;
+    if (ppid != parent || state == "Z") continue;
+    std::ifstream cmdline(entry.path() / "cmdline");
+    std::string argv0;
+    std::getline(cmdline, argv0, '\0');
+    if (fs::path(argv0).filename() == program) return pid_t(std::stol(name));
+  }
+  return -1;
+}
+
+std::int64_t count(const std::string& db, const std::string& sql) {
+  auto reader = storage::EpisodeReader::open(db);
+  if (!reader.ok()) return -1;
+  auto st = reader.value()->database().prepare(sql);
+  return st.step() ? st.int64(0) : -1;
+}
+
+TEST(Demo, AStorageChildKilledMidRunIsRestartedAndTheRunGoesOnToItsEnd) {
+  const fs::path dir = fs::temp_directory_path() / ("qualm-demo-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string db = (dir / "demo.db").string();
+  const std::string log = (dir / "demo.log").string();
+  test::ChildProcess::Options opts;
+  opts.env = test::environment_without({"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB"});
+  opts.log = log;
+  const char* src = std::getenv("QUALM_SOURCE_DIR");
+  opts.cwd = src ? src : ".";
+  constexpr int kDuration = 32;
+  test::ChildProcess demo({QUALM_BINARY, "demo", "--robots", "1", "--duration",
+                           std::to_string(kDuration), "--no-dashboard", "--domain",
+                           std::to_string(kDomain), "--db", db, "--answer-timeout-ms", "20000"},
+                          opts);
+  // On a failed assertion, Ctrl-C the demo so it stops its children (own process groups).
+  struct StopDemo {
+    test::ChildProcess& demo;
+    ~StopDemo() {
+      if (demo.running()) demo.stop(SIGINT, 40s);
+    }
+  } stop_demo{demo};
+  const auto started = Clock::now();
+  const pid_t qualm = demo.pid();
+
+  // Kill storage once it has stored an ended episode: mid-run.
+  pid_t storage = -1;
+  while (Clock::now() - started < 25s) {
+    storage = child_running(qualm, "qualm-storage");
+    if (storage > 0 && count(db, "SELECT count(*) FROM episodes WHERE outcome != 'running'") >= 1)
+      break;
+    std::this_thread::sleep_for(100ms);
+  }
+  ASSERT_GT(storage, 0) << demo.output();
+  ASSERT_GE(count(db, "SELECT count(*) FROM episodes WHERE outcome != 'running'"), 1)
+      << "no episode stored within 25 s\n"
+      << demo.output();
+  const auto killed_at = Clock::now();
+  const std::int64_t killed_ns = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                                     std::chrono::system_clock::now().time_since_epoch())
+                                     .count();
+  ASSERT_EQ(::kill(storage, SIGKILL), 0);
+  ASSERT_LT(killed_at - started, std::chrono::seconds(kDuration - 8))
+      << "too late in the run to see the fleet go on";
+
+  const auto code = demo.wait(std::chrono::seconds(kDuration + 40));
+  const std::string out = demo.output();
+  ASSERT_TRUE(code.has_value()) << "the demo did not end\n" << out;
+  EXPECT_EQ(*code, 0) << out;
+  EXPECT_NE(out.find("qualm demo: storage killed by signal 9"), std::string::npos) << out;
+  EXPECT_NE(out.find("qualm demo: storage restarted"), std::string::npos) << out;
+  EXPECT_NE(out.find("service restarts: 1"), std::string::npos) << out;
+  EXPECT_NE(out.find("robots: 1 of 1 ran to the end"), std::string::npos) << out;
+
+  // Episodes from before the kill and from after the restart, all ended.
+  EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE robot_id = 'robot-1' AND started_ns < " +
+                          std::to_string(killed_ns)),
+            1);
+  EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE robot_id = 'robot-1' AND started_ns > " +
+                          std::to_string(killed_ns) + " AND outcome != 'running'"),
+            1)
+      << out;
+  EXPECT_EQ(count(db, "SELECT count(*) FROM episodes WHERE outcome = 'running'"), 0) << out;
+  if (!HasFailure()) fs::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace qualm
