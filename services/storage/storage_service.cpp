@@ -43,7 +43,11 @@ StorageService::StorageService(dds::Participant& participant, StorageConfig conf
           dds::TopicTraits<topics::Observation>::name, "qualm.stream.recorder")),
       outputs_(participant.make_reader<topics::PolicyOutput>(
           dds::TopicTraits<topics::PolicyOutput>::name, "qualm.stream.recorder")),
-      uncertainty_(participant.make_reader<topics::Uncertainty>()),
+      // The steps of an episode: after a restart the writers' histories arrive all at
+      // once (512 observations per robot among them), and a keep-last 256 reader lost the
+      // newest steps' predecessors while storage worked through them.
+      uncertainty_(participant.make_reader<topics::Uncertainty>(
+          dds::TopicTraits<topics::Uncertainty>::name, "qualm.state.recorder")),
       alerts_(participant.make_reader<topics::FailureAlert>()) {
   if (config_.frame_every < 1) throw std::runtime_error("frame_every must be >= 1");
   if (const auto dir = std::filesystem::path(config_.db_path).parent_path(); !dir.empty()) {
