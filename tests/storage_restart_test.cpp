@@ -2,9 +2,10 @@
 // the middle of a fleet run: two simulated robots, a policy service with a tiny model and
 // the uncertainty service run in this process; qualm-storage runs as a child process so
 // the kill is real. Afterwards every episode start/end and every alert is stored exactly
-// once (the state topics are transient-local, so the restarted service catches up), every
-// scored step is stored, and the stream samples (chunks, observations) published while the
-// service was down are counted in ingest_counters instead of vanishing.
+// once, every scored step is stored, and so is every stream sample (chunk, observation)
+// published while the service was down: every writer keeps a transient-local history, so
+// the restarted service catches up; what it could not get would be counted in
+// ingest_counters.
 #include "services/policy/policy_service.hpp"
 #include "services/robot/robot_service.hpp"
 #include "services/uncertainty/service.hpp"
@@ -12,7 +13,7 @@
 #include "tests/tiny_model.hpp"
 
 #include <gtest/gtest.h>
-#include <cstdio>
+
 
 #include <fcntl.h>
 #include <signal.h>
@@ -20,9 +21,12 @@
 #include <unistd.h>
 
 #include <chrono>
+#include <condition_variable>
+#include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <map>
+#include <mutex>
 #include <set>
 #include <thread>
 
@@ -33,8 +37,15 @@ namespace fs = std::filesystem;
 using namespace std::chrono_literals;
 using Clock = std::chrono::steady_clock;
 
-constexpr int kDomain = 82;
 constexpr int kRobots = 2, kEpisodesPerRobot = 3;
+
+// 82 unless the harness gives another ($QUALM_TEST_DOMAIN), e.g. to run several copies
+// side by side (scripts that repeat this test under load do).
+int test_domain() {
+  const char* env = std::getenv("QUALM_TEST_DOMAIN");
+  return env && *env ? std::atoi(env) : 82;
+}
+const int kDomain = test_domain();
 
 dds::ParticipantOptions options(const std::string& name) {
   dds::ParticipantOptions o;
@@ -42,6 +53,38 @@ dds::ParticipantOptions options(const std::string& name) {
   o.name = name;
   return o;
 }
+
+// If the test has not finished within `limit` (before ctest's own timeout kills it
+// silently), prints every thread's backtrace (gdb, when installed) and aborts, so a hang
+// can be found.
+class HangWatchdog {
+ public:
+  explicit HangWatchdog(std::chrono::seconds limit)
+      : thread_([this, limit] {
+          std::unique_lock lock(mutex_);
+          if (done_cv_.wait_for(lock, limit, [this] { return done_; })) return;
+          std::fprintf(stderr, "StorageRestart: no progress after %lld s; every thread:\n",
+                       static_cast<long long>(limit.count()));
+          const std::string cmd = "gdb -p " + std::to_string(::getpid()) +
+                                  " -batch -ex 'thread apply all bt' 1>&2 2>/dev/null";
+          if (std::system(cmd.c_str()) != 0) std::fprintf(stderr, "(gdb not available)\n");
+          std::abort();
+        }) {}
+  ~HangWatchdog() {
+    {
+      std::lock_guard lock(mutex_);
+      done_ = true;
+    }
+    done_cv_.notify_all();
+    thread_.join();
+  }
+
+ private:
+  std::mutex mutex_;
+  std::condition_variable done_cv_;
+  bool done_ = false;
+  std::thread thread_;
+};
 
 // qualm-storage as a child process, its output appended to `log`.
 pid_t spawn_storage(const std::string& db, const std::string& log) {
@@ -135,10 +178,8 @@ struct Observer {
   std::vector<std::uint64_t> output_stamps, observation_stamps;
 };
 
-// DISABLED: hung once for 300 s in a clean-clone CI run (2026-12-14, after passing three runs);
-// to be made robust before it is switched back on (run with --gtest_also_run_disabled_tests).
-TEST(StorageRestart,
-     DISABLED_KilledMidRunAndRestartedLosesNoEventOrAlertAndCountsMissedStreamSamples) {
+TEST(StorageRestart, KilledMidRunAndRestartedLosesNoEventAlertStepOrStreamSample) {
+  HangWatchdog watchdog(std::chrono::seconds(240));
   const fs::path dir =
       fs::temp_directory_path() / ("qualm-storage-restart-" + std::to_string(::getpid()));
   fs::remove_all(dir);
@@ -282,8 +323,9 @@ TEST(StorageRestart,
   EXPECT_EQ(observer.alert_keys.size(), expected_episodes);  // threshold 0: every episode
   EXPECT_EQ(count(db, "SELECT count(*) FROM steps"), std::int64_t(observer.steps.size()));
 
-  // Stream samples are volatile: what was published while storage was down is gone, and
-  // counted. The counters equal the per-episode columns and the rows that really lack them.
+  // Stream samples come back from the writers' transient-local history (512 per robot,
+  // far more than this outage's queries), so none is missing; the counters equal the
+  // per-episode columns and the rows that really lack them.
   std::map<std::string, std::int64_t> counters;
   for (const auto& [name, value] : reader.value()->stats().value().counters) counters[name] = value;
   const auto lacking_chunks =
@@ -302,13 +344,13 @@ TEST(StorageRestart,
       Observer::published_between(observer.output_stamps, killed_ns, restart_ns);
   const auto observations_while_down =
       Observer::published_between(observer.observation_stamps, killed_ns, restart_ns);
-  // Not asserted > 0: the observer reads the stream topics keep-last 8 like any subscriber
-  // and, under a loaded CI machine, once saw none of the outputs of the outage window
-  // (2026-12-14, ctest -j2) although the fleet demonstrably went on (`progressed`).
-  if (outputs_while_down == 0)
-    std::fprintf(stderr, "note: the observer saw no PolicyOutput while storage was down\n");
-  EXPECT_GE(lacking_chunks, outputs_while_down);
-  EXPECT_GE(lacking_observations, observations_while_down);
+  // The observer reads the stream topics keep-last 8 like any subscriber, so on a loaded
+  // machine it may see few of the outage's samples; it only shows the outage had some.
+  std::fprintf(stderr, "published while storage was down: %lld outputs, %lld observations\n",
+               static_cast<long long>(outputs_while_down),
+               static_cast<long long>(observations_while_down));
+  EXPECT_EQ(lacking_chunks, 0);
+  EXPECT_EQ(lacking_observations, 0);
   fs::remove_all(dir);
 }
 
