@@ -1,5 +1,7 @@
 #include "replay/dds_replay.hpp"
 
+#include "services/common/validate.hpp"
+
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
@@ -82,7 +84,7 @@ void Replayer::wait_for_services() {
 
 void Replayer::drain(const std::string& robot, const std::string& episode, CandidateEpisode& out) {
   // Samples of other robots or episodes (an earlier replay's history: the state topics
-  // are transient-local) are ignored.
+  // are transient-local) are ignored, and so is what the topic's validator refuses.
   auto find = [&](int step) -> CandidateQuery& {
     for (auto it = out.queries.rbegin(); it != out.queries.rend(); ++it) {
       if (it->step == step) return *it;
@@ -94,7 +96,7 @@ void Replayer::drain(const std::string& robot, const std::string& episode, Candi
     return *out.queries.insert(pos, q);
   };
   for (auto& p : outputs_.take()) {
-    if (p.robot_id() != robot || p.episode_id() != episode) continue;
+    if (p.robot_id() != robot || p.episode_id() != episode || dds::validate(p)) continue;
     out.model_id = p.model_id();
     out.head = p.head();
     out.K = p.samples();
@@ -102,7 +104,7 @@ void Replayer::drain(const std::string& robot, const std::string& episode, Candi
     find(int(p.step())).nominal = std::move(p.nominal());
   }
   for (const auto& u : uncertainty_.take()) {
-    if (u.robot_id() != robot || u.episode_id() != episode) continue;
+    if (u.robot_id() != robot || u.episode_id() != episode || dds::validate(u)) continue;
     CandidateQuery& q = find(int(u.step()));
     const topics::MethodScore* m[2] = {&u.perturbation(), &u.sampling()};
     for (int i = 0; i < 2; ++i) {
@@ -112,7 +114,7 @@ void Replayer::drain(const std::string& robot, const std::string& episode, Candi
     }
   }
   for (const auto& a : alerts_.take()) {
-    if (a.robot_id() != robot || a.episode_id() != episode) continue;
+    if (a.robot_id() != robot || a.episode_id() != episode || dds::validate(a)) continue;
     const int i = a.method() == "sampling" ? kSampling : kPerturbation;
     out.alerted[i] = true;
     out.first_alert_step[i] = int(a.step());

@@ -4,9 +4,12 @@
 
 #include <sqlite3.h>
 
+#include <algorithm>
 #include <cmath>
+#include <functional>
 #include <set>
 #include <stdexcept>
+#include <type_traits>
 
 namespace qualm::storage {
 
@@ -188,10 +191,43 @@ void bind_scores(Statement& st, int first, const MethodScores& m) {
 
 }  // namespace
 
+namespace {
+
+// What the database cannot hold meaningfully, refused before any row is written: the
+// service validates topic samples, but the writer also takes records from replay and
+// tools, and one bad record must not cost its batch.
+void check_record(const Record& record) {
+  auto need = [](bool ok, const char* what) {
+    if (!ok) throw std::invalid_argument(std::string("record refused: ") + what);
+  };
+  std::visit(
+      [&](const auto& r) {
+        using R = std::decay_t<decltype(r)>;
+        if constexpr (std::is_same_v<R, CounterRecord>) {
+          need(!r.name.empty(), "counter without a name");
+        } else {
+          need(!r.episode_id.empty(), "empty episode_id");
+          if constexpr (std::is_same_v<R, EpisodeStartRecord>) {
+            need(!r.robot_id.empty(), "episode start without robot_id");
+            need(r.max_steps > 0, "max_steps must be positive");
+          } else if constexpr (std::is_same_v<R, EpisodeEndRecord>) {
+            need(!r.robot_id.empty(), "episode end without robot_id");
+            need(r.length >= 0, "negative length");
+          } else {
+            need(r.step >= 0, "negative step");
+          }
+        }
+      },
+      record);
+}
+
+}  // namespace
+
 void EpisodeWriter::write_batch(std::deque<Record>& batch) {
   Statements& s = *statements_;
   std::set<std::string> touched;
-  std::uint64_t written = 0, duplicates = 0, rows = 0;
+  std::uint64_t written = 0, duplicates = 0, rows = 0, failed = 0;
+  std::string first_failure;
   sqlite3* raw = db_->raw();
   auto changed = [&](Statement& st) {
     st.run();
@@ -204,90 +240,128 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
     s.robot.bind(1, robot).bind(2, stamp);
     s.robot.run();
   };
+  // Writes one record's rows; throws on a refused record or an SQL error.
+  auto write_one = [&](const Record& record) {
+    check_record(record);
+    bool fresh = false;
+    if (const auto* r = std::get_if<EpisodeStartRecord>(&record)) {
+      seen(r->robot_id, r->stamp_ns);
+      s.start.bind(1, r->episode_id).bind(2, r->robot_id).bind(3, r->suite).bind(4, r->shift);
+      s.start.bind(5, r->task).bind(6, r->seed).bind(7, r->instruction).bind(8, r->max_steps);
+      s.start.bind(9, r->model_id).bind(10, r->stamp_ns);
+      fresh = changed(s.start);
+      touched.insert(r->episode_id);
+    } else if (const auto* r = std::get_if<EpisodeEndRecord>(&record)) {
+      seen(r->robot_id, r->stamp_ns);
+      s.end_placeholder.bind(1, r->episode_id).bind(2, r->robot_id);
+      s.end_placeholder.run();
+      s.end.bind(1, r->episode_id).bind(2, r->stamp_ns).bind(3, r->outcome);
+      s.end.bind(4, r->length).bind(5, r->reason);
+      fresh = changed(s.end);
+      touched.insert(r->episode_id);
+    } else if (const auto* r = std::get_if<StepRecord>(&record)) {
+      s.step.bind(1, r->episode_id).bind(2, r->step).bind(3, r->query).bind(4, r->stamp_ns);
+      bind_scores(s.step, 5, r->perturbation);
+      s.step.bind(10, int(r->sampling.valid));
+      bind_scores(s.step, 11, r->sampling);
+      fresh = changed(s.step);
+      if (fresh) touched.insert(r->episode_id);
+    } else if (const auto* r = std::get_if<ChunkRecord>(&record)) {
+      s.model.bind(1, r->model_id).bind(2, r->head).bind(3, r->horizon).bind(4, r->action_dim);
+      s.model.bind(5, r->samples).bind(6, r->sigma).bind(7, r->stamp_ns);
+      s.model.bind(8, r->build_isa).bind(9, r->cpu_model);
+      s.model.run();
+      s.chunk.bind(1, r->episode_id).bind(2, r->step).bind(3, r->model_id).bind(4, r->head);
+      s.chunk.bind(5, r->horizon).bind(6, r->action_dim).bind(7, r->samples).bind(8, r->sigma);
+      s.chunk.bind(9, r->inference_ms);
+      bind_floats(s.chunk, 10, r->nominal);
+      bind_floats(s.chunk, 11, r->perturbed);
+      bind_floats(s.chunk, 12, r->sampled);
+      s.chunk.bind(13, r->build_isa).bind(14, r->cpu_model).bind(15, r->model_threads);
+      fresh = changed(s.chunk);
+      if (fresh) touched.insert(r->episode_id);
+    } else if (const auto* r = std::get_if<ObservationRecord>(&record)) {
+      seen(r->robot_id, r->stamp_ns);
+      s.observation.bind(1, r->episode_id).bind(2, r->step).bind(3, r->stamp_ns);
+      bind_floats(s.observation, 4, r->proprio);
+      fresh = changed(s.observation);
+      for (const auto& f : r->frames) {
+        s.frame.bind(1, r->episode_id).bind(2, r->step).bind(3, f.camera).bind(4, f.width);
+        s.frame.bind(5, f.height).bind_blob(6, f.png.data(), f.png.size());
+        fresh = changed(s.frame) || fresh;
+      }
+      if (fresh) touched.insert(r->episode_id);
+    } else if (const auto* r = std::get_if<AlertRecord>(&record)) {
+      s.alert.bind(1, r->episode_id).bind(2, r->method).bind(3, r->robot_id).bind(4, r->step);
+      s.alert.bind(5, r->score).bind(6, r->threshold).bind(7, r->alpha).bind(8, r->stamp_ns);
+      fresh = changed(s.alert);
+      if (fresh) touched.insert(r->episode_id);
+    } else if (const auto* r = std::get_if<CounterRecord>(&record)) {
+      s.counter.bind(1, r->name).bind(2, r->delta);
+      fresh = changed(s.counter);
+    }
+    return fresh;
+  };
+  // A savepoint per record (and per episode summary): what fails is undone alone and
+  // counted, and the batch commits the rest, so one robot's bad record cannot cost the
+  // others theirs.
+  auto alone = [&](const std::function<void()>& work) {
+    const std::uint64_t rows_before = rows;
+    db_->exec("SAVEPOINT record");
+    try {
+      work();
+      db_->exec("RELEASE record");
+      return true;
+    } catch (const std::exception& e) {
+      db_->exec("ROLLBACK TO record; RELEASE record");
+      rows = rows_before;
+      ++failed;
+      if (first_failure.empty()) first_failure = e.what();
+      return false;
+    }
+  };
 
   try {
     db_->exec("BEGIN");
     for (const Record& record : batch) {
+      const std::set<std::string> touched_before = touched;
       bool fresh = false;
-      if (const auto* r = std::get_if<EpisodeStartRecord>(&record)) {
-        seen(r->robot_id, r->stamp_ns);
-        s.start.bind(1, r->episode_id).bind(2, r->robot_id).bind(3, r->suite).bind(4, r->shift);
-        s.start.bind(5, r->task).bind(6, r->seed).bind(7, r->instruction).bind(8, r->max_steps);
-        s.start.bind(9, r->model_id).bind(10, r->stamp_ns);
-        fresh = changed(s.start);
-        touched.insert(r->episode_id);
-      } else if (const auto* r = std::get_if<EpisodeEndRecord>(&record)) {
-        seen(r->robot_id, r->stamp_ns);
-        s.end_placeholder.bind(1, r->episode_id).bind(2, r->robot_id);
-        s.end_placeholder.run();
-        s.end.bind(1, r->episode_id).bind(2, r->stamp_ns).bind(3, r->outcome);
-        s.end.bind(4, r->length).bind(5, r->reason);
-        fresh = changed(s.end);
-        touched.insert(r->episode_id);
-      } else if (const auto* r = std::get_if<StepRecord>(&record)) {
-        s.step.bind(1, r->episode_id).bind(2, r->step).bind(3, r->query).bind(4, r->stamp_ns);
-        bind_scores(s.step, 5, r->perturbation);
-        s.step.bind(10, int(r->sampling.valid));
-        bind_scores(s.step, 11, r->sampling);
-        fresh = changed(s.step);
-        if (fresh) touched.insert(r->episode_id);
-      } else if (const auto* r = std::get_if<ChunkRecord>(&record)) {
-        s.model.bind(1, r->model_id).bind(2, r->head).bind(3, r->horizon).bind(4, r->action_dim);
-        s.model.bind(5, r->samples).bind(6, r->sigma).bind(7, r->stamp_ns);
-        s.model.bind(8, r->build_isa).bind(9, r->cpu_model);
-        s.model.run();
-        s.chunk.bind(1, r->episode_id).bind(2, r->step).bind(3, r->model_id).bind(4, r->head);
-        s.chunk.bind(5, r->horizon).bind(6, r->action_dim).bind(7, r->samples).bind(8, r->sigma);
-        s.chunk.bind(9, r->inference_ms);
-        bind_floats(s.chunk, 10, r->nominal);
-        bind_floats(s.chunk, 11, r->perturbed);
-        bind_floats(s.chunk, 12, r->sampled);
-        s.chunk.bind(13, r->build_isa).bind(14, r->cpu_model).bind(15, r->model_threads);
-        fresh = changed(s.chunk);
-        if (fresh) touched.insert(r->episode_id);
-      } else if (const auto* r = std::get_if<ObservationRecord>(&record)) {
-        seen(r->robot_id, r->stamp_ns);
-        s.observation.bind(1, r->episode_id).bind(2, r->step).bind(3, r->stamp_ns);
-        bind_floats(s.observation, 4, r->proprio);
-        fresh = changed(s.observation);
-        for (const auto& f : r->frames) {
-          s.frame.bind(1, r->episode_id).bind(2, r->step).bind(3, f.camera).bind(4, f.width);
-          s.frame.bind(5, f.height).bind_blob(6, f.png.data(), f.png.size());
-          fresh = changed(s.frame) || fresh;
-        }
-        if (fresh) touched.insert(r->episode_id);
-      } else if (const auto* r = std::get_if<AlertRecord>(&record)) {
-        s.alert.bind(1, r->episode_id).bind(2, r->method).bind(3, r->robot_id).bind(4, r->step);
-        s.alert.bind(5, r->score).bind(6, r->threshold).bind(7, r->alpha).bind(8, r->stamp_ns);
-        fresh = changed(s.alert);
-        if (fresh) touched.insert(r->episode_id);
-      } else if (const auto* r = std::get_if<CounterRecord>(&record)) {
-        s.counter.bind(1, r->name).bind(2, r->delta);
-        fresh = changed(s.counter);
+      if (alone([&] { fresh = write_one(record); })) {
+        (fresh ? written : duplicates) += 1;
+      } else {
+        touched = touched_before;
       }
-      (fresh ? written : duplicates) += 1;
     }
     // The fleet totals of steps without their stream samples are kept in ingest_counters
     // by adding each summary's change, so they always equal the sum over episodes: a chunk
     // that arrives after its step takes its count back, a redelivery changes nothing.
     std::int64_t missing_chunks = 0, missing_observations = 0;
-    const auto read_missing = [&](const std::string& episode, int sign) {
+    const auto read_missing = [&](const std::string& episode, int sign, std::int64_t& chunks,
+                                  std::int64_t& observations) {
       s.missing.bind(1, episode);
       if (s.missing.step()) {
-        missing_chunks += sign * s.missing.int64(0);
-        missing_observations += sign * s.missing.int64(1);
+        chunks += sign * s.missing.int64(0);
+        observations += sign * s.missing.int64(1);
       }
       s.missing.reset();
     };
     for (const auto& episode : touched) {
-      int max_steps = 0;
-      s.max_steps.bind(1, episode);
-      if (s.max_steps.step()) max_steps = int(s.max_steps.int64(0));
-      s.max_steps.reset();
-      read_missing(episode, -1);
-      s.summary.bind(1, episode).bind(2, uq::early_step_limit(max_steps, options_.early_fraction));
-      s.summary.run();
-      read_missing(episode, +1);
+      std::int64_t chunks = 0, observations = 0;
+      const bool ok = alone([&] {
+        int max_steps = 0;
+        s.max_steps.bind(1, episode);
+        if (s.max_steps.step()) max_steps = int(s.max_steps.int64(0));
+        s.max_steps.reset();
+        read_missing(episode, -1, chunks, observations);
+        s.summary.bind(1, episode)
+            .bind(2, uq::early_step_limit(std::max(0, max_steps), options_.early_fraction));
+        s.summary.run();
+        read_missing(episode, +1, chunks, observations);
+      });
+      if (ok) {
+        missing_chunks += chunks;
+        missing_observations += observations;
+      }
     }
     for (const auto& [name, delta] : {std::pair{"missing_chunks", missing_chunks},
                                       std::pair{"missing_observations", missing_observations}}) {
@@ -300,7 +374,18 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
     stats_.written += written;
     stats_.duplicates += duplicates;
     stats_.rows += rows;
+    stats_.failed += failed;
     ++stats_.batches;
+    if (failed) {
+      stats_.last_error = first_failure;
+      if (pending_error_.ok()) {
+        pending_error_ = Status::Error(path_ + ": " + std::to_string(failed) + " of " +
+                                       std::to_string(batch.size()) +
+                                       " records failed and were not stored (the rest of the "
+                                       "batch was): " +
+                                       first_failure);
+      }
+    }
   } catch (const std::exception& e) {
     sqlite3_exec(raw, "ROLLBACK", nullptr, nullptr, nullptr);
     std::lock_guard lock(mutex_);

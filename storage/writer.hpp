@@ -2,7 +2,9 @@
 // thread; one writer thread commits them in batched transactions with prepared
 // statements. Writes are idempotent: every row has a unique key and a redelivered record
 // changes nothing (counted as a duplicate). Episode summaries (scores, queries, gaps,
-// alerts) are recomputed from the stored steps for every episode a batch touches.
+// alerts) are recomputed from the stored steps for every episode a batch touches. A record
+// the database cannot hold (empty ids, max_steps <= 0, a negative step) or whose SQL fails
+// is undone alone and counted (`failed`); the rest of its batch commits.
 //
 // Thread-safety: put(), flush() and stats() are thread-safe. Owns its connection.
 #pragma once
@@ -32,7 +34,8 @@ struct WriterStats {
   std::uint64_t duplicates = 0;  // records already stored (redeliveries)
   std::uint64_t rows = 0;        // rows inserted or updated, summaries excluded
   std::uint64_t batches = 0;
-  std::uint64_t errors = 0;
+  std::uint64_t failed = 0;  // records refused or failed alone (their batch committed the rest)
+  std::uint64_t errors = 0;  // batches rolled back whole (e.g. the disk is full)
   std::string last_error;
 };
 
@@ -48,7 +51,8 @@ class EpisodeWriter {
 
   void put(Record record);
   /// Blocks until every record put before the call is committed. Returns the first
-  /// error since the previous flush (the batch that failed is rolled back and counted).
+  /// error since the previous flush: a record that failed alone (a savepoint per record:
+  /// the rest of its batch is committed), or a batch rolled back whole; both are counted.
   Status flush();
   WriterStats stats() const;
   const std::string& path() const { return path_; }

@@ -1,7 +1,7 @@
 // Tests of the fleet dashboard: the HTTP server on an ephemeral port over a generated
 // episode database (filters, pagination, errors, static files and their safety, headers)
-// and live updates: a FailureAlert published on DDS reaches an SSE client. DDS tests use
-// their own domain ids.
+// and live updates: a FailureAlert published on DDS reaches an SSE client, a malformed
+// sample does not. DDS tests use their own domain ids.
 #include "services/common/dds.hpp"
 #include "services/dashboard/fixture.hpp"
 #include "services/dashboard/server.hpp"
@@ -12,9 +12,11 @@
 
 #include <atomic>
 #include <chrono>
+#include <cmath>
 #include <filesystem>
 #include <fstream>
 #include <mutex>
+#include <set>
 #include <thread>
 
 namespace qualm::dashboard {
@@ -415,6 +417,60 @@ TEST_F(DashboardTest, SseDeliversAFailureAlertPublishedOnDds) {
     }
   }
   EXPECT_TRUE(found);
+}
+
+TEST_F(DashboardTest, TheBridgeRefusesMalformedSamplesAndShowsNoneOfThem) {
+  constexpr int kDomain = 113;
+  DashboardConfig c;
+  c.domain = kDomain;
+  c.live = true;
+  start(c);
+  dds::ParticipantOptions options;
+  options.domain_id = kDomain;
+  options.name = "dashboard-test-foreign";
+  dds::Participant foreign(options);
+  auto events = foreign.make_writer<topics::EpisodeEvent>();
+  auto alerts = foreign.make_writer<topics::FailureAlert>();
+  for (int i = 0; i < 500 && (events.matched_readers() < 1 || alerts.matched_readers() < 1); ++i)
+    std::this_thread::sleep_for(10ms);
+  ASSERT_GE(events.matched_readers(), 1);
+  ASSERT_GE(alerts.matched_readers(), 1);
+  topics::EpisodeEvent e;
+  e.robot_id("");  // once listed as a robot named ""
+  e.version(topics::TOPIC_VERSION);
+  e.episode_id("nameless-1");
+  e.phase(topics::EPISODE_START);
+  e.max_steps(300);
+  ASSERT_TRUE(events.write(e));
+  topics::FailureAlert a;
+  a.robot_id("robot-nan");
+  a.version(topics::TOPIC_VERSION);
+  a.episode_id("robot-nan-1");
+  a.method("perturbation");
+  a.score(std::nan(""));
+  a.threshold(0.01);
+  a.alpha(0.1);
+  a.max_steps(300);
+  ASSERT_TRUE(alerts.write(a));
+  e.robot_id("robot-ok");
+  e.episode_id("robot-ok-1");
+  ASSERT_TRUE(events.write(e));
+  // Until the good event is shown and both bad samples are counted (two topics: no order).
+  json status;
+  std::set<std::string> ids;
+  for (int i = 0; i < 500; ++i) {
+    status = get_json("/api/status");
+    ids.clear();
+    const json robots = get_json("/api/robots");
+    for (const auto& r : robots["robots"]) ids.insert(r["robot_id"].get<std::string>());
+    if (status["live"]["dropped"] == 2 && ids.count("robot-ok")) break;
+    std::this_thread::sleep_for(10ms);
+  }
+  EXPECT_EQ(status["live"]["dropped"], 2);
+  EXPECT_EQ(status["live"]["received"], 1);
+  EXPECT_TRUE(ids.count("robot-ok"));
+  EXPECT_FALSE(ids.count(""));
+  EXPECT_FALSE(ids.count("robot-nan"));
 }
 
 TEST_F(DashboardTest, SseClientsBeyondTheBoundGet503AndTheApiStillAnswers) {

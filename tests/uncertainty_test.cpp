@@ -114,11 +114,11 @@ TEST(Tracker, DropsAreCountedByReasonAndChangeNothingElse) {
             DropReason::kStepNotIncreasing);
   auto zero_k = output("r", "e", 12, 2, 0.1f, true, rng);
   zero_k.samples(0);
-  EXPECT_EQ(tracker.on_policy_output(zero_k).dropped, DropReason::kSizeMismatch);
+  EXPECT_EQ(tracker.on_policy_output(zero_k).dropped, DropReason::kOutOfRange);
   auto malformed = test::episode_event("", "e", topics::EPISODE_START);
   std::optional<DropReason> refused;
   tracker.on_episode_event(malformed, &refused);
-  EXPECT_EQ(refused, DropReason::kMalformedEvent);
+  EXPECT_EQ(refused, DropReason::kEmptyId);
   EXPECT_EQ(tracker.dropped_total(), 5u);
 
   // The episode's state is untouched: the next good query continues the same window.

@@ -37,6 +37,17 @@ void Dispatcher::every(std::chrono::milliseconds period, std::function<void()> t
   periodic_.push_back({period, std::chrono::steady_clock::now() + period, std::move(task)});
 }
 
+void Dispatcher::handler_failed(const char* topic, const char* what) {
+  ++handler_errors_;
+  if (logged_.size() >= 256) return;
+  if (logged_.insert({topic, what}).second) {
+    spdlog::error(
+        "dispatcher: a handler of {} threw: {} (sample skipped; logged once per "
+        "topic and message)",
+        topic, what);
+  }
+}
+
 void Dispatcher::run() {
   using clock = std::chrono::steady_clock;
   fdds::ConditionSeq active;
@@ -62,7 +73,11 @@ void Dispatcher::run() {
     const auto after = clock::now();
     for (auto& p : periodic_) {
       if (after >= p.next) {
-        p.task();
+        try {
+          p.task();
+        } catch (const std::exception& e) {
+          handler_failed("a periodic task", e.what());
+        }
         p.next = after + p.period;
       }
     }

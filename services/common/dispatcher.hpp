@@ -3,6 +3,10 @@
 // GuardCondition. SIGINT/SIGTERM reach stop() through a StopOnSignals watcher thread,
 // not a signal handler, so nothing async-signal-unsafe runs in signal context.
 //
+// A handler or task that throws std::exception ends only its own call: the error is
+// counted, logged once per (topic, message), and the loop goes on with the next sample,
+// so no sample can end a service.
+//
 // Thread-safety: add handlers before run(); run() on one thread; stop() from any thread.
 #pragma once
 
@@ -16,7 +20,10 @@
 #include <chrono>
 #include <functional>
 #include <mutex>
+#include <set>
+#include <string>
 #include <thread>
+#include <utility>
 #include <vector>
 
 namespace qualm::dds {
@@ -32,19 +39,28 @@ class Dispatcher {
   template <typename T>
   void on(Reader<T>& reader, std::function<void(T&)> handle) {
     Reader<T>* r = &reader;
-    add_condition(reader.raw(), [r, handle = std::move(handle)] {
-      for (T& sample : r->take()) handle(sample);
+    add_condition(reader.raw(), [this, r, handle = std::move(handle)] {
+      for (T& sample : r->take()) {
+        try {
+          handle(sample);
+        } catch (const std::exception& e) {
+          handler_failed(TopicTraits<T>::name, e.what());
+        }
+      }
     });
   }
 
   /// Calls `task()` on the loop thread about every `period` (first after one period).
   void every(std::chrono::milliseconds period, std::function<void()> task);
 
-  /// Waits and dispatches until stop(). Handlers' exceptions propagate out of run().
+  /// Waits and dispatches until stop(). A handler's or task's std::exception is counted
+  /// and logged, not propagated; run() throws only if the WaitSet itself fails.
   void run();
   /// Makes run() return after the handler in progress. Safe from any thread, any time.
   void stop();
   bool stopped() const { return stopped_.load(); }
+  /// Handler and task calls that threw so far.
+  std::uint64_t handler_errors() const { return handler_errors_.load(); }
 
  private:
   struct Source {
@@ -57,12 +73,15 @@ class Dispatcher {
     std::function<void()> task;
   };
   void add_condition(eprosima::fastdds::dds::DataReader* reader, std::function<void()> drain);
+  void handler_failed(const char* topic, const char* what);
 
   eprosima::fastdds::dds::WaitSet wait_set_;
   eprosima::fastdds::dds::GuardCondition stop_condition_;
   std::vector<Source> sources_;
   std::vector<Periodic> periodic_;
   std::atomic<bool> stopped_{false};
+  std::atomic<std::uint64_t> handler_errors_{0};
+  std::set<std::pair<std::string, std::string>> logged_;  // (topic, message), at most 256
 };
 
 /// Blocks SIGINT and SIGTERM in the calling thread (construct it first in main(), before

@@ -1,6 +1,7 @@
 #include "services/dashboard/dds_bridge.hpp"
 
 #include "services/common/dispatcher.hpp"
+#include "services/common/validate.hpp"
 
 #include <spdlog/spdlog.h>
 
@@ -100,28 +101,28 @@ struct DdsBridge::Impl {
     // Alerts first: when an alert and the scores that caused it arrive together, the
     // browser should not wait behind a batch of scores for the alert.
     dispatcher.on<topics::FailureAlert>(alerts, [this, h, f](topics::FailureAlert& a) {
-      if (!dds::has_current_version(a)) return void(++dropped);
+      if (refused(dds::validate(a), a.robot_id())) return;
       ++count;
       auto j = to_json(a);
       f->on_alert(j);
       h->publish("alert", j);
     });
     dispatcher.on<topics::EpisodeEvent>(events, [this, h, f](topics::EpisodeEvent& e) {
-      if (!dds::has_current_version(e)) return void(++dropped);
+      if (refused(dds::validate(e), e.robot_id())) return;
       ++count;
       auto j = to_json(e);
       f->on_episode(j);
       h->publish("episode", j);
     });
     dispatcher.on<topics::Uncertainty>(scores, [this, h, f](topics::Uncertainty& u) {
-      if (!dds::has_current_version(u)) return void(++dropped);
+      if (refused(dds::validate(u), u.robot_id())) return;
       ++count;
       auto j = to_json(u);
       f->on_uncertainty(j);
       h->publish("uncertainty", j);
     });
     dispatcher.on<topics::ServiceStatus>(statuses, [this, h, f](topics::ServiceStatus& st) {
-      if (!dds::has_current_version(st)) return void(++dropped);
+      if (refused(dds::validate(st), st.service_id())) return;
       ++count;
       auto j = to_json(st);
       f->on_status(j);
@@ -135,6 +136,13 @@ struct DdsBridge::Impl {
       }
     });
   }
+  // Nothing refused reaches the fleet state or a browser (a robot named "" or a NaN score).
+  bool refused(const std::optional<dds::Invalid>& invalid, const std::string& source) {
+    if (!invalid) return false;
+    ++dropped;
+    drops.count(invalid->reason, source, invalid->detail);
+    return true;
+  }
   ~Impl() {
     dispatcher.stop();
     if (thread.joinable()) thread.join();
@@ -147,6 +155,7 @@ struct DdsBridge::Impl {
   dds::Reader<topics::ServiceStatus> statuses;
   dds::Dispatcher dispatcher;
   std::atomic<std::uint64_t> count{0}, dropped{0};
+  dds::DropCounts drops{"dashboard"};  // bridge thread only
   std::thread thread;
 };
 
@@ -158,5 +167,7 @@ DdsBridge::~DdsBridge() = default;
 int DdsBridge::domain_id() const { return impl_->participant.domain_id(); }
 
 std::uint64_t DdsBridge::received() const { return impl_->count.load(); }
+
+std::uint64_t DdsBridge::dropped() const { return impl_->dropped.load(); }
 
 }  // namespace qualm::dashboard

@@ -1,6 +1,7 @@
 // Subscribes the topics the dashboard shows live (EpisodeEvent, Uncertainty,
 // FailureAlert, ServiceStatus) and feeds them, as JSON, to a FleetState and a LiveHub. Runs a
-// Dispatcher on its own thread. The JSON forms are in docs/api.md ("Live events").
+// Dispatcher on its own thread. A sample its topic's validator refuses
+// (services/common/validate.hpp) is counted and logged, and never shown. The JSON forms are in docs/api.md ("Live events").
 //
 // Ownership: owns its Participant. Thread-safety: construct and destroy on one thread;
 // the hub and the fleet state are called from the bridge's thread.
@@ -31,6 +32,8 @@ class DdsBridge {
   int domain_id() const;
   /// Samples received per topic so far.
   std::uint64_t received() const;
+  /// Samples refused by their topic's validator so far.
+  std::uint64_t dropped() const;
 
  private:
   struct Impl;

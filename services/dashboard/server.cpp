@@ -251,6 +251,7 @@ json DashboardServer::Impl::status() {
   json live = {{"enabled", bridge != nullptr},
                {"domain", bridge ? json(bridge->domain_id()) : json()},
                {"received", bridge ? bridge->received() : 0},
+               {"dropped", bridge ? bridge->dropped() : 0},
                {"robots", fleet.snapshot().size()},
                {"last_event_id", hub.last_id()},
                {"sse_clients", sse_clients.load()},

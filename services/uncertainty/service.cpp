@@ -52,14 +52,7 @@ void UncertaintyService::publish_status() {
   s.stamp_ns(dds::now_ns());
   s.received(tracker_.received());
   s.published(tracker_.published());
-  for (int r = 0; r < kDropReasonCount; ++r) {
-    const auto reason = DropReason(r);
-    if (tracker_.dropped(reason) == 0) continue;
-    topics::DropCount d;
-    d.reason(drop_reason_name(reason));
-    d.count(tracker_.dropped(reason));
-    s.dropped().push_back(d);
-  }
+  s.dropped(tracker_.drops_message());
   const Health health = tracker_.take_health();
   s.state(health.state);
   s.detail(health.detail);

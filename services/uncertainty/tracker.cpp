@@ -13,13 +13,6 @@ namespace {
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr const char* kMethodNames[2] = {"perturbation", "sampling"};
 
-bool all_finite(const std::vector<float>& v) {
-  for (float x : v) {
-    if (!std::isfinite(x)) return false;
-  }
-  return true;
-}
-
 topics::MethodScore to_message(const uq::MonitorUpdate& u, bool valid, double threshold) {
   topics::MethodScore m;
   m.valid(valid);
@@ -33,24 +26,6 @@ topics::MethodScore to_message(const uq::MonitorUpdate& u, bool valid, double th
 
 }  // namespace
 
-const char* drop_reason_name(DropReason reason) {
-  switch (reason) {
-    case DropReason::kVersionMismatch:
-      return "version_mismatch";
-    case DropReason::kSizeMismatch:
-      return "size_mismatch";
-    case DropReason::kNonFinite:
-      return "non_finite";
-    case DropReason::kStepNotIncreasing:
-      return "step_not_increasing";
-    case DropReason::kUnknownEpisode:
-      return "unknown_episode";
-    case DropReason::kMalformedEvent:
-      return "malformed_event";
-  }
-  return "unknown";
-}
-
 UncertaintyTracker::UncertaintyTracker(TrackerConfig config) : config_(std::move(config)) {
   if (!has_thresholds()) {
     spdlog::info("uncertainty: no calibration file or threshold given: scores only, no alerts");
@@ -61,17 +36,9 @@ bool UncertaintyTracker::has_thresholds() const {
   return config_.calibration || config_.perturbation_threshold || config_.sampling_threshold;
 }
 
-std::uint64_t UncertaintyTracker::dropped_total() const {
-  return std::accumulate(drops_.begin(), drops_.end(), std::uint64_t{0});
-}
-
 void UncertaintyTracker::count_drop(const std::string& robot, DropReason reason,
                                     const std::string& detail) {
-  ++drops_[int(reason)];
-  if (logged_.insert({robot, int(reason)}).second) {
-    spdlog::warn("uncertainty: dropping {} from robot '{}': {} (logged once per robot and reason)",
-                 drop_reason_name(reason), robot, detail);
-  }
+  drops_.count(reason, robot, detail);
 }
 
 std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
@@ -83,16 +50,7 @@ std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
     if (dropped) *dropped = reason;
     return replayed;
   };
-  if (!dds::has_current_version(e)) {
-    return refuse(DropReason::kVersionMismatch, "topic version " + std::to_string(e.version()) +
-                                                    ", expected " +
-                                                    std::to_string(topics::TOPIC_VERSION));
-  }
-  if (e.robot_id().empty() || e.episode_id().empty() ||
-      (e.phase() == topics::EPISODE_START && e.max_steps() == 0)) {
-    return refuse(DropReason::kMalformedEvent,
-                  "episode event without robot id, episode id or max steps");
-  }
+  if (auto invalid = dds::validate(e)) return refuse(invalid->reason, invalid->detail);
   auto& ended = ended_[e.robot_id()];
   const auto now = std::chrono::steady_clock::now();
   if (e.phase() == topics::EPISODE_START) {
@@ -109,7 +67,7 @@ std::vector<TrackerOutput> UncertaintyTracker::on_episode_event(
     Episode episode;
     episode.robot_id = e.robot_id();
     episode.episode_id = e.episode_id();
-    episode.max_steps = int(e.max_steps());
+    episode.max_steps = int(e.max_steps());  // validated: 1..Limits::kMaxSteps
     episodes_[e.episode_id()] = std::move(episode);
     // Score what arrived before the start, in step order; other episodes' early outputs
     // stay held until they expire.
@@ -214,20 +172,14 @@ std::optional<double> UncertaintyTracker::threshold_for(const std::string& metho
   return std::nullopt;
 }
 
-std::optional<DropReason> UncertaintyTracker::validate(const topics::PolicyOutput& o,
-                                                       const Episode* episode) const {
-  if (!dds::has_current_version(o)) return DropReason::kVersionMismatch;
-  const std::size_t chunk = std::size_t(o.horizon()) * o.action_dim();
-  const std::size_t k = o.samples();
-  if (chunk == 0 || k == 0 || o.nominal().size() != chunk || o.perturbed().size() != k * chunk ||
-      (!o.sampled().empty() && o.sampled().size() != k * chunk)) {
-    return DropReason::kSizeMismatch;
-  }
-  if (!all_finite(o.nominal()) || !all_finite(o.perturbed()) || !all_finite(o.sampled())) {
-    return DropReason::kNonFinite;
-  }
+std::optional<dds::Invalid> UncertaintyTracker::validate(const topics::PolicyOutput& o,
+                                                         const Episode* episode) const {
+  if (auto invalid = dds::validate(o)) return invalid;
+  // Validated steps are < Limits::kMaxSteps, so int holds them.
   if (episode && episode->episode_id == o.episode_id() && int(o.step()) <= episode->last_step) {
-    return DropReason::kStepNotIncreasing;
+    return dds::Invalid{DropReason::kStepNotIncreasing, "step " + std::to_string(o.step()) +
+                                                            " after step " +
+                                                            std::to_string(episode->last_step)};
   }
   return std::nullopt;
 }
@@ -238,32 +190,9 @@ TrackerOutput UncertaintyTracker::on_policy_output(const topics::PolicyOutput& o
   auto it = episodes_.find(o.episode_id());
   Episode* episode =
       it == episodes_.end() || it->second.robot_id != o.robot_id() ? nullptr : &it->second;
-  if (auto reason = validate(o, episode)) {
-    std::string detail;
-    switch (*reason) {
-      case DropReason::kVersionMismatch:
-        detail = "topic version " + std::to_string(o.version());
-        break;
-      case DropReason::kSizeMismatch:
-        detail = "K=" + std::to_string(o.samples()) + " H=" + std::to_string(o.horizon()) +
-                 " d=" + std::to_string(o.action_dim()) + " but nominal/perturbed/sampled have " +
-                 std::to_string(o.nominal().size()) + "/" + std::to_string(o.perturbed().size()) +
-                 "/" + std::to_string(o.sampled().size()) + " values";
-        break;
-      case DropReason::kNonFinite:
-        detail = "NaN or Inf in a chunk";
-        break;
-      case DropReason::kUnknownEpisode:
-        break;
-      case DropReason::kStepNotIncreasing:
-        detail = "step " + std::to_string(o.step()) + " after step " +
-                 std::to_string(episode->last_step);
-        break;
-      case DropReason::kMalformedEvent:
-        break;
-    }
-    count_drop(o.robot_id(), *reason, detail);
-    out.dropped = reason;
+  if (auto invalid = validate(o, episode)) {
+    count_drop(o.robot_id(), invalid->reason, invalid->detail);
+    out.dropped = invalid->reason;
     return out;
   }
   if (!episode) {

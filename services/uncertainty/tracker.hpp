@@ -8,14 +8,16 @@
 // scored when the start arrives; it is dropped as unknown_episode only when it expires,
 // or at once if its episode already ended.
 //
-// Bad input changes nothing else: a sample with the wrong topic version, chunk sizes
-// that disagree with K*H*d, NaN/Inf values, a step that does not increase, or an
-// unknown episode is counted by reason, logged once per (robot, reason), and dropped.
+// Bad input changes nothing else: a sample the topic's validator refuses (wrong topic
+// version, empty or oversize ids, K/H/d or steps out of range, chunk sizes that disagree
+// with K*H*d, NaN/Inf values), a step that does not increase, or an unknown episode is
+// counted by reason, logged once per (robot, reason), and dropped.
 // Not thread-safe: the service calls it from its one dispatcher thread.
 #pragma once
 
 #include "services/common/robot_config.hpp"
 #include "services/common/topics.hpp"
+#include "services/common/validate.hpp"
 #include "services/uncertainty/calibration.hpp"
 #include "uq/uncertainty.hpp"
 
@@ -34,22 +36,17 @@
 
 namespace qualm::uncertainty {
 
-enum class DropReason {
-  kVersionMismatch,    // the peer speaks another TOPIC_VERSION
-  kSizeMismatch,       // chunk lengths disagree with K, H, d
-  kNonFinite,          // NaN or Inf in a chunk
-  kStepNotIncreasing,  // a step equal to or before the episode's last query
-  kUnknownEpisode,     // no EpisodeEvent start seen for this robot and episode
-  kMalformedEvent,     // an EpisodeEvent without robot/episode id or max steps
-};
-inline constexpr int kDropReasonCount = 6;
-const char* drop_reason_name(DropReason reason);
+// The reasons are the topics library's (services/common/validate.hpp), so the tracker,
+// the storage service and the dashboard report a drop under the same name.
+using DropReason = dds::DropReason;
+inline constexpr int kDropReasonCount = dds::kDropReasonCount;
+using dds::drop_reason_name;
 
 struct TrackerConfig {
-  int window = 5;                             // T_w (Eq. 6)
+  int window = 5;                               // T_w (Eq. 6)
   std::map<std::string, int> window_per_robot;  // overrides of T_w (robot config file)
-  double early_fraction = 0.7;  // early cut of the episode score
-  double alpha = 0.1;           // which calibrated threshold to use
+  double early_fraction = 0.7;                  // early cut of the episode score
+  double alpha = 0.1;                           // which calibrated threshold to use
   std::optional<Calibration> calibration;
   // Explicit thresholds (from flags) win over the calibration file.
   std::optional<double> perturbation_threshold;
@@ -92,8 +89,10 @@ class UncertaintyTracker {
 
   std::uint64_t received() const { return received_; }
   std::uint64_t published() const { return published_; }
-  std::uint64_t dropped_total() const;
-  std::uint64_t dropped(DropReason reason) const { return drops_[int(reason)]; }
+  std::uint64_t dropped_total() const { return drops_.total(); }
+  std::uint64_t dropped(DropReason reason) const { return drops_[reason]; }
+  /// The non-zero drop counters, for ServiceStatus.
+  std::vector<topics::DropCount> drops_message() const { return drops_.to_message(); }
   /// Episodes started and not ended.
   std::size_t open_episodes() const {
     return std::size_t(std::count_if(episodes_.begin(), episodes_.end(),
@@ -129,7 +128,7 @@ class UncertaintyTracker {
   std::optional<double> threshold_for(const std::string& method, const topics::PolicyOutput& o,
                                       int window);
   bool expects_threshold(const std::string& method) const;
-  std::optional<DropReason> validate(const topics::PolicyOutput& o, const Episode* episode) const;
+  std::optional<dds::Invalid> validate(const topics::PolicyOutput& o, const Episode* episode) const;
   void count_drop(const std::string& robot, DropReason reason, const std::string& detail);
 
   TrackerConfig config_;
@@ -142,10 +141,9 @@ class UncertaintyTracker {
   std::map<std::string, Episode> episodes_;               // by episode id
   std::map<std::string, std::deque<Held>> held_;          // by robot
   std::map<std::string, std::deque<std::string>> ended_;  // recently ended, by robot
-  std::array<std::uint64_t, kDropReasonCount> drops_{};
-  std::set<std::pair<std::string, int>> logged_;  // (robot, reason) already logged
-  std::set<std::string> warned_uncalibrated_;     // "method K sigma" already warned
-  std::set<std::string> uncovered_;               // since the last take_health()
+  dds::DropCounts drops_{"uncertainty"};
+  std::set<std::string> warned_uncalibrated_;  // "method K sigma" already warned
+  std::set<std::string> uncovered_;            // since the last take_health()
   std::set<std::string> uncovered_robots_;
   std::uint64_t received_ = 0;
   std::uint64_t published_ = 0;
