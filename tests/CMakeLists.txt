@@ -7,7 +7,8 @@ qualm_test(dds_test SOURCES dds_test.cpp DEPS qualm::dds qualm::uncertainty_serv
 qualm_test(discovery_test SOURCES discovery_test.cpp DEPS qualm::dds qualm::uncertainty_service)
 # Every topic's validator, and the readers that use it (domains 110-112; 113 in dashboard_test).
 qualm_test(validation_test SOURCES validation_test.cpp
-           DEPS qualm::dds qualm::uncertainty_service qualm::storage_service qualm::storage)
+           DEPS qualm::dds qualm::uncertainty_service qualm::storage_service qualm::storage
+                qualm::policy_service)
 
 if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim_test.cpp)
   qualm_test(sim_test SOURCES sim_test.cpp DEPS qualm::sim)

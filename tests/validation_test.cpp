@@ -5,11 +5,13 @@
 // and publish from a foreign one, each on its own domain id (110, 111, 112).
 #include "services/common/dispatcher.hpp"
 #include "services/common/validate.hpp"
+#include "services/policy/policy_service.hpp"
 #include "services/storage/storage_service.hpp"
 #include "services/uncertainty/service.hpp"
 #include "services/uncertainty/tracker.hpp"
 #include "storage/database.hpp"
 #include "storage/writer.hpp"
+#include "tests/tiny_model.hpp"
 #include "tests/topic_samples.hpp"
 
 #include <gtest/gtest.h>
@@ -566,6 +568,59 @@ TEST(UncertaintyServiceValidation, MalformedMessagesOverDdsLeaveTheServiceAliveA
   ASSERT_EQ(good.size(), 3u);
   EXPECT_EQ(good[2].query(), 2u);
   EXPECT_TRUE(std::isfinite(good[2].perturbation().window()));
+  loop.stop();
+}
+
+// The policy refuses what every other reader refuses: an observation with NaN proprio
+// is dropped as non_finite (no query runs on it), and the next good one is answered.
+TEST(PolicyServiceValidation, AnObservationWithNaNIsRefusedAndTheNextOneAnswered) {
+  constexpr int kDomain = 114;
+  const auto weights = testing::tiny_model();
+  policy::PolicyConfig config;
+  config.model_id = "tiny";
+  config.defaults.query.K = 2;
+  config.status_period = 100ms;
+  auto service_participant = participant_on(kDomain, "policy-under-test");
+  policy::PolicyService service(service_participant, weights, config);
+  Running loop(service);
+
+  auto peer = participant_on(kDomain, "foreign-participant");
+  auto events = peer.make_writer<topics::EpisodeEvent>();
+  auto observations = peer.make_writer<topics::Observation>();
+  auto answers = peer.make_reader<topics::PolicyOutput>();
+  auto status = peer.make_reader<topics::ServiceStatus>();
+  ASSERT_TRUE(matched(events) && matched(observations) && matched(answers) && matched(status));
+  ASSERT_TRUE(events.write(test::episode_event("r", "ep")));
+  const int size = weights.config.image_size;
+  auto observation = [&](std::uint32_t step) {
+    auto o = good_observation("r", "ep", step);
+    o.images().clear();
+    for (const char* camera : {"agentview", "wrist"}) {
+      topics::Image image;
+      image.camera(camera);
+      image.width(std::uint16_t(size));
+      image.height(std::uint16_t(size));
+      image.encoding("rgb8");
+      image.data().assign(std::size_t(size) * size * 3, 100);
+      o.images().push_back(image);
+    }
+    return o;
+  };
+  auto poisoned = observation(0);
+  poisoned.proprio()[3] = std::nanf("");
+  std::this_thread::sleep_for(200ms);  // the start before the observations
+  ASSERT_TRUE(observations.write(poisoned));
+  ASSERT_TRUE(observations.write(observation(4)));
+  std::vector<topics::PolicyOutput> got;
+  const auto end = std::chrono::steady_clock::now() + 10s;
+  while (got.empty() && std::chrono::steady_clock::now() < end) {
+    for (auto& a : answers.take()) got.push_back(std::move(a));
+    std::this_thread::sleep_for(5ms);
+  }
+  ASSERT_EQ(got.size(), 1u);
+  EXPECT_EQ(got[0].step(), 4u);  // the poisoned step 0 got no answer
+  const auto drops = drops_of(status, "policy", [](const auto& d) { return d.count("non_finite"); });
+  EXPECT_EQ(drops.count("non_finite") ? drops.at("non_finite") : 0, 1u);
   loop.stop();
 }
 

@@ -3,6 +3,7 @@
 #include "model/build_info.hpp"
 #include "model/layers.hpp"
 #include "services/common/robot_config.hpp"
+#include "services/common/validate.hpp"
 
 #include <spdlog/spdlog.h>
 
@@ -105,7 +106,12 @@ void PolicyService::drop(const std::string& robot, const std::string& reason,
 
 void PolicyService::on_event(const topics::EpisodeEvent& e) {
   if (!config_.robots.empty() && !config_.robots.count(e.robot_id())) return;
-  if (!dds::has_current_version(e)) return drop(e.robot_id(), "version_mismatch", "episode event");
+  // The same checks as every other reader (services/common/validate.hpp): a start the
+  // others refuse must not begin an episode here either.
+  if (auto invalid = dds::validate(e)) {
+    return drop(e.robot_id(), dds::drop_reason_name(invalid->reason),
+                "episode event: " + invalid->detail);
+  }
   Robot& robot = robots_[e.robot_id()];
   if (e.phase() == topics::EPISODE_START) {
     robot.episode_id = e.episode_id();
@@ -126,7 +132,9 @@ void PolicyService::on_observation(const topics::Observation& o) {
   ++received_;
   // Take pending episode events first, so a start sent just before this observation counts.
   for (auto& e : events_.take()) on_event(e);
-  if (!dds::has_current_version(o)) return drop(o.robot_id(), "version_mismatch", "observation");
+  if (auto invalid = dds::validate(o)) {
+    return drop(o.robot_id(), dds::drop_reason_name(invalid->reason), invalid->detail);
+  }
   auto it = robots_.find(o.robot_id());
   if (it == robots_.end() || !it->second.state || it->second.episode_id != o.episode_id()) {
     return drop(o.robot_id(), "unknown_episode", "no start event for " + o.episode_id());

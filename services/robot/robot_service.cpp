@@ -1,19 +1,46 @@
 #include "services/robot/robot_service.hpp"
 
-#include <spdlog/spdlog.h>
 #include "services/common/json_file.hpp"
+#include "services/common/validate.hpp"
+
+#include <spdlog/spdlog.h>
 
 #include <nlohmann/json.hpp>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <fstream>
+#include <optional>
 #include <sstream>
 #include <stdexcept>
 #include <thread>
 
 namespace qualm::robot {
 namespace {
+
+// What the robot needs of a policy answer to execute it: the topic version, a nominal
+// chunk of H x d values within the validators' bounds, and every one of them finite.
+std::optional<dds::Invalid> check_answer(const topics::PolicyOutput& o) {
+  using dds::DropReason;
+  if (!dds::has_current_version(o)) {
+    return dds::Invalid{DropReason::kVersionMismatch, "version " + std::to_string(o.version())};
+  }
+  if (o.horizon() < 1 || o.horizon() > dds::Limits::kMaxHorizon || o.action_dim() < 1 ||
+      o.action_dim() > dds::Limits::kMaxActionDim) {
+    return dds::Invalid{DropReason::kOutOfRange, "H=" + std::to_string(o.horizon()) +
+                                                     " d=" + std::to_string(o.action_dim())};
+  }
+  if (o.nominal().size() != std::size_t(o.horizon()) * o.action_dim()) {
+    return dds::Invalid{DropReason::kSizeMismatch,
+                        "nominal chunk of " + std::to_string(o.nominal().size()) + " values"};
+  }
+  for (float x : o.nominal()) {
+    if (!std::isfinite(x)) return dds::Invalid{DropReason::kNonFinite, "NaN or Inf in the chunk"};
+  }
+  return std::nullopt;
+}
+
 using namespace std::chrono_literals;
 using clock = std::chrono::steady_clock;
 
@@ -215,10 +242,16 @@ EpisodeSummary RobotService::run_episode(const EpisodePlan& plan, int index) {
       if (!outputs_.raw()->wait_for_unread_message(eprosima::fastrtps::Duration_t(0, 100000000)))
         continue;
       for (auto& out : outputs_.take()) {
-        if (out.robot_id() == config_.robot_id && out.episode_id() == s.episode_id &&
-            out.step() == o.step()) {
-          answer = std::move(out);
+        if (out.robot_id() != config_.robot_id) continue;
+        // An answer with NaN actions or sizes that disagree must not move the arm: it is
+        // refused (logged once per reason) and the robot keeps waiting until the deadline.
+        // Only what the robot executes is checked, so a policy that is not Qualm's (no
+        // perturbed chunks, no K) still drives it.
+        if (auto invalid = check_answer(out)) {
+          answer_drops_.count(invalid->reason, config_.robot_id, invalid->detail);
+          continue;
         }
+        if (out.episode_id() == s.episode_id && out.step() == o.step()) answer = std::move(out);
       }
     }
     if (!answer) {

@@ -18,6 +18,7 @@
 #pragma once
 
 #include "services/common/dds.hpp"
+#include "services/common/validate.hpp"
 #include "sim/episode.hpp"
 #include "sim/scene.hpp"
 
@@ -96,6 +97,7 @@ class RobotService {
   dds::Writer<topics::EpisodeEvent> events_;
   dds::Writer<topics::Observation> observations_;
   dds::Reader<topics::PolicyOutput> outputs_;
+  dds::DropCounts answer_drops_{"robot"};  // policy answers refused by dds::validate
   dds::Reader<topics::ServiceStatus> statuses_;
   std::atomic<bool> stopping_{false};
 };
