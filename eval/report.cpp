@@ -242,8 +242,8 @@ uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nom
     const auto& [method, K, sigma] = key;
     for (double alpha : alphas) {
       const auto t = uq::conformal_threshold(list, alpha);
-      c.thresholds.push_back(
-          {method == 0 ? "perturbation" : "sampling", K, double(sigma), window, alpha, t.delta, t.n});
+      c.thresholds.push_back({method == 0 ? "perturbation" : "sampling", K, double(sigma), window,
+                              alpha, t.delta, t.n});
     }
   }
   return c;

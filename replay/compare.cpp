@@ -179,12 +179,14 @@ nlohmann::json reproduction_json(const ReportHeader& header,
     for (const auto& v : set) j.push_back(v);
     return j;
   };
-  return {{"recorded", {{"build_isa", list(recorded_isas)},
-                        {"cpu_model", list(recorded_cpus)},
-                        {"model_threads", list(recorded_threads)}}},
-          {"replay", {{"build_isa", header.replay_build.isa},
-                      {"cpu_model", header.replay_build.cpu},
-                      {"model_threads", header.replay_build.threads}}},
+  return {{"recorded",
+           {{"build_isa", list(recorded_isas)},
+            {"cpu_model", list(recorded_cpus)},
+            {"model_threads", list(recorded_threads)}}},
+          {"replay",
+           {{"build_isa", header.replay_build.isa},
+            {"cpu_model", header.replay_build.cpu},
+            {"model_threads", header.replay_build.threads}}},
           {"same_build", same_build},
           {"build_known", known},
           {"max_score_difference", max_abs},
@@ -358,8 +360,7 @@ std::string report_table(const nlohmann::json& r) {
     const auto& p = r["reproduction"];
     std::snprintf(line, sizeof line,
                   "reproduction: %s (largest score difference %.3g, relative %.3g; %s)\n",
-                  p["verdict"].get<std::string>().c_str(),
-                  p["max_score_difference"].get<double>(),
+                  p["verdict"].get<std::string>().c_str(), p["max_score_difference"].get<double>(),
                   p["max_relative_score_difference"].get<double>(),
                   p["same_build"].get<bool>()
                       ? "same instruction set and threads: must be exact"

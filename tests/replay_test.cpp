@@ -103,8 +103,8 @@ void record_episode(storage::EpisodeWriter& writer, const model::Weights& weight
     p.perturbed(r.perturbed);
     p.sampled(r.sampled);
     writer.put(storage::ChunkRecord{episode_id, robot, step, "tiny", "flow", r.H, r.d, r.K, kSigma,
-                                    1.0, r.nominal, r.perturbed, r.sampled, 3,
-                                    model::build_isa(), model::cpu_model(), model::threads()});
+                                    1.0, r.nominal, r.perturbed, r.sampled, 3, model::build_isa(),
+                                    model::cpu_model(), model::threads()});
     const auto t = tracker.on_policy_output(p);
     ASSERT_TRUE(t.uncertainty);
     const auto& u = *t.uncertainty;

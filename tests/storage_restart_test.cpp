@@ -14,7 +14,6 @@
 
 #include <gtest/gtest.h>
 
-
 #include <fcntl.h>
 #include <signal.h>
 #include <sys/wait.h>

@@ -293,8 +293,8 @@ TEST(Health, DegradedWithoutAnyThresholdAndPerRobotWindow) {
   std::mt19937_64 rng(4);
   std::vector<double> u;
   for (int q = 0; q < 3; ++q) {
-    const auto out = tracker.on_policy_output(output("slow", "e", std::uint32_t(q), 5,
-                                                     0.1f * float(q + 1), false, rng));
+    const auto out = tracker.on_policy_output(
+        output("slow", "e", std::uint32_t(q), 5, 0.1f * float(q + 1), false, rng));
     u.push_back(out.uncertainty->perturbation().chunk());
     if (q == 2) {
       EXPECT_DOUBLE_EQ(out.uncertainty->perturbation().window(), (u[1] + u[2]) / 2);
@@ -316,8 +316,9 @@ TEST(RobotConfig, NamesTheFileFieldAndReasonOfABadValue) {
   EXPECT_NE(error_of(R"({"robots": {"r": {"K": 0}}})").find("robots.r.K"), std::string::npos);
   EXPECT_NE(error_of(R"({"defaults": {"sigmaa": 0.1}})").find("defaults.sigmaa: unknown field"),
             std::string::npos);
-  EXPECT_NE(error_of(R"({"defaults": {"window": "5"}})").find("defaults.window: has the wrong type"),
-            std::string::npos);
+  EXPECT_NE(
+      error_of(R"({"defaults": {"window": "5"}})").find("defaults.window: has the wrong type"),
+      std::string::npos);
   EXPECT_NE(error_of(R"({"robot": {}})").find("robot: unknown field"), std::string::npos);
   EXPECT_NE(error_of("[1, 2]").find("must be a JSON object"), std::string::npos);
   EXPECT_EQ(error_of(R"({"defaults": {"K": 3}, "robots": {"r": {"sigma": 0.1}}})"), "");

@@ -619,7 +619,8 @@ TEST(PolicyServiceValidation, AnObservationWithNaNIsRefusedAndTheNextOneAnswered
   }
   ASSERT_EQ(got.size(), 1u);
   EXPECT_EQ(got[0].step(), 4u);  // the poisoned step 0 got no answer
-  const auto drops = drops_of(status, "policy", [](const auto& d) { return d.count("non_finite"); });
+  const auto drops =
+      drops_of(status, "policy", [](const auto& d) { return d.count("non_finite"); });
   EXPECT_EQ(drops.count("non_finite") ? drops.at("non_finite") : 0, 1u);
   loop.stop();
 }

@@ -18,7 +18,8 @@ T get(const nlohmann::json& j, const std::string& key, const std::string& path,
   try {
     return j.at(key).get<T>();
   } catch (const nlohmann::json::exception&) {
-    fail(path, where + "." + key, std::string("has the wrong type (") + j.at(key).type_name() + ")");
+    fail(path, where + "." + key,
+         std::string("has the wrong type (") + j.at(key).type_name() + ")");
   }
 }
 

@@ -70,14 +70,11 @@ nlohmann::json to_json(const topics::EpisodeEvent& e) {
 nlohmann::json to_json(const topics::ServiceStatus& s) {
   nlohmann::json dropped = nlohmann::json::object();
   for (const auto& d : s.dropped()) dropped[d.reason()] = d.count();
-  return {{"service_id", s.service_id()},
-          {"stamp_ns", s.stamp_ns()},
-          {"received", s.received()},
-          {"published", s.published()},
-          {"dropped", std::move(dropped)},
-          {"state", s.state().empty() ? std::string("ok") : s.state()},
-          {"detail", s.detail()},
-          {"robots", s.robots()}};
+  return {
+      {"service_id", s.service_id()},  {"stamp_ns", s.stamp_ns()},
+      {"received", s.received()},      {"published", s.published()},
+      {"dropped", std::move(dropped)}, {"state", s.state().empty() ? std::string("ok") : s.state()},
+      {"detail", s.detail()},          {"robots", s.robots()}};
 }
 
 }  // namespace

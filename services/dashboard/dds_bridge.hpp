@@ -1,7 +1,8 @@
 // Subscribes the topics the dashboard shows live (EpisodeEvent, Uncertainty,
 // FailureAlert, ServiceStatus) and feeds them, as JSON, to a FleetState and a LiveHub. Runs a
 // Dispatcher on its own thread. A sample its topic's validator refuses
-// (services/common/validate.hpp) is counted and logged, and never shown. The JSON forms are in docs/api.md ("Live events").
+// (services/common/validate.hpp) is counted and logged, and never shown. The JSON forms are in
+// docs/api.md ("Live events").
 //
 // Ownership: owns its Participant. Thread-safety: construct and destroy on one thread;
 // the hub and the fleet state are called from the bridge's thread.

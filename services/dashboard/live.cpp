@@ -110,10 +110,9 @@ void FleetState::on_status(const nlohmann::json& status) {
   std::lock_guard lock(mutex_);
   const std::string id = status.value("service_id", "");
   if (!services_.count(id) && services_.size() >= kMaxServices) {
-    auto oldest = std::min_element(services_.begin(), services_.end(), [](const auto& a,
-                                                                           const auto& b) {
-      return a.second.heard < b.second.heard;
-    });
+    auto oldest = std::min_element(
+        services_.begin(), services_.end(),
+        [](const auto& a, const auto& b) { return a.second.heard < b.second.heard; });
     services_.erase(oldest);
   }
   services_[id] = {status, std::chrono::steady_clock::now()};
@@ -169,9 +168,11 @@ std::map<std::string, nlohmann::json> FleetState::snapshot() const {
   // A robot named only by a status (no episode heard yet) still gets its banner.
   for (auto& [id, list] : problems) {
     if (out.count(id)) continue;
-    out[id] = {{"episode", nullptr}, {"running", false},   {"outcome", nullptr},
-               {"step", 0},          {"last", nullptr},    {"history", nlohmann::json::array()},
-               {"alert", nullptr},   {"seconds_since_heard", nullptr}, {"problems", list}};
+    out[id] = {{"episode", nullptr}, {"running", false},
+               {"outcome", nullptr}, {"step", 0},
+               {"last", nullptr},    {"history", nlohmann::json::array()},
+               {"alert", nullptr},   {"seconds_since_heard", nullptr},
+               {"problems", list}};
   }
   return out;
 }

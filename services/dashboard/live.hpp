@@ -2,7 +2,8 @@
 // and lets server-sent-event streams wait for the next ones, and a FleetState that keeps
 // each robot's current episode and recent windowed uncertainty for the Fleet page, and
 // each service's last ServiceStatus. The DDS bridge (dds_bridge.hpp) feeds both from
-// EpisodeEvent, Uncertainty, FailureAlert and ServiceStatus samples, already converted to JSON (see docs/api.md, "Live events").
+// EpisodeEvent, Uncertainty, FailureAlert and ServiceStatus samples, already converted to JSON (see
+// docs/api.md, "Live events").
 //
 // Thread-safety: every method of LiveHub and FleetState is thread-safe.
 #pragma once

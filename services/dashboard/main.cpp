@@ -1,6 +1,6 @@
 // qualm-dashboard: the fleet dashboard (HTTP + JSON API + live updates + web pages).
-#include "services/common/dispatcher.hpp"
 #include "install/version.hpp"
+#include "services/common/dispatcher.hpp"
 #include "services/common/service_flags.hpp"
 #include "services/dashboard/server.hpp"
 #include "storage/database.hpp"

@@ -3,9 +3,9 @@
 // breaks Eigen headers included after it (see reference/toolchain.md).
 #include "services/dashboard/server.hpp"
 
+#include "install/paths.hpp"
 #include "services/dashboard/api.hpp"
 #include "services/dashboard/dds_bridge.hpp"
-#include "install/paths.hpp"
 
 #include <httplib.h>
 #include <spdlog/spdlog.h>
@@ -256,8 +256,10 @@ json DashboardServer::Impl::status() {
                {"last_event_id", hub.last_id()},
                {"sse_clients", sse_clients.load()},
                {"max_sse_clients", config.max_sse_clients}};
-  return {{"service", "qualm-dashboard"}, {"now_ns", now_ns()},
-          {"database", database},         {"live", live},
+  return {{"service", "qualm-dashboard"},
+          {"now_ns", now_ns()},
+          {"database", database},
+          {"live", live},
           {"services", fleet.services()}};
 }
 

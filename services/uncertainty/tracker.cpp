@@ -137,8 +137,9 @@ Health UncertaintyTracker::take_health() {
     h.state = "error";
     h.detail = "no alert threshold at alpha " + fmt::format("{:g}", config_.alpha) + " for:";
     for (const auto& key : uncovered_) h.detail += " [" + key + "]";
-    h.detail += "; these episodes are scored but cannot alert (calibrate these settings, or "
-                "serve calibrated ones)";
+    h.detail +=
+        "; these episodes are scored but cannot alert (calibrate these settings, or "
+        "serve calibrated ones)";
     h.robots = uncovered_robots_;
   } else if (!has_thresholds()) {
     h.state = "degraded";
@@ -150,8 +151,7 @@ Health UncertaintyTracker::take_health() {
 }
 
 std::optional<double> UncertaintyTracker::threshold_for(const std::string& method,
-                                                        const topics::PolicyOutput& o,
-                                                        int window) {
+                                                        const topics::PolicyOutput& o, int window) {
   const auto& flag =
       method == "perturbation" ? config_.perturbation_threshold : config_.sampling_threshold;
   if (flag) return flag;
@@ -160,14 +160,15 @@ std::optional<double> UncertaintyTracker::threshold_for(const std::string& metho
                                              o.model_id(), window)) {
     return entry->delta;
   }
-  const std::string key = method + " K=" + std::to_string(o.samples()) + " sigma=" +
-                          fmt::format("{:g}", o.sigma()) + " T_w=" + std::to_string(window) +
-                          " model=" + o.model_id();
+  const std::string key = method + " K=" + std::to_string(o.samples()) +
+                          " sigma=" + fmt::format("{:g}", o.sigma()) +
+                          " T_w=" + std::to_string(window) + " model=" + o.model_id();
   if (warned_uncalibrated_.insert(key).second) {
-    spdlog::warn("uncertainty: calibration ({}) has no threshold for {} at alpha={}: no alerts "
-                 "for it (ServiceStatus reports state error while such outputs arrive)",
-                 config_.calibration->model_id.empty() ? "any model" : config_.calibration->model_id,
-                 key, config_.alpha);
+    spdlog::warn(
+        "uncertainty: calibration ({}) has no threshold for {} at alpha={}: no alerts "
+        "for it (ServiceStatus reports state error while such outputs arrive)",
+        config_.calibration->model_id.empty() ? "any model" : config_.calibration->model_id, key,
+        config_.alpha);
   }
   return std::nullopt;
 }
@@ -177,9 +178,9 @@ std::optional<dds::Invalid> UncertaintyTracker::validate(const topics::PolicyOut
   if (auto invalid = dds::validate(o)) return invalid;
   // Validated steps are < Limits::kMaxSteps, so int holds them.
   if (episode && episode->episode_id == o.episode_id() && int(o.step()) <= episode->last_step) {
-    return dds::Invalid{DropReason::kStepNotIncreasing, "step " + std::to_string(o.step()) +
-                                                            " after step " +
-                                                            std::to_string(episode->last_step)};
+    return dds::Invalid{
+        DropReason::kStepNotIncreasing,
+        "step " + std::to_string(o.step()) + " after step " + std::to_string(episode->last_step)};
   }
   return std::nullopt;
 }
@@ -250,10 +251,9 @@ TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& 
     // Bounded: a peer sending ever new robot ids or settings must not grow the report.
     if (method.valid && !std::isfinite(method.threshold) && expects_threshold(kMethodNames[m]) &&
         uncovered_.size() < 16) {
-      uncovered_.insert(o.robot_id() + " " + kMethodNames[m] + " K=" +
-                        std::to_string(o.samples()) + " sigma=" + fmt::format("{:g}", o.sigma()) +
-                        " T_w=" + std::to_string(window_for(o.robot_id())) +
-                        " model=" + o.model_id());
+      uncovered_.insert(o.robot_id() + " " + kMethodNames[m] + " K=" + std::to_string(o.samples()) +
+                        " sigma=" + fmt::format("{:g}", o.sigma()) + " T_w=" +
+                        std::to_string(window_for(o.robot_id())) + " model=" + o.model_id());
       uncovered_robots_.insert(o.robot_id());
     }
     (m == 0 ? u.perturbation() : u.sampling()) = to_message(update, method.valid, method.threshold);
@@ -304,8 +304,9 @@ std::vector<std::string> check_deployment(const TrackerConfig& config,
   std::string missing;
   for (const auto& [robot, s] : check) {
     if (!s.samples || !s.sigma) {
-      unchecked.push_back(robot + ": K or sigma not set in the robot config, so its threshold "
-                                  "cannot be checked before its first output");
+      unchecked.push_back(robot +
+                          ": K or sigma not set in the robot config, so its threshold "
+                          "cannot be checked before its first output");
       continue;
     }
     const int window = s.window.value_or(config.window);

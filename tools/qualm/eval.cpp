@@ -4,8 +4,8 @@
 // metrics (text, results.json, episodes.csv, and the database); `calibrate` writes the
 // alert thresholds file the uncertainty service loads.
 #include "eval/report.hpp"
-#include "install/paths.hpp"
 #include "eval/runner.hpp"
+#include "install/paths.hpp"
 #include "model/build_info.hpp"
 #include "model/layers.hpp"
 #include "services/uncertainty/calibration.hpp"

@@ -30,10 +30,10 @@ struct FeedOptions {
   std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER, else multicast
   std::string input;             // JSON lines; empty: synthetic
   int robots = 2;
-  int episodes = 2;  // per robot (synthetic)
-  int queries = 40;  // per episode (synthetic)
-  int samples = 5;   // K (synthetic)
-  float sigma = 0.25f;                  // (synthetic)
+  int episodes = 2;                    // per robot (synthetic)
+  int queries = 40;                    // per episode (synthetic)
+  int samples = 5;                     // K (synthetic)
+  float sigma = 0.25f;                 // (synthetic)
   std::string model_id = "synthetic";  // (synthetic) the model the outputs claim to be
   std::uint64_t seed = 7;
   double rate_hz = 50.0;  // queries per second per robot
@@ -73,8 +73,8 @@ std::vector<Message> synthetic(const FeedOptions& o) {
       const std::string episode = robot + "-synthetic-" + std::to_string(e + 1);
       const bool drifting = (r + e) % 2 == 1;
       const int onset = o.queries / 3 + int(rng() % std::uint64_t(std::max(1, o.queries / 3)));
-      messages.push_back(
-          episode_event(robot, episode, topics::EPISODE_START, 0, topics::OUTCOME_NONE, o.model_id));
+      messages.push_back(episode_event(robot, episode, topics::EPISODE_START, 0,
+                                       topics::OUTCOME_NONE, o.model_id));
       for (int q = 0; q < o.queries; ++q) {
         topics::PolicyOutput p;
         p.robot_id(robot);

@@ -13,7 +13,6 @@
 namespace qualm::tools {
 namespace {
 
-
 struct QueryOptions {
   std::string db = storage::default_database_path();
   std::string format = "table";

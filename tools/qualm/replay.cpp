@@ -78,7 +78,6 @@ struct ReplayOptions {
   bool strict = false;
 };
 
-
 std::string mode_of(const ReplayOptions& o) {
   return o.offline ? "offline" : o.resim ? "resim" : "open-loop";
 }
