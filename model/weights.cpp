@@ -73,13 +73,25 @@ void write_tensor_file(const std::string& path, nlohmann::json header,
   std::filesystem::rename(tmp, path);
 }
 
+namespace {
+
+std::string read_file_bytes(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) throw std::runtime_error("weights file '" + path + "': cannot open");
+  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
+}
+
+}  // namespace
+
 nlohmann::json read_tensor_file(const std::string& path, AlignedVector<float>& data) {
+  return parse_tensor_file(path, read_file_bytes(path), data);
+}
+
+nlohmann::json parse_tensor_file(const std::string& path, std::string_view buf,
+                                 AlignedVector<float>& data) {
   auto fail = [&](const std::string& what) -> std::runtime_error {
     return std::runtime_error("weights file '" + path + "': " + what);
   };
-  std::ifstream f(path, std::ios::binary);
-  if (!f) throw fail("cannot open");
-  std::string buf((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
   const std::size_t size = buf.size();
   if (size < kPrefix + 8)
     throw fail("truncated: " + std::to_string(size) + " bytes, too short for a header");
@@ -213,11 +225,15 @@ void Weights::save(const std::string& path, const nlohmann::json& meta) const {
 }
 
 Weights Weights::load(const std::string& path, nlohmann::json* meta) {
+  return from_bytes(path, read_file_bytes(path), meta);
+}
+
+Weights Weights::from_bytes(const std::string& path, std::string_view bytes, nlohmann::json* meta) {
   auto fail = [&](const std::string& what) -> std::runtime_error {
     return std::runtime_error("weights file '" + path + "': " + what);
   };
   Weights w;
-  nlohmann::json h = read_tensor_file(path, w.data);
+  nlohmann::json h = parse_tensor_file(path, bytes, w.data);
   try {
     if (h.at("kind").get<std::string>() != "qualm-vla-weights")
       throw std::runtime_error("kind is '" + h.at("kind").get<std::string>() +

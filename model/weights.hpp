@@ -19,6 +19,7 @@
 
 #include <cstdint>
 #include <string>
+#include <string_view>
 #include <vector>
 
 namespace qualm::model {
@@ -49,6 +50,9 @@ struct Weights {
   /// Reads and fully validates a weights file. `meta`, if given, receives the header's
   /// "meta" object.
   static Weights load(const std::string& path, nlohmann::json* meta = nullptr);
+  /// As load(), from a weights file's bytes already in memory; `path` names it in errors.
+  static Weights from_bytes(const std::string& path, std::string_view bytes,
+                            nlohmann::json* meta = nullptr);
 };
 
 /// The generic container under the weights file, also used for optimizer checkpoints.
@@ -58,6 +62,9 @@ void write_tensor_file(const std::string& path, nlohmann::json header,
 /// Reads a tensor file: checks magic, version, header, tensor bounds and checksum.
 /// Returns the header; `data` receives all floats.
 nlohmann::json read_tensor_file(const std::string& path, AlignedVector<float>& data);
+/// As read_tensor_file, from the file's bytes already in memory; `path` names it in errors.
+nlohmann::json parse_tensor_file(const std::string& path, std::string_view bytes,
+                                 AlignedVector<float>& data);
 
 constexpr std::uint32_t kWeightsVersion = 1;
 
