@@ -25,6 +25,8 @@ nlohmann::json to_json(const topics::MethodScore& m) {
           {"alert", m.alert()}};
 }
 
+}  // namespace
+
 nlohmann::json to_json(const topics::Uncertainty& u) {
   return {{"robot_id", u.robot_id()},
           {"episode_id", u.episode_id()},
@@ -76,8 +78,6 @@ nlohmann::json to_json(const topics::ServiceStatus& s) {
       {"dropped", std::move(dropped)}, {"state", s.state().empty() ? std::string("ok") : s.state()},
       {"detail", s.detail()},          {"robots", s.robots()}};
 }
-
-}  // namespace
 
 struct DdsBridge::Impl {
   Impl(const BridgeOptions& options, LiveHub& hub, FleetState& fleet)

@@ -8,6 +8,7 @@
 // the hub and the fleet state are called from the bridge's thread.
 #pragma once
 
+#include "services/common/topics.hpp"
 #include "services/dashboard/live.hpp"
 
 #include <memory>
@@ -21,6 +22,13 @@ struct BridgeOptions {
   std::string qos_file;          // empty: the source tree's QoS profiles
   std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER, else multicast
 };
+
+/// A sample as the JSON the bridge gives the fleet state and the browsers (docs/api.md,
+/// "Live events"). Only for samples their topic's validator accepted.
+nlohmann::json to_json(const topics::EpisodeEvent& e);
+nlohmann::json to_json(const topics::Uncertainty& u);
+nlohmann::json to_json(const topics::FailureAlert& a);
+nlohmann::json to_json(const topics::ServiceStatus& s);
 
 class DdsBridge {
  public:
