@@ -55,5 +55,11 @@ if(QUALM_BUILD_BENCH)
   add_subdirectory(bench)
 endif()
 
+# libFuzzer targets (fuzz/, docs/fuzzing.md): clang only, in a build of their own (scripts/fuzz).
+option(QUALM_FUZZ "Build the libFuzzer targets in fuzz/ (needs clang)" OFF)
+if(QUALM_FUZZ)
+  add_subdirectory(fuzz)
+endif()
+
 # Last: install() rules for the targets above, and the Debian package (cpack).
 include(QualmPackage)
