@@ -92,3 +92,8 @@ if(TARGET qualm-robot AND TARGET qualm-camera-bridge)
     QUALM_CAMERA_BRIDGE_BINARY="$<TARGET_FILE:qualm-camera-bridge>")
   add_dependencies(camera_bridge_test qualm-policy qualm-uncertainty qualm-camera-bridge)
 endif()
+
+# What the fuzz targets found (fuzz/, docs/fuzzing.md), each a test of its fix.
+if(TARGET qualm::dashboard)
+  qualm_test(fuzz_regression_test SOURCES fuzz_regression_test.cpp DEPS qualm::dashboard)
+endif()

@@ -71,7 +71,9 @@ void FleetState::on_episode(const nlohmann::json& e) {
       r.alert = nullptr;
     }
     r.running = false;
-    r.outcome = e.value("outcome", "");
+    // "outcome" is null in an end that names none (OUTCOME_NONE), and value() throws on it.
+    const auto outcome = e.find("outcome");
+    r.outcome = outcome != e.end() && outcome->is_string() ? outcome->get<std::string>() : "";
   }
 }
 
