@@ -53,6 +53,20 @@ if(TARGET qualm::replay AND TARGET qualm::robot_service AND TARGET qualm::policy
                   qualm::uncertainty_service qualm::storage)
 endif()
 
+# Three hosts as three network namespaces joined by veth links (robot 1, robot 2, a base
+# station), discovery through a Fast DDS discovery server, no multicast; robot 2's link cut
+# for 5 s. Domain 96. Root only: it exits 77 (skipped) saying why when it cannot.
+if(TARGET qualm-robot AND TARGET qualm-policy AND TARGET qualm-uncertainty
+   AND TARGET qualm-storage AND TARGET qualm-dashboard)
+  add_test(NAME multihost.three_hosts
+           COMMAND bash ${CMAKE_CURRENT_SOURCE_DIR}/multihost/multihost_test.sh
+                   ${PROJECT_SOURCE_DIR} $<TARGET_FILE:qualm-robot> $<TARGET_FILE:qualm-policy>
+                   $<TARGET_FILE:qualm-uncertainty> $<TARGET_FILE:qualm-storage>
+                   $<TARGET_FILE:qualm-dashboard> 96)
+  set_tests_properties(multihost.three_hosts PROPERTIES
+                       LABELS multihost TIMEOUT 300 RUN_SERIAL TRUE SKIP_RETURN_CODE 77)
+endif()
+
 # The installed programs. Every DDS test has its own domain: 77 staged install, 78 the
 # package, 79 the deploy/ units, 80 the camera bridge.
 set(QUALM_INSTALLED_TARGETS qualm qualm-policy qualm-uncertainty qualm-robot qualm-storage
