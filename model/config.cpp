@@ -5,6 +5,8 @@
 #include <nlohmann/json.hpp>
 
 #include <cctype>
+#include <climits>
+#include <cmath>
 #include <set>
 #include <stdexcept>
 
@@ -16,8 +18,11 @@ void ModelConfig::validate() const {
   };
   need(image_size > 0 && patch > 0 && image_size % patch == 0,
        "image_size must be a positive multiple of patch");
+  // The bounds keep every size the layout multiplies (patches, 3 * width, ...) within int.
+  need(image_size <= 4096, "image_size must be at most 4096");
   need(cameras >= 1 && cameras <= 4, "cameras must be 1..4");
   need(width > 0 && heads > 0 && width % heads == 0, "width must be a multiple of heads");
+  need(width <= 65536, "width must be at most 65536");
   need(layers >= 1 && layers <= 64, "layers must be 1..64");
   need(mlp > 0 && head_mlp > 0, "mlp sizes must be positive");
   need(max_words >= 1 && max_words <= 256, "max_words must be 1..256");
@@ -28,8 +33,8 @@ void ModelConfig::validate() const {
   need(time_dim >= 2 && time_dim % 2 == 0, "time_dim must be even");
   need(flow_steps >= 1, "flow_steps must be >= 1");
   need(keypoints >= 0 && keypoints <= kMaxKeypoints, "keypoints must be 0..256");
-  need(keypoints == 0 || (stem_channels >= 1 && image_size % 4 == 0),
-       "the keypoint stem needs stem_channels >= 1 and image_size a multiple of 4");
+  need(keypoints == 0 || (stem_channels >= 1 && stem_channels <= 4096 && image_size % 4 == 0),
+       "the keypoint stem needs stem_channels in 1..4096 and image_size a multiple of 4");
   need(flow_head || l1_head, "at least one head (flow_head or l1_head)");
   for (float s : proprio_std) need(s > 0, "proprio_std must be positive");
 }
@@ -62,8 +67,18 @@ void to_json(nlohmann::json& j, const ModelConfig& c) {
 void from_json(const nlohmann::json& j, ModelConfig& c) {
   ModelConfig d;
   auto get = [&](const char* k, auto& v) {
-    if (j.contains(k)) j.at(k).get_to(v);
+    if (!j.contains(k)) return;
+    const auto& x = j.at(k);
+    // nlohmann casts a float to int, undefined beyond int's range: take integral values only.
+    if constexpr (std::is_same_v<std::decay_t<decltype(v)>, int>) {
+      const double value = x.is_number() ? x.get<double>() : NAN;
+      if (!(value == std::trunc(value) && value >= INT_MIN && value <= INT_MAX))
+        throw std::runtime_error(std::string("model config: ") + k + " must be an integer, not " +
+                                 x.dump());
+    }
+    x.get_to(v);
   };
+
   c = d;
   get("image_size", c.image_size);
   get("patch", c.patch);

@@ -7,6 +7,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <sstream>
 #include <stdexcept>
 
@@ -24,6 +25,15 @@ std::uint64_t fnv1a(const unsigned char* p, std::size_t n,
     h *= 0x100000001b3ULL;
   }
   return h;
+}
+
+// A JSON integer as int64. nlohmann's get<std::int64_t>() also takes a float and casts it,
+// which is undefined beyond int64's range; a header's sizes and offsets must be integers.
+std::int64_t integer(const nlohmann::json& j) {
+  if (j.is_number_unsigned() && j.get<std::uint64_t>() > std::uint64_t(INT64_MAX))
+    throw std::runtime_error(j.dump() + " is too large");
+  if (!j.is_number_integer()) throw std::runtime_error(j.dump() + " is not an integer");
+  return j.get<std::int64_t>();
 }
 
 std::string shape_str(const std::vector<int>& s) {
@@ -116,7 +126,7 @@ nlohmann::json parse_tensor_file(const std::string& path, std::string_view buf,
   const std::size_t data_start = kPrefix + jlen;
   std::int64_t data_bytes = 0;
   try {
-    data_bytes = header.at("data_bytes").get<std::int64_t>();
+    data_bytes = integer(header.at("data_bytes"));
     if (!header.at("tensors").is_array()) throw std::runtime_error("'tensors' is not an array");
   } catch (const std::exception& e) {
     throw fail(std::string("header: ") + e.what());
@@ -131,20 +141,24 @@ nlohmann::json parse_tensor_file(const std::string& path, std::string_view buf,
   if (size > expected)
     throw fail(std::to_string(size - expected) + " unexpected trailing bytes after byte offset " +
                std::to_string(expected));
+  const std::int64_t data_floats = data_bytes / 4;
   for (const auto& t : header["tensors"]) {
     std::string name;
     std::int64_t off = 0, n = 1;
     try {
       name = t.at("name").get<std::string>();
-      off = t.at("offset").get<std::int64_t>();
-      for (int s : t.at("shape").get<std::vector<int>>()) {
-        if (s < 0) throw std::runtime_error("negative dimension");
-        n *= s;
+      off = integer(t.at("offset"));
+      for (const auto& dim : t.at("shape")) {
+        const std::int64_t s = integer(dim);
+        if (s < 0 || s > std::numeric_limits<int>::max())
+          throw std::runtime_error("dimension " + std::to_string(s) + " out of range");
+        // A product beyond the data section is refused below; stop before it can overflow.
+        n = s == 0 || n <= data_floats / s ? n * s : data_floats + 1;
       }
     } catch (const std::exception& e) {
       throw fail("header: malformed tensor entry '" + name + "': " + e.what());
     }
-    if (off < 0 || off % 4 != 0 || off + n * 4 > data_bytes)
+    if (off < 0 || off % 4 != 0 || n > data_floats || off > data_bytes - n * 4)
       throw fail("tensor '" + name + "' at data byte offset " + std::to_string(off) + " (" +
                  std::to_string(n * 4) + " bytes) is outside the data section (" +
                  std::to_string(data_bytes) + " bytes)");

@@ -319,8 +319,10 @@ void SceneLibrary::Impl::load_suite(const std::filesystem::path& p) {
   if (s.name.empty() || s.name.find_first_of("-+ ") != std::string::npos)
     w["suite"].fail("suite names must be non-empty and contain no '-', '+' or spaces");
   if (suites.count(s.name)) w["suite"].fail("suite '" + s.name + "' defined twice");
-  s.max_steps = static_cast<int>(number(need(j, "max_steps", w), w["max_steps"]));
-  if (s.max_steps < 10 || s.max_steps > 5000) w["max_steps"].fail("must be in [10, 5000]");
+  // Checked before the cast: a float beyond int's range does not convert.
+  const float max_steps = number(need(j, "max_steps", w), w["max_steps"]);
+  if (!(max_steps >= 10 && max_steps <= 5000)) w["max_steps"].fail("must be in [10, 5000]");
+  s.max_steps = static_cast<int>(max_steps);
 
   auto has_fixture = [&](const std::string& n) {
     for (const auto& f : s.fixtures)

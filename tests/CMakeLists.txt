@@ -108,6 +108,7 @@ if(TARGET qualm-robot AND TARGET qualm-camera-bridge)
 endif()
 
 # What the fuzz targets found (fuzz/, docs/fuzzing.md), each a test of its fix.
-if(TARGET qualm::dashboard)
-  qualm_test(fuzz_regression_test SOURCES fuzz_regression_test.cpp DEPS qualm::dashboard)
+if(TARGET qualm::dashboard AND TARGET qualm::model AND TARGET qualm::sim)
+  qualm_test(fuzz_regression_test SOURCES fuzz_regression_test.cpp
+             DEPS qualm::dashboard qualm::model qualm::sim qualm::calibration qualm::dds)
 endif()

@@ -2,6 +2,7 @@
 
 #include "services/common/json_file.hpp"
 
+#include <climits>
 #include <cmath>
 #include <stdexcept>
 
@@ -15,6 +16,13 @@ namespace {
 template <typename T>
 T get(const nlohmann::json& j, const std::string& key, const std::string& path,
       const std::string& where) {
+  // nlohmann casts a float to int, undefined beyond int's range: take integral values only.
+  if constexpr (std::is_same_v<T, int>) {
+    const auto& x = j.at(key);
+    const double value = x.is_number() ? x.get<double>() : NAN;
+    if (x.is_number() && !(value == std::trunc(value) && value >= INT_MIN && value <= INT_MAX))
+      fail(path, where + "." + key, "must be an integer, not " + x.dump());
+  }
   try {
     return j.at(key).get<T>();
   } catch (const nlohmann::json::exception&) {

@@ -2,6 +2,7 @@
 
 #include <nlohmann/json.hpp>
 
+#include <climits>
 #include <cmath>
 #include <filesystem>
 #include <fstream>
@@ -43,6 +44,13 @@ template <typename T>
 T field_of(const json& j, const std::string& key, const std::string& path,
            const std::string& where) {
   if (!j.contains(key)) fail(path, where + key, "missing");
+  // nlohmann casts a float to int, undefined beyond int's range: take integral values only.
+  if constexpr (std::is_same_v<T, int>) {
+    const json& x = j.at(key);
+    const double value = x.is_number() ? x.get<double>() : NAN;
+    if (x.is_number() && !(value == std::trunc(value) && value >= INT_MIN && value <= INT_MAX))
+      fail(path, where + key, "must be an integer, not " + x.dump());
+  }
   try {
     return j.at(key).get<T>();
   } catch (const json::exception&) {
