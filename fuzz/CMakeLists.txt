@@ -14,6 +14,11 @@ foreach(lib install topics dds uq model sim storage calibration uncertainty_serv
   target_compile_options(qualm_${lib} PRIVATE ${QUALM_FUZZ_SANITIZE} -fsanitize=fuzzer-no-link)
 endforeach()
 
+# The generated TypeObject code (fastddsgen -typeobject) includes Fast DDS headers whose
+# comparison operators clang 14 finds ambiguous in C++20 (reversed candidates); it is not
+# ours and compiles as C++17.
+set_target_properties(qualm_topics PROPERTIES CXX_STANDARD 17)
+
 add_custom_target(fuzz)  # builds every target below
 function(qualm_fuzz_target name)
   cmake_parse_arguments(ARG "" "" "DEPS" ${ARGN})
