@@ -10,9 +10,15 @@ endif()
 # Any UB report stops the run (as a crash the fuzzer saves), instead of printing and going on.
 set(QUALM_FUZZ_SANITIZE -fsanitize=address,undefined -fno-sanitize-recover=undefined
                         -fno-omit-frame-pointer -g)
-foreach(lib install topics dds uq model sim storage calibration uncertainty_service dashboard)
+foreach(lib install topics dds uq sim storage calibration uncertainty_service dashboard)
   target_compile_options(qualm_${lib} PRIVATE ${QUALM_FUZZ_SANITIZE} -fsanitize=fuzzer-no-link)
 endforeach()
+# Of qualm::model only the loader (weights file, config, vocabulary) is under test; the
+# network's Eigen code, the slowest part of the build with sanitizers, is compiled as usual.
+set_source_files_properties(${PROJECT_SOURCE_DIR}/model/weights.cpp
+                            ${PROJECT_SOURCE_DIR}/model/config.cpp
+                            DIRECTORY ${PROJECT_SOURCE_DIR}/model
+                            PROPERTIES COMPILE_OPTIONS "${QUALM_FUZZ_SANITIZE};-fsanitize=fuzzer-no-link")
 
 # The generated TypeObject code (fastddsgen -typeobject) includes Fast DDS headers whose
 # comparison operators clang 14 finds ambiguous in C++20 (reversed candidates); it is not
