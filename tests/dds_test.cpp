@@ -3,6 +3,7 @@
 // on its own domain id.
 #include "services/common/dds.hpp"
 #include "services/common/dispatcher.hpp"
+#include "services/common/robot_filter.hpp"
 #include "services/common/service_flags.hpp"
 #include "services/uncertainty/service.hpp"
 #include "tests/topic_samples.hpp"
@@ -244,6 +245,64 @@ TEST(UncertaintyServiceDds, MalformedMessagesAreCountedAndDoNotDisturbTheOtherRo
   EXPECT_EQ(drops["step_not_increasing"], 1u);
   EXPECT_EQ(drops["unknown_episode"], 1u);
   EXPECT_EQ(drops["version_mismatch"], 1u);
+}
+
+// make_robot_reader: a content filter on robot_id, evaluated by the writer (another
+// participant here, as across processes): the reader gets every sample of its robots and
+// none of the others', whatever characters the ids hold.
+TEST(RobotFilter, AReaderOfSomeRobotsGetsEverySampleOfThoseAndNoneOfTheOthers) {
+  constexpr int kDomain = 77;
+  constexpr int kPerRobot = 5;
+  auto writer_side = make_participant(kDomain, "robots");
+  auto reader_side = make_participant(kDomain, "service");
+  auto filtered = reader_side.make_robot_reader<topics::EpisodeEvent>({"robot-1", "robot-'3"});
+  auto everything = reader_side.make_robot_reader<topics::EpisodeEvent>({});
+  auto events = writer_side.make_writer<topics::EpisodeEvent>();
+  ASSERT_TRUE(wait_matched(events, 2));
+  const std::vector<std::string> robots = {"robot-1", "robot-2", "robot-'3", "robot-4"};
+  for (const auto& robot : robots) {
+    for (int e = 0; e < kPerRobot; ++e) {
+      ASSERT_TRUE(events.write(test::episode_event(robot, robot + "-ep" + std::to_string(e))));
+    }
+  }
+  std::map<std::string, int> got_filtered, got_all;
+  const auto of = [](const std::map<std::string, int>& got, const std::string& robot) {
+    const auto it = got.find(robot);
+    return it == got.end() ? 0 : it->second;
+  };
+  const auto deadline = std::chrono::steady_clock::now() + 10s;
+  while (std::chrono::steady_clock::now() < deadline &&
+         (of(got_all, "robot-4") < kPerRobot || of(got_filtered, "robot-'3") < kPerRobot)) {
+    for (const auto& e : filtered.take()) ++got_filtered[e.robot_id()];
+    for (const auto& e : everything.take()) ++got_all[e.robot_id()];
+    std::this_thread::sleep_for(10ms);
+  }
+  // Let anything a broken filter would still deliver arrive before judging.
+  std::this_thread::sleep_for(200ms);
+  for (const auto& e : filtered.take()) ++got_filtered[e.robot_id()];
+  EXPECT_EQ(got_filtered,
+            (std::map<std::string, int>{{"robot-1", kPerRobot}, {"robot-'3", kPerRobot}}));
+  EXPECT_EQ(got_all.size(), robots.size());
+}
+
+// The filter reads the robot id from the serialized sample alone: both byte orders, and
+// nothing out of bounds for a payload that lies about its string's length.
+TEST(RobotFilter, ReadsTheRobotIdOfASerializedSampleAndRefusesWhatDoesNotParse) {
+  topics::EpisodeEvent e = test::episode_event("robot-7", "robot-7-ep");
+  dds::TopicTraits<topics::EpisodeEvent>::PubSubType type;
+  eprosima::fastrtps::rtps::SerializedPayload_t payload(type.getSerializedSizeProvider(&e)());
+  ASSERT_TRUE(type.serialize(&e, &payload));
+  EXPECT_EQ(dds::serialized_robot_id(payload.data, payload.length), "robot-7");
+  // Big-endian CDR: representation id 0x0000 and the length's bytes reversed.
+  std::vector<unsigned char> be = {0x00, 0x00, 0, 0, 0, 0, 0, 3, 'a', 'b', '\0'};
+  EXPECT_EQ(dds::serialized_robot_id(be.data(), be.size()), "ab");
+  std::vector<unsigned char> bytes(payload.data, payload.data + payload.length);
+  EXPECT_FALSE(dds::serialized_robot_id(bytes.data(), 7));  // no room for the length
+  bytes[4] = 0xff;                                          // a length beyond the payload
+  EXPECT_FALSE(dds::serialized_robot_id(bytes.data(), bytes.size()));
+  std::vector<unsigned char> unterminated = {0x00, 0x01, 0, 0, 2, 0, 0, 0, 'a', 'b'};
+  EXPECT_FALSE(dds::serialized_robot_id(unterminated.data(), unterminated.size()));
+  EXPECT_FALSE(dds::serialized_robot_id(nullptr, 0));
 }
 
 TEST(DispatcherTest, StopEndsRunFromAnotherThreadAndPeriodicTasksRun) {

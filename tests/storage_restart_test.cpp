@@ -177,13 +177,11 @@ struct Observer {
   std::vector<std::uint64_t> output_stamps, observation_stamps;
 };
 
-// DISABLED: 19 of 20 runs pass beside two CPU burners; the one that did not hung inside
-// Fast DDS 2.9.1, and the watchdog's backtrace shows where: a writer's periodic heartbeat
-// (StatefulWriter::send_heartbeat_to_all_readers -> add_gaps_for_holes_in_history_ ->
-// RTPSGapBuilder::add) spun for 240 s holding the writer's mutex, while the test thread
-// deleted the robots' participants and waited for that mutex in RTPSWriter::deinit. Run
-// it with --gtest_also_run_disabled_tests (and QUALM_TEST_DOMAIN to run copies).
-TEST(StorageRestart, DISABLED_KilledMidRunAndRestartedLosesNoEventAlertStepOrStreamSample) {
+// Deleting the robots' participants at the end once hung inside Fast DDS 2.9.1 (a
+// writer's heartbeat looping over a change its deinit had released, eProsima/Fast-DDS#4076);
+// dds::Participant now empties each writer's history before deleting it. Run copies side by
+// side with QUALM_TEST_DOMAIN; the watchdog prints every thread's stack if one hangs.
+TEST(StorageRestart, KilledMidRunAndRestartedLosesNoEventAlertStepOrStreamSample) {
   HangWatchdog watchdog(std::chrono::seconds(240));
   const fs::path dir =
       fs::temp_directory_path() / ("qualm-storage-restart-" + std::to_string(::getpid()));

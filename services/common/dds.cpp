@@ -1,6 +1,7 @@
 #include "services/common/dds.hpp"
 
 #include "install/paths.hpp"
+#include "services/common/robot_filter.hpp"
 
 #include <fastdds/rtps/attributes/ServerAttributes.h>
 #include <fastdds/rtps/transport/UDPv4TransportDescriptor.h>
@@ -8,6 +9,7 @@
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
 #include <fastdds/dds/subscriber/qos/DataReaderQos.hpp>
+#include <fastdds/dds/topic/ContentFilteredTopic.hpp>
 
 #include <algorithm>
 #include <chrono>
@@ -116,6 +118,12 @@ Participant::Participant(const ParticipantOptions& options)
         "cannot create a DDS participant on domain " + std::to_string(domain_id_) +
         (servers.empty() ? "" : " as a client of discovery server " + servers));
   }
+  // The robot filter, for this participant's filtered readers and for its writers to
+  // evaluate the filters of other processes' readers (services/common/robot_filter.hpp).
+  if (participant_->register_content_filter_factory(
+          kRobotFilterClass, &RobotFilterFactory::instance()) != ReturnCode::RETCODE_OK) {
+    spdlog::warn("dds: cannot register the robot filter on domain {}", domain_id_);
+  }
   publisher_ = participant_->create_publisher(fdds::PUBLISHER_QOS_DEFAULT);
   subscriber_ = participant_->create_subscriber(fdds::SUBSCRIBER_QOS_DEFAULT);
   if (!publisher_ || !subscriber_) {
@@ -136,6 +144,15 @@ Participant::~Participant() {
     if (left <= 0) break;
     writer->wait_for_acknowledgments(
         eprosima::fastrtps::Duration_t(int32_t(left / 1000000000), uint32_t(left % 1000000000)));
+  }
+  // Empty each writer's history before deleting it. Fast DDS 2.9's RTPSWriter::deinit
+  // releases the history's changes while the participant's event thread may be sending
+  // that writer's periodic heartbeat, which then loops forever over a released change
+  // holding the writer's mutex (eProsima/Fast-DDS#4076, fixed after the 2.9 series).
+  // clear_history removes the changes under that mutex, so deinit finds nothing to race on.
+  for (auto* writer : writers_) {
+    std::size_t removed = 0;
+    writer->clear_history(&removed);
   }
   if (participant_->delete_contained_entities() != ReturnCode::RETCODE_OK) {
     spdlog::warn("dds: delete_contained_entities failed on domain {}", domain_id_);
@@ -169,6 +186,10 @@ fdds::DataWriter* Participant::create_writer(fdds::Topic* topic, const std::stri
   if (publisher_->get_datawriter_qos_from_profile(profile, qos) != ReturnCode::RETCODE_OK) {
     throw std::runtime_error("data_writer profile '" + profile + "' is not in " + qos_file_);
   }
+  // Room at the writer for the content filter of every robot-filtered reader of a large
+  // fleet (make_robot_reader); Fast DDS's default room is 32 readers.
+  qos.writer_resource_limits().reader_filters_allocation =
+      eprosima::fastrtps::ResourceLimitedContainerConfig(0, 1024, 1);
   auto* writer = publisher_->create_datawriter(topic, qos);
   if (!writer) {
     throw std::runtime_error("cannot create a DDS writer on " + topic->get_name() +
@@ -178,7 +199,29 @@ fdds::DataWriter* Participant::create_writer(fdds::Topic* topic, const std::stri
   return writer;
 }
 
-fdds::DataReader* Participant::create_reader(fdds::Topic* topic, const std::string& profile) {
+fdds::TopicDescription* Participant::robot_filtered(fdds::Topic* topic,
+                                                    const std::set<std::string>& robots) {
+  // A content filtered topic takes at most 100 parameters (one per robot).
+  if (robots.empty() || robots.size() > 100) return topic;
+  std::string name = topic->get_name() + "|robot_id=";
+  std::vector<std::string> parameters;
+  for (const auto& robot : robots) {
+    name += (parameters.empty() ? "" : ",") + robot;
+    parameters.push_back(robot);
+  }
+  if (auto* existing = participant_->lookup_topicdescription(name)) return existing;
+  auto* filtered = participant_->create_contentfilteredtopic(name, topic, kRobotFilterExpression,
+                                                             parameters, kRobotFilterClass);
+  if (!filtered) {
+    spdlog::warn("dds: cannot filter {} by robot; reading every robot's samples",
+                 topic->get_name());
+    return topic;
+  }
+  return filtered;
+}
+
+fdds::DataReader* Participant::create_reader(fdds::TopicDescription* topic,
+                                             const std::string& profile) {
   fdds::DataReaderQos qos;
   if (subscriber_->get_datareader_qos_from_profile(profile, qos) != ReturnCode::RETCODE_OK) {
     throw std::runtime_error("data_reader profile '" + profile + "' is not in " + qos_file_);

@@ -21,6 +21,7 @@
 
 #include <chrono>
 #include <optional>
+#include <set>
 #include <string>
 #include <vector>
 
@@ -78,6 +79,9 @@ class Writer {
 
   /// Number of readers currently matched (discovery has completed with them).
   int matched_readers() const;
+  /// Readers ever matched, a count that only grows: a change means a reader (re)joined,
+  /// e.g. a restarted service that missed what was written before it came.
+  int readers_ever_matched() const;
   eprosima::fastdds::dds::DataWriter* raw() const { return writer_; }
 
  private:
@@ -104,6 +108,8 @@ class Reader {
   }
 
   int matched_writers() const;
+  /// Writers ever matched (only grows; see Writer::readers_ever_matched).
+  int writers_ever_matched() const;
   eprosima::fastdds::dds::DataReader* raw() const { return reader_; }
 
  private:
@@ -142,6 +148,22 @@ class Participant {
         create_reader(topic, profile.empty() ? reader_profile(TopicTraits<T>::qos) : profile));
   }
 
+  /// A reader of T's topic (a robot topic: its first member is robot_id) that receives
+  /// only the samples of `robots`, every sample when `robots` is empty (or holds more than
+  /// 100); profile as make_reader. The filter (robot_filter.hpp) is evaluated by the
+  /// writers before sending: a service of one robot neither receives nor deserializes the
+  /// rest of the fleet's images and chunks, so the fleet's traffic grows with its size,
+  /// not with its square. Callers still check robot_id: a writer that does not filter
+  /// (another vendor) sends everything.
+  template <typename T>
+  Reader<T> make_robot_reader(const std::set<std::string>& robots,
+                              const std::string& profile = "") {
+    auto* topic = topic_for<T>(TopicTraits<T>::name);
+    return Reader<T>(
+        create_reader(robot_filtered(topic, robots),
+                      profile.empty() ? reader_profile(TopicTraits<T>::qos) : profile));
+  }
+
   int domain_id() const { return domain_id_; }
   eprosima::fastdds::dds::DomainParticipant* raw() const { return participant_; }
 
@@ -155,8 +177,12 @@ class Participant {
                                                       eprosima::fastdds::dds::TopicDataType* type);
   eprosima::fastdds::dds::DataWriter* create_writer(eprosima::fastdds::dds::Topic* topic,
                                                     const std::string& profile);
-  eprosima::fastdds::dds::DataReader* create_reader(eprosima::fastdds::dds::Topic* topic,
+  eprosima::fastdds::dds::DataReader* create_reader(eprosima::fastdds::dds::TopicDescription* topic,
                                                     const std::string& profile);
+  // `topic` restricted to samples whose robot_id is one of `robots` (created once per
+  // topic and set); `topic` itself when `robots` is empty or cannot be expressed.
+  eprosima::fastdds::dds::TopicDescription* robot_filtered(eprosima::fastdds::dds::Topic* topic,
+                                                           const std::set<std::string>& robots);
   static std::string writer_profile(QosKind kind);
   static std::string reader_profile(QosKind kind);
 
@@ -176,6 +202,26 @@ int Writer<T>::matched_readers() const {
     return 0;
   }
   return status.current_count;
+}
+
+template <typename T>
+int Writer<T>::readers_ever_matched() const {
+  eprosima::fastdds::dds::PublicationMatchedStatus status;
+  if (!writer_ || writer_->get_publication_matched_status(status) !=
+                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
+    return 0;
+  }
+  return status.total_count;
+}
+
+template <typename T>
+int Reader<T>::writers_ever_matched() const {
+  eprosima::fastdds::dds::SubscriptionMatchedStatus status;
+  if (!reader_ || reader_->get_subscription_matched_status(status) !=
+                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
+    return 0;
+  }
+  return status.total_count;
 }
 
 template <typename T>

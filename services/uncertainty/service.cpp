@@ -10,9 +10,10 @@ UncertaintyService::UncertaintyService(dds::Participant& participant, ServiceCon
       // Every output is a step of an episode score, so outputs are read like the storage
       // service records them (keep-last 256 per robot): at keep-last 8 a dispatcher thread
       // descheduled for ~50 ms on a loaded machine lost scores of a fast fleet.
-      outputs_(participant.make_reader<topics::PolicyOutput>(
-          dds::TopicTraits<topics::PolicyOutput>::name, "qualm.stream.recorder")),
-      events_(participant.make_reader<topics::EpisodeEvent>()),
+      // Only the served robots' samples (a content filter applied by the writers).
+      outputs_(participant.make_robot_reader<topics::PolicyOutput>(config_.robots,
+                                                                   "qualm.stream.recorder")),
+      events_(participant.make_robot_reader<topics::EpisodeEvent>(config_.robots)),
       uncertainty_(participant.make_writer<topics::Uncertainty>()),
       alerts_(participant.make_writer<topics::FailureAlert>()),
       status_(participant.make_writer<topics::ServiceStatus>()) {
