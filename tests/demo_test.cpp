@@ -1,7 +1,9 @@
 // `qualm demo` supervises its children: its storage child killed with SIGKILL mid-run is
 // restarted (said on stderr, counted in the summary), the robot goes on, the demo runs to
 // its --duration and exits 0, and the database holds the robot's episodes from before and
-// after the kill. The real programs (qualm, qualm-storage, qualm-policy with the shipped
+// after the kill. Its policy and uncertainty children killed mid-episode are restarted too,
+// and the episode in flight still completes: the robot sends its observation again to the
+// restarted policy. The real programs (qualm, qualm-storage, qualm-policy with the shipped
 // model, qualm-uncertainty, qualm-robot) on this test's own domain and database.
 #include "storage/query.hpp"
 #include "tests/child_process.hpp"
@@ -26,6 +28,7 @@ using namespace std::chrono_literals;
 using Clock = std::chrono::steady_clock;
 
 constexpr int kDomain = 92;
+constexpr int kServicesKilledDomain = 94;
 
 // The child of `parent` whose command is `program` (from /proc), or -1.
 pid_t child_running(pid_t parent, const std::string& program) {
@@ -121,6 +124,90 @@ TEST(Demo, AStorageChildKilledMidRunIsRestartedAndTheRunGoesOnToItsEnd) {
             1)
       << out;
   EXPECT_EQ(count(db, "SELECT count(*) FROM episodes WHERE outcome = 'running'"), 0) << out;
+  if (!HasFailure()) fs::remove_all(dir);
+}
+
+TEST(Demo, PolicyAndUncertaintyKilledMidEpisodeAreRestartedAndNoEpisodeIsAborted) {
+  const fs::path dir =
+      fs::temp_directory_path() / ("qualm-demo-services-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string db = (dir / "demo.db").string();
+  test::ChildProcess::Options opts;
+  opts.env = test::environment_without({"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB"});
+  opts.log = (dir / "demo.log").string();
+  const char* src = std::getenv("QUALM_SOURCE_DIR");
+  opts.cwd = src ? src : ".";
+  constexpr int kDuration = 34;
+  // The deadline is long for a loaded machine; without the second send the observation in
+  // flight would never be answered, whatever the deadline.
+  test::ChildProcess demo(
+      {QUALM_BINARY, "demo", "--robots", "1", "--duration", std::to_string(kDuration),
+       "--no-dashboard", "--domain", std::to_string(kServicesKilledDomain), "--db", db,
+       "--answer-timeout-ms", "15000"},
+      opts);
+  struct StopDemo {
+    test::ChildProcess& demo;
+    ~StopDemo() {
+      if (demo.running()) demo.stop(SIGINT, 40s);
+    }
+  } stop_demo{demo};
+  const auto started = Clock::now();
+  const pid_t qualm = demo.pid();
+
+  // Kill both once an episode has ended and the next one has stored a few steps: mid-episode.
+  const std::string mid_episode =
+      "SELECT count(*) FROM episodes WHERE outcome = 'running' AND queries >= 3";
+  pid_t policy = -1, uncertainty = -1;
+  while (Clock::now() - started < 25s) {
+    policy = child_running(qualm, "qualm-policy");
+    uncertainty = child_running(qualm, "qualm-uncertainty");
+    if (policy > 0 && uncertainty > 0 &&
+        count(db, "SELECT count(*) FROM episodes WHERE outcome != 'running'") >= 1 &&
+        count(db, mid_episode) >= 1)
+      break;
+    std::this_thread::sleep_for(50ms);
+  }
+  ASSERT_GT(policy, 0) << demo.output();
+  ASSERT_GT(uncertainty, 0) << demo.output();
+  ASSERT_GE(count(db, mid_episode), 1) << "no episode in flight within 25 s\n" << demo.output();
+  ASSERT_EQ(::kill(policy, SIGKILL), 0);
+  ASSERT_EQ(::kill(uncertainty, SIGKILL), 0);
+  const std::int64_t killed_ns = std::chrono::duration_cast<std::chrono::nanoseconds>(
+                                     std::chrono::system_clock::now().time_since_epoch())
+                                     .count();
+  ASSERT_LT(Clock::now() - started, std::chrono::seconds(kDuration - 10))
+      << "too late in the run to see the fleet go on";
+
+  const auto code = demo.wait(std::chrono::seconds(kDuration + 40));
+  const std::string out = demo.output();
+  ASSERT_TRUE(code.has_value()) << "the demo did not end\n" << out;
+  EXPECT_EQ(*code, 0) << out;
+  EXPECT_NE(out.find("qualm demo: policy/robot-1 killed by signal 9"), std::string::npos) << out;
+  EXPECT_NE(out.find("qualm demo: uncertainty/robot-1 killed by signal 9"), std::string::npos)
+      << out;
+  EXPECT_NE(out.find("qualm demo: policy/robot-1 restarted"), std::string::npos) << out;
+  EXPECT_NE(out.find("qualm demo: uncertainty/robot-1 restarted"), std::string::npos) << out;
+  EXPECT_NE(out.find("service restarts: 2"), std::string::npos) << out;
+  EXPECT_NE(out.find("robots: 1 of 1 ran to the end"), std::string::npos) << out;
+
+  // Only the episode the demo's stop interrupted may be aborted; the one in flight at the
+  // kill ended with a verdict, and so did one started after it.
+  EXPECT_EQ(count(db,
+                  "SELECT count(*) FROM episodes WHERE outcome = 'aborted' AND "
+                  "reason != 'robot stopped'"),
+            0)
+      << out;
+  EXPECT_LE(count(db, "SELECT count(*) FROM episodes WHERE outcome = 'aborted'"), 1) << out;
+  EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE started_ns < " +
+                          std::to_string(killed_ns) + " AND ended_ns > " +
+                          std::to_string(killed_ns) + " AND outcome IN ('success', 'failure')"),
+            1)
+      << out;
+  EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE started_ns > " +
+                          std::to_string(killed_ns) + " AND outcome IN ('success', 'failure')"),
+            1)
+      << out;
   if (!HasFailure()) fs::remove_all(dir);
 }
 

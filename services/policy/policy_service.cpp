@@ -43,8 +43,11 @@ PolicyService::PolicyService(dds::Participant& participant, const model::Weights
       config_(std::move(config)),
       build_isa_(model::build_isa()),
       cpu_model_(model::cpu_model()),
-      events_(participant.make_reader<topics::EpisodeEvent>()),
-      observations_(participant.make_reader<topics::Observation>()),
+      // Only the served robots' samples reach this process (a content filter the robots'
+      // writers apply): at 32 robots, reading every robot's images cost each service more
+      // than its own queries.
+      events_(participant.make_robot_reader<topics::EpisodeEvent>(config_.robots)),
+      observations_(participant.make_robot_reader<topics::Observation>(config_.robots)),
       outputs_(participant.make_writer<topics::PolicyOutput>()),
       status_(participant.make_writer<topics::ServiceStatus>()) {
   if (config_.service_id.empty()) {
@@ -115,6 +118,7 @@ void PolicyService::on_event(const topics::EpisodeEvent& e) {
   Robot& robot = robots_[e.robot_id()];
   if (e.phase() == topics::EPISODE_START) {
     robot.episode_id = e.episode_id();
+    robot.last_answered_step = -1;
     // This episode's perturbation noise, from its seed: the same seed replays the same
     // "nearby models".
     if (robot.state) {
@@ -139,6 +143,7 @@ void PolicyService::on_observation(const topics::Observation& o) {
   if (it == robots_.end() || !it->second.state || it->second.episode_id != o.episode_id()) {
     return drop(o.robot_id(), "unknown_episode", "no start event for " + o.episode_id());
   }
+  if (std::int64_t(o.step()) <= it->second.last_answered_step) return;  // sent again
   const int size = weights_.config.image_size;
   const topics::Image* cams[2] = {nullptr, nullptr};
   for (const auto& image : o.images()) {
@@ -189,6 +194,7 @@ void PolicyService::on_observation(const topics::Observation& o) {
   out.cpu_model(cpu_model_);
   out.model_threads(std::uint16_t(model::threads()));
   if (!outputs_.write(out)) spdlog::warn("policy: DDS refused a PolicyOutput for {}", o.robot_id());
+  it->second.last_answered_step = o.step();
   ++answered_;
 }
 

@@ -55,6 +55,9 @@ class PolicyService {
   struct Robot {
     std::string episode_id;
     std::optional<model::InferenceState> state;
+    // A robot sends an observation again when a policy service joins while it waits
+    // (services/robot); the service that already answered that step does not again.
+    std::int64_t last_answered_step = -1;
   };
   void on_event(const topics::EpisodeEvent& e);
   void on_observation(const topics::Observation& o);

@@ -8,6 +8,7 @@
 #include <nlohmann/json.hpp>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdio>
 #include <fstream>
@@ -115,7 +116,7 @@ RobotService::RobotService(dds::Participant& participant, const sim::SceneLibrar
       config_(std::move(config)),
       events_(participant.make_writer<topics::EpisodeEvent>()),
       observations_(participant.make_writer<topics::Observation>()),
-      outputs_(participant.make_reader<topics::PolicyOutput>()),
+      outputs_(participant.make_robot_reader<topics::PolicyOutput>({config_.robot_id})),
       statuses_(participant.make_reader<topics::ServiceStatus>()) {
   if (config_.schedule.empty())
     throw std::runtime_error("robot " + config_.robot_id + ": empty schedule");
@@ -238,7 +239,25 @@ EpisodeSummary RobotService::run_episode(const EpisodePlan& plan, int index) {
     // Wait for the answer to this step; anything else (an old episode's late answer) is skipped.
     std::optional<topics::PolicyOutput> answer;
     const auto deadline = clock::now() + config_.answer_timeout;
+    // A policy service that (re)starts while the robot waits never sees this observation:
+    // its reader is volatile. It shows as a new match on all three of the robot's topics
+    // the policy uses (a restarted storage or uncertainty service matches at most two), and
+    // then the observation is sent again, once per such restart.
+    const auto policy_joins = [this] {
+      return std::array{outputs_.writers_ever_matched(), observations_.readers_ever_matched(),
+                        events_.readers_ever_matched()};
+    };
+    auto joins_at_send = policy_joins();
     while (!answer && !stopping_ && clock::now() < deadline) {
+      if (const auto joins = policy_joins(); joins[0] > joins_at_send[0] &&
+                                             joins[1] > joins_at_send[1] &&
+                                             joins[2] > joins_at_send[2]) {
+        spdlog::info("robot {}: a policy service joined while step {} waited; sending it again",
+                     config_.robot_id, o.step());
+        if (!observations_.write(o))
+          spdlog::warn("robot {}: DDS refused an observation", config_.robot_id);
+        joins_at_send = joins;
+      }
       if (!outputs_.raw()->wait_for_unread_message(eprosima::fastrtps::Duration_t(0, 100000000)))
         continue;
       for (auto& out : outputs_.take()) {
