@@ -516,6 +516,47 @@ TEST_F(TempDb, StorageServiceDropsMalformedSamplesCountsThemAndStoresTheHealthyR
   EXPECT_EQ(count("SELECT count(*) FROM robots WHERE robot_id = ''"), 0);
 }
 
+// Robot ids are the sender's to choose: samples of unknown episodes from invented robots are
+// held only up to a total over every robot, and past it dropped at once (and counted).
+TEST_F(TempDb, StorageHoldsSamplesOfUnknownEpisodesOnlyUpToATotalOverAllRobots) {
+  constexpr int kDomain = 115;
+  constexpr int kInventedRobots = 16;
+  storage_service::StorageConfig config;
+  config.db_path = path_;
+  config.status_period = 100ms;
+  config.hold_unknown = 60000ms;  // nothing expires during the test
+  config.max_held_total = 10;
+  config.writer.max_delay = 20ms;
+  auto service_participant = participant_on(kDomain, "storage-under-test");
+  storage_service::StorageService storage(service_participant, config);
+  Running loop(storage);
+
+  auto peer = participant_on(kDomain, "invented-robots");
+  auto events = peer.make_writer<topics::EpisodeEvent>();
+  auto observations = peer.make_writer<topics::Observation>();
+  auto status = peer.make_reader<topics::ServiceStatus>();
+  ASSERT_TRUE(matched(events) && matched(observations) && matched(status));
+  for (int r = 0; r < kInventedRobots; ++r) {
+    const std::string robot = "invented-" + std::to_string(r);
+    ASSERT_TRUE(observations.write(good_observation(robot, robot + "-ep", 0)));
+  }
+  const auto drops = drops_of(status, "storage", [](const auto& d) {
+    return d.count("unknown_episode") && d.at("unknown_episode") >= kInventedRobots - 10;
+  });
+  EXPECT_EQ(drops.count("unknown_episode") ? drops.at("unknown_episode") : 0,
+            std::uint64_t(kInventedRobots - 10));
+  // A held sample is still stored when its start comes (robot 0's was held: the first ten were).
+  ASSERT_TRUE(events.write(test::episode_event("invented-0", "invented-0-ep")));
+  // The writer commits within max_delay; give a loaded machine far longer.
+  for (int i = 0; i < 250 && count("SELECT count(*) FROM observations") < 1; ++i) {
+    std::this_thread::sleep_for(20ms);
+  }
+  loop.stop();
+  ASSERT_TRUE(storage.flush().ok());
+  EXPECT_EQ(count("SELECT count(*) FROM observations WHERE episode_id = 'invented-0-ep'"), 1);
+  EXPECT_EQ(count("SELECT count(*) FROM observations"), 1);
+}
+
 TEST(UncertaintyServiceValidation, MalformedMessagesOverDdsLeaveTheServiceAliveAndScoring) {
   constexpr int kDomain = 112;
   uncertainty::ServiceConfig config;

@@ -93,7 +93,17 @@ bool StorageService::known_or_held(const std::string& robot, const std::string& 
                  "episode '" + episode + "' is robot '" + it->second.robot_id + "'s");
     return false;
   }
-  auto& held = held_[robot];
+  auto found = held_.find(robot);
+  if (found == held_.end() || found->second.size() < config_.max_held) {
+    if (held_total_ >= config_.max_held_total) {
+      drops_.count(dds::DropReason::kUnknownEpisode, robot,
+                   "episode '" + episode + "' has no start event and " +
+                       std::to_string(held_total_) + " samples already wait for theirs");
+      return false;
+    }
+    ++held_total_;
+  }
+  auto& held = found != held_.end() ? found->second : held_[robot];
   if (held.size() >= config_.max_held) {
     drops_.count(dds::DropReason::kUnknownEpisode, robot,
                  "episode '" + held.front().episode_id + "' has no start event");
@@ -114,6 +124,7 @@ void StorageService::expire() {
       drops_.count(dds::DropReason::kUnknownEpisode, it->first,
                    "episode '" + held.front().episode_id + "' has no start event");
       held.pop_front();
+      --held_total_;
     }
     it = held.empty() ? held_.erase(it) : std::next(it);
   }
@@ -142,6 +153,7 @@ void StorageService::on_event(const topics::EpisodeEvent& e) {
         if (h->episode_id == e.episode_id()) {
           put(std::move(h->record));
           h = held.erase(h);
+          --held_total_;
         } else {
           ++h;
         }

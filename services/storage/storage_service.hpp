@@ -40,6 +40,9 @@ struct StorageConfig {
   // Per robot: a restarted recorder gets each robot's stream histories (512 chunks, 512
   // observations) and up to 4096 steps at once, possibly before the starts they belong to.
   std::size_t max_held = 8192;
+  // Over all robots: ids are the sender's to choose, so a peer inventing robots must not
+  // grow the held samples without bound. Beyond it a new sample is dropped, not held.
+  std::size_t max_held_total = 65536;
   std::chrono::milliseconds keep_ended{60000};  // late samples of an ended episode still count
 };
 
@@ -99,6 +102,7 @@ class StorageService {
     std::chrono::steady_clock::time_point since;
   };
   std::map<std::string, std::deque<Held>> held_;  // by robot
+  std::size_t held_total_ = 0;                    // over every robot's deque
   StorageCounters counters_;
   dds::DropCounts drops_{"storage"};
   std::uint64_t write_failures_ = 0;

@@ -163,7 +163,11 @@ std::optional<double> UncertaintyTracker::threshold_for(const std::string& metho
   const std::string key = method + " K=" + std::to_string(o.samples()) +
                           " sigma=" + fmt::format("{:g}", o.sigma()) +
                           " T_w=" + std::to_string(window) + " model=" + o.model_id();
-  if (warned_uncalibrated_.insert(key).second) {
+  // The key's parts come from the sender; a bounded set keeps a peer sending ever new
+  // sigmas or model ids from growing it (past it a new combination is not logged; its
+  // outputs still get no alert).
+  constexpr std::size_t kMaxWarned = 256;
+  if (warned_uncalibrated_.size() < kMaxWarned && warned_uncalibrated_.insert(key).second) {
     spdlog::warn(
         "uncertainty: calibration ({}) has no threshold for {} at alpha={}: no alerts "
         "for it (ServiceStatus reports state error while such outputs arrive)",
