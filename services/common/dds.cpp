@@ -106,9 +106,12 @@ Participant::Participant(const ParticipantOptions& options)
   }
   qos.name(options.name);
   if (!options.shared_memory) {
+    // UDP only, non-blocking as in the profile (services/qos/qualm.xml).
+    auto udp = std::make_shared<eprosima::fastdds::rtps::UDPv4TransportDescriptor>();
+    udp->non_blocking_send = true;
     qos.transport().use_builtin_transports = false;
-    qos.transport().user_transports.push_back(
-        std::make_shared<eprosima::fastdds::rtps::UDPv4TransportDescriptor>());
+    qos.transport().user_transports.clear();
+    qos.transport().user_transports.push_back(udp);
   }
   const std::string servers = resolve_discovery_server(options.discovery_server);
   if (!servers.empty()) use_discovery_servers(servers, qos);

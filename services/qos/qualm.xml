@@ -17,12 +17,34 @@
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
+    <!-- The builtin transports (shared memory on one host, UDPv4 between hosts), except
+         that UDP sends do not block: with a peer's link down, a blocking send waited about
+         3 s each time in the writing thread (a robot's control loop; measured by
+         tests/multihost), while a non-blocking one drops the datagram and the reliable
+         protocol resends it once the link is back. -->
+    <transport_descriptors>
+      <transport_descriptor>
+        <transport_id>qualm.shm</transport_id>
+        <type>SHM</type>
+      </transport_descriptor>
+      <transport_descriptor>
+        <transport_id>qualm.udpv4</transport_id>
+        <type>UDPv4</type>
+        <non_blocking_send>true</non_blocking_send>
+      </transport_descriptor>
+    </transport_descriptors>
+
     <participant profile_name="qualm.participant">
       <rtps>
         <name>qualm</name>
         <allocation>
           <max_user_data>256</max_user_data>
         </allocation>
+        <userTransports>
+          <transport_id>qualm.shm</transport_id>
+          <transport_id>qualm.udpv4</transport_id>
+        </userTransports>
+        <useBuiltinTransports>false</useBuiltinTransports>
       </rtps>
     </participant>
 
