@@ -2,7 +2,7 @@
 // malformed sample a foreign participant was seen to send; the uncertainty tracker, the
 // episode writer, the storage service and the dispatcher refuse or survive it, count it,
 // and keep a healthy robot's records. The DDS tests run a service on its own participant
-// and publish from a foreign one, each on its own domain id (110, 111, 112).
+// and publish from a foreign one, each on its own domain id (110-112, 114-116).
 #include "services/common/dispatcher.hpp"
 #include "services/common/validate.hpp"
 #include "services/policy/policy_service.hpp"
@@ -663,6 +663,60 @@ TEST(PolicyServiceValidation, AnObservationWithNaNIsRefusedAndTheNextOneAnswered
   const auto drops =
       drops_of(status, "policy", [](const auto& d) { return d.count("non_finite"); });
   EXPECT_EQ(drops.count("non_finite") ? drops.at("non_finite") : 0, 1u);
+  loop.stop();
+}
+
+// An observation that overtakes its episode's start (two writers, which DDS does not order)
+// is answered when the start comes, not dropped: its robot waits for that answer. Only a
+// held observation that a newer one replaces is counted unknown_episode.
+TEST(PolicyServiceValidation, AnObservationThatOvertakesItsStartIsAnsweredWhenTheStartComes) {
+  constexpr int kDomain = 116;
+  const auto weights = testing::tiny_model();
+  policy::PolicyConfig config;
+  config.model_id = "tiny";
+  config.defaults.query.K = 2;
+  config.status_period = 100ms;
+  auto service_participant = participant_on(kDomain, "policy-under-test");
+  policy::PolicyService service(service_participant, weights, config);
+  Running loop(service);
+
+  auto peer = participant_on(kDomain, "robot");
+  auto events = peer.make_writer<topics::EpisodeEvent>();
+  auto observations = peer.make_writer<topics::Observation>();
+  auto answers = peer.make_reader<topics::PolicyOutput>();
+  auto status = peer.make_reader<topics::ServiceStatus>();
+  ASSERT_TRUE(matched(events) && matched(observations) && matched(answers) && matched(status));
+  const int size = weights.config.image_size;
+  auto observation = [&](const std::string& episode, std::uint32_t step) {
+    auto o = good_observation("r", episode, step);
+    o.images().clear();
+    for (const char* camera : {"agentview", "wrist"}) {
+      topics::Image image;
+      image.camera(camera);
+      image.width(std::uint16_t(size));
+      image.height(std::uint16_t(size));
+      image.encoding("rgb8");
+      image.data().assign(std::size_t(size) * size * 3, 100);
+      o.images().push_back(image);
+    }
+    return o;
+  };
+  ASSERT_TRUE(observations.write(observation("stale", 0)));  // replaced: counted
+  ASSERT_TRUE(observations.write(observation("ep", 0)));     // before its start
+  std::this_thread::sleep_for(300ms);
+  ASSERT_TRUE(events.write(test::episode_event("r", "ep")));
+  std::vector<topics::PolicyOutput> got;
+  const auto end = std::chrono::steady_clock::now() + 10s;
+  while (got.empty() && std::chrono::steady_clock::now() < end) {
+    for (auto& a : answers.take()) got.push_back(std::move(a));
+    std::this_thread::sleep_for(5ms);
+  }
+  ASSERT_EQ(got.size(), 1u);
+  EXPECT_EQ(got[0].episode_id(), "ep");
+  EXPECT_EQ(got[0].step(), 0u);
+  const auto drops =
+      drops_of(status, "policy", [](const auto& d) { return d.count("unknown_episode"); });
+  EXPECT_EQ(drops.count("unknown_episode") ? drops.at("unknown_episode") : 0, 1u);
   loop.stop();
 }
 

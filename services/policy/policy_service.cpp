@@ -126,6 +126,15 @@ void PolicyService::on_event(const topics::EpisodeEvent& e) {
     } else {
       robot.state.emplace(weights_, config_for(e.robot_id()).query, e.seed());
     }
+    if (auto held = held_.find(e.robot_id()); held != held_.end()) {
+      topics::Observation o = std::move(held->second);
+      held_.erase(held);
+      if (o.episode_id() == e.episode_id()) {
+        answer(o);
+      } else {
+        drop(o.robot_id(), "unknown_episode", "no start event for " + o.episode_id());
+      }
+    }
   } else if (robot.episode_id == e.episode_id()) {
     robot.episode_id.clear();
   }
@@ -141,8 +150,22 @@ void PolicyService::on_observation(const topics::Observation& o) {
   }
   auto it = robots_.find(o.robot_id());
   if (it == robots_.end() || !it->second.state || it->second.episode_id != o.episode_id()) {
-    return drop(o.robot_id(), "unknown_episode", "no start event for " + o.episode_id());
+    // Its start may still be on the way (see held_).
+    if (auto held = held_.find(o.robot_id()); held != held_.end()) {
+      drop(o.robot_id(), "unknown_episode", "no start event for " + held->second.episode_id());
+      held->second = o;
+    } else if (held_.size() < kMaxHeld) {
+      held_.emplace(o.robot_id(), o);
+    } else {
+      drop(o.robot_id(), "unknown_episode", "no start event for " + o.episode_id());
+    }
+    return;
   }
+  answer(o);
+}
+
+void PolicyService::answer(const topics::Observation& o) {
+  auto it = robots_.find(o.robot_id());
   if (std::int64_t(o.step()) <= it->second.last_answered_step) return;  // sent again
   const int size = weights_.config.image_size;
   const topics::Image* cams[2] = {nullptr, nullptr};

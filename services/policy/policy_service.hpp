@@ -61,6 +61,8 @@ class PolicyService {
   };
   void on_event(const topics::EpisodeEvent& e);
   void on_observation(const topics::Observation& o);
+  // Runs the model on a validated observation of a started episode and publishes the answer.
+  void answer(const topics::Observation& o);
   void drop(const std::string& robot, const std::string& reason, const std::string& detail);
   const RobotPolicyConfig& config_for(const std::string& robot) const;
   void publish_status();
@@ -75,6 +77,13 @@ class PolicyService {
   dds::Dispatcher dispatcher_;
   std::map<std::string, Robot> robots_;
   std::map<std::string, std::uint64_t> drops_;
+  // Per robot, its latest observation of an episode whose start has not arrived: the two
+  // come from different writers, which DDS does not order, and a robot waits for the
+  // answer (an overloaded 32-robot fleet aborted a third of its episodes at step 0 when
+  // these were dropped). Answered when the start comes; counted unknown_episode when
+  // another replaces it. At most kMaxHeld robots.
+  std::map<std::string, topics::Observation> held_;
+  static constexpr std::size_t kMaxHeld = 1024;
   std::set<std::pair<std::string, std::string>> logged_;
   std::uint64_t received_ = 0;  // observations for the robots it serves
   std::uint64_t answered_ = 0;
