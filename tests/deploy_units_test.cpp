@@ -5,8 +5,9 @@
 // to copies of deploy/'s config, with QUALM_DOMAIN set in the copied qualm.env (the
 // units' EnvironmentFile) to this test's private domain. A qualm-robot from the same
 // install then runs episodes of a shifted suite the deployed policy almost always fails
-// (spatial-obj: 3 % success in models/flow-kp3.md), and a FailureAlert must arrive. The
-// services must then stop cleanly on SIGINT, the units' KillSignal.
+// (spatial-obj: 3 % success in models/flow-kp3.md), and a FailureAlert must arrive, though
+// the policy unit is killed with SIGKILL in the first episode and restarted as its
+// Restart= would. The services must then stop cleanly on SIGINT, the units' KillSignal.
 #include "services/common/dds.hpp"
 #include "tests/child_process.hpp"
 
@@ -15,6 +16,7 @@
 #include <filesystem>
 #include <fstream>
 #include <map>
+#include <memory>
 #include <set>
 #include <sstream>
 
@@ -59,6 +61,8 @@ struct Unit {
   std::vector<std::string> exec_start;
   std::vector<std::string> environment_files;  // without systemd's "-" (optional) prefix
   std::string kill_signal;
+  std::string restart;      // Restart=
+  std::string restart_sec;  // RestartSec= ("" : systemd's 100 ms)
 };
 
 Unit read_unit(const fs::path& file) {
@@ -92,6 +96,10 @@ Unit read_unit(const fs::path& file) {
       unit.environment_files.push_back(value[0] == '-' ? value.substr(1) : value);
     } else if (key == "KillSignal") {
       unit.kill_signal = value;
+    } else if (key == "Restart") {
+      unit.restart = value;
+    } else if (key == "RestartSec") {
+      unit.restart_sec = value;
     }
   }
   return unit;
@@ -188,32 +196,61 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
 
   ChildProcess uncertainty(uncertainty_args,
                            {uncertainty_env, "/", (dir.path / "uncertainty.log").string()});
-  ChildProcess policy(policy_args, {policy_env, "/", (dir.path / "policy.log").string()});
+  auto policy = std::make_unique<ChildProcess>(
+      policy_args, ChildProcess::Options{policy_env, "/", (dir.path / "policy.log").string()});
   ChildProcess robot(
       {(staging.usr / "bin" / "qualm-robot").string(), "--robot-id", kRobot, "--suites", kSuite,
        "--episodes", kEpisodes, "--first-seed", kFirstSeed, "--log-level", "warn"},
       {policy_env, "/", (dir.path / "robot.log").string()});
   const auto logs = [&] {
-    return "\n--- uncertainty:\n" + uncertainty.output() + "\n--- policy:\n" + policy.output() +
+    return "\n--- uncertainty:\n" + uncertainty.output() + "\n--- policy:\n" + policy->output() +
            "\n--- robot:\n" + robot.output();
   };
+
+  // The policy unit dies (kill -9) in the first episode and comes back as Restart=
+  // on-failure brings it back (systemd is not PID 1 where the tests run, so the test
+  // restarts the unit's command line itself after the unit's RestartSec): the robot's
+  // episode in flight must still end with a verdict.
+  std::set<std::string> failed, episodes, aborted;
+  const auto note_events = [&] {
+    for (const auto& e : events.take()) {
+      if (e.phase() != topics::EPISODE_END) continue;
+      episodes.insert(e.episode_id());
+      if (e.outcome() == topics::OUTCOME_FAILURE) failed.insert(e.episode_id());
+      if (e.outcome() == topics::OUTCOME_ABORTED)
+        aborted.insert(e.episode_id() + ": " + e.reason());
+    }
+  };
+  auto scores = observer.make_reader<topics::Uncertainty>();
+  int scored = 0;
+  const auto kill_deadline = std::chrono::steady_clock::now() + 40s;
+  while (scored < 5 && std::chrono::steady_clock::now() < kill_deadline) {
+    scored += int(scores.take().size());
+    std::this_thread::sleep_for(20ms);
+  }
+  ASSERT_GE(scored, 5) << "no scores within 40 s" << logs();
+  EXPECT_EQ(policy->stop(SIGKILL, 5s), -SIGKILL);
+  std::this_thread::sleep_for(std::chrono::milliseconds(100));  // systemd's RestartSec
+  policy = std::make_unique<ChildProcess>(
+      policy_args,
+      ChildProcess::Options{policy_env, "/", (dir.path / "policy-restarted.log").string()});
+
   const auto robot_code = robot.wait(75s);
   ASSERT_TRUE(robot_code.has_value()) << "the robot did not finish in 75 s" << logs();
   ASSERT_EQ(*robot_code, 0) << logs();
   ASSERT_TRUE(uncertainty.running()) << "the uncertainty unit exited" << logs();
 
-  std::set<std::string> failed, episodes;
   std::vector<topics::FailureAlert> received;
   const auto deadline = std::chrono::steady_clock::now() + 5s;
-  while (std::chrono::steady_clock::now() < deadline && (received.empty() || failed.empty())) {
+  while (std::chrono::steady_clock::now() < deadline &&
+         (received.empty() || episodes.size() < std::size_t(std::atoi(kEpisodes)))) {
     for (auto& a : alerts.take()) received.push_back(a);
-    for (const auto& e : events.take()) {
-      if (e.phase() != topics::EPISODE_END) continue;
-      episodes.insert(e.episode_id());
-      if (e.outcome() == topics::OUTCOME_FAILURE) failed.insert(e.episode_id());
-    }
+    note_events();
     std::this_thread::sleep_for(20ms);
   }
+  EXPECT_EQ(episodes.size(), std::size_t(std::atoi(kEpisodes))) << logs();
+  EXPECT_TRUE(aborted.empty()) << "aborted after the policy's restart: " << *aborted.begin()
+                               << logs();
   EXPECT_FALSE(failed.empty()) << "no episode of " << kSuite << " failed" << logs();
   ASSERT_FALSE(received.empty()) << "no FailureAlert from the units" << logs();
   bool perturbation = false;
@@ -230,8 +267,29 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
   // The deployed detector, not only the sampling baseline the calibration also covers.
   EXPECT_TRUE(perturbation) << "no perturbation alert";
 
-  EXPECT_EQ(policy.stop(SIGINT, 15s), 0) << logs();
+  EXPECT_EQ(policy->stop(SIGINT, 15s), 0) << logs();
   EXPECT_EQ(uncertainty.stop(SIGINT, 15s), 0) << logs();
+}
+
+// Every long-running unit is restarted by systemd when it dies of anything but a clean stop
+// (Restart=on-failure covers kill -9 and a crash), soon (RestartSec at most 5 s, the
+// robots' default answer deadline), and is stopped with SIGINT, which every service
+// handles by flushing and leaving its DDS participant cleanly.
+TEST(DeployUnits, EveryServiceUnitRestartsOnFailureAndStopsOnSigint) {
+  const fs::path deploy = fs::path(QUALM_SOURCE_TREE) / "deploy";
+  int units = 0;
+  for (const auto& entry : fs::directory_iterator(deploy)) {
+    if (entry.path().extension() != ".service") continue;
+    ++units;
+    const Unit unit = read_unit(entry.path());
+    const std::string name = entry.path().filename().string();
+    EXPECT_TRUE(unit.restart == "on-failure" || unit.restart == "always") << name;
+    EXPECT_EQ(unit.kill_signal, "SIGINT") << name;
+    if (!unit.restart_sec.empty()) {
+      EXPECT_LE(std::stod(unit.restart_sec), 5.0) << name << ": RestartSec=" << unit.restart_sec;
+    }
+  }
+  EXPECT_GE(units, 5) << "the units of " << deploy;
 }
 
 }  // namespace
