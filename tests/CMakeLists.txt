@@ -41,7 +41,8 @@ if(TARGET qualm::robot_service AND TARGET qualm::policy_service)
              DEPS qualm::robot_service qualm::policy_service qualm::uncertainty_service)
 endif()
 if(TARGET qualm AND TARGET qualm-robot AND TARGET qualm-storage)
-  # `qualm demo` with its real children, its storage killed mid-run; domain 92.
+  # `qualm demo` with its real children: storage, then policy and uncertainty killed mid-run,
+  # and shared services; domains 92, 94, 95.
   qualm_test(demo_test SOURCES demo_test.cpp DEPS qualm::storage)
   target_include_directories(demo_test PRIVATE ${PROJECT_SOURCE_DIR})
   target_compile_definitions(demo_test PRIVATE QUALM_BINARY="$<TARGET_FILE:qualm>")

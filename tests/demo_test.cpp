@@ -3,7 +3,8 @@
 // its --duration and exits 0, and the database holds the robot's episodes from before and
 // after the kill. Its policy and uncertainty children killed mid-episode are restarted too,
 // and the episode in flight still completes: the robot sends its observation again to the
-// restarted policy. The real programs (qualm, qualm-storage, qualm-policy with the shipped
+// restarted policy. With --services shared, one uncertainty service and a policy per core
+// serve three robots. The real programs (qualm, qualm-storage, qualm-policy with the shipped
 // model, qualm-uncertainty, qualm-robot) on this test's own domain and database.
 #include "storage/query.hpp"
 #include "tests/child_process.hpp"
@@ -29,6 +30,7 @@ using Clock = std::chrono::steady_clock;
 
 constexpr int kDomain = 92;
 constexpr int kServicesKilledDomain = 94;
+constexpr int kSharedDomain = 95;
 
 // The child of `parent` whose command is `program` (from /proc), or -1.
 pid_t child_running(pid_t parent, const std::string& program) {
@@ -207,6 +209,50 @@ TEST(Demo, PolicyAndUncertaintyKilledMidEpisodeAreRestartedAndNoEpisodeIsAborted
   EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE started_ns > " +
                           std::to_string(killed_ns) + " AND outcome IN ('success', 'failure')"),
             1)
+      << out;
+  if (!HasFailure()) fs::remove_all(dir);
+}
+
+// --services shared: one uncertainty service and a policy per core serve every robot.
+TEST(Demo, SharedServicesServeEveryRobot) {
+  const fs::path dir =
+      fs::temp_directory_path() / ("qualm-demo-shared-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string db = (dir / "demo.db").string();
+  test::ChildProcess::Options opts;
+  opts.env = test::environment_without({"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB"});
+  opts.log = (dir / "demo.log").string();
+  const char* src = std::getenv("QUALM_SOURCE_DIR");
+  opts.cwd = src ? src : ".";
+  constexpr int kRobots = 3, kDuration = 24;
+  test::ChildProcess demo(
+      {QUALM_BINARY, "demo", "--robots", std::to_string(kRobots), "--services", "shared",
+       "--duration", std::to_string(kDuration), "--no-dashboard", "--domain",
+       std::to_string(kSharedDomain), "--db", db, "--answer-timeout-ms", "15000"},
+      opts);
+  const auto code = demo.wait(std::chrono::seconds(kDuration + 40));
+  const std::string out = demo.output();
+  ASSERT_TRUE(code.has_value()) << "the demo did not end\n" << out;
+  EXPECT_EQ(*code, 0) << out;
+  EXPECT_NE(out.find("shared services"), std::string::npos) << out;
+  EXPECT_NE(out.find("robots: 3 of 3 ran to the end"), std::string::npos) << out;
+  for (int r = 1; r <= kRobots; ++r) {
+    EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE robot_id = 'robot-" +
+                            std::to_string(r) + "' AND outcome IN ('success', 'failure')"),
+              1)
+        << "robot-" << r << "\n"
+        << out;
+  }
+  EXPECT_EQ(count(db,
+                  "SELECT count(*) FROM episodes WHERE outcome = 'aborted' AND "
+                  "reason != 'robot stopped'"),
+            0)
+      << out;
+  EXPECT_EQ(count(db,
+                  "SELECT count(*) FROM episodes WHERE outcome IN ('success', 'failure') "
+                  "AND (queries != (length + 3) / 4 OR missing_queries != 0)"),
+            0)
       << out;
   if (!HasFailure()) fs::remove_all(dir);
 }

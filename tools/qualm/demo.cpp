@@ -18,6 +18,7 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -52,7 +53,18 @@ struct DemoOptions {
   double sigma = 0.25;
   int answer_timeout_ms = 5000;  // each robot's policy answer deadline
   double wait_services_s = 120;  // each robot's start-up wait for its services
+  // "per-robot": a policy and an uncertainty service per robot, as on robot computers;
+  // "shared": a policy per core and one uncertainty service for the fleet; "auto":
+  // per-robot up to kPerRobotUpTo robots.
+  std::string services = "auto";
 };
+
+// Above this many robots on one machine, `auto` shares the services: measured with
+// bench_fleet on 2 cores, per-robot services (3 processes a robot) gave 58.6 queries/s at
+// 8 robots, 52.2 at 16 and 15.1 at 32 with 25 of 40 episodes aborted; shared ones (a
+// policy per core) gave 75.7, 78.5 and 81.4, none aborted (docs/architecture.md,
+// "Fleet throughput").
+constexpr int kPerRobotUpTo = 8;
 
 volatile sig_atomic_t g_stop = 0;
 void on_signal(int) { g_stop = 1; }
@@ -240,22 +252,48 @@ void run_demo(const DemoOptions& o) {
                   "dashboard.log", true);
     }
   }
-  for (int r = 1; r <= o.robots; ++r) {
-    const std::string id = "robot-" + std::to_string(r);
-    std::vector<std::string> unc = {service("uncertainty"), "--domain",         d, "--robots", id,
-                                    "--service-id",         "uncertainty/" + id};
+  const bool shared = o.services == "shared" || (o.services == "auto" && o.robots > kPerRobotUpTo);
+  // Per robot: a pair of services for each. Shared: one uncertainty service for the fleet
+  // and one single-threaded policy per core, the robots dealt out in turn (one policy
+  // process answers one query at a time, so one per core keeps every core busy).
+  std::vector<std::string> unc_groups, policy_groups;
+  const auto robot_id = [](int r) { return "robot-" + std::to_string(r); };
+  if (shared) {
+    const int pools =
+        std::max(1, std::min<int>(o.robots, int(std::thread::hardware_concurrency())));
+    policy_groups.resize(std::size_t(pools));
+    std::string all;
+    for (int r = 1; r <= o.robots; ++r) {
+      auto& group = policy_groups[std::size_t((r - 1) % pools)];
+      group += (group.empty() ? "" : ",") + robot_id(r);
+      all += (r > 1 ? "," : "") + robot_id(r);
+    }
+    unc_groups.push_back(all);
+  } else {
+    for (int r = 1; r <= o.robots; ++r) unc_groups.push_back(robot_id(r));
+    policy_groups = unc_groups;
+  }
+  for (std::size_t g = 0; g < unc_groups.size(); ++g) {
+    const std::string& id = unc_groups[g];
+    const std::string name = shared ? "uncertainty" : "uncertainty/" + id;
+    std::vector<std::string> unc = {service("uncertainty"), "--domain", d, "--robots", id,
+                                    "--service-id",         name};
     // The served model's id (qualm-policy's default: the weights file's stem), so a
     // calibration made for another model is refused at start-up instead of never alerting.
     if (!calibration.empty()) {
       unc.insert(unc.end(),
                  {"--calibration", calibration, "--model-id", fs::path(o.model).stem().string()});
     }
-    start_child(workers, "uncertainty/" + id, unc, "uncertainty-" + id + ".log", true);
+    start_child(workers, name, unc, (shared ? "uncertainty" : "uncertainty-" + id) + ".log", true);
+  }
+  for (std::size_t g = 0; g < policy_groups.size(); ++g) {
+    const std::string& id = policy_groups[g];
+    const std::string name = shared ? "policy/pool-" + std::to_string(g + 1) : "policy/" + id;
     start_child(
-        workers, "policy/" + id,
-        {service("policy"), "--domain", d, "--model", o.model, "--robots", id, "--service-id",
-         "policy/" + id, "--K", std::to_string(o.K), "--sigma", std::to_string(o.sigma)},
-        "policy-" + id + ".log", true);
+        workers, name,
+        {service("policy"), "--domain", d, "--model", o.model, "--robots", id, "--service-id", name,
+         "--K", std::to_string(o.K), "--sigma", std::to_string(o.sigma)},
+        (shared ? "policy-pool-" + std::to_string(g + 1) : "policy-" + id) + ".log", true);
   }
   // No sleep for the services: each robot waits for its own policy's and uncertainty
   // service's ServiceStatus before its first episode.
@@ -283,9 +321,12 @@ void run_demo(const DemoOptions& o) {
     start_child(robots, id, args, id + ".log", false);
   }
   std::fprintf(stderr,
-               "qualm demo: %d robots on domain %d, model %s, %s\n  database %s, logs in %s/%s\n"
-               "  Ctrl-C stops everything cleanly.\n",
-               o.robots, domain, o.model.c_str(),
+               "qualm demo: %d robots on domain %d (%s), model %s, %s\n  database %s, logs in "
+               "%s/%s\n  Ctrl-C stops everything cleanly.\n",
+               o.robots, domain,
+               shared ? "shared services: a policy per core, one uncertainty service"
+                      : "a policy and an uncertainty service per robot",
+               o.model.c_str(),
                calibration.empty() ? "no calibration (scores only, no alerts)"
                                    : ("thresholds " + calibration).c_str(),
                o.db.c_str(), logs.c_str(),
@@ -418,6 +459,13 @@ void add_demo(CLI::App& verb) {
                   "before its first episode")
       ->capture_default_str()
       ->check(CLI::NonNegativeNumber);
+  verb.add_option("--services", o->services,
+                  "per-robot (a policy and an uncertainty service per robot), shared (a policy "
+                  "per core and one uncertainty service for the fleet), or auto: per-robot up "
+                  "to " +
+                      std::to_string(kPerRobotUpTo) + " robots, shared beyond")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"auto", "per-robot", "shared"}));
   verb.callback([o] { run_demo(*o); });
 }
 
