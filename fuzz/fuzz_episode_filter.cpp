@@ -63,12 +63,8 @@ extern "C" int LLVMFuzzerTestOneInput(const std::uint8_t* data, std::size_t size
   auto& db = reader();
   const auto rows = db.episodes(filter);
   const auto total = db.count_episodes(filter);
-  // The query refuses only an unknown --score-method (the CLI does not check it; `qualm`
-  // prints the query's message and exits with status 2); any other flags make a query.
-  const bool known_method =
-      filter.score_method == "perturbation" || filter.score_method == "sampling";
-  if (rows.ok() != total.ok() || (known_method && !rows.ok())) __builtin_trap();
-  if (!rows.ok()) return 0;
+  // Flags the CLI accepts make a query the database runs.
+  if (!rows.ok() || !total.ok()) __builtin_trap();
   if (std::int64_t(rows.value().size()) > total.value()) __builtin_trap();
   for (const auto& row : rows.value())
     (void)qualm::storage::to_json(row).dump(-1, ' ', false,

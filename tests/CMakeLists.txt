@@ -111,5 +111,6 @@ endif()
 # What the fuzz targets found (fuzz/, docs/fuzzing.md), each a test of its fix.
 if(TARGET qualm::dashboard AND TARGET qualm::model AND TARGET qualm::sim)
   qualm_test(fuzz_regression_test SOURCES fuzz_regression_test.cpp
-             DEPS qualm::dashboard qualm::model qualm::sim qualm::calibration qualm::dds)
+             DEPS qualm::dashboard qualm::model qualm::sim qualm::calibration qualm::dds
+                  CLI11::CLI11)
 endif()

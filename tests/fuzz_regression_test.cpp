@@ -8,6 +8,7 @@
 #include "services/uncertainty/calibration.hpp"
 #include "sim/scene.hpp"
 #include "tests/topic_samples.hpp"
+#include "tools/qualm/episode_filter.hpp"
 
 #include <gtest/gtest.h>
 
@@ -147,6 +148,30 @@ TEST(FuzzRegression, DashboardTakesAnEpisodeEndWithoutOutcome) {
   const auto robot = fleet.snapshot().at("robot-1");
   EXPECT_FALSE(robot.at("running").get<bool>());
   EXPECT_TRUE(robot.at("outcome").is_null());
+}
+
+// fuzz_episode_filter: `qualm query episodes` took any --outcome and --score-method (the
+// query then refused them) and any 64-bit --since-ns / --until-ns, which the database's
+// int64 turned negative: --until-ns 18446744073709551615 matched no episode at all.
+TEST(FuzzRegression, EpisodeFilterFlagsRefuseWhatTheQueryCannotRun) {
+  auto parse = [](std::vector<std::string> args) {
+    CLI::App app("qualm query episodes");
+    qualm::tools::EpisodeFilterFlags flags;
+    qualm::tools::add_episode_filter_flags(app, flags);
+    args.insert(args.begin(), "episodes");
+    std::vector<const char*> argv;
+    for (const auto& a : args) argv.push_back(a.c_str());
+    app.parse(int(argv.size()), argv.data());
+    return flags.resolved();
+  };
+  EXPECT_THROW(parse({"--until-ns", "18446744073709551615"}), CLI::ValidationError);
+  EXPECT_THROW(parse({"--since-ns", "9223372036854775808"}), CLI::ValidationError);
+  EXPECT_THROW(parse({"--outcome", "ftil-ns"}), CLI::ValidationError);
+  EXPECT_THROW(parse({"--score-method", "bogus"}), CLI::ValidationError);
+  const auto f = parse(
+      {"--until-ns", "9223372036854775807", "--outcome", "failure", "--score-method", "sampling"});
+  EXPECT_EQ(f.until_ns, std::uint64_t(INT64_MAX));
+  EXPECT_EQ(f.outcome, "failure");
 }
 
 }  // namespace
