@@ -236,6 +236,11 @@ EpisodeSummary RobotService::run_episode(const EpisodePlan& plan, int index) {
     if (!observations_.write(o))
       spdlog::warn("robot {}: DDS refused an observation", config_.robot_id);
 
+    // ServiceStatus matters only before the first episode, but its reader keeps what
+    // arrives (transient-local, 256 per service): left untaken it grew this process by
+    // about 0.9 MB a minute in an 8-robot soak. Drained here, unread.
+    statuses_.take();
+
     // Wait for the answer to this step; anything else (an old episode's late answer) is skipped.
     std::optional<topics::PolicyOutput> answer;
     const auto deadline = clock::now() + config_.answer_timeout;

@@ -62,7 +62,7 @@ struct DemoOptions {
 // Above this many robots on one machine, `auto` shares the services: measured with
 // bench_fleet on 2 cores, per-robot services (3 processes a robot) gave 58.6 queries/s at
 // 8 robots, 52.2 at 16 and 15.1 at 32 with 25 of 40 episodes aborted; shared ones (a
-// policy per core) gave 75.7, 78.5 and 81.4, none aborted (docs/architecture.md,
+// policy per core) gave 126.6, 122.8 and 104.7, none aborted (docs/architecture.md,
 // "Fleet throughput").
 constexpr int kPerRobotUpTo = 8;
 
