@@ -11,9 +11,14 @@
 
 #include <gtest/gtest.h>
 
+#include <fastdds/dds/domain/DomainParticipantFactory.hpp>
+#include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
+
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstring>
+#include <functional>
 #include <map>
 #include <random>
 #include <thread>
@@ -251,7 +256,7 @@ TEST(UncertaintyServiceDds, MalformedMessagesAreCountedAndDoNotDisturbTheOtherRo
 // participant here, as across processes): the reader gets every sample of its robots and
 // none of the others', whatever characters the ids hold.
 TEST(RobotFilter, AReaderOfSomeRobotsGetsEverySampleOfThoseAndNoneOfTheOthers) {
-  constexpr int kDomain = 77;
+  constexpr int kDomain = 84;  // 77 and 78 are the install tests'
   constexpr int kPerRobot = 5;
   auto writer_side = make_participant(kDomain, "robots");
   auto reader_side = make_participant(kDomain, "service");
@@ -303,6 +308,81 @@ TEST(RobotFilter, ReadsTheRobotIdOfASerializedSampleAndRefusesWhatDoesNotParse) 
   std::vector<unsigned char> unterminated = {0x00, 0x01, 0, 0, 2, 0, 0, 0, 'a', 'b'};
   EXPECT_FALSE(dds::serialized_robot_id(unterminated.data(), unterminated.size()));
   EXPECT_FALSE(dds::serialized_robot_id(nullptr, 0));
+}
+
+// A hostile peer's sample whose payload is not CDR at all (a bad encapsulation header, which
+// Fast CDR throws on while deserializing) must not wedge the reader: it is skipped and
+// the next valid sample still arrives.
+class UndecodableEpisodeEvent : public eprosima::fastdds::dds::TopicDataType {
+ public:
+  UndecodableEpisodeEvent() {
+    setName("qualm::topics::EpisodeEvent");
+    m_typeSize = 64;
+    m_isGetKeyDefined = true;
+  }
+  bool serialize(void*, eprosima::fastrtps::rtps::SerializedPayload_t* payload) override {
+    const unsigned char garbage[16] = {0x7f, 0x7f, 0, 0, 3, 0, 0, 0, 'r', '-', '1', 0, 9, 9, 9, 9};
+    std::memcpy(payload->data, garbage, sizeof garbage);
+    payload->length = sizeof garbage;
+    return true;
+  }
+  bool deserialize(eprosima::fastrtps::rtps::SerializedPayload_t*, void*) override { return false; }
+  std::function<uint32_t()> getSerializedSizeProvider(void*) override {
+    return [] { return 16u; };
+  }
+  void* createData() override { return new char[1]; }
+  void deleteData(void* data) override { delete[] static_cast<char*>(data); }
+  bool getKey(void*, eprosima::fastrtps::rtps::InstanceHandle_t* handle, bool) override {
+    for (int i = 0; i < 16; ++i) handle->value[i] = 0x42;
+    return true;
+  }
+};
+
+TEST(HostilePeer, ASampleThatIsNotCdrIsSkippedAndTheReaderGoesOn) {
+  constexpr int kDomain = 85;
+  namespace fdds = eprosima::fastdds::dds;
+  auto reader_side = make_participant(kDomain, "service");
+  auto events = reader_side.make_reader<topics::EpisodeEvent>();
+  auto honest_side = make_participant(kDomain, "robot");
+  auto honest = honest_side.make_writer<topics::EpisodeEvent>();
+
+  auto* factory = fdds::DomainParticipantFactory::get_instance();
+  auto* hostile = factory->create_participant(kDomain, fdds::PARTICIPANT_QOS_DEFAULT);
+  ASSERT_NE(hostile, nullptr);
+  fdds::TypeSupport type(new UndecodableEpisodeEvent());
+  ASSERT_EQ(type.register_type(hostile), eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK);
+  auto* topic = hostile->create_topic(dds::TopicTraits<topics::EpisodeEvent>::name,
+                                      "qualm::topics::EpisodeEvent", fdds::TOPIC_QOS_DEFAULT);
+  auto* publisher = hostile->create_publisher(fdds::PUBLISHER_QOS_DEFAULT);
+  fdds::DataWriterQos wqos = fdds::DATAWRITER_QOS_DEFAULT;
+  wqos.reliability().kind = fdds::RELIABLE_RELIABILITY_QOS;
+  wqos.durability().kind = fdds::TRANSIENT_LOCAL_DURABILITY_QOS;
+  auto* garbage = publisher->create_datawriter(topic, wqos);
+  ASSERT_NE(garbage, nullptr);
+  fdds::PublicationMatchedStatus matched;
+  for (int i = 0; i < 500; ++i) {
+    garbage->get_publication_matched_status(matched);
+    if (matched.current_count > 0) break;
+    std::this_thread::sleep_for(10ms);
+  }
+  ASSERT_GT(matched.current_count, 0);
+  ASSERT_TRUE(wait_matched(honest));
+
+  char nothing = 0;
+  ASSERT_TRUE(garbage->write(&nothing));
+  std::this_thread::sleep_for(200ms);
+  ASSERT_TRUE(honest.write(test::episode_event("robot-1", "after-garbage")));
+  std::vector<std::string> got;
+  const auto deadline = std::chrono::steady_clock::now() + 10s;
+  while (got.empty() && std::chrono::steady_clock::now() < deadline) {
+    for (const auto& e : events.take()) got.push_back(e.episode_id());
+    std::this_thread::sleep_for(10ms);
+  }
+  // Without dds::Participant's non-throwing type the reader got nothing more: the bad
+  // sample threw at every take, ahead of the good one.
+  EXPECT_EQ(got, std::vector<std::string>{"after-garbage"});
+  hostile->delete_contained_entities();
+  factory->delete_participant(hostile);
 }
 
 TEST(DispatcherTest, StopEndsRunFromAnotherThreadAndPeriodicTasksRun) {

@@ -20,6 +20,7 @@
 #include <fastdds/dds/topic/Topic.hpp>
 
 #include <chrono>
+#include <cstdint>
 #include <optional>
 #include <set>
 #include <string>
@@ -168,9 +169,23 @@ class Participant {
   eprosima::fastdds::dds::DomainParticipant* raw() const { return participant_; }
 
  private:
+  // The generated type, except that a payload Fast CDR throws on (a peer's bytes that are
+  // not CDR, e.g. a bad encapsulation header) fails to deserialize instead of throwing
+  // out of Fast DDS, where it would end the receiving thread or wedge the reader.
+  template <typename Generated>
+  class NonThrowingType : public Generated {
+   public:
+    bool deserialize(eprosima::fastrtps::rtps::SerializedPayload_t* payload, void* data) override {
+      try {
+        return Generated::deserialize(payload, data);
+      } catch (const std::exception&) {
+        return false;
+      }
+    }
+  };
   template <typename T>
   eprosima::fastdds::dds::Topic* topic_for(const std::string& name) {
-    return find_or_create_topic(name, new typename TopicTraits<T>::PubSubType());
+    return find_or_create_topic(name, new NonThrowingType<typename TopicTraits<T>::PubSubType>());
   }
   // Takes ownership of `type` (registered once per type name, else deleted).
   eprosima::fastdds::dds::Topic* find_or_create_topic(const std::string& name,
