@@ -44,8 +44,7 @@ PolicyService::PolicyService(dds::Participant& participant, const model::Weights
       build_isa_(model::build_isa()),
       cpu_model_(model::cpu_model()),
       // Only the served robots' samples reach this process (a content filter the robots'
-      // writers apply): at 32 robots, reading every robot's images cost each service more
-      // than its own queries.
+      // writers apply), so its cost does not grow with the rest of the fleet's images.
       events_(participant.make_robot_reader<topics::EpisodeEvent>(config_.robots)),
       observations_(participant.make_robot_reader<topics::Observation>(config_.robots)),
       outputs_(participant.make_writer<topics::PolicyOutput>()),

@@ -78,10 +78,9 @@ class PolicyService {
   std::map<std::string, Robot> robots_;
   std::map<std::string, std::uint64_t> drops_;
   // Per robot, its latest observation of an episode whose start has not arrived: the two
-  // come from different writers, which DDS does not order, and a robot waits for the
-  // answer (an overloaded 32-robot fleet aborted a third of its episodes at step 0 when
-  // these were dropped). Answered when the start comes; counted unknown_episode when
-  // another replaces it. At most kMaxHeld robots.
+  // come from different writers, which DDS does not order, and the robot waits for this
+  // answer until its deadline. Answered when the start comes; counted unknown_episode
+  // when another replaces it. At most kMaxHeld robots.
   std::map<std::string, topics::Observation> held_;
   static constexpr std::size_t kMaxHeld = 1024;
   std::set<std::pair<std::string, std::string>> logged_;
