@@ -246,22 +246,30 @@ EpisodeSummary RobotService::run_episode(const EpisodePlan& plan, int index) {
     const auto deadline = clock::now() + config_.answer_timeout;
     // A policy service that (re)starts while the robot waits never sees this observation:
     // its reader is volatile. It shows as a new match on all three of the robot's topics
-    // the policy uses (a restarted storage or uncertainty service matches at most two), and
-    // then the observation is sent again, once per such restart.
+    // the policy uses (a restarted storage or uncertainty service matches at most two).
+    // From then on the observation is sent again every second until answered: the first
+    // repeat can precede the new reader's own match of this writer, which a volatile
+    // reader does not recover. A policy that has answered the step skips the repeats.
     const auto policy_joins = [this] {
       return std::array{outputs_.writers_ever_matched(), observations_.readers_ever_matched(),
                         events_.readers_ever_matched()};
     };
-    auto joins_at_send = policy_joins();
+    const auto joins_at_send = policy_joins();
+    std::optional<clock::time_point> last_repeat;
     while (!answer && !stopping_ && clock::now() < deadline) {
-      if (const auto joins = policy_joins(); joins[0] > joins_at_send[0] &&
-                                             joins[1] > joins_at_send[1] &&
-                                             joins[2] > joins_at_send[2]) {
-        spdlog::info("robot {}: a policy service joined while step {} waited; sending it again",
-                     config_.robot_id, o.step());
+      if (!last_repeat) {
+        if (const auto joins = policy_joins(); joins[0] > joins_at_send[0] &&
+                                               joins[1] > joins_at_send[1] &&
+                                               joins[2] > joins_at_send[2]) {
+          spdlog::info("robot {}: a policy service joined while step {} waited; sending it again",
+                       config_.robot_id, o.step());
+          last_repeat = clock::time_point{};
+        }
+      }
+      if (last_repeat && clock::now() - *last_repeat >= std::chrono::seconds(1)) {
         if (!observations_.write(o))
           spdlog::warn("robot {}: DDS refused an observation", config_.robot_id);
-        joins_at_send = joins;
+        last_repeat = clock::now();
       }
       if (!outputs_.raw()->wait_for_unread_message(eprosima::fastrtps::Duration_t(0, 100000000)))
         continue;
