@@ -612,6 +612,24 @@ TEST(UncertaintyServiceValidation, MalformedMessagesOverDdsLeaveTheServiceAliveA
   loop.stop();
 }
 
+// An observation the policy can run: good_observation's, with both cameras at the
+// model's image size.
+topics::Observation model_observation(const std::string& robot, const std::string& episode,
+                                      std::uint32_t step, int size) {
+  auto o = good_observation(robot, episode, step);
+  o.images().clear();
+  for (const char* camera : {"agentview", "wrist"}) {
+    topics::Image image;
+    image.camera(camera);
+    image.width(std::uint16_t(size));
+    image.height(std::uint16_t(size));
+    image.encoding("rgb8");
+    image.data().assign(std::size_t(size) * size * 3, 100);
+    o.images().push_back(image);
+  }
+  return o;
+}
+
 // The policy refuses what every other reader refuses: an observation with NaN proprio
 // is dropped as non_finite (no query runs on it), and the next good one is answered.
 TEST(PolicyServiceValidation, AnObservationWithNaNIsRefusedAndTheNextOneAnswered) {
@@ -632,20 +650,8 @@ TEST(PolicyServiceValidation, AnObservationWithNaNIsRefusedAndTheNextOneAnswered
   auto status = peer.make_reader<topics::ServiceStatus>();
   ASSERT_TRUE(matched(events) && matched(observations) && matched(answers) && matched(status));
   ASSERT_TRUE(events.write(test::episode_event("r", "ep")));
-  const int size = weights.config.image_size;
   auto observation = [&](std::uint32_t step) {
-    auto o = good_observation("r", "ep", step);
-    o.images().clear();
-    for (const char* camera : {"agentview", "wrist"}) {
-      topics::Image image;
-      image.camera(camera);
-      image.width(std::uint16_t(size));
-      image.height(std::uint16_t(size));
-      image.encoding("rgb8");
-      image.data().assign(std::size_t(size) * size * 3, 100);
-      o.images().push_back(image);
-    }
-    return o;
+    return model_observation("r", "ep", step, weights.config.image_size);
   };
   auto poisoned = observation(0);
   poisoned.proprio()[3] = std::nanf("");
@@ -686,20 +692,8 @@ TEST(PolicyServiceValidation, AnObservationThatOvertakesItsStartIsAnsweredWhenTh
   auto answers = peer.make_reader<topics::PolicyOutput>();
   auto status = peer.make_reader<topics::ServiceStatus>();
   ASSERT_TRUE(matched(events) && matched(observations) && matched(answers) && matched(status));
-  const int size = weights.config.image_size;
   auto observation = [&](const std::string& episode, std::uint32_t step) {
-    auto o = good_observation("r", episode, step);
-    o.images().clear();
-    for (const char* camera : {"agentview", "wrist"}) {
-      topics::Image image;
-      image.camera(camera);
-      image.width(std::uint16_t(size));
-      image.height(std::uint16_t(size));
-      image.encoding("rgb8");
-      image.data().assign(std::size_t(size) * size * 3, 100);
-      o.images().push_back(image);
-    }
-    return o;
+    return model_observation("r", episode, step, weights.config.image_size);
   };
   ASSERT_TRUE(observations.write(observation("stale", 0)));  // replaced: counted
   ASSERT_TRUE(observations.write(observation("ep", 0)));     // before its start

@@ -79,13 +79,14 @@ class Writer {
   }
 
   /// Number of readers currently matched (discovery has completed with them).
-  int matched_readers() const;
+  int matched_readers() const { return matched_status().current_count; }
   /// Readers ever matched, a count that only grows: a change means a reader (re)joined,
   /// e.g. a restarted service that missed what was written before it came.
-  int readers_ever_matched() const;
+  int readers_ever_matched() const { return matched_status().total_count; }
   eprosima::fastdds::dds::DataWriter* raw() const { return writer_; }
 
  private:
+  eprosima::fastdds::dds::PublicationMatchedStatus matched_status() const;
   eprosima::fastdds::dds::DataWriter* writer_ = nullptr;
 };
 
@@ -108,12 +109,13 @@ class Reader {
     return out;
   }
 
-  int matched_writers() const;
+  int matched_writers() const { return matched_status().current_count; }
   /// Writers ever matched (only grows; see Writer::readers_ever_matched).
-  int writers_ever_matched() const;
+  int writers_ever_matched() const { return matched_status().total_count; }
   eprosima::fastdds::dds::DataReader* raw() const { return reader_; }
 
  private:
+  eprosima::fastdds::dds::SubscriptionMatchedStatus matched_status() const;
   using ReturnCode = eprosima::fastrtps::types::ReturnCode_t;
   eprosima::fastdds::dds::DataReader* reader_ = nullptr;
 };
@@ -210,43 +212,17 @@ class Participant {
 };
 
 template <typename T>
-int Writer<T>::matched_readers() const {
-  eprosima::fastdds::dds::PublicationMatchedStatus status;
-  if (!writer_ || writer_->get_publication_matched_status(status) !=
-                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
-    return 0;
-  }
-  return status.current_count;
+eprosima::fastdds::dds::PublicationMatchedStatus Writer<T>::matched_status() const {
+  eprosima::fastdds::dds::PublicationMatchedStatus status;  // zero counts if unavailable
+  if (writer_) writer_->get_publication_matched_status(status);
+  return status;
 }
 
 template <typename T>
-int Writer<T>::readers_ever_matched() const {
-  eprosima::fastdds::dds::PublicationMatchedStatus status;
-  if (!writer_ || writer_->get_publication_matched_status(status) !=
-                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
-    return 0;
-  }
-  return status.total_count;
-}
-
-template <typename T>
-int Reader<T>::writers_ever_matched() const {
-  eprosima::fastdds::dds::SubscriptionMatchedStatus status;
-  if (!reader_ || reader_->get_subscription_matched_status(status) !=
-                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
-    return 0;
-  }
-  return status.total_count;
-}
-
-template <typename T>
-int Reader<T>::matched_writers() const {
-  eprosima::fastdds::dds::SubscriptionMatchedStatus status;
-  if (!reader_ || reader_->get_subscription_matched_status(status) !=
-                      eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
-    return 0;
-  }
-  return status.current_count;
+eprosima::fastdds::dds::SubscriptionMatchedStatus Reader<T>::matched_status() const {
+  eprosima::fastdds::dds::SubscriptionMatchedStatus status;  // zero counts if unavailable
+  if (reader_) reader_->get_subscription_matched_status(status);
+  return status;
 }
 
 }  // namespace qualm::dds
