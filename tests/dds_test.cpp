@@ -6,6 +6,7 @@
 #include "services/common/robot_filter.hpp"
 #include "services/common/service_flags.hpp"
 #include "services/uncertainty/service.hpp"
+#include "tests/child_process.hpp"
 #include "tests/topic_samples.hpp"
 #include "uq/uncertainty.hpp"
 
@@ -13,10 +14,13 @@
 
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
+#include <fastdds/dds/subscriber/DataReaderListener.hpp>
 
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <functional>
 #include <map>
@@ -383,6 +387,87 @@ TEST(HostilePeer, ASampleThatIsNotCdrIsSkippedAndTheReaderGoesOn) {
   EXPECT_EQ(got, std::vector<std::string>{"after-garbage"});
   hostile->delete_contained_entities();
   factory->delete_participant(hostile);
+}
+
+// The two roles a child process of the restart test plays (run with
+// --gtest_also_run_disabled_tests; the parent sets QUALM_TEST_ROLE and QUALM_TEST_DOMAIN).
+// "busy": a reader whose receiving thread is stopped inside its first sample, the state a
+// service's SIGKILL finds it in while it works on a message. "receiver": a reader that
+// exits 0 as soon as it takes a sample, 1 after 15 s without one.
+TEST(TransportChild, DISABLED_Role) {
+  const char* role = std::getenv("QUALM_TEST_ROLE");
+  const char* domain = std::getenv("QUALM_TEST_DOMAIN");
+  if (!role || !domain) GTEST_SKIP() << "run by Transport.ReaderRestartedAfterSigkillReceives";
+  auto participant = make_participant(std::atoi(domain), std::string("child-") + role);
+  auto events = participant.make_reader<topics::EpisodeEvent>();
+  if (std::string(role) == "busy") {
+    struct Stuck : eprosima::fastdds::dds::DataReaderListener {
+      void on_data_available(eprosima::fastdds::dds::DataReader*) override {
+        std::printf("busy: in the first sample\n");
+        std::fflush(stdout);
+        for (;;) std::this_thread::sleep_for(1h);
+      }
+    } stuck;
+    events.raw()->set_listener(&stuck);
+    for (;;) std::this_thread::sleep_for(1h);
+  }
+  const auto deadline = std::chrono::steady_clock::now() + 15s;
+  while (std::chrono::steady_clock::now() < deadline) {
+    if (!events.take().empty()) {
+      std::printf("receiver: took a sample\n");
+      std::fflush(stdout);
+      std::_Exit(0);
+    }
+    std::this_thread::sleep_for(10ms);
+  }
+  std::_Exit(1);
+}
+
+// A service killed with SIGKILL while it handles a message and restarted (a systemd unit's
+// Restart=on-failure) takes the same ports. Its peers must reach the new process: with
+// Fast DDS's shared-memory transport they kept writing into the dead process's port, and
+// the restarted reader matched but received nothing (eProsima/Fast-DDS#2811, #5053; the
+// deploy-units test failed this way in CI), so Qualm's profile talks UDP on one host too.
+TEST(Transport, ReaderRestartedAfterSigkillReceives) {
+  constexpr int kDomain = 117;
+  const auto child = [&](const std::string& role, const std::string& log) {
+    auto env = test::environment_without({"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER"});
+    env.push_back("QUALM_TEST_ROLE=" + role);
+    env.push_back("QUALM_TEST_DOMAIN=" + std::to_string(kDomain));
+    return std::make_unique<test::ChildProcess>(
+        std::vector<std::string>{"/proc/self/exe", "--gtest_also_run_disabled_tests",
+                                 "--gtest_filter=TransportChild.DISABLED_Role"},
+        test::ChildProcess::Options{env, "/", log});
+  };
+  const std::string dir = ::testing::TempDir();
+  const std::string busy_log = dir + "/qualm-transport-busy.log";
+  const std::string receiver_log = dir + "/qualm-transport-receiver.log";
+  std::remove(busy_log.c_str());
+  std::remove(receiver_log.c_str());
+
+  // The writer's process starts first, so the children take the next participant ids.
+  auto writer_side = make_participant(kDomain, "writer");
+  auto writer = writer_side.make_writer<topics::EpisodeEvent>();
+  auto busy = child("busy", busy_log);
+  ASSERT_TRUE(wait_matched(writer)) << busy->output();
+  int written = 0;
+  const auto stuck_by = std::chrono::steady_clock::now() + 10s;
+  while (busy->output().find("in the first sample") == std::string::npos &&
+         std::chrono::steady_clock::now() < stuck_by) {
+    writer.write(test::episode_event("robot-1", "before-" + std::to_string(written++)));
+    std::this_thread::sleep_for(50ms);
+  }
+  ASSERT_NE(busy->output().find("in the first sample"), std::string::npos) << busy->output();
+  EXPECT_EQ(busy->stop(SIGKILL, 0ms), -SIGKILL);
+
+  auto receiver = child("receiver", receiver_log);
+  std::optional<int> code;
+  const auto deadline = std::chrono::steady_clock::now() + 20s;
+  while (!(code = receiver->wait(50ms)) && std::chrono::steady_clock::now() < deadline) {
+    writer.write(test::episode_event("robot-1", "after-" + std::to_string(written++)));
+  }
+  ASSERT_TRUE(code.has_value()) << receiver->output();
+  EXPECT_EQ(*code, 0) << "the restarted reader took nothing in 15 s\n" << receiver->output();
 }
 
 TEST(DispatcherTest, StopEndsRunFromAnotherThreadAndPeriodicTasksRun) {

@@ -4,7 +4,6 @@
 #include "services/common/robot_filter.hpp"
 
 #include <fastdds/rtps/attributes/ServerAttributes.h>
-#include <fastdds/rtps/transport/UDPv4TransportDescriptor.h>
 #include <spdlog/spdlog.h>
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
@@ -105,14 +104,6 @@ Participant::Participant(const ParticipantOptions& options)
                              "' is not in " + qos_file_);
   }
   qos.name(options.name);
-  if (!options.shared_memory) {
-    // UDP only, non-blocking as in the profile (services/qos/qualm.xml).
-    auto udp = std::make_shared<eprosima::fastdds::rtps::UDPv4TransportDescriptor>();
-    udp->non_blocking_send = true;
-    qos.transport().use_builtin_transports = false;
-    qos.transport().user_transports.clear();
-    qos.transport().user_transports.push_back(udp);
-  }
   const std::string servers = resolve_discovery_server(options.discovery_server);
   if (!servers.empty()) use_discovery_servers(servers, qos);
   participant_ = factory->create_participant(domain_id_, qos);

@@ -51,11 +51,6 @@ struct ParticipantOptions {
   // Discovery servers (see resolve_discovery_server); empty: $QUALM_DISCOVERY_SERVER, and
   // when that is unset too, the profile's discovery (multicast by default).
   std::string discovery_server;
-  // Fast DDS's shared-memory transport between processes on one host. A process killed
-  // with SIGKILL can leave its shared-memory port in a state where a restarted reader
-  // matches but receives nothing (eProsima/Fast-DDS#2811, #5053); a service that must
-  // come back after a crash (storage) turns it off and talks UDP, also on one host.
-  bool shared_memory = true;
 };
 
 /// Writes samples of one topic type. Non-owning; valid while its Participant lives.

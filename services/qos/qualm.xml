@@ -17,16 +17,16 @@
 -->
 <dds xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <profiles>
-    <!-- The builtin transports (shared memory on one host, UDPv4 between hosts), except
-         that UDP sends do not block: with a peer's link down, a blocking send waited about
-         3 s each time in the writing thread (a robot's control loop; measured by
-         tests/multihost), while a non-blocking one drops the datagram and the reliable
-         protocol resends it once the link is back. -->
+    <!-- UDPv4 only, also between processes of one host, where Fast DDS's builtin pair
+         would use shared memory. A process killed with SIGKILL while it handled a message
+         leaves its shared-memory port looking alive: its restarted successor (a unit's
+         Restart=on-failure) takes the same port number, matches, and receives nothing, as
+         its peers keep writing into the dead port (eProsima/Fast-DDS#2811, #5053; test
+         Transport.ReaderRestartedAfterSigkillReceives). UDP sends do not block: with a
+         peer's link down, a blocking send waited about 3 s each time in the writing thread
+         (a robot's control loop; measured by tests/multihost), while a non-blocking one
+         drops the datagram and the reliable protocol resends it once the link is back. -->
     <transport_descriptors>
-      <transport_descriptor>
-        <transport_id>qualm.shm</transport_id>
-        <type>SHM</type>
-      </transport_descriptor>
       <transport_descriptor>
         <transport_id>qualm.udpv4</transport_id>
         <type>UDPv4</type>
@@ -41,7 +41,6 @@
           <max_user_data>256</max_user_data>
         </allocation>
         <userTransports>
-          <transport_id>qualm.shm</transport_id>
           <transport_id>qualm.udpv4</transport_id>
         </userTransports>
         <useBuiltinTransports>false</useBuiltinTransports>

@@ -46,9 +46,6 @@ int main(int argc, char** argv) {
     qualm::dds::ParticipantOptions options = flags.apply("qualm-storage");
     config.writer.max_delay = std::chrono::milliseconds(batch_ms);
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
-    // Storage is the service meant to be restarted after a crash and catch up; over
-    // shared memory a restarted reader can stay deaf (see ParticipantOptions).
-    options.shared_memory = false;
     qualm::dds::Participant participant(options);
     qualm::storage_service::StorageService s(participant, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
