@@ -32,6 +32,13 @@ endif()
 if(TARGET qualm::dashboard AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/dashboard.cpp)
   qualm_bench(bench_dashboard SOURCES dashboard.cpp DEPS qualm::dashboard CLI11::CLI11)
 endif()
+if(TARGET qualm-dashboard AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/dashboard_attack.cpp)
+  qualm_bench(bench_dashboard_attack SOURCES dashboard_attack.cpp
+              DEPS qualm::dashboard CLI11::CLI11)
+  target_compile_definitions(bench_dashboard_attack
+                             PRIVATE QUALM_DASHBOARD_BINARY="$<TARGET_FILE:qualm-dashboard>")
+  add_dependencies(bench_dashboard_attack qualm-dashboard)
+endif()
 if(TARGET qualm::storage)
   qualm_bench(bench_storage SOURCES storage.cpp DEPS qualm::storage CLI11::CLI11)
 endif()
