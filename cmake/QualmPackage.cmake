@@ -87,6 +87,47 @@ set(CPACK_CUSTOM_INSTALL_VARIABLES "QUALM_INSTALL_SYSCONF=../etc/qualm"
 # dpkg keeps an administrator's edits of these on upgrade and removal.
 file(WRITE ${PROJECT_BINARY_DIR}/debian/conffiles
      "/etc/qualm/qualm.env\n/etc/qualm/robot-config.json\n")
-set(CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA ${PROJECT_BINARY_DIR}/debian/conffiles)
+# The units run as the qualm system user (docs/deploy.md, "Running without root"). postinst
+# makes it and /var/lib/qualm, the one directory the units write (storage's database), on
+# every configure: it changes nothing when both exist. QUALM_SECURITY's directory holds
+# private keys that only this user may read; postinst does not touch an administrator's
+# keys, it warns when they are readable by others or not by the qualm group.
+file(WRITE ${PROJECT_BINARY_DIR}/debian/postinst [=[#!/bin/sh
+set -e
+if [ "$1" = configure ]; then
+  if ! getent passwd qualm > /dev/null; then
+    adduser --system --group --home /var/lib/qualm --no-create-home \
+      --gecos "Qualm services" qualm
+  fi
+  install -d -o qualm -g qualm -m 0750 /var/lib/qualm
+  security=/etc/qualm/security
+  if [ -d "$security" ]; then
+    if [ "$(stat -c %G "$security")" != qualm ] ||
+       [ -n "$(find "$security" -perm /o=rwx -print -quit)" ]; then
+      echo "qualm: $security must be owned root:qualm, directories 0750, files 0640:" >&2
+      echo "  chown -R root:qualm $security; chmod -R u=rwX,g=rX,o= $security" >&2
+    fi
+  fi
+fi
+exit 0
+]=])
+# purge keeps the qualm user and group (files elsewhere, the keys among them, may still be
+# theirs; Debian leaves system users in place) and the database: /var/lib/qualm goes only
+# when it is empty.
+file(WRITE ${PROJECT_BINARY_DIR}/debian/postrm [=[#!/bin/sh
+set -e
+if [ "$1" = purge ] && [ -d /var/lib/qualm ]; then
+  rmdir --ignore-fail-on-non-empty /var/lib/qualm
+fi
+exit 0
+]=])
+file(CHMOD ${PROJECT_BINARY_DIR}/debian/postinst ${PROJECT_BINARY_DIR}/debian/postrm
+     PERMISSIONS OWNER_READ OWNER_WRITE OWNER_EXECUTE GROUP_READ GROUP_EXECUTE
+                 WORLD_READ WORLD_EXECUTE)
+set(CPACK_DEBIAN_PACKAGE_CONTROL_EXTRA ${PROJECT_BINARY_DIR}/debian/conffiles
+                                       ${PROJECT_BINARY_DIR}/debian/postinst
+                                       ${PROJECT_BINARY_DIR}/debian/postrm)
+# postinst runs adduser.
+set(CPACK_DEBIAN_PACKAGE_DEPENDS adduser)
 set(CPACK_DEBIAN_PACKAGE_CONTROL_STRICT_PERMISSION ON)
 include(CPack)
