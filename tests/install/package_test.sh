@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # ctest install.debian_package: makes the .deb with cpack (into a temporary directory),
-# checks its name, control fields and contents, unpacks it with `dpkg -x` into a staging
-# root and runs <root>/usr from there with the source and build trees hidden.
+# checks its name, control fields, maintainer scripts and contents, installs it for real
+# with `dpkg -i` in a throwaway overlay of / (dpkg_install.sh: as root only; it says why
+# when it cannot), unpacks it with `dpkg -x` into a staging root and runs <root>/usr from
+# there with the source and build trees hidden.
 # Skips (exit 77) when web/node_modules is missing: the package must carry the
 # dashboard's chart library, and `(cd web && npm ci)` fetches it (scripts/test does).
 #
@@ -38,6 +40,13 @@ grep -q "^ Architecture: amd64$" "$tmp/info.txt" || fail "Architecture is not am
 dpkg-deb --ctrl-tarfile "$deb" | tar -xO ./conffiles > "$tmp/conffiles" ||
   fail "no conffiles in the control archive"
 grep -qx /etc/qualm/robot-config.json "$tmp/conffiles" || fail "robot-config.json is not a conffile"
+# postinst makes the qualm user the units run as, with adduser.
+grep -q "adduser" <<< "$depends" || fail "Depends lacks adduser (postinst runs it)"
+dpkg-deb --ctrl-tarfile "$deb" | tar -tvf - > "$tmp/control.txt"
+for script in postinst postrm; do
+  grep -q -- "^-rwxr-xr-x .* \./$script$" "$tmp/control.txt" ||
+    { cat "$tmp/control.txt" >&2; fail "no executable $script in the control archive"; }
+done
 
 dpkg -c "$deb" | awk '{print $6}' > "$tmp/contents.txt"
 echo "ok: dpkg -c lists $(wc -l < "$tmp/contents.txt") entries"
@@ -53,6 +62,12 @@ if grep -v -E '^\./$|^\./usr/|^\./etc/' "$tmp/contents.txt"; then fail "files ou
 # The units start the package's binaries, with the package's files.
 grep -q "^ExecStart=/usr/bin/qualm-policy --model /usr/share/qualm/models/flow-kp3.qvla" \
   "$src/deploy/qualm-policy@.service" || fail "qualm-policy@.service does not run /usr/bin/qualm-policy"
+
+# The maintainer scripts, run by dpkg: the qualm user and /var/lib/qualm.
+code=0
+bash "$src/tests/install/dpkg_install.sh" "$deb" || code=$?
+[ "$code" = 0 ] || [ "$code" = 77 ] || fail "the package's install in an overlay failed"
+[ "$code" = 0 ] || echo "note: the package was not installed for real (see above)" >&2
 
 dpkg -x "$deb" "$tmp/root"
 bash "$src/tests/install/run_isolated.sh" "$src" "$build" "$tmp/root/usr" "$version" "$domain" 1
