@@ -8,15 +8,19 @@
 // (spatial-obj: 3 % success in models/flow-kp3.md), and a FailureAlert must arrive, though
 // the policy unit is killed with SIGKILL in the first episode and restarted as its
 // Restart= would. The services must then stop cleanly on SIGINT, the units' KillSignal.
+// They run unprivileged, as the units' User= runs them (as_unit_user below).
 #include "services/common/dds.hpp"
 #include "tests/child_process.hpp"
 
 #include <gtest/gtest.h>
+#include <unistd.h>
 
+#include <algorithm>
 #include <filesystem>
 #include <fstream>
 #include <map>
 #include <memory>
+#include <optional>
 #include <set>
 #include <sstream>
 
@@ -63,6 +67,25 @@ struct Unit {
   std::string kill_signal;
   std::string restart;      // Restart=
   std::string restart_sec;  // RestartSec= ("" : systemd's 100 ms)
+  // Every [Service] setting, in order (a key may repeat; systemd appends list values).
+  std::vector<std::pair<std::string, std::string>> settings;
+  // The last value of `key`, or nullopt when the unit does not set it.
+  std::optional<std::string> setting(const std::string& key) const {
+    std::optional<std::string> value;
+    for (const auto& [k, v] : settings)
+      if (k == key) value = v;
+    return value;
+  }
+  // The space-separated words of every `key=` line, in order.
+  std::vector<std::string> words(const std::string& key) const {
+    std::vector<std::string> out;
+    for (const auto& [k, v] : settings) {
+      if (k != key) continue;
+      std::istringstream in(v);
+      for (std::string w; in >> w;) out.push_back(w);
+    }
+    return out;
+  }
 };
 
 Unit read_unit(const fs::path& file) {
@@ -88,6 +111,7 @@ Unit read_unit(const fs::path& file) {
     if (section != "[Service]") continue;
     const auto eq = line.find('=');
     const std::string key = line.substr(0, eq), value = line.substr(eq + 1);
+    unit.settings.emplace_back(key, value);
     if (key == "ExecStart") {
       EXPECT_EQ(value.find('"'), std::string::npos) << file << ": quoted ExecStart";
       std::istringstream words(value);
@@ -128,8 +152,38 @@ std::vector<std::string> read_environment_file(const fs::path& file) {
   return env;
 }
 
+// The units run as the qualm user, without capabilities and with no_new_privs (User=,
+// CapabilityBoundingSet=, NoNewPrivileges=). A test running as root starts their command
+// lines the same way through setpriv, as nobody (65534, a user that owns nothing), so the
+// services must work from files any user may read; a test not running as root is
+// unprivileged already.
+constexpr uid_t kUnprivileged = 65534;
+constexpr const char* kSetpriv = "/usr/bin/setpriv";
+std::vector<std::string> as_unit_user(std::vector<std::string> args) {
+  if (geteuid() != 0) return args;
+  const std::string id = std::to_string(kUnprivileged);
+  args.insert(args.begin(), {kSetpriv, "--reuid=" + id, "--regid=" + id, "--clear-groups",
+                             "--no-new-privs", "--bounding-set=-all", "--inh-caps=-all"});
+  return args;
+}
+
+// The real user id of a running process (/proc/<pid>/status), -1 if it has none.
+long uid_of(pid_t pid) {
+  std::istringstream in(read_file("/proc/" + std::to_string(pid) + "/status"));
+  for (std::string line; std::getline(in, line);) {
+    if (line.rfind("Uid:", 0) == 0) return std::stol(line.substr(4));
+  }
+  return -1;
+}
+
 TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
   TempDir dir;
+  if (geteuid() == 0) {
+    ASSERT_TRUE(fs::exists(kSetpriv)) << "running as root, this test needs setpriv (util-linux)";
+  }
+  // mkdtemp's 0700 would keep the unprivileged services out of the staged install.
+  fs::permissions(dir.path, fs::perms::owner_all | fs::perms::group_read | fs::perms::group_exec |
+                                fs::perms::others_read | fs::perms::others_exec);
   const fs::path src = QUALM_SOURCE_TREE;
   Staging staging{dir.path / "usr", dir.path / "etc" / "qualm"};
 
@@ -194,10 +248,11 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
   auto alerts = observer.make_reader<topics::FailureAlert>();
   auto events = observer.make_reader<topics::EpisodeEvent>();
 
-  ChildProcess uncertainty(uncertainty_args,
+  ChildProcess uncertainty(as_unit_user(uncertainty_args),
                            {uncertainty_env, "/", (dir.path / "uncertainty.log").string()});
   auto policy = std::make_unique<ChildProcess>(
-      policy_args, ChildProcess::Options{policy_env, "/", (dir.path / "policy.log").string()});
+      as_unit_user(policy_args),
+      ChildProcess::Options{policy_env, "/", (dir.path / "policy.log").string()});
   ChildProcess robot(
       {(staging.usr / "bin" / "qualm-robot").string(), "--robot-id", kRobot, "--suites", kSuite,
        "--episodes", kEpisodes, "--first-seed", kFirstSeed, "--log-level", "warn"},
@@ -229,10 +284,14 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
     std::this_thread::sleep_for(20ms);
   }
   ASSERT_GE(scored, 5) << "no scores within 40 s" << logs();
+  if (geteuid() == 0) {
+    EXPECT_EQ(uid_of(policy->pid()), long(kUnprivileged));
+    EXPECT_EQ(uid_of(uncertainty.pid()), long(kUnprivileged));
+  }
   EXPECT_EQ(policy->stop(SIGKILL, 5s), -SIGKILL);
   std::this_thread::sleep_for(std::chrono::milliseconds(100));  // systemd's RestartSec
   policy = std::make_unique<ChildProcess>(
-      policy_args,
+      as_unit_user(policy_args),
       ChildProcess::Options{policy_env, "/", (dir.path / "policy-restarted.log").string()});
 
   const auto robot_code = robot.wait(75s);
@@ -290,6 +349,85 @@ TEST(DeployUnits, EveryServiceUnitRestartsOnFailureAndStopsOnSigint) {
     }
   }
   EXPECT_GE(units, 5) << "the units of " << deploy;
+}
+
+bool under(const fs::path& path, const fs::path& dir) {
+  const auto rel = path.lexically_normal().lexically_relative(dir.lexically_normal());
+  return !rel.empty() && *rel.begin() != "..";
+}
+
+// Every long-running unit runs as the package's qualm user without capabilities, and sees
+// the file system read-only but for the directories it writes (docs/deploy.md, "Running
+// without root"). systemd is not PID 1 where the tests run, so this reads the settings;
+// the runtime test above runs the services unprivileged.
+TEST(DeployUnits, EveryServiceUnitRunsAsQualmAndWritesOnlyItsReadWritePaths) {
+  const fs::path deploy = fs::path(QUALM_SOURCE_TREE) / "deploy";
+  // The command-line options whose value is a file the service writes: storage's database,
+  // and the dashboard's, whose read-only SQLite connection still writes the WAL index
+  // (qualm.db-shm) beside it.
+  const std::set<std::string> written_options = {"--db"};
+  // What /etc/qualm/qualm.env's QUALM_SECURITY names: keys the qualm group reads there.
+  const fs::path security = "/etc/qualm/security";
+  int units = 0;
+  for (const auto& entry : fs::directory_iterator(deploy)) {
+    if (entry.path().extension() != ".service") continue;
+    ++units;
+    const Unit unit = read_unit(entry.path());
+    const std::string name = entry.path().filename().string();
+    EXPECT_EQ(unit.setting("User").value_or("(unset)"), "qualm") << name;
+    EXPECT_EQ(unit.setting("Group").value_or("(unset)"), "qualm") << name;
+    EXPECT_EQ(unit.setting("NoNewPrivileges").value_or("(unset)"), "yes") << name;
+    EXPECT_EQ(unit.setting("CapabilityBoundingSet").value_or("(unset)"), "")
+        << name << ": no capabilities";
+    EXPECT_FALSE(unit.setting("AmbientCapabilities")) << name;
+    EXPECT_EQ(unit.setting("ProtectSystem").value_or("(unset)"), "strict") << name;
+    EXPECT_EQ(unit.setting("ProtectHome").value_or("(unset)"), "yes") << name;
+    EXPECT_EQ(unit.setting("PrivateTmp").value_or("(unset)"), "yes") << name;
+    // Fast DDS's UDP transport and its interface list (netlink).
+    const auto families = unit.words("RestrictAddressFamilies");
+    for (const char* family : {"AF_INET", "AF_INET6", "AF_NETLINK"}) {
+      EXPECT_NE(std::find(families.begin(), families.end(), family), families.end())
+          << name << ": RestrictAddressFamilies lacks " << family;
+    }
+
+    // Writable: ReadWritePaths= ("-" : ignored when missing) and StateDirectory=, which
+    // systemd makes writable under ProtectSystem=strict as /var/lib/<name>.
+    std::vector<fs::path> writable;
+    for (auto w : unit.words("ReadWritePaths")) {
+      if (w[0] == '-') w = w.substr(1);
+      writable.push_back(w);
+    }
+    for (const auto& w : unit.words("StateDirectory")) writable.push_back("/var/lib/" + w);
+    for (const auto& dir : writable) {
+      EXPECT_EQ(dir, "/var/lib/qualm") << name << ": writes outside Qualm's state directory";
+    }
+    bool writes = false;
+    for (std::size_t i = 0; i + 1 < unit.exec_start.size(); ++i) {
+      if (!written_options.count(unit.exec_start[i])) continue;
+      writes = true;
+      const fs::path file = unit.exec_start[i + 1];
+      bool covered = false;
+      for (const auto& dir : writable) covered = covered || under(file, dir);
+      EXPECT_TRUE(covered) << name << ": writes " << file << ", not under its ReadWritePaths";
+    }
+    EXPECT_TRUE(writes || writable.empty())
+        << name << ": ReadWritePaths= or StateDirectory= on a unit that writes nothing";
+
+    // QUALM_SECURITY's directory stays readable: ProtectSystem=strict leaves /etc
+    // read-only, and nothing may hide it.
+    for (const char* key : {"InaccessiblePaths", "TemporaryFileSystem"}) {
+      for (auto w : unit.words(key)) {
+        if (w[0] == '-') w = w.substr(1);
+        w = w.substr(0, w.find(':'));
+        EXPECT_FALSE(under(security, w) || security == fs::path(w))
+            << name << ": " << key << "=" << w << " hides " << security;
+      }
+    }
+  }
+  EXPECT_GE(units, 5) << "the units of " << deploy;
+  // The commented line that says where the keys go.
+  EXPECT_NE(read_file(deploy / "qualm.env").find("#QUALM_SECURITY=" + security.string()),
+            std::string::npos);
 }
 
 }  // namespace
