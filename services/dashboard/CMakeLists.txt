@@ -4,7 +4,7 @@
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(HTTPLIB REQUIRED IMPORTED_TARGET cpp-httplib)
 find_package(ZLIB REQUIRED)
-qualm_library(dashboard SOURCES server.cpp api.cpp live.cpp dds_bridge.cpp fixture.cpp
+qualm_library(dashboard SOURCES server.cpp front.cpp api.cpp live.cpp dds_bridge.cpp fixture.cpp
               DEPS qualm::storage qualm::dds PkgConfig::HTTPLIB nlohmann_json::nlohmann_json
                    spdlog::spdlog Threads::Threads
               PRIVATE_DEPS ZLIB::ZLIB qualm::install)

@@ -6,10 +6,12 @@
 #include "install/paths.hpp"
 #include "services/dashboard/api.hpp"
 #include "services/dashboard/dds_bridge.hpp"
+#include "services/dashboard/front.hpp"
 
 #include <httplib.h>
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <atomic>
 #include <charconv>
 #include <filesystem>
@@ -26,8 +28,6 @@ namespace {
 namespace fs = std::filesystem;
 using nlohmann::json;
 
-constexpr std::size_t kMaxTargetLength = 4096;  // request line target (path + query)
-
 std::uint64_t now_ns() {
   return std::uint64_t(std::chrono::duration_cast<std::chrono::nanoseconds>(
                            std::chrono::system_clock::now().time_since_epoch())
@@ -42,7 +42,22 @@ void send_json(httplib::Response& res, const json& body, int status = 200) {
 }
 
 void send_error(httplib::Response& res, int status, const std::string& message) {
-  send_json(res, {{"error", message}, {"status", status}}, status);
+  res.status = status;
+  res.set_header("Cache-Control", "no-store");
+  res.set_content(error_body(status, message), "application/json; charset=utf-8");
+}
+
+FrontOptions front_options(const DashboardConfig& c) {
+  FrontOptions o;
+  o.host = c.host;
+  o.port = c.port;
+  o.api_threads = c.api_threads;
+  o.max_sse_clients = c.max_sse_clients;
+  o.header_timeout = c.header_timeout;
+  o.idle_timeout = c.idle_timeout;
+  o.max_connections = c.max_connections;
+  o.allowed_hosts = c.allowed_hosts;
+  return o;
 }
 
 const char* content_type(const std::string& extension) {
@@ -100,7 +115,8 @@ std::variant<fs::path, std::pair<int, std::string>> resolve_static(const fs::pat
 std::string default_web_root() { return install::web_root(); }
 
 struct DashboardServer::Impl {
-  explicit Impl(DashboardConfig c) : config(std::move(c)), readers(config.db_path) {}
+  explicit Impl(DashboardConfig c)
+      : config(std::move(c)), readers(config.db_path), http(front_options(config)) {}
 
   void routes();
   void serve_static(const httplib::Request& req, httplib::Response& res);
@@ -126,10 +142,9 @@ struct DashboardServer::Impl {
   LiveHub hub;
   FleetState fleet;
   std::unique_ptr<DdsBridge> bridge;
-  httplib::Server http;
+  HttpFront http;
   int port = 0;
   std::thread thread;
-  std::atomic<int> sse_clients{0};
   std::atomic<bool> stopped{false};
   std::mutex stats_mutex;
   json stats_cache;  // /api/status's database stats, at most 5 s old
@@ -137,18 +152,16 @@ struct DashboardServer::Impl {
 };
 
 void DashboardServer::Impl::routes() {
-  http.set_pre_routing_handler([](const httplib::Request& req, httplib::Response& res) {
-    if (req.target.size() > kMaxTargetLength) {
-      send_error(res, 414,
-                 "request target longer than " + std::to_string(kMaxTargetLength) + " bytes");
-      return httplib::Server::HandlerResponse::Handled;
-    }
-    return httplib::Server::HandlerResponse::Unhandled;
-  });
+  // Limits, Host and encoding are checked by the front (front.hpp) before a request
+  // gets here; what cpp-httplib refuses itself (a bad header line, a bad range) gets
+  // the API's JSON body too.
   httplib::Server::HandlerWithResponse on_error = [](const httplib::Request&,
                                                      httplib::Response& res) {
     if (!res.body.empty()) return httplib::Server::HandlerResponse::Unhandled;
-    send_error(res, res.status, res.status == 404 ? "not found" : "bad request");
+    std::string message = reason_phrase(res.status);
+    std::transform(message.begin(), message.end(), message.begin(),
+                   [](unsigned char c) { return char(std::tolower(c)); });
+    send_error(res, res.status, message);
     return httplib::Server::HandlerResponse::Handled;
   };
   http.set_error_handler(on_error);
@@ -254,13 +267,21 @@ json DashboardServer::Impl::status() {
                {"dropped", bridge ? bridge->dropped() : 0},
                {"robots", fleet.snapshot().size()},
                {"last_event_id", hub.last_id()},
-               {"sse_clients", sse_clients.load()},
+               {"sse_clients", http.sse_clients()},
                {"max_sse_clients", config.max_sse_clients}};
-  return {{"service", "qualm-dashboard"},
-          {"now_ns", now_ns()},
-          {"database", database},
-          {"live", live},
-          {"services", fleet.services()}};
+  const FrontCounters c = http.counters();
+  json connections = {{"accepted", c.accepted},
+                      {"open", c.open},
+                      {"header_timeouts", c.header_timeouts},
+                      {"idle_closed", c.idle_closed},
+                      {"refused",
+                       {{"host", c.refused_host},
+                        {"request", c.refused_request},
+                        {"sse", c.refused_sse},
+                        {"connections", c.refused_connections}}}};
+  return {{"service", "qualm-dashboard"}, {"now_ns", now_ns()},
+          {"database", database},         {"live", live},
+          {"http", connections},          {"services", fleet.services()}};
 }
 
 void DashboardServer::Impl::serve_events(const httplib::Request& req, httplib::Response& res) {
@@ -280,13 +301,8 @@ void DashboardServer::Impl::serve_events(const httplib::Request& req, httplib::R
     }
     topics = wanted;
   }
-  // Reserve a slot first, so a burst of connections cannot overshoot the bound.
-  if (sse_clients.fetch_add(1) >= config.max_sse_clients) {
-    --sse_clients;
-    res.set_header("Retry-After", "5");
-    throw ApiError(503, "too many live clients (at most " + std::to_string(config.max_sse_clients) +
-                            "); retry later");
-  }
+  // The front took this stream's slot before handing it over (and refused it with 503
+  // when none was left), so the bound holds under a burst of connections.
   std::uint64_t after = hub.last_id();
   if (req.has_header("Last-Event-ID")) {
     // A reconnecting browser resumes where it left off (as far as the buffer reaches).
@@ -308,7 +324,7 @@ void DashboardServer::Impl::serve_events(const httplib::Request& req, httplib::R
         if (!stream->greeted) {
           stream->greeted = true;
           const json hello = {{"last_event_id", stream->after},
-                              {"clients", sse_clients.load()},
+                              {"clients", http.sse_clients()},
                               {"max_clients", config.max_sse_clients}};
           const std::string text = "retry: 1000\nevent: hello\ndata: " + hello.dump() + "\n\n";
           return sink.write(text.data(), text.size());
@@ -330,7 +346,7 @@ void DashboardServer::Impl::serve_events(const httplib::Request& req, httplib::R
         if (text.empty()) return true;
         return sink.write(text.data(), text.size());
       },
-      [this](bool) { --sse_clients; });
+      [](bool) {});
 }
 
 void DashboardServer::Impl::serve_static(const httplib::Request& req, httplib::Response& res) {
@@ -382,24 +398,17 @@ DashboardServer::DashboardServer(DashboardConfig config)
   if (s.config.max_sse_clients < 0 || s.config.api_threads < 1) {
     throw std::runtime_error("max_sse_clients must be >= 0 and api_threads >= 1");
   }
-  const std::size_t threads = std::size_t(s.config.api_threads + s.config.max_sse_clients);
-  s.http.new_task_queue = [threads] { return new httplib::ThreadPool(threads); };
-  // Headers and body go out in separate writes: without TCP_NODELAY, Nagle's algorithm
-  // and the client's delayed ACK add ~40 ms to every keep-alive response.
-  s.http.set_tcp_nodelay(true);
-  s.http.set_keep_alive_timeout(2);
-  s.http.set_read_timeout(5);
-  s.http.set_write_timeout(5);
+  // What the Keep-Alive header announces; the front closes idle connections after it.
+  s.http.set_keep_alive_timeout(std::max<time_t>(
+      1, std::chrono::duration_cast<std::chrono::seconds>(s.config.idle_timeout).count()));
   s.http.set_payload_max_length(64 * 1024);
   s.routes();
-  if (s.config.port == 0) {
-    s.port = s.http.bind_to_any_port(s.config.host);
-  } else {
-    s.port = s.http.bind_to_port(s.config.host, s.config.port) ? s.config.port : -1;
-  }
+  std::string error;
+  s.port = s.http.bind(error);
   if (s.port <= 0) {
     throw std::runtime_error("cannot listen on " + s.config.host + ":" +
-                             std::to_string(s.config.port) + " (in use, or a bad --host?)");
+                             std::to_string(s.config.port) + ": " + error +
+                             " (in use, or a bad --host?)");
   }
   if (s.config.live) {
     BridgeOptions options;
@@ -417,13 +426,13 @@ int DashboardServer::port() const { return impl_->port; }
 void DashboardServer::start() {
   impl_->thread = std::thread([this] { run(); });
   // stop() before the accept loop runs would be lost; wait until it runs.
-  for (int i = 0; i < 500 && !impl_->http.is_running(); ++i) {
+  for (int i = 0; i < 500 && !impl_->http.running(); ++i) {
     std::this_thread::sleep_for(std::chrono::milliseconds(2));
   }
 }
 
 void DashboardServer::run() {
-  if (!impl_->http.listen_after_bind() && !impl_->stopped.load()) {
+  if (!impl_->http.run() && !impl_->stopped.load()) {
     spdlog::error("qualm-dashboard: the HTTP server stopped unexpectedly");
   }
 }
@@ -432,13 +441,14 @@ void DashboardServer::stop() {
   Impl& s = *impl_;
   if (s.stopped.exchange(true)) return;
   s.hub.close();  // SSE streams return, freeing their workers
-  s.http.stop();
+  s.http.stop();  // the serving thread joins the workers
+
   if (s.thread.joinable()) s.thread.join();
   s.bridge.reset();
 }
 
 LiveHub& DashboardServer::hub() { return impl_->hub; }
 FleetState& DashboardServer::fleet() { return impl_->fleet; }
-int DashboardServer::sse_clients() const { return impl_->sse_clients.load(); }
+int DashboardServer::sse_clients() const { return impl_->http.sse_clients(); }
 
 }  // namespace qualm::dashboard

@@ -13,6 +13,7 @@
 #include <memory>
 #include <optional>
 #include <string>
+#include <vector>
 
 namespace qualm::dashboard {
 
@@ -25,9 +26,13 @@ struct DashboardConfig {
   std::optional<int> domain;                  // nullopt: $QUALM_DOMAIN, else 0
   std::string qos_file;                       // empty: install::qos_file()
   std::string discovery_server;               // empty: $QUALM_DISCOVERY_SERVER, else multicast
-  int max_sse_clients = 16;                   // beyond: 503
-  int api_threads = 8;                        // HTTP workers besides those SSE streams hold
+  int max_sse_clients = 16;                   // beyond: 503 at once (and a stream worker each)
+  int api_threads = 8;                        // workers for everything but SSE streams
   std::chrono::milliseconds heartbeat{2000};  // SSE comment lines keep proxies and us honest
+  std::vector<std::string> allowed_hosts;     // Host names accepted besides the bound address's
+  std::chrono::milliseconds header_timeout{5000};  // a request's whole header, else closed
+  std::chrono::milliseconds idle_timeout{5000};    // keep-alive wait for the next request
+  int max_connections = 1024;  // open at once (each waiting one costs no worker)
 };
 
 /// The shipped web pages: install::web_root() (an installed prefix's share/qualm/web, or
