@@ -45,9 +45,13 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(0, 1024));
   app.add_option("--api-threads", config.api_threads,
-                 "HTTP worker threads besides those the live clients hold")
+                 "worker threads for API and page requests (live clients have their own)")
       ->capture_default_str()
       ->check(CLI::Range(1, 256));
+  app.add_option("--allowed-host", config.allowed_hosts,
+                 "a name browsers may reach the dashboard by, besides localhost (loopback) or "
+                 "this machine's name and addresses (0.0.0.0); repeatable. Requests with "
+                 "another Host header get 421 (DNS rebinding)");
   CLI11_PARSE(app, argc, argv);
 
   try {
