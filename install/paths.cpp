@@ -64,6 +64,8 @@ std::string model_file(const std::string& name) {
   return (fs::path(under_root("models", "models")) / name).string();
 }
 
+std::string make_certs_script() { return under_root("scripts/make-certs", "scripts/make-certs"); }
+
 std::string deployed_model_file() { return model_file(std::string(kDeployedModel) + ".qvla"); }
 
 std::string service_binary(const std::string& name) {

@@ -51,6 +51,10 @@ inline constexpr const char* kDeployedModel = "flow-kp3";
 /// model_file("<kDeployedModel>.qvla").
 std::string deployed_model_file();
 
+/// scripts/make-certs (installed as share/qualm/scripts/make-certs), which makes a DDS
+/// Security directory.
+std::string make_certs_script();
+
 /// The executable of the service `name` ("policy", "uncertainty", "robot", "storage",
 /// "dashboard") beside this program: <exe dir>/qualm-<name> in an installed prefix,
 /// <build>/services/<name>/qualm-<name> in a build tree.

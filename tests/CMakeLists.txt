@@ -4,6 +4,8 @@ qualm_test(uq_test SOURCES uq_test.cpp DEPS qualm::uq)
 qualm_test(uncertainty_test SOURCES uncertainty_test.cpp DEPS qualm::uncertainty_service qualm::calibration)
 qualm_test(storage_test SOURCES storage_test.cpp DEPS qualm::storage)
 qualm_test(dds_test SOURCES dds_test.cpp DEPS qualm::dds qualm::uncertainty_service qualm::uq)
+# DDS Security with scripts/make-certs' certificates (domains 122, 123).
+qualm_test(security_test SOURCES security_test.cpp DEPS qualm::dds)
 qualm_test(discovery_test SOURCES discovery_test.cpp DEPS qualm::dds qualm::uncertainty_service)
 # Every topic's validator, and the readers that use it (domains 110-112; 113 in dashboard_test).
 qualm_test(validation_test SOURCES validation_test.cpp

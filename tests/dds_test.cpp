@@ -502,21 +502,27 @@ TEST(DdsConfig, ServiceFlagsParseIntoParticipantOptionsAndRefuseAnUnknownLogLeve
     app.parse(args);
   };
   unsetenv("QUALM_DOMAIN");
+  unsetenv("QUALM_SECURITY");
   dds::ServiceFlags flags;
   parse({"--domain", "42", "--discovery-server", "127.0.0.1:11811", "--qos-file", "q.xml",
-         "--log-level", "warn"},
+         "--security", "/etc/qualm/security", "--log-level", "warn"},
         flags);
-  const auto options = flags.apply("qualm-test");
+  const auto options = flags.apply("qualm-test", "policy", {"robot-1"});
   EXPECT_EQ(options.domain_id, 42);
   EXPECT_EQ(options.discovery_server, "127.0.0.1:11811");
   EXPECT_EQ(options.qos_file, "q.xml");
   EXPECT_EQ(options.name, "qualm-test");
+  EXPECT_EQ(options.security_dir, "/etc/qualm/security");
+  EXPECT_EQ(options.identity, "policy@robot-1");
+  EXPECT_EQ(options.robots, std::set<std::string>{"robot-1"});
   EXPECT_EQ(spdlog::get_level(), spdlog::level::warn);
   spdlog::set_level(spdlog::level::info);
 
   dds::ServiceFlags defaults;
   parse({}, defaults);
-  EXPECT_EQ(defaults.apply("x").domain_id, 0);
+  EXPECT_EQ(defaults.apply("x", "storage").domain_id, 0);
+  EXPECT_EQ(defaults.apply("x", "storage").security_dir, "");  // off by default
+  EXPECT_EQ(dds::security_identity("policy", {"robot-1", "robot-2"}), "policy");
   spdlog::set_level(spdlog::level::info);
 
   dds::ServiceFlags bad;

@@ -4,8 +4,10 @@
 // after the kill. Its policy and uncertainty children killed mid-episode are restarted too,
 // and the episode in flight still completes: the robot sends its observation again to the
 // restarted policy. With --services shared, one uncertainty service and a policy per core
-// serve three robots. The real programs (qualm, qualm-storage, qualm-policy with the shipped
-// model, qualm-uncertainty, qualm-robot) on this test's own domain and database.
+// serve three robots. With --secure (DDS Security, certificates made for the run), two robots
+// and their services score, alert and store as without. The real programs (qualm, qualm-storage,
+// qualm-policy with the shipped model, qualm-uncertainty, qualm-robot) on this test's own domain
+// and database.
 #include "storage/query.hpp"
 #include "tests/child_process.hpp"
 
@@ -31,6 +33,7 @@ using Clock = std::chrono::steady_clock;
 constexpr int kDomain = 92;
 constexpr int kServicesKilledDomain = 94;
 constexpr int kSharedDomain = 95;
+constexpr int kSecureDomain = 120;
 
 // The child of `parent` whose command is `program` (from /proc), or -1.
 pid_t child_running(pid_t parent, const std::string& program) {
@@ -254,6 +257,54 @@ TEST(Demo, SharedServicesServeEveryRobot) {
                   "AND (queries != (length + 3) / 4 OR missing_queries != 0)"),
             0)
       << out;
+  if (!HasFailure()) fs::remove_all(dir);
+}
+
+TEST(Demo, SecureFleetScoresAlertsAndStores) {
+  const fs::path dir =
+      fs::temp_directory_path() / ("qualm-demo-secure-" + std::to_string(::getpid()));
+  fs::remove_all(dir);
+  fs::create_directories(dir);
+  const std::string db = (dir / "demo.db").string();
+  test::ChildProcess::Options opts;
+  opts.env = test::environment_without(
+      {"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB", "QUALM_SECURITY"});
+  opts.log = (dir / "demo.log").string();
+  const char* src = std::getenv("QUALM_SOURCE_DIR");
+  opts.cwd = src ? src : ".";
+  constexpr int kRobots = 2, kDuration = 24;
+  test::ChildProcess demo(
+      {QUALM_BINARY, "demo", "--secure", "--robots", std::to_string(kRobots), "--services",
+       "per-robot", "--duration", std::to_string(kDuration), "--no-dashboard", "--domain",
+       std::to_string(kSecureDomain), "--db", db, "--answer-timeout-ms", "15000"},
+      opts);
+  const auto code = demo.wait(std::chrono::seconds(kDuration + 40));
+  const std::string out = demo.output();
+  ASSERT_TRUE(code.has_value()) << "the demo did not end\n" << out;
+  EXPECT_EQ(*code, 0) << out;
+  EXPECT_NE(out.find("making DDS Security certificates"), std::string::npos) << out;
+  EXPECT_NE(out.find("robots: 2 of 2 ran to the end"), std::string::npos) << out;
+  EXPECT_TRUE(fs::exists(dir / "demo-security" / "policy@robot-1" / "permissions.p7s"));
+  for (int r = 1; r <= kRobots; ++r) {
+    const std::string robot = "'robot-" + std::to_string(r) + "'";
+    EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE robot_id = " + robot +
+                            " AND outcome IN ('success', 'failure')"),
+              1)
+        << robot << "\n"
+        << out;
+    // Scores came through the uncertainty service of that robot, over the secure domain.
+    EXPECT_GE(count(db,
+                    "SELECT count(*) FROM steps JOIN episodes USING (episode_id) WHERE "
+                    "robot_id = " +
+                        robot + " AND u_perturbation IS NOT NULL"),
+              1)
+        << robot << "\n"
+        << out;
+  }
+  // The shipped calibration (alpha 0.1) alerts on a share of the default suites' episodes:
+  // in 40 s runs of this demo both robots alerted about once an episode.
+  EXPECT_GE(count(db, "SELECT count(*) FROM alerts"), 1) << out;
+  EXPECT_NE(out.find("ALERT"), std::string::npos) << out;
   if (!HasFailure()) fs::remove_all(dir);
 }
 

@@ -7,7 +7,9 @@
 #include <spdlog/spdlog.h>
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
+#include <fastdds/dds/publisher/qos/PublisherQos.hpp>
 #include <fastdds/dds/subscriber/qos/DataReaderQos.hpp>
+#include <fastdds/dds/subscriber/qos/SubscriberQos.hpp>
 #include <fastdds/dds/topic/ContentFilteredTopic.hpp>
 
 #include <algorithm>
@@ -60,7 +62,50 @@ void use_discovery_servers(const std::string& servers, fdds::DomainParticipantQo
   discovery.m_DiscoveryServers = parsed;
 }
 
+namespace fs = std::filesystem;
+
+// The security plugins' properties for `identity` in `dir`; every file is checked here,
+// so a missing one is named instead of Fast DDS's "cannot create participant".
+void use_security(const std::string& dir, const std::string& identity,
+                  fdds::DomainParticipantQos& qos) {
+  if (identity.empty()) throw std::runtime_error("security: no identity given for " + dir);
+  const fs::path root = fs::absolute(dir);
+  const auto file = [&](const fs::path& path) {
+    std::error_code ec;
+    if (!fs::is_regular_file(path, ec)) {
+      throw std::runtime_error("security: " + path.string() +
+                               " is missing or unreadable (make the directory with "
+                               "scripts/make-certs, see docs/deploy.md)");
+    }
+    return "file://" + path.string();
+  };
+  const fs::path own = root / identity;
+  auto& p = qos.properties().properties();
+  p.emplace_back("dds.sec.auth.plugin", "builtin.PKI-DH");
+  p.emplace_back("dds.sec.auth.builtin.PKI-DH.identity_ca", file(root / "identity_ca.pem"));
+  p.emplace_back("dds.sec.auth.builtin.PKI-DH.identity_certificate", file(own / "cert.pem"));
+  p.emplace_back("dds.sec.auth.builtin.PKI-DH.private_key", file(own / "key.pem"));
+  p.emplace_back("dds.sec.access.plugin", "builtin.Access-Permissions");
+  p.emplace_back("dds.sec.access.builtin.Access-Permissions.permissions_ca",
+                 file(root / "permissions_ca.pem"));
+  p.emplace_back("dds.sec.access.builtin.Access-Permissions.governance",
+                 file(root / "governance.p7s"));
+  p.emplace_back("dds.sec.access.builtin.Access-Permissions.permissions",
+                 file(own / "permissions.p7s"));
+  p.emplace_back("dds.sec.crypto.plugin", "builtin.AES-GCM-GMAC");
+}
+
 }  // namespace
+
+std::string resolve_security_dir(const std::string& flag) {
+  if (!flag.empty()) return flag;
+  if (const char* env = std::getenv("QUALM_SECURITY"); env && *env) return env;
+  return "";
+}
+
+std::string security_identity(const std::string& service, const std::set<std::string>& robots) {
+  return robots.size() == 1 ? service + "@" + *robots.begin() : service;
+}
 
 std::string resolve_discovery_server(const std::string& flag) {
   if (!flag.empty()) return flag;
@@ -106,11 +151,17 @@ Participant::Participant(const ParticipantOptions& options)
   qos.name(options.name);
   const std::string servers = resolve_discovery_server(options.discovery_server);
   if (!servers.empty()) use_discovery_servers(servers, qos);
+  const std::string security = resolve_security_dir(options.security_dir);
+  if (!security.empty()) use_security(security, options.identity, qos);
   participant_ = factory->create_participant(domain_id_, qos);
   if (!participant_) {
     throw std::runtime_error(
         "cannot create a DDS participant on domain " + std::to_string(domain_id_) +
-        (servers.empty() ? "" : " as a client of discovery server " + servers));
+        (servers.empty() ? "" : " as a client of discovery server " + servers) +
+        (security.empty() ? ""
+                          : " with identity " + options.identity + " of " + security +
+                                " (Fast DDS's log above says why: an expired or foreign "
+                                "certificate, or permissions not for this domain)"));
   }
   // The robot filter, for this participant's filtered readers and for its writers to
   // evaluate the filters of other processes' readers (services/common/robot_filter.hpp).
@@ -118,8 +169,21 @@ Participant::Participant(const ParticipantOptions& options)
           kRobotFilterClass, &RobotFilterFactory::instance()) != ReturnCode::RETCODE_OK) {
     spdlog::warn("dds: cannot register the robot filter on domain {}", domain_id_);
   }
-  publisher_ = participant_->create_publisher(fdds::PUBLISHER_QOS_DEFAULT);
-  subscriber_ = participant_->create_subscriber(fdds::SUBSCRIBER_QOS_DEFAULT);
+  fdds::PublisherQos publisher_qos = fdds::PUBLISHER_QOS_DEFAULT;
+  fdds::SubscriberQos subscriber_qos = fdds::SUBSCRIBER_QOS_DEFAULT;
+  if (!security.empty()) {
+    // The partitions the permissions grant (scripts/make-certs): the robots' own, or "*".
+    if (options.robots.empty()) {
+      publisher_qos.partition().push_back("*");
+      subscriber_qos.partition().push_back("*");
+    }
+    for (const auto& robot : options.robots) {
+      publisher_qos.partition().push_back(robot.c_str());
+      subscriber_qos.partition().push_back(robot.c_str());
+    }
+  }
+  publisher_ = participant_->create_publisher(publisher_qos);
+  subscriber_ = participant_->create_subscriber(subscriber_qos);
   if (!publisher_ || !subscriber_) {
     participant_->delete_contained_entities();
     factory->delete_participant(participant_);

@@ -43,6 +43,15 @@ std::string resolve_qos_file(const std::string& flag = "");
 /// entry skips an id, as in Fast DDS's ROS_DISCOVERY_SERVER (which uses ';').
 std::string resolve_discovery_server(const std::string& flag = "");
 
+/// DDS Security's directory (made by scripts/make-certs): `flag` if non-empty, else
+/// $QUALM_SECURITY, else "" (security off).
+std::string resolve_security_dir(const std::string& flag = "");
+
+/// The identity (a directory of the security dir) of `service` ("policy", "robot", ...)
+/// serving `robots`: "policy@robot-1" for one robot, "policy" for several or all, which
+/// scripts/make-certs grants every robot's partition.
+std::string security_identity(const std::string& service, const std::set<std::string>& robots);
+
 struct ParticipantOptions {
   int domain_id = 0;
   std::string qos_file;  // empty: resolve_qos_file()
@@ -51,6 +60,15 @@ struct ParticipantOptions {
   // Discovery servers (see resolve_discovery_server); empty: $QUALM_DISCOVERY_SERVER, and
   // when that is unset too, the profile's discovery (multicast by default).
   std::string discovery_server;
+  // DDS Security (Fast DDS's builtin PKI-DH, Access-Permissions and AES-GCM-GMAC plugins)
+  // with the files in `security_dir` (see resolve_security_dir; empty: off). `identity`
+  // is the participant's directory in it (see security_identity). In a secure domain the
+  // participant's publisher and subscriber are in the partitions named after `robots`
+  // ("*" when empty), the partitions its permissions grant: robot 1's services can
+  // neither publish nor read robot 2's samples.
+  std::string security_dir;
+  std::string identity;
+  std::set<std::string> robots;
 };
 
 /// Writes samples of one topic type. Non-owning; valid while its Participant lives.

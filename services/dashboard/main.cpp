@@ -55,7 +55,8 @@ int main(int argc, char** argv) {
   CLI11_PARSE(app, argc, argv);
 
   try {
-    const qualm::dds::ParticipantOptions dds = flags.apply("qualm-dashboard");  // and log level
+    const qualm::dds::ParticipantOptions dds =
+        flags.apply("qualm-dashboard", "dashboard");  // and log level
     config.domain = dds.domain_id;
     config.qos_file = dds.qos_file;
     config.discovery_server = dds.discovery_server;

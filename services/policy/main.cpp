@@ -70,7 +70,8 @@ int main(int argc, char** argv) {
 
   try {
     // First: it sets the log level everything after it logs at.
-    const qualm::dds::ParticipantOptions options = flags.apply("qualm-policy");
+    const qualm::dds::ParticipantOptions options =
+        flags.apply("qualm-policy", "policy", qualm::dds::parse_robot_list(robots));
     qualm::model::set_threads(threads);
     const auto weights = qualm::model::Weights::load(model_path);
     q.head =

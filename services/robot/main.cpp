@@ -67,7 +67,8 @@ int main(int argc, char** argv) {
 
   try {
     // First: it sets the log level everything after it logs at.
-    const qualm::dds::ParticipantOptions options = flags.apply("qualm-robot/" + config.robot_id);
+    const qualm::dds::ParticipantOptions options =
+        flags.apply("qualm-robot/" + config.robot_id, "robot", {config.robot_id});
     config.answer_timeout = std::chrono::milliseconds(timeout_ms);
     config.wait_services = std::chrono::milliseconds(std::int64_t(wait_services_s * 1000));
     qualm::sim::SceneLibrary library(scenes.empty() ? qualm::sim::default_scene_directory()

@@ -43,7 +43,7 @@ int main(int argc, char** argv) {
 
   try {
     // First: it sets the log level everything after it logs at.
-    qualm::dds::ParticipantOptions options = flags.apply("qualm-storage");
+    qualm::dds::ParticipantOptions options = flags.apply("qualm-storage", "storage");
     config.writer.max_delay = std::chrono::milliseconds(batch_ms);
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
     qualm::dds::Participant participant(options);

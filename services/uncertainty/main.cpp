@@ -62,7 +62,8 @@ int main(int argc, char** argv) {
 
   try {
     // First: it sets the log level everything after it logs at.
-    const qualm::dds::ParticipantOptions options = flags.apply(config.service_id);
+    const qualm::dds::ParticipantOptions options =
+        flags.apply(config.service_id, "uncertainty", qualm::dds::parse_robot_list(robots));
     if (!calibration_file.empty()) {
       config.tracker.calibration = qualm::uncertainty::load_calibration(calibration_file);
     }

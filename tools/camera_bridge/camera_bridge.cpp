@@ -396,7 +396,8 @@ int main(int argc, char** argv) {
     c.answer_timeout = std::chrono::milliseconds(answer_timeout_ms);
     c.discovery_timeout = std::chrono::milliseconds(discovery_timeout_ms);
     // First: it sets the log level everything after it logs at.
-    const qualm::dds::ParticipantOptions options = flags.apply("qualm-camera-bridge/" + c.robot_id);
+    const qualm::dds::ParticipantOptions options =
+        flags.apply("qualm-camera-bridge/" + c.robot_id, "robot", {c.robot_id});
     qualm::dds::Participant participant(options);
     qualm::bridge::CameraBridge bridge(participant, c);
     auto stopping = signals.stop_with([&] { bridge.stop(); });

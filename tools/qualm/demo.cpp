@@ -46,7 +46,11 @@ struct DemoOptions {
   int port = 8080;
   std::optional<int> domain;
   std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER (inherited), else multicast
-  double duration_s = 0;         // 0: until Ctrl-C
+  // DDS Security: an existing make-certs directory, or with `secure` one made for the run
+  // beside the database; neither: $QUALM_SECURITY (inherited), else none.
+  std::string security_dir;
+  bool secure = false;
+  double duration_s = 0;  // 0: until Ctrl-C
   bool dashboard = true;
   bool realtime = false;
   int K = 5;
@@ -197,6 +201,26 @@ struct RobotView {
   bool alerted = false;
 };
 
+// A security directory for robot-1 .. robot-<robots> (scripts/make-certs; on a second run
+// it keeps the directory's CAs and re-issues the identities).
+void make_demo_certificates(const std::string& dir, int robots) {
+  const std::string script = install::make_certs_script();
+  if (!fs::exists(script)) throw UsageError(script + " is missing: cannot make certificates");
+  std::string list;
+  for (int r = 1; r <= robots; ++r) list += (r > 1 ? "," : "") + ("robot-" + std::to_string(r));
+  const auto quoted = [](const std::string& s) {
+    std::string q = "'";
+    for (char c : s) q += c == '\'' ? std::string("'\\''") : std::string(1, c);
+    return q + "'";
+  };
+  const std::string command =
+      "bash " + quoted(script) + " " + quoted(dir) + " --robots " + list + " > /dev/null";
+  std::fprintf(stderr, "qualm demo: making DDS Security certificates in %s\n", dir.c_str());
+  if (std::system(command.c_str()) != 0) {
+    throw std::runtime_error("cannot make certificates: " + command + " failed");
+  }
+}
+
 void run_demo(const DemoOptions& o) {
   if (!fs::exists(o.model)) {
     throw UsageError("model " + o.model + " not found: the shipped models are in " +
@@ -218,10 +242,17 @@ void run_demo(const DemoOptions& o) {
   const fs::path logs = fs::path(o.db).parent_path() / "demo-logs";
   fs::create_directories(logs);
   const std::string d = std::to_string(domain);
-  // Every child joins the same discovery; the environment variable is inherited anyway.
+  std::string security = dds::resolve_security_dir(o.security_dir);
+  if (o.secure && o.security_dir.empty()) {
+    security = (fs::path(o.db).parent_path() / "demo-security").string();
+    make_demo_certificates(security, o.robots);
+  }
+  // Every child joins the same discovery and security; the environment variables are
+  // inherited anyway.
   const auto with_discovery = [&](std::vector<std::string> args) {
     if (!o.discovery_server.empty())
       args.insert(args.end(), {"--discovery-server", o.discovery_server});
+    if (!security.empty()) args.insert(args.end(), {"--security", security});
     return args;
   };
 
@@ -334,7 +365,13 @@ void run_demo(const DemoOptions& o) {
                    ? (", dashboard http://127.0.0.1:" + std::to_string(o.port)).c_str()
                    : "");
 
-  dds::Participant participant({domain, "", "qualm.participant", "qualm-demo", o.discovery_server});
+  dds::ParticipantOptions observer;
+  observer.domain_id = domain;
+  observer.name = "qualm-demo";
+  observer.discovery_server = o.discovery_server;
+  observer.security_dir = security;
+  observer.identity = "observer";
+  dds::Participant participant(observer);
   auto scores = participant.make_reader<topics::Uncertainty>();
   auto events = participant.make_reader<topics::EpisodeEvent>();
   auto alerts = participant.make_reader<topics::FailureAlert>();
@@ -443,6 +480,11 @@ void add_demo(CLI::App& verb) {
   verb.add_option("--discovery-server", o->discovery_server,
                   "Fast DDS discovery server(s) host:port[,...] for every child, instead of "
                   "multicast (default: $QUALM_DISCOVERY_SERVER)");
+  verb.add_flag("--secure", o->secure,
+                "DDS Security for the whole demo, with certificates made for it beside the "
+                "database (scripts/make-certs)");
+  verb.add_option("--security", o->security_dir,
+                  "DDS Security with this make-certs directory (default: $QUALM_SECURITY)");
   verb.add_option("--duration", o->duration_s, "stop after this many seconds (0: at Ctrl-C)")
       ->capture_default_str();
   verb.add_flag("!--no-dashboard", o->dashboard, "do not start the dashboard");

@@ -27,6 +27,7 @@ using Message = std::variant<topics::EpisodeEvent, topics::PolicyOutput>;
 struct FeedOptions {
   std::optional<int> domain;
   std::string qos_file;
+  std::string security_dir;      // empty: $QUALM_SECURITY, else no security
   std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER, else multicast
   std::string input;             // JSON lines; empty: synthetic
   int robots = 2;
@@ -169,6 +170,8 @@ void run_feed(const FeedOptions& o) {
   options.qos_file = o.qos_file;
   options.discovery_server = o.discovery_server;
   options.name = "qualm-feed";
+  options.security_dir = dds::resolve_security_dir(o.security_dir);
+  options.identity = "feed";
   dds::Participant participant(options);
   auto events = participant.make_writer<topics::EpisodeEvent>();
   auto outputs = participant.make_writer<topics::PolicyOutput>();
@@ -283,6 +286,9 @@ void add_feed(CLI::App& verb) {
                   "(default: $QUALM_DISCOVERY_SERVER)");
   verb.add_option("--qos-file", o->qos_file,
                   "QoS profile XML (default: " + dds::resolve_qos_file() + ")");
+  verb.add_option("--security", o->security_dir,
+                  "DDS Security: the directory scripts/make-certs made (default: $QUALM_SECURITY; "
+                  "unset: no security)");
   verb.add_option("--robots", o->robots, "synthetic robots")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));

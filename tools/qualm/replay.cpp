@@ -50,6 +50,7 @@ struct ReplayOptions {
   // DDS
   std::optional<int> domain;
   std::string qos_file;
+  std::string security_dir;  // empty: $QUALM_SECURITY, else no security
   double rate_hz = 0;
   double timeout_s = 5;
   double discovery_s = 10;
@@ -338,6 +339,8 @@ void run_replay(ReplayOptions& o) {
     po.domain_id = dds::resolve_domain_id(o.domain);
     po.qos_file = o.qos_file;
     po.name = "qualm-replay";
+    po.security_dir = dds::resolve_security_dir(o.security_dir);
+    po.identity = "replay";
     dds::Participant participant(po);
     replay::DdsReplayConfig rc;
     rc.rate_hz = o.rate_hz;
@@ -449,6 +452,9 @@ void add_replay(CLI::App& verb) {
   verb.add_option("--domain", o->domain, "DDS domain id (default: $QUALM_DOMAIN, else 0)");
   verb.add_option("--qos-file", o->qos_file,
                   "QoS profile XML (default: " + dds::resolve_qos_file() + ")");
+  verb.add_option("--security", o->security_dir,
+                  "DDS Security: the directory scripts/make-certs made (default: $QUALM_SECURITY; "
+                  "unset: no security)");
   verb.add_option("--rate", o->rate_hz,
                   "observations per second; 0 = lock-step: wait for each PolicyOutput")
       ->capture_default_str()
