@@ -2,7 +2,10 @@
 
 #include <sqlite3.h>
 
+#include <unistd.h>
+
 #include <cmath>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
@@ -251,15 +254,50 @@ Result<std::unique_ptr<Database>> Database::open(const std::string& path, OpenMo
   if (mode == OpenMode::kReadOnly && !std::filesystem::exists(path)) {
     return Status::Error(path + ": no such database");
   }
+  auto opened = open_as(path, mode, false);
+  if (opened.ok() || mode != OpenMode::kReadOnly) return opened;
+  // A WAL database needs a -shm file to be read. While its writer has it open, the -shm
+  // and -wal exist and a reader without write access uses them read-only. Once the
+  // writer closed it, both are gone, every commit is in the main file, and a reader
+  // that cannot create files in the directory cannot open it at all; read it as
+  // immutable instead (the file does not change until a writer creates the -wal).
+  std::error_code ec;
+  const auto directory = std::filesystem::absolute(path, ec).parent_path();
+  const bool writer_gone =
+      !std::filesystem::exists(path + "-wal", ec) && !std::filesystem::exists(path + "-shm", ec);
+  if (!writer_gone || ::access(directory.c_str(), W_OK) == 0) return opened;
+  auto immutable = open_as(path, mode, true);
+  return immutable.ok() ? std::move(immutable) : std::move(opened);
+}
+
+Result<std::unique_ptr<Database>> Database::open_as(const std::string& path, OpenMode mode,
+                                                    bool immutable) {
   sqlite3* db = nullptr;
-  const int flags = mode == OpenMode::kReadOnly ? SQLITE_OPEN_READONLY
-                                                : SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE;
-  if (sqlite3_open_v2(path.c_str(), &db, flags | SQLITE_OPEN_NOMUTEX, nullptr) != SQLITE_OK) {
+  int flags = mode == OpenMode::kReadOnly ? SQLITE_OPEN_READONLY
+                                          : SQLITE_OPEN_READWRITE | SQLITE_OPEN_CREATE;
+  std::string target = path;
+  if (immutable) {
+    // A URI filename: the path percent-encoded where URI syntax would misread it.
+    std::string escaped;
+    for (unsigned char c : std::filesystem::absolute(path).string()) {
+      if (c == '%' || c == '?' || c == '#' || c <= 0x20 || c >= 0x7f) {
+        char hex[4];
+        std::snprintf(hex, sizeof hex, "%%%02X", c);
+        escaped += hex;
+      } else {
+        escaped += char(c);
+      }
+    }
+    target = "file:" + escaped + "?immutable=1";
+    flags |= SQLITE_OPEN_URI;
+  }
+  if (sqlite3_open_v2(target.c_str(), &db, flags | SQLITE_OPEN_NOMUTEX, nullptr) != SQLITE_OK) {
     Status s = Status::Error(sqlite_error(db, path + ": cannot open"));
     sqlite3_close(db);
     return s;
   }
   std::unique_ptr<Database> database(new Database(db, path, mode));
+  database->immutable_ = immutable;
   sqlite3_busy_timeout(db, 5000);
   try {
     // Reading the schema is the first thing that touches the file: a text file or a

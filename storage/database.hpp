@@ -83,7 +83,10 @@ class Database {
  public:
   /// Opens (read-write: creating and migrating) the database at `path`. A file that is
   /// not SQLite, not a Qualm episode database, or newer than this build is an error
-  /// that says so.
+  /// that says so. Read-only needs no write access: while a writer has the database
+  /// open, SQLite reads its `-shm` and `-wal` read-only; after the writer closed it
+  /// (no `-wal` left) in a directory this process cannot write, where SQLite could not
+  /// create the `-shm` it wants, the file is opened as immutable (immutable() says so).
   static Result<std::unique_ptr<Database>> open(const std::string& path,
                                                 OpenMode mode = OpenMode::kReadWrite);
   ~Database();
@@ -100,16 +103,22 @@ class Database {
   int schema_version();
   const std::string& path() const { return path_; }
   bool read_only() const { return mode_ == OpenMode::kReadOnly; }
+  /// Opened immutable (see open()): it does not see a writer that opens the file later;
+  /// drop it once `path() + "-wal"` exists.
+  bool immutable() const { return immutable_; }
   sqlite3* raw() const { return db_; }
 
  private:
   Database(sqlite3* db, std::string path, OpenMode mode)
       : db_(db), path_(std::move(path)), mode_(mode) {}
+  static Result<std::unique_ptr<Database>> open_as(const std::string& path, OpenMode mode,
+                                                   bool immutable);
   Status migrate();
 
   sqlite3* db_ = nullptr;
   std::string path_;
   OpenMode mode_;
+  bool immutable_ = false;
 };
 
 /// float32 values as a BLOB (little-endian, as on every machine Qualm runs on).

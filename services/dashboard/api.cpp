@@ -3,6 +3,7 @@
 #include <algorithm>
 #include <charconv>
 #include <cmath>
+#include <filesystem>
 
 namespace qualm::dashboard {
 namespace {
@@ -106,6 +107,13 @@ std::shared_ptr<EpisodeReader> ReaderPool::acquire() {
   std::unique_ptr<EpisodeReader> reader;
   {
     std::lock_guard lock(mutex_);
+    // A reader opened immutable (the writer had closed the database, see
+    // Database::open) would not see the writer that has since started: drop them all.
+    const auto immutable = [](const auto& r) { return r->database().immutable(); };
+    if (std::any_of(idle_.begin(), idle_.end(), immutable) &&
+        std::filesystem::exists(path_ + "-wal")) {
+      std::erase_if(idle_, immutable);
+    }
     if (!idle_.empty()) {
       reader = std::move(idle_.back());
       idle_.pop_back();
