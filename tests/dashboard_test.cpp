@@ -1,15 +1,28 @@
 // Tests of the fleet dashboard: the HTTP server on an ephemeral port over a generated
 // episode database (filters, pagination, errors, static files and their safety, headers)
 // and live updates: a FailureAlert published on DDS reaches an SSE client, a malformed
-// sample does not. DDS tests use their own domain ids.
+// sample does not. The connection front against hostile clients: header deadlines, SSE
+// refused at once, Host checks, percent-encoding, 414; and the database read by a user
+// who cannot write it. DDS tests use their own domain ids.
 #include "services/common/dds.hpp"
 #include "services/dashboard/fixture.hpp"
+#include "services/dashboard/front.hpp"
 #include "services/dashboard/server.hpp"
+#include "storage/database.hpp"
 
 #include <gtest/gtest.h>
 #include <httplib.h>
 #include <nlohmann/json.hpp>
 
+#include <arpa/inet.h>
+#include <netinet/in.h>
+#include <poll.h>
+#include <pwd.h>
+#include <sys/socket.h>
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -31,6 +44,7 @@ constexpr int kRobots = 3, kEpisodes = 30;
 class DashboardEnv : public ::testing::Environment {
  public:
   void SetUp() override {
+    if (std::getenv(kReadOnlyChildDb)) return;  // the read-only check's child needs none
     dir =
         std::filesystem::temp_directory_path() / ("qualm-dashboard-" + std::to_string(::getpid()));
     std::filesystem::remove_all(dir);
@@ -44,7 +58,12 @@ class DashboardEnv : public ::testing::Environment {
     const auto s = write_fixture(db, o);
     ASSERT_TRUE(s.ok()) << s.message();
   }
-  void TearDown() override { std::filesystem::remove_all(dir); }
+  void TearDown() override {
+    std::error_code ec;
+    if (!dir.empty()) std::filesystem::remove_all(dir, ec);
+  }
+  // Set in the child that ReadOnlyWal runs as another user: the database to check.
+  static constexpr const char* kReadOnlyChildDb = "QUALM_TEST_READONLY_DB";
   static inline std::filesystem::path dir;
   static inline std::string db;
 };
@@ -498,6 +517,292 @@ TEST_F(DashboardTest, SseTopicFilterAndStopEndsStreams) {
   const auto t0 = std::chrono::steady_clock::now();
   server_->stop();  // must not hang on the open stream
   EXPECT_LT(std::chrono::steady_clock::now() - t0, 10s);
+}
+
+// A client socket that sends exactly the bytes it is given: a slowloris, a forged Host,
+// a target no client library would send.
+class RawConnection {
+ public:
+  explicit RawConnection(int port) {
+    fd_ = ::socket(AF_INET, SOCK_STREAM | SOCK_CLOEXEC, 0);
+    sockaddr_in a{};
+    a.sin_family = AF_INET;
+    a.sin_port = htons(std::uint16_t(port));
+    a.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    connected_ = ::connect(fd_, reinterpret_cast<sockaddr*>(&a), sizeof a) == 0;
+  }
+  ~RawConnection() { ::close(fd_); }
+  RawConnection(const RawConnection&) = delete;
+  RawConnection& operator=(const RawConnection&) = delete;
+
+  bool send(const std::string& text) {
+    return connected_ &&
+           ::send(fd_, text.data(), text.size(), MSG_NOSIGNAL) == ssize_t(text.size());
+  }
+  // What arrives until the server closes the connection, or `timeout` passes (then
+  // closed() is false).
+  std::string read_until_closed(std::chrono::milliseconds timeout) {
+    const auto end = std::chrono::steady_clock::now() + timeout;
+    std::string in;
+    while (connected_) {
+      const auto left = std::chrono::duration_cast<std::chrono::milliseconds>(
+          end - std::chrono::steady_clock::now());
+      pollfd p{fd_, POLLIN, 0};
+      if (left.count() <= 0 || ::poll(&p, 1, int(left.count())) <= 0) break;
+      char buffer[4096];
+      const ssize_t n = ::recv(fd_, buffer, sizeof buffer, 0);
+      if (n <= 0) {
+        closed_ = true;
+        break;
+      }
+      in.append(buffer, std::size_t(n));
+    }
+    return in;
+  }
+  bool closed() const { return closed_; }
+
+ private:
+  int fd_ = -1;
+  bool connected_ = false;
+  bool closed_ = false;
+};
+
+struct RawResponse {
+  int status = 0;
+  std::string head;  // status line and header fields
+  std::string body;
+};
+
+RawResponse parse_response(const std::string& text) {
+  RawResponse r;
+  const auto end = text.find("\r\n\r\n");
+  if (text.size() < 12 || end == std::string::npos) return r;
+  r.status = std::atoi(text.c_str() + 9);
+  r.head = text.substr(0, end);
+  r.body = text.substr(end + 4);
+  return r;
+}
+
+// One request on its own connection (`Connection: close`), answered in full.
+RawResponse exchange(int port, const std::string& target, const std::string& host_line) {
+  RawConnection c(port);
+  EXPECT_TRUE(c.send("GET " + target + " HTTP/1.1\r\n" + host_line + "Connection: close\r\n\r\n"));
+  const std::string text = c.read_until_closed(5s);
+  EXPECT_TRUE(c.closed()) << target;
+  return parse_response(text);
+}
+
+void expect_json_error(const RawResponse& r, int status, const std::string& words,
+                       const std::string& what) {
+  EXPECT_EQ(r.status, status) << what << ": " << r.head;
+  EXPECT_NE(r.head.find("Content-Type: application/json; charset=utf-8"), std::string::npos)
+      << what;
+  const json body = json::parse(r.body, nullptr, false);
+  ASSERT_TRUE(body.is_object()) << what << ": " << r.body;
+  EXPECT_EQ(body["status"], status) << what;
+  EXPECT_NE(body["error"].get<std::string>().find(words), std::string::npos)
+      << what << ": " << body["error"];
+}
+
+TEST_F(DashboardTest, AHeaderThatMissesItsDeadlineIsClosedWhileTheApiAnswers) {
+  DashboardConfig c;
+  c.api_threads = 1;  // more slow clients than workers: none of them may hold one
+  c.header_timeout = 1000ms;
+  start(c);
+  const auto t0 = std::chrono::steady_clock::now();
+  std::vector<std::unique_ptr<RawConnection>> slow;
+  for (int i = 0; i < 8; ++i) {
+    slow.push_back(std::make_unique<RawConnection>(server_->port()));
+    ASSERT_TRUE(slow.back()->send("GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\n"));
+  }
+  // A header line every 100 ms, far more often than any per-read timeout, for the first
+  // 400 ms of the 1000 ms deadline: meanwhile the single API worker answers.
+  for (int round = 0; round < 4; ++round) {
+    for (auto& s : slow) ASSERT_TRUE(s->send("X-Slow-" + std::to_string(round) + ": 1\r\n"));
+    EXPECT_EQ(get_json("/api/episodes?limit=1")["total"], kEpisodes);
+    std::this_thread::sleep_for(100ms);
+  }
+  for (auto& s : slow) {
+    const RawResponse r = parse_response(s->read_until_closed(10s));
+    EXPECT_TRUE(s->closed());
+    EXPECT_EQ(r.status, 408);
+  }
+  // Not before the deadline (it counts from the accept, after t0).
+  EXPECT_GE(std::chrono::steady_clock::now() - t0, c.header_timeout);
+  const json http = get_json("/api/status")["http"];
+  EXPECT_EQ(http["header_timeouts"], 8);
+}
+
+TEST_F(DashboardTest, SseBeyondTheLimitIsRefusedAtOnceWithoutHoldingAWorker) {
+  DashboardConfig c;
+  c.max_sse_clients = 1;
+  c.api_threads = 1;
+  // Far above the time the refusals may take: a close that came from a timeout would
+  // show as a connection still open after read_until_closed's 5 s.
+  c.header_timeout = 30s;
+  c.idle_timeout = 30s;
+  start(c);
+  SseReader stream(server_->port(), "/api/events");
+  ASSERT_TRUE(stream.wait_for("event: hello", 5s));
+  std::vector<std::unique_ptr<RawConnection>> refused;
+  for (int i = 0; i < 10; ++i) {
+    refused.push_back(std::make_unique<RawConnection>(server_->port()));
+    // Keep-alive requested (HTTP/1.1 default): the server closes anyway.
+    ASSERT_TRUE(refused.back()->send("GET /api/events HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"));
+  }
+  for (auto& r : refused) {
+    const RawResponse response = parse_response(r->read_until_closed(5s));
+    EXPECT_TRUE(r->closed());
+    expect_json_error(response, 503, "too many live clients", "/api/events");
+    EXPECT_NE(response.head.find("Retry-After: 5"), std::string::npos);
+  }
+  EXPECT_EQ(server_->sse_clients(), 1);
+  EXPECT_EQ(get_json("/api/episodes?limit=1")["total"], kEpisodes);  // the one worker is free
+  EXPECT_EQ(get_json("/api/status")["http"]["refused"]["sse"], 10);
+}
+
+TEST_F(DashboardTest, AForeignHostIsRefusedWith421) {
+  DashboardConfig c;
+  c.allowed_hosts = {"dash.lab"};
+  start(c);
+  const int port = server_->port();
+  for (const std::string host : {"127.0.0.1", "127.0.0.1:8080", "localhost", "LOCALHOST:1",
+                                 "localhost.", "[::1]:9", "dash.lab", "Dash.Lab:80"}) {
+    const RawResponse r = exchange(port, "/api/episodes?limit=1", "Host: " + host + "\r\n");
+    EXPECT_EQ(r.status, 200) << host << ": " << r.body;
+  }
+  for (const std::string host : {"evil.example", "localhost.evil.example", "127.0.0.1.nip.io",
+                                 "dash.lab.evil", "[::2]", "localhost:x", "", "a b"}) {
+    expect_json_error(exchange(port, "/api/episodes", "Host: " + host + "\r\n"), 421,
+                      "not this dashboard", host);
+    expect_json_error(exchange(port, "/", "Host: " + host + "\r\n"), 421, "not this dashboard",
+                      "the pages, " + host);
+  }
+  expect_json_error(exchange(port, "/api/status", ""), 400, "missing Host", "no Host");
+  expect_json_error(exchange(port, "/api/status", "Host: localhost\r\nHost: evil.example\r\n"), 400,
+                    "more than one Host", "two Hosts");
+}
+
+TEST_F(DashboardTest, MalformedPercentEncodingIs400) {
+  const int port = server_->port();
+  for (const std::string target :
+       {"/api/episodes?robot=%zz", "/api/episodes?robot=%ff", "/api/episodes?robot=%f",
+        "/api/episodes?robot=%", "/api/episodes/%zz", "/index%ff.html", "/%c0%ae%c0%ae/etc"}) {
+    expect_json_error(exchange(port, target, "Host: 127.0.0.1\r\n"), 400, "percent-encoding",
+                      target);
+  }
+  // Well-formed UTF-8 passes: no robot is called "é".
+  const RawResponse ok = exchange(port, "/api/episodes?robot=%C3%A9", "Host: 127.0.0.1\r\n");
+  EXPECT_EQ(ok.status, 200) << ok.body;
+  EXPECT_EQ(json::parse(ok.body)["total"], 0);
+}
+
+TEST_F(DashboardTest, TooLongTargetsAre414WithTheJsonBody) {
+  // Ours (4096) and beyond cpp-httplib's own limit (8192): both answered by the front.
+  for (const std::size_t length : {5000u, 9000u, 20000u}) {
+    const std::string target = "/api/episodes?robot=" + std::string(length, 'b');
+    expect_json_error(exchange(server_->port(), target, "Host: 127.0.0.1\r\n"), 414,
+                      "longer than 4096", std::to_string(length) + " bytes");
+  }
+  expect_json_error(exchange(server_->port(), "/api/status",
+                             "Host: 127.0.0.1\r\nX-Big: " + std::string(20000, 'h') + "\r\n"),
+                    431, "header longer than", "a 20 kB header");
+  expect_json_error(exchange(server_->port(), "/api/status",
+                             "Host: 127.0.0.1\r\nX-Big: " + std::string(9000, 'h') + "\r\n"),
+                    431, "header line longer than", "a 9 kB header line");
+  EXPECT_EQ(get_json("/api/status")["database"]["ok"], true);
+}
+
+TEST(FrontRules, HostNamesAndPercentEncoding) {
+  EXPECT_EQ(host_name("LocalHost:8080"), "localhost");
+  EXPECT_EQ(host_name("[0:0::1]:80"), "::1");
+  EXPECT_EQ(host_name("::1"), "");  // an IPv6 literal needs brackets
+  EXPECT_EQ(host_name("evil.example:"), "");
+  const auto loopback = accepted_host_names("127.0.0.1", {"Dash.Lab"});
+  EXPECT_EQ(loopback, (std::set<std::string>{"127.0.0.1", "::1", "dash.lab", "localhost"}));
+  char hostname[256] = {};
+  ASSERT_EQ(::gethostname(hostname, sizeof hostname - 1), 0);
+  std::string name = hostname;
+  std::transform(name.begin(), name.end(), name.begin(), ::tolower);
+  const auto any = accepted_host_names("0.0.0.0", {});
+  EXPECT_TRUE(any.count(name)) << name;
+  EXPECT_TRUE(any.count("127.0.0.1"));
+  EXPECT_TRUE(any.count("localhost"));
+  EXPECT_TRUE(valid_percent_encoding("/a%20b?x=%C3%A9&y=%2F"));
+  EXPECT_FALSE(valid_percent_encoding("/a%zz"));
+  EXPECT_FALSE(valid_percent_encoding("/a%ff"));
+  EXPECT_FALSE(valid_percent_encoding("/a%ED%A0%80"));  // a UTF-16 surrogate
+  EXPECT_FALSE(valid_percent_encoding("/a%2"));
+}
+
+// The dashboard as a user who can write neither the database nor its directory: root's
+// file, mode 0644, in a 0755 directory; once after its writer closed it (no -wal, no
+// -shm) and once while a writer has it open (root's -wal and -shm, mode 0644). CI runs
+// tests as root: the check runs in a child of this binary as `nobody` (setpriv).
+TEST(ReadOnlyWal, TheDashboardReadsADatabaseItCannotWrite) {
+  if (const char* db = std::getenv(DashboardEnv::kReadOnlyChildDb)) {
+    ASSERT_NE(::geteuid(), 0u) << "the child must not run as root";
+    EXPECT_NE(::access(std::filesystem::path(db).parent_path().c_str(), W_OK), 0);
+    DashboardConfig c;
+    c.db_path = db;
+    c.port = 0;
+    c.live = false;
+    DashboardServer server(c);
+    server.start();
+    httplib::Client client("127.0.0.1", server.port());
+    auto res = client.Get("/api/episodes?limit=1");
+    ASSERT_TRUE(res);
+    ASSERT_EQ(res->status, 200) << res->body;
+    EXPECT_EQ(json::parse(res->body)["total"], 6);
+    return;
+  }
+  if (::geteuid() != 0) GTEST_SKIP() << "needs root to run the check as another user";
+  if (::access("/usr/bin/setpriv", X_OK) != 0) GTEST_SKIP() << "no /usr/bin/setpriv (util-linux)";
+  const passwd* nobody = ::getpwnam("nobody");
+  if (!nobody) GTEST_SKIP() << "no user 'nobody'";
+
+  namespace fs = std::filesystem;
+  const auto readable = fs::perms::owner_all | fs::perms::group_read | fs::perms::group_exec |
+                        fs::perms::others_read | fs::perms::others_exec;
+  const fs::path dir = DashboardEnv::dir / "readonly";
+  fs::create_directories(dir);
+  fs::permissions(DashboardEnv::dir, readable);
+  fs::permissions(dir, readable);
+  const std::string db = (dir / "episodes.db").string();
+  FixtureOptions o;
+  o.robots = 2;
+  o.episodes = 6;
+  o.frame_every = 0;
+  ASSERT_TRUE(write_fixture(db, o).ok());
+  fs::permissions(db, fs::perms::owner_read | fs::perms::owner_write | fs::perms::group_read |
+                          fs::perms::others_read);
+
+  auto check_as_nobody = [&] {
+    const pid_t child = ::fork();
+    if (child == 0) {
+      ::setenv(DashboardEnv::kReadOnlyChildDb, db.c_str(), 1);
+      ::unsetenv("GTEST_OUTPUT");  // nobody could not write the report
+      const std::string uid = "--reuid=" + std::to_string(nobody->pw_uid);
+      const std::string gid = "--regid=" + std::to_string(nobody->pw_gid);
+      const std::string self = fs::read_symlink("/proc/self/exe").string();
+      ::execl("/usr/bin/setpriv", "setpriv", uid.c_str(), gid.c_str(), "--clear-groups",
+              self.c_str(), "--gtest_filter=ReadOnlyWal.*", static_cast<char*>(nullptr));
+      ::_exit(127);
+    }
+    int status = 0;
+    ::waitpid(child, &status, 0);
+    return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+  };
+  ASSERT_FALSE(fs::exists(db + "-wal"));
+  ASSERT_FALSE(fs::exists(db + "-shm"));
+  EXPECT_EQ(check_as_nobody(), 0) << "writer closed: no -wal, no -shm";
+  {
+    auto writer = storage::Database::open(db);
+    ASSERT_TRUE(writer.ok()) << writer.status().message();
+    writer.value()->exec("INSERT OR REPLACE INTO meta(key, value) VALUES ('test', 'open')");
+    ASSERT_TRUE(fs::exists(db + "-shm"));
+    EXPECT_EQ(check_as_nobody(), 0) << "writer open: root's -wal and -shm, mode 0644";
+  }
 }
 
 TEST(LiveHub, NumbersEventsAndWaitsForNewOnes) {

@@ -540,6 +540,11 @@ bool HttpFront::run() {
       const std::string_view field = header.substr(at, next - at);
       at = next + 2;
       if (field.empty()) break;  // the blank line that ends the header
+      if (field.size() > kMaxHeaderLineBytes) {
+        ++count.refused_request;
+        return refuse(c, 431,
+                      "header line longer than " + std::to_string(kMaxHeaderLineBytes) + " bytes");
+      }
       const auto colon = field.find(':');
       if (colon == std::string_view::npos || colon == 0) {
         ++count.refused_request;
@@ -585,15 +590,15 @@ bool HttpFront::run() {
 
   // New bytes (or none, for a connection handed back): dispatch, refuse, or wait on.
   auto examine = [&](Connection* c) {
-    if (const auto end = c->in.find("\r\n\r\n"); end != std::string::npos) {
-      return dispatch(c, end + 4);
-    }
-    const bool line_done = c->in.find("\r\n") != std::string::npos;
-    if (!line_done && c->in.size() > kMaxTargetLength + 32) {
+    // The request line: method, target, version; a few bytes beyond the target's limit.
+    const std::size_t line_length = std::min(c->in.find("\r\n"), c->in.size());
+    if (line_length > kMaxTargetLength + 32) {
       ++count.refused_request;
       return refuse(c, 414,
                     "request target longer than " + std::to_string(kMaxTargetLength) + " bytes");
     }
+    const auto end = c->in.find("\r\n\r\n");
+    if (end != std::string::npos && end + 4 <= kMaxHeaderBytes) return dispatch(c, end + 4);
     if (c->in.size() > kMaxHeaderBytes) {
       ++count.refused_request;
       return refuse(c, 431,

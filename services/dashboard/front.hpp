@@ -40,6 +40,7 @@ namespace qualm::dashboard {
 inline constexpr int kListenBacklog = 1024;            // the kernel caps it at net.core.somaxconn
 inline constexpr std::size_t kMaxTargetLength = 4096;  // request-line target (path + query)
 inline constexpr std::size_t kMaxHeaderBytes = 16 * 1024;
+inline constexpr std::size_t kMaxHeaderLineBytes = 8192;  // cpp-httplib's own limit
 
 struct FrontOptions {
   std::string host = "127.0.0.1";  // address to listen on (name or literal)
