@@ -6,7 +6,8 @@
 //   - SSE clients (GET /api/events), more than the server's limit; a refused one
 //     retries after 1 s, as a browser's EventSource does;
 //   - closed-loop API clients: each sends GET /api/episodes on a keep-alive connection,
-//     waits for the whole answer, thinks, and sends the next one.
+//     waits for the whole answer, thinks, and sends the next one; their first requests
+//     are spread over one think time.
 // Reports the API clients' latency (from sending, or from connecting when the server had
 // closed the connection, to the last byte), requests lost (no answer within 10 s, or the
 // connection dropped before the answer), non-200 answers, what the SSE and slowloris
@@ -35,7 +36,9 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <random>
+#include <sstream>
 #include <string>
 #include <thread>
 #include <vector>
@@ -75,6 +78,19 @@ long rss_kb(pid_t pid) {
   return -1;
 }
 
+// CPU seconds (user + system) a process has used so far.
+double cpu_seconds(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/stat");
+  std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  std::istringstream fields(text.substr(text.rfind(')') + 2));
+  std::string field;
+  double ticks = 0;
+  for (int i = 3; i <= 15 && fields >> field; ++i) {
+    if (i >= 14) ticks += std::stod(field);  // utime, stime
+  }
+  return ticks / double(::sysconf(_SC_CLK_TCK));
+}
+
 int free_port() {
   const int fd = ::socket(AF_INET, SOCK_STREAM, 0);
   sockaddr_in a{};
@@ -98,11 +114,14 @@ class Load {
     ::close(epoll_);
   }
 
-  void add(Kind kind, int n) {
+  // `n` clients of a kind, starting spread over `spread` (seeded), as independent
+  // clients would; started together, closed-loop clients stay in lock-step bursts.
+  void add(Kind kind, int n, std::chrono::milliseconds spread = {}) {
+    std::uniform_int_distribution<long> offset_ms(0, std::max<long>(0, spread.count()));
     for (int i = 0; i < n; ++i) {
       Conn c;
       c.kind = kind;
-      c.next = Clock::now();
+      c.next = Clock::now() + std::chrono::milliseconds(offset_ms(rng_));
       conns_.push_back(c);
     }
   }
@@ -111,7 +130,7 @@ class Load {
   void run(Clock::time_point end, Clock::time_point measure) {
     measure_ = measure;
     std::vector<epoll_event> events(1024);
-    while (Clock::now() < end) {
+    while (Clock::now() < end && !(draining_ && in_flight() == 0)) {
       const int n = ::epoll_wait(epoll_, events.data(), int(events.size()), 5);
       for (int i = 0; i < n; ++i) on_event(conns_[events[i].data.u32], events[i].events);
       const auto now = Clock::now();
@@ -119,7 +138,10 @@ class Load {
     }
   }
 
-  // API requests still unanswered (sent after `measure`) when the run ended.
+  /// API clients send no new request; run() returns once those in flight are answered.
+  void drain() { draining_ = true; }
+
+  // API requests sent after `measure` and not answered yet.
   long in_flight() const {
     long n = 0;
     for (const auto& c : conns_) {
@@ -285,13 +307,13 @@ class Load {
   void on_timer(Conn& c, Clock::time_point now) {
     switch (c.state) {
       case State::kClosed:
-        if (now >= c.next) {
+        if (now >= c.next && !(draining_ && c.kind == Kind::kApi)) {
           if (c.kind == Kind::kApi) c.started = now;
           connect(c);
         }
         break;
       case State::kThinking:
-        if (now >= c.next) {
+        if (now >= c.next && !draining_) {
           c.started = now;
           send_first(c);
         }
@@ -317,6 +339,8 @@ class Load {
   std::string host_;
   std::vector<Conn> conns_;
   Clock::time_point measure_;
+  std::mt19937_64 rng_{1};
+  bool draining_ = false;
 };
 
 double percentile(std::vector<double> v, double q) {
@@ -404,15 +428,21 @@ int main(int argc, char** argv) {
   const auto t0 = Clock::now();
   load.run(t0 + 3s, t0 + 3s);
   const long rss_start = rss_kb(server);
-  load.add(Kind::kApi, clients);
+  load.add(Kind::kApi, clients, std::chrono::milliseconds(think_ms));
   long rss_max = rss_start;
+  const double server_cpu_start = cpu_seconds(server), load_cpu_start = cpu_seconds(::getpid());
   const auto measure = Clock::now();
   const auto end = measure + std::chrono::seconds(seconds);
   for (auto t = measure; t < end; t += 1s) {
     load.run(std::min(end, t + 1s), measure);
     rss_max = std::max(rss_max, rss_kb(server));
   }
+  // The requests in flight at the end get their answer (or their timeout) too.
+  load.drain();
+  load.run(Clock::now() + kAnswerTimeout + 1s, measure);
   const long rss_end = rss_kb(server);
+  const double server_cpu = cpu_seconds(server) - server_cpu_start;
+  const double load_cpu = cpu_seconds(::getpid()) - load_cpu_start;
   ::kill(server, SIGTERM);
   int status = 0;
   ::waitpid(server, &status, 0);
@@ -423,7 +453,8 @@ int main(int argc, char** argv) {
       "CPUs\n",
       seconds, slowloris, sse, clients, think_ms, std::thread::hardware_concurrency());
   std::printf(
-      "API /api/episodes: %ld answered 200, %ld other status, %ld lost, %ld unanswered at the end; "
+      "API /api/episodes: %ld answered 200, %ld other status, %ld lost, %ld unanswered after the "
+      "run; "
       "p50 %.1f ms, p95 "
       "%.1f ms, p99 %.1f ms, max %.1f ms; %ld reconnects after Connection: close\n",
       c.api_ok, c.api_non200, c.api_lost, load.in_flight(), percentile(c.api_ms, 0.5),
@@ -435,6 +466,8 @@ int main(int argc, char** argv) {
               c.slow_connects, c.slow_closed_by_server, c.connect_failures);
   std::printf("server RSS: %.1f MB after the attackers connected, %.1f MB max, %.1f MB at end\n",
               double(rss_start) / 1024, double(rss_max) / 1024, double(rss_end) / 1024);
+  std::printf("CPU: the server used %.0f%% of one core, this load generator %.0f%%\n",
+              100 * server_cpu / seconds, 100 * load_cpu / seconds);
   const bool goal = percentile(c.api_ms, 0.95) <= 50 && c.api_lost == 0 && c.api_non200 == 0 &&
                     load.in_flight() == 0;
   std::printf("goal (p95 <= 50 ms, no request lost or refused): %s\n", goal ? "met" : "NOT met");
