@@ -1,13 +1,17 @@
 // PolicyOutput -> Uncertainty latency through the real qualm-uncertainty process, next to
 // a bare Fast DDS echo of the same payload between two processes, measured in one run.
 //
-//   bench_uncertainty_latency [--samples N] [--domain D] [--service PATH]
+//   bench_uncertainty_latency [--samples N] [--domain D] [--service PATH] [--security]
 //
 // The driver (this process) sends one PolicyOutput (K = 5, H = 8, d = 7) at a time and
 // waits for the reply: from the echo peer (a child process that writes every PolicyOutput
 // it reads straight back, from a Fast DDS listener) or from qualm-uncertainty (its
 // Uncertainty message for that step). Round-trip p50/p99 are printed for both, and the
-// service's overhead beyond the echo.
+// service's overhead beyond the echo. With --security the service path is measured again,
+// in the same run, on domain D + 1 under DDS Security (certificates made for the run by
+// scripts/make-certs: the driver is the `feed` identity, the service `uncertainty`), and
+// the secure path's p50/p99 are given as ratios to the plain one's.
+#include "install/paths.hpp"
 #include "services/common/dds.hpp"
 
 #include <spdlog/spdlog.h>
@@ -22,6 +26,7 @@
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <optional>
 #include <random>
 #include <thread>
 
@@ -120,22 +125,13 @@ std::string default_service_path(const char* argv0) {
   return (here.parent_path() / "services" / "uncertainty" / "qualm-uncertainty").string();
 }
 
-}  // namespace
+std::string self_path() { return std::filesystem::canonical("/proc/self/exe").string(); }
 
-int main(int argc, char** argv) {
-  CLI::App app{"PolicyOutput -> Uncertainty latency over Fast DDS, against a bare echo peer"};
-  int samples = 2000, warmup = 200, domain = 80;
-  std::string role = "driver", service;
-  app.add_option("--samples", samples, "measured round trips per peer")->capture_default_str();
-  app.add_option("--warmup", warmup, "round trips before measuring")->capture_default_str();
-  app.add_option("--domain", domain, "DDS domain id for the run")->capture_default_str();
-  app.add_option("--service", service, "path of qualm-uncertainty (default: from the build tree)");
-  app.add_option("--role", role, "driver | echo (internal: the echo child)")->capture_default_str();
-  CLI11_PARSE(app, argc, argv);
-  spdlog::set_level(spdlog::level::warn);
-  if (role == "echo") return run_echo(domain);
-  if (service.empty()) service = default_service_path(argv[0]);
-
+// One run: the echo child (plain only) and a qualm-uncertainty child on `domain`, this
+// process driving both; prints the table; the service path's figures into `service_stats`.
+int measure(const std::string& self, const std::string& service, int domain,
+            const std::string& security_dir, int samples, int warmup, Stats* service_stats) {
+  const bool secure = !security_dir.empty();
   auto spawn = [](std::vector<std::string> args) {
     const pid_t pid = fork();
     if (pid == 0) {
@@ -148,31 +144,46 @@ int main(int argc, char** argv) {
     }
     return pid;
   };
-  const std::string self = std::filesystem::canonical("/proc/self/exe").string();
-  const pid_t echo_pid = spawn({self, "--role", "echo", "--domain", std::to_string(domain)});
-  const pid_t service_pid =
-      spawn({service, "--domain", std::to_string(domain), "--log-level", "warn"});
+  const pid_t echo_pid =
+      secure ? -1 : spawn({self, "--role", "echo", "--domain", std::to_string(domain)});
+  std::vector<std::string> service_args = {service, "--domain", std::to_string(domain),
+                                           "--log-level", "warn"};
+  if (secure) service_args.insert(service_args.end(), {"--security", security_dir});
+  const pid_t service_pid = spawn(service_args);
   int rc = 0;
   try {
-    qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-driver", ""});
-    auto echo_out = participant.make_writer<PolicyOutput>(kEchoRequest);
-    auto echo_in = participant.make_reader<PolicyOutput>(kEchoReply);
+    qualm::dds::ParticipantOptions options;
+    options.domain_id = domain;
+    options.name = "bench-driver";
+    options.security_dir = security_dir;
+    options.identity = "feed";  // publishes episode events and policy outputs
+    qualm::dds::Participant participant(options);
+    // The echo's topics are not in the permissions: plain runs only.
+    std::optional<qualm::dds::Writer<PolicyOutput>> echo_out;
+    std::optional<qualm::dds::Reader<PolicyOutput>> echo_in;
+    if (!secure) {
+      echo_out = participant.make_writer<PolicyOutput>(kEchoRequest);
+      echo_in = participant.make_reader<PolicyOutput>(kEchoReply);
+    }
     auto events = participant.make_writer<qualm::topics::EpisodeEvent>();
     auto outputs = participant.make_writer<PolicyOutput>();
     auto scores = participant.make_reader<qualm::topics::Uncertainty>();
     const auto deadline = std::chrono::steady_clock::now() + 20s;
-    while ((echo_out.matched_readers() < 1 || echo_in.matched_writers() < 1 ||
-            outputs.matched_readers() < 1 || scores.matched_writers() < 1 ||
-            events.matched_readers() < 1) &&
+    while (((echo_out && echo_out->matched_readers() < 1) ||
+            (echo_in && echo_in->matched_writers() < 1) || outputs.matched_readers() < 1 ||
+            scores.matched_writers() < 1 || events.matched_readers() < 1) &&
            std::chrono::steady_clock::now() < deadline) {
       std::this_thread::sleep_for(20ms);
     }
     if (scores.matched_writers() < 1)
       throw std::runtime_error("qualm-uncertainty not found at " + service);
 
-    const auto echo =
-        summarise(ping_pong(echo_out, echo_in, samples, warmup, 0,
-                            [](const PolicyOutput& r, std::uint32_t s) { return r.step() == s; }));
+    Stats echo{};
+    if (!secure) {
+      echo = summarise(
+          ping_pong(*echo_out, *echo_in, samples, warmup, 0,
+                    [](const PolicyOutput& r, std::uint32_t s) { return r.step() == s; }));
+    }
     qualm::topics::EpisodeEvent start;
     start.robot_id("bench-robot");
     start.version(qualm::topics::TOPIC_VERSION);
@@ -185,23 +196,70 @@ int main(int argc, char** argv) {
         outputs, scores, samples, warmup, 0,
         [](const qualm::topics::Uncertainty& r, std::uint32_t s) { return r.step() == s; }));
 
-    std::printf("PolicyOutput K=5 H=8 d=7, %d round trips each, two processes over Fast DDS\n",
-                samples);
-    std::printf("%-28s %10s %10s %10s\n", "peer", "p50 us", "p99 us", "mean us");
-    std::printf("%-28s %10.1f %10.1f %10.1f\n", "bare Fast DDS echo", echo.p50, echo.p99,
-                echo.mean);
-    std::printf("%-28s %10.1f %10.1f %10.1f\n", "qualm-uncertainty", svc.p50, svc.p99, svc.mean);
-    std::printf(
-        "overhead beyond echo: p50 %+.1f us (goal <= 2000), p99 %+.1f us (goal <= 10000); "
-        "ratio p50 %.2fx\n",
-        svc.p50 - echo.p50, svc.p99 - echo.p99, svc.p50 / echo.p50);
+    if (service_stats) *service_stats = svc;
+    if (!secure) {
+      std::printf("PolicyOutput K=5 H=8 d=7, %d round trips each, two processes over Fast DDS\n",
+                  samples);
+      std::printf("%-28s %10s %10s %10s\n", "peer", "p50 us", "p99 us", "mean us");
+      std::printf("%-28s %10.1f %10.1f %10.1f\n", "bare Fast DDS echo", echo.p50, echo.p99,
+                  echo.mean);
+      std::printf("%-28s %10.1f %10.1f %10.1f\n", "qualm-uncertainty", svc.p50, svc.p99, svc.mean);
+      std::printf(
+          "overhead beyond echo: p50 %+.1f us (goal <= 2000), p99 %+.1f us (goal <= 10000); "
+          "ratio p50 %.2fx\n",
+          svc.p50 - echo.p50, svc.p99 - echo.p99, svc.p50 / echo.p50);
+    }
   } catch (const std::exception& e) {
     std::fprintf(stderr, "bench_uncertainty_latency: %s\n", e.what());
     rc = 1;
   }
-  kill(echo_pid, SIGTERM);
+  if (echo_pid > 0) kill(echo_pid, SIGTERM);
   kill(service_pid, SIGTERM);
-  waitpid(echo_pid, nullptr, 0);
+  if (echo_pid > 0) waitpid(echo_pid, nullptr, 0);
   waitpid(service_pid, nullptr, 0);
   return rc;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"PolicyOutput -> Uncertainty latency over Fast DDS, against a bare echo peer"};
+  int samples = 2000, warmup = 200, domain = 80;
+  std::string role = "driver", service;
+  app.add_option("--samples", samples, "measured round trips per peer")->capture_default_str();
+  app.add_option("--warmup", warmup, "round trips before measuring")->capture_default_str();
+  app.add_option("--domain", domain, "DDS domain id for the run")->capture_default_str();
+  app.add_option("--service", service, "path of qualm-uncertainty (default: from the build tree)");
+  app.add_option("--role", role, "driver | echo (internal: the echo child)")->capture_default_str();
+  bool security = false;
+  app.add_flag("--security", security,
+               "also measure the service path under DDS Security (domain + 1), as ratios");
+  CLI11_PARSE(app, argc, argv);
+  spdlog::set_level(spdlog::level::warn);
+  if (role == "echo") return run_echo(domain);
+  if (service.empty()) service = default_service_path(argv[0]);
+
+  if (!security) return measure(self_path(), service, domain, "", samples, warmup, nullptr);
+
+  const auto dir = std::filesystem::temp_directory_path() /
+                   ("qualm-bench-security-" + std::to_string(::getpid()));
+  const std::string command = "bash '" + qualm::install::make_certs_script() + "' '" +
+                              dir.string() + "' --robots bench-robot > /dev/null";
+  if (std::system(command.c_str()) != 0) {
+    std::fprintf(stderr, "bench_uncertainty_latency: %s failed\n", command.c_str());
+    return 1;
+  }
+  Stats plain{}, secure{};
+  int rc = measure(self_path(), service, domain, "", samples, warmup, &plain);
+  if (rc == 0)
+    rc = measure(self_path(), service, domain + 1, dir.string(), samples, warmup, &secure);
+  std::filesystem::remove_all(dir);
+  if (rc != 0) return rc;
+  std::printf("\nDDS Security (AES-GCM-GMAC: discovery, submessages and data encrypted):\n");
+  std::printf("%-28s %10s %10s %10s\n", "qualm-uncertainty", "p50 us", "p99 us", "mean us");
+  std::printf("%-28s %10.1f %10.1f %10.1f\n", "plain", plain.p50, plain.p99, plain.mean);
+  std::printf("%-28s %10.1f %10.1f %10.1f\n", "secure", secure.p50, secure.p99, secure.mean);
+  std::printf("secure / plain: p50 %.2fx, p99 %.2fx (+%.1f us, +%.1f us)\n", secure.p50 / plain.p50,
+              secure.p99 / plain.p99, secure.p50 - plain.p50, secure.p99 - plain.p99);
+  return 0;
 }

@@ -20,6 +20,8 @@ install(TARGETS qualm qualm-policy qualm-uncertainty qualm-robot qualm-storage q
         RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
 install(FILES services/qos/qualm.xml DESTINATION ${QUALM_INSTALL_DATADIR}/qos)
+# Makes a DDS Security directory (qualm demo --secure runs it; docs/deploy.md).
+install(PROGRAMS scripts/make-certs DESTINATION ${QUALM_INSTALL_DATADIR}/scripts)
 install(DIRECTORY scenes/ DESTINATION ${QUALM_INSTALL_DATADIR}/scenes
         FILES_MATCHING PATTERN "*.json")
 install(DIRECTORY models/ DESTINATION ${QUALM_INSTALL_DATADIR}/models
@@ -81,6 +83,8 @@ set(CPACK_DEBIAN_PACKAGE_SECTION science)
 set(CPACK_DEBIAN_PACKAGE_SHLIBDEPS ON)
 # The discovery unit runs Fast DDS's discovery server, which no binary links.
 set(CPACK_DEBIAN_PACKAGE_SUGGESTS fastdds-tools)
+# scripts/make-certs (DDS Security) needs openssl.
+set(CPACK_DEBIAN_PACKAGE_RECOMMENDS openssl)
 # From /usr, ../etc/qualm is /etc/qualm.
 set(CPACK_CUSTOM_INSTALL_VARIABLES "QUALM_INSTALL_SYSCONF=../etc/qualm"
                                    "QUALM_REQUIRE_WEB_VENDOR=ON")

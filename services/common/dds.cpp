@@ -6,6 +6,7 @@
 #include <fastdds/rtps/attributes/ServerAttributes.h>
 #include <spdlog/spdlog.h>
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
+#include <fastdds/dds/log/Log.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
 #include <fastdds/dds/publisher/qos/PublisherQos.hpp>
 #include <fastdds/dds/subscriber/qos/DataReaderQos.hpp>
@@ -141,6 +142,15 @@ std::string resolve_qos_file(const std::string& flag) { return install::qos_file
 Participant::Participant(const ParticipantOptions& options)
     : domain_id_(options.domain_id), qos_file_(resolve_qos_file(options.qos_file)) {
   load_profiles_once(qos_file_);
+  // Fast DDS logs errors only by default; $QUALM_FASTDDS_LOG=warning (or info) shows more
+  // of what it does, e.g. why a secure participant is not authenticated.
+  if (const char* level = std::getenv("QUALM_FASTDDS_LOG")) {
+    using eprosima::fastdds::dds::Log;
+    const std::string l = level;
+    Log::SetVerbosity(l == "info"      ? Log::Kind::Info
+                      : l == "warning" ? Log::Kind::Warning
+                                       : Log::Kind::Error);
+  }
   auto* factory = fdds::DomainParticipantFactory::get_instance();
   fdds::DomainParticipantQos qos;
   if (factory->get_participant_qos_from_profile(options.participant_profile, qos) !=

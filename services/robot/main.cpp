@@ -8,6 +8,7 @@
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
 
+#include <algorithm>
 #include <cstdio>
 #include <sstream>
 
@@ -83,13 +84,29 @@ int main(int argc, char** argv) {
       }
       config.schedule = qualm::robot::make_schedule(library, list, episodes, first_seed);
     }
-    qualm::dds::Participant participant(options);
-    qualm::robot::RobotService s(participant, library, config);
-    auto stopping = signals.stop_with([&] { s.stop(); });
-    spdlog::info("qualm-robot {}: {} episodes{} on domain {}, policy answer deadline {} ms",
-                 config.robot_id, config.schedule.size(), config.loop ? " (looping)" : "",
-                 options.domain_id, timeout_ms);
-    const auto done = s.run();
+    // With DDS Security, a start-up that sees its services matched on nothing joins again
+    // with a new participant (RobotConfig::rejoin_after), within the same wait_services.
+    const bool secure = !options.security_dir.empty();
+    const auto rejoin_after = std::chrono::milliseconds(10000);
+    std::vector<qualm::robot::EpisodeSummary> done;
+    for (auto waited = std::chrono::milliseconds(0);;) {
+      qualm::robot::RobotConfig attempt = config;
+      attempt.wait_services = std::max(std::chrono::milliseconds(1), config.wait_services - waited);
+      if (secure && attempt.wait_services > rejoin_after) attempt.rejoin_after = rejoin_after;
+      qualm::dds::Participant participant(options);
+      qualm::robot::RobotService s(participant, library, attempt);
+      auto stopping = signals.stop_with([&] { s.stop(); });
+      spdlog::info("qualm-robot {}: {} episodes{} on domain {}, policy answer deadline {} ms",
+                   config.robot_id, config.schedule.size(), config.loop ? " (looping)" : "",
+                   options.domain_id, timeout_ms);
+      try {
+        done = s.run();
+        break;
+      } catch (const qualm::robot::NotReadyRejoin& e) {
+        waited += rejoin_after;
+        spdlog::warn("{}; joining the secure domain again with a new participant", e.what());
+      }
+    }
     int ok = 0;
     for (const auto& e : done) ok += e.outcome == qualm::topics::OUTCOME_SUCCESS;
     spdlog::info("qualm-robot {}: {} of {} episodes succeeded", config.robot_id, ok, done.size());

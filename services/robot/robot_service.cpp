@@ -166,6 +166,12 @@ bool RobotService::wait_until_ready() {
     }
     if (stopping_) return false;
     if (clock::now() - start >= timeout) break;
+    if (config_.rejoin_after.count() > 0 && clock::now() - start >= config_.rejoin_after) {
+      throw NotReadyRejoin("robot " + id + ": not ready after " + seconds(config_.rejoin_after) +
+                           " (qualm-policy: " + (policy.empty() ? "not seen" : "up") +
+                           ", qualm-uncertainty: " + (uncertainty.empty() ? "not seen" : "up") +
+                           ", policy topics " + (matched() ? "matched" : "not matched") + ")");
+    }
     std::this_thread::sleep_for(20ms);
   }
   std::string missing;

@@ -25,6 +25,7 @@
 #include <atomic>
 #include <chrono>
 #include <functional>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -68,6 +69,13 @@ struct RobotConfig {
   // discovery_timeout.
   std::chrono::milliseconds wait_services{30000};
   std::chrono::milliseconds discovery_timeout{20000};
+  // Start-up with DDS Security: when the services are not all up after this long, run()
+  // throws NotReadyRejoin so that the caller joins again with a new participant (0:
+  // never). Fast DDS 2.9 left a robot and one of its services (the policy twice, the
+  // uncertainty service once) matched on nothing, with no error on either side, in 3 of
+  // 37 two-robot start-ups of `qualm demo --secure`; with a new participant, so a new
+  // handshake, the robot was ready 2.5 s later.
+  std::chrono::milliseconds rejoin_after{0};
   int image_size = 64;
   std::string model_id;  // recorded in EpisodeEvent (informational)
 };
@@ -78,6 +86,11 @@ struct EpisodeSummary {
   topics::Outcome outcome = topics::OUTCOME_NONE;
   int length = 0;
   std::string reason;
+};
+
+/// Thrown by RobotService::run when the services were not up within rejoin_after.
+struct NotReadyRejoin : std::runtime_error {
+  using std::runtime_error::runtime_error;
 };
 
 class RobotService {
