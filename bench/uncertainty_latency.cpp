@@ -189,7 +189,7 @@ int measure(const std::string& self, const std::string& service, int domain,
     start.version(qualm::topics::TOPIC_VERSION);
     start.episode_id("bench-episode");
     start.phase(qualm::topics::EPISODE_START);
-    start.max_steps(1000000000);
+    start.max_steps(100000);  // the validators' bound (dds::validate)
     events.write(start);
     std::this_thread::sleep_for(200ms);
     const auto svc = summarise(ping_pong(
