@@ -433,9 +433,11 @@ int main(int argc, char** argv) {
   const double server_cpu_start = cpu_seconds(server), load_cpu_start = cpu_seconds(::getpid());
   const auto measure = Clock::now();
   const auto end = measure + std::chrono::seconds(seconds);
+  long rss_warm = -1;  // after 5 s of load: the readers, caches and stacks are in use
   for (auto t = measure; t < end; t += 1s) {
     load.run(std::min(end, t + 1s), measure);
     rss_max = std::max(rss_max, rss_kb(server));
+    if (t + 1s >= measure + 5s && rss_warm < 0) rss_warm = rss_kb(server);
   }
   // The requests in flight at the end get their answer (or their timeout) too.
   load.drain();
@@ -464,8 +466,11 @@ int main(int argc, char** argv) {
               c.sse_streaming, c.sse_refused, c.sse_no_answer, c.sse_dropped);
   std::printf("slowloris: %ld connections, %ld closed by the server; %ld connects failed\n",
               c.slow_connects, c.slow_closed_by_server, c.connect_failures);
-  std::printf("server RSS: %.1f MB after the attackers connected, %.1f MB max, %.1f MB at end\n",
-              double(rss_start) / 1024, double(rss_max) / 1024, double(rss_end) / 1024);
+  std::printf(
+      "server RSS: %.1f MB after the attackers connected, %.1f MB after 5 s of load, %.1f MB "
+      "max, %.1f MB at end\n",
+      double(rss_start) / 1024, double(rss_warm) / 1024, double(rss_max) / 1024,
+      double(rss_end) / 1024);
   std::printf("CPU: the server used %.0f%% of one core, this load generator %.0f%%\n",
               100 * server_cpu / seconds, 100 * load_cpu / seconds);
   const bool goal = percentile(c.api_ms, 0.95) <= 50 && c.api_lost == 0 && c.api_non200 == 0 &&
