@@ -87,6 +87,8 @@ struct DdsBridge::Impl {
           p.qos_file = options.qos_file;
           p.discovery_server = options.discovery_server;
           p.name = "qualm-dashboard";
+          p.security_dir = dds::resolve_security_dir(options.security_dir);
+          p.identity = "dashboard";
           return p;
         }()),
         events(participant.make_reader<topics::EpisodeEvent>()),

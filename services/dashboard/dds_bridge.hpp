@@ -21,6 +21,7 @@ struct BridgeOptions {
   std::optional<int> domain;     // nullopt: $QUALM_DOMAIN, else 0
   std::string qos_file;          // empty: the source tree's QoS profiles
   std::string discovery_server;  // empty: $QUALM_DISCOVERY_SERVER, else multicast
+  std::string security_dir;      // empty: $QUALM_SECURITY, else no DDS Security
 };
 
 /// A sample as the JSON the bridge gives the fleet state and the browsers (docs/api.md,

@@ -60,6 +60,7 @@ int main(int argc, char** argv) {
     config.domain = dds.domain_id;
     config.qos_file = dds.qos_file;
     config.discovery_server = dds.discovery_server;
+    config.security_dir = dds.security_dir;
     config.live = !no_dds;
     if (!std::filesystem::exists(config.db_path)) {
       spdlog::warn("qualm-dashboard: {} does not exist yet; the API answers 503 until it does",

@@ -415,6 +415,7 @@ DashboardServer::DashboardServer(DashboardConfig config)
     options.domain = s.config.domain;
     options.qos_file = s.config.qos_file;
     options.discovery_server = s.config.discovery_server;
+    options.security_dir = s.config.security_dir;
     s.bridge = std::make_unique<DdsBridge>(options, s.hub, s.fleet);
   }
 }

@@ -26,6 +26,7 @@ struct DashboardConfig {
   std::optional<int> domain;                  // nullopt: $QUALM_DOMAIN, else 0
   std::string qos_file;                       // empty: install::qos_file()
   std::string discovery_server;               // empty: $QUALM_DISCOVERY_SERVER, else multicast
+  std::string security_dir;                   // empty: $QUALM_SECURITY, else no DDS Security
   int max_sse_clients = 16;                   // beyond: 503 at once (and a stream worker each)
   int api_threads = 8;                        // workers for everything but SSE streams
   std::chrono::milliseconds heartbeat{2000};  // SSE comment lines keep proxies and us honest
