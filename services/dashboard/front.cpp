@@ -693,7 +693,9 @@ bool HttpFront::run() {
       }
       for (auto* c : expired) {
         forget(c);
-        if (c->idle) {
+        if (c->in.empty()) {
+          // Nothing sent (a browser's preconnect, or an idle keep-alive): no answer, which
+          // the client could take for that of a request it sends just now.
           ++count.idle_closed;
           close_connection(c);
         } else {

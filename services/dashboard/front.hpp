@@ -57,8 +57,8 @@ struct FrontOptions {
 struct FrontCounters {
   std::uint64_t accepted = 0;
   std::uint64_t open = 0;
-  std::uint64_t header_timeouts = 0;      // closed: the header did not arrive in time
-  std::uint64_t idle_closed = 0;          // keep-alive connections closed after idle_timeout
+  std::uint64_t header_timeouts = 0;      // 408: the header began, did not end in time
+  std::uint64_t idle_closed = 0;          // closed silently: nothing sent before the deadline
   std::uint64_t refused_host = 0;         // 421
   std::uint64_t refused_request = 0;      // 400, 413, 414, 431
   std::uint64_t refused_sse = 0;          // 503
