@@ -362,10 +362,12 @@ bool under(const fs::path& path, const fs::path& dir) {
 // the runtime test above runs the services unprivileged.
 TEST(DeployUnits, EveryServiceUnitRunsAsQualmAndWritesOnlyItsReadWritePaths) {
   const fs::path deploy = fs::path(QUALM_SOURCE_TREE) / "deploy";
-  // The command-line options whose value is a file the service writes: storage's database,
-  // and the dashboard's, whose read-only SQLite connection still writes the WAL index
-  // (qualm.db-shm) beside it.
-  const std::set<std::string> written_options = {"--db"};
+  // The command-line options whose value is a file the program writes: storage's database.
+  // The dashboard's --db is only read: while storage has the database open SQLite reads its
+  // -shm and -wal read-only, and after storage closed it the dashboard opens it immutable
+  // (ReadOnlyWal.TheDashboardReadsADatabaseItCannotWrite in dashboard_test).
+  const std::map<std::string, std::set<std::string>> written_options = {
+      {"/usr/bin/qualm-storage", {"--db"}}};
   // What /etc/qualm/qualm.env's QUALM_SECURITY names: keys the qualm group reads there.
   const fs::path security = "/etc/qualm/security";
   int units = 0;
@@ -402,8 +404,9 @@ TEST(DeployUnits, EveryServiceUnitRunsAsQualmAndWritesOnlyItsReadWritePaths) {
       EXPECT_EQ(dir, "/var/lib/qualm") << name << ": writes outside Qualm's state directory";
     }
     bool writes = false;
+    const auto written = written_options.find(unit.exec_start.empty() ? "" : unit.exec_start[0]);
     for (std::size_t i = 0; i + 1 < unit.exec_start.size(); ++i) {
-      if (!written_options.count(unit.exec_start[i])) continue;
+      if (written == written_options.end() || !written->second.count(unit.exec_start[i])) continue;
       writes = true;
       const fs::path file = unit.exec_start[i + 1];
       bool covered = false;
