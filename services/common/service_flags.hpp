@@ -1,6 +1,7 @@
 // The command-line flags every Qualm service shares: DDS domain, discovery server, QoS
-// file, DDS Security directory and log level, plus the `--robots` list the per-robot services take.
-// One place, so the services spell them, default them and document them alike (docs/deploy.md).
+// file, DDS Security directory and log level, plus the `--robots` list the per-robot
+// services take. One place, so the services spell them, default them and document them
+// alike (docs/deploy.md).
 // Header-only, like CLI11 itself, so qualm::dds does not link CLI11 for the services' mains.
 #pragma once
 

@@ -91,8 +91,12 @@ int main(int argc, char** argv) {
     std::vector<qualm::robot::EpisodeSummary> done;
     for (auto waited = std::chrono::milliseconds(0);;) {
       qualm::robot::RobotConfig attempt = config;
-      attempt.wait_services = std::max(std::chrono::milliseconds(1), config.wait_services - waited);
-      if (secure && attempt.wait_services > rejoin_after) attempt.rejoin_after = rejoin_after;
+      // (wait_services 0: no wait for the statuses, so nothing to rejoin for.)
+      if (config.wait_services.count() > 0) {
+        attempt.wait_services =
+            std::max(std::chrono::milliseconds(1), config.wait_services - waited);
+        if (secure && attempt.wait_services > rejoin_after) attempt.rejoin_after = rejoin_after;
+      }
       qualm::dds::Participant participant(options);
       qualm::robot::RobotService s(participant, library, attempt);
       auto stopping = signals.stop_with([&] { s.stop(); });
