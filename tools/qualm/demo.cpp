@@ -64,9 +64,9 @@ struct DemoOptions {
 };
 
 // Above this many robots on one machine, `auto` shares the services: measured with
-// bench_fleet on 2 cores, per-robot services (3 processes a robot) gave 58.6 queries/s at
-// 8 robots, 52.2 at 16 and 15.1 at 32 with 25 of 40 episodes aborted; shared ones (a
-// policy per core) gave 126.6, 122.8 and 104.7, none aborted (docs/architecture.md,
+// bench_fleet on 2 cores, per-robot services (3 processes a robot) gave 60.7 queries/s at
+// 8 robots, 50.7 at 16 and 21.8 at 32 with 21 of 36 episodes aborted; shared ones (a
+// policy per core) gave 77.7, 69.7 and 64.0, 1 of 55 aborted (docs/architecture.md,
 // "Fleet throughput").
 constexpr int kPerRobotUpTo = 8;
 
@@ -364,6 +364,10 @@ void run_demo(const DemoOptions& o) {
                o.dashboard && !web.empty()
                    ? (", dashboard http://127.0.0.1:" + std::to_string(o.port)).c_str()
                    : "");
+  if (!security.empty()) {
+    std::fprintf(stderr, "  DDS Security: every participant authenticated with %s\n",
+                 security.c_str());
+  }
 
   dds::ParticipantOptions observer;
   observer.domain_id = domain;
