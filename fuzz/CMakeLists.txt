@@ -43,6 +43,7 @@ qualm_fuzz_target(fuzz_calibration DEPS qualm::calibration)
 qualm_fuzz_target(fuzz_robot_config DEPS qualm::dds)
 qualm_fuzz_target(fuzz_topics DEPS qualm::uncertainty_service qualm::storage qualm::dashboard)
 qualm_fuzz_target(fuzz_dashboard_api DEPS qualm::dashboard)
+qualm_fuzz_target(fuzz_http_front DEPS qualm::dashboard)
 qualm_fuzz_target(fuzz_episode_filter DEPS qualm::dashboard qualm::storage CLI11::CLI11)
 
 # The binary seeds of fuzz/corpus/ (serialized topic samples, a tiny weights file) are made
