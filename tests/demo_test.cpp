@@ -272,7 +272,9 @@ TEST(Demo, SecureFleetScoresAlertsAndStores) {
   opts.log = (dir / "demo.log").string();
   const char* src = std::getenv("QUALM_SOURCE_DIR");
   opts.cwd = src ? src : ".";
-  constexpr int kRobots = 2, kDuration = 24;
+  // Long enough for a half-joined pair of participants to be found (15 s) and its service
+  // restarted by the demo, with episodes after it (StalledPeerWatch).
+  constexpr int kRobots = 2, kDuration = 34;
   test::ChildProcess demo(
       {QUALM_BINARY, "demo", "--secure", "--robots", std::to_string(kRobots), "--services",
        "per-robot", "--duration", std::to_string(kDuration), "--no-dashboard", "--domain",

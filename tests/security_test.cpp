@@ -2,7 +2,8 @@
 // participant without Qualm's certificates, or with certificates of another identity CA,
 // matches no endpoint of a secure fleet and exchanges no sample with it either way; and
 // a robot's identity can publish neither another robot's samples nor a topic it does not
-// own. Domains 122 and 123.
+// own; a peer that exchanged no endpoint is reported stalled (the watch that restarts a
+// service then). Domains 122 and 123.
 #include "install/paths.hpp"
 #include "services/common/dds.hpp"
 #include "tests/topic_samples.hpp"
@@ -15,9 +16,11 @@
 #include <cstdlib>
 #include <filesystem>
 #include <functional>
+#include <memory>
 #include <set>
 #include <string>
 #include <thread>
+#include <vector>
 
 namespace qualm {
 namespace {
@@ -160,6 +163,36 @@ TEST_F(Security, ARobotIdentityPublishesOnlyItsOwnTopicsForItsOwnRobot) {
   EXPECT_NO_THROW(storage.make_reader<topics::Observation>());
   EXPECT_NO_THROW(storage.make_writer<topics::ServiceStatus>());
   EXPECT_THROW(storage.make_writer<topics::EpisodeEvent>(), std::runtime_error);
+}
+
+TEST_F(Security, APeerThatExchangedNoEndpointIsReportedStalled) {
+  constexpr int kDomain = 122;
+  // What a half-joined peer looks like from here: authenticated, no endpoint known. An
+  // observer with no reader yet stands in for it.
+  dds::Participant service(secure(kDomain, "storage", {}));
+  auto statuses = service.make_reader<topics::ServiceStatus>();
+  auto peer = std::make_unique<dds::Participant>(secure(kDomain, "observer", {}));
+  std::vector<std::string> stalled;
+  for (int i = 0; i < 500 && stalled.empty(); ++i) {
+    std::this_thread::sleep_for(20ms);
+    stalled = service.stalled_peers(1s);
+  }
+  ASSERT_EQ(stalled.size(), 1u);
+  EXPECT_TRUE(service.stalled_peers(3600s).empty());  // not for that long
+  // Once the peer has an endpoint, it is joined.
+  auto peer_reader = peer->make_reader<topics::ServiceStatus>();
+  for (int i = 0; i < 500 && !service.stalled_peers(1s).empty(); ++i)
+    std::this_thread::sleep_for(20ms);
+  EXPECT_TRUE(service.stalled_peers(1s).empty());
+  // Outsiders (without certificates, or of another CA) are refused, not stalled: were
+  // they counted, anyone on the network could make the fleet's services restart.
+  dds::Participant outsider(plain(kDomain));
+  auto outsider_reader = outsider.make_reader<topics::ServiceStatus>();
+  dds::Participant rogue(secure(kDomain, "observer", {}, "rogue"));
+  auto rogue_reader = rogue.make_reader<topics::ServiceStatus>();
+  std::this_thread::sleep_for(3s);
+  EXPECT_TRUE(service.stalled_peers(1s).empty());
+  EXPECT_FALSE(outsider.secure());
 }
 
 TEST_F(Security, AMissingFileIsNamed) {

@@ -6,6 +6,7 @@
 #include <fastdds/rtps/attributes/ServerAttributes.h>
 #include <spdlog/spdlog.h>
 #include <fastdds/dds/domain/DomainParticipantFactory.hpp>
+#include <fastdds/dds/domain/DomainParticipantListener.hpp>
 #include <fastdds/dds/log/Log.hpp>
 #include <fastdds/dds/publisher/qos/DataWriterQos.hpp>
 #include <fastdds/dds/publisher/qos/PublisherQos.hpp>
@@ -17,8 +18,10 @@
 #include <chrono>
 #include <cstdlib>
 #include <filesystem>
+#include <map>
 #include <mutex>
 #include <set>
+#include <sstream>
 #include <stdexcept>
 
 namespace qualm::dds {
@@ -139,6 +142,75 @@ int resolve_domain_id(std::optional<int> flag) {
 
 std::string resolve_qos_file(const std::string& flag) { return install::qos_file(flag); }
 
+// Which remote participants authenticated when, and of which an endpoint was discovered
+// too. Only authenticated ones count: a participant without the fleet's certificates is
+// discovered too (its announcements are plain), and must not look like a stalled peer.
+// Called on Fast DDS's discovery and security threads.
+class Participant::PeerTracker : public fdds::DomainParticipantListener {
+ public:
+  void onParticipantAuthentication(
+      fdds::DomainParticipant*,
+      eprosima::fastrtps::rtps::ParticipantAuthenticationInfo&& info) override {
+    using Status = eprosima::fastrtps::rtps::ParticipantAuthenticationInfo::AUTHENTICATION_STATUS;
+    const std::string peer = key(info.guid.guidPrefix);
+    std::lock_guard lock(mutex_);
+    if (info.status == Status::AUTHORIZED_PARTICIPANT) {
+      authenticated_.emplace(peer, std::chrono::steady_clock::now());
+    } else {
+      authenticated_.erase(peer);
+    }
+  }
+  void on_participant_discovery(
+      fdds::DomainParticipant*,
+      eprosima::fastrtps::rtps::ParticipantDiscoveryInfo&& info) override {
+    using Status = eprosima::fastrtps::rtps::ParticipantDiscoveryInfo::DISCOVERY_STATUS;
+    if (info.status != Status::REMOVED_PARTICIPANT && info.status != Status::DROPPED_PARTICIPANT)
+      return;
+    const std::string peer = key(info.info.m_guid.guidPrefix);
+    std::lock_guard lock(mutex_);
+    authenticated_.erase(peer);
+    with_endpoints_.erase(peer);
+  }
+  void on_subscriber_discovery(fdds::DomainParticipant*,
+                               eprosima::fastrtps::rtps::ReaderDiscoveryInfo&& info) override {
+    endpoint(info.info.guid().guidPrefix);
+  }
+  void on_publisher_discovery(fdds::DomainParticipant*,
+                              eprosima::fastrtps::rtps::WriterDiscoveryInfo&& info) override {
+    endpoint(info.info.guid().guidPrefix);
+  }
+
+  std::vector<std::string> stalled(std::chrono::seconds after) const {
+    const auto now = std::chrono::steady_clock::now();
+    std::vector<std::string> out;
+    std::lock_guard lock(mutex_);
+    for (const auto& [peer, since] : authenticated_) {
+      if (now - since >= after && !with_endpoints_.count(peer)) out.push_back(peer);
+    }
+    return out;
+  }
+
+ private:
+  static std::string key(const eprosima::fastrtps::rtps::GuidPrefix_t& prefix) {
+    std::ostringstream text;
+    text << prefix;
+    return text.str();
+  }
+  void endpoint(const eprosima::fastrtps::rtps::GuidPrefix_t& prefix) {
+    const std::string peer = key(prefix);
+    std::lock_guard lock(mutex_);
+    with_endpoints_.insert(peer);
+  }
+
+  mutable std::mutex mutex_;
+  std::map<std::string, std::chrono::steady_clock::time_point> authenticated_;
+  std::set<std::string> with_endpoints_;
+};
+
+std::vector<std::string> Participant::stalled_peers(std::chrono::seconds after) const {
+  return peers_ ? peers_->stalled(after) : std::vector<std::string>{};
+}
+
 Participant::Participant(const ParticipantOptions& options)
     : domain_id_(options.domain_id), qos_file_(resolve_qos_file(options.qos_file)) {
   load_profiles_once(qos_file_);
@@ -163,7 +235,10 @@ Participant::Participant(const ParticipantOptions& options)
   if (!servers.empty()) use_discovery_servers(servers, qos);
   const std::string security = resolve_security_dir(options.security_dir);
   if (!security.empty()) use_security(security, options.identity, qos);
-  participant_ = factory->create_participant(domain_id_, qos);
+  if (!security.empty()) peers_ = std::make_unique<PeerTracker>();
+  // The tracker hears discovery only (StatusMask::none(): no entity's status goes to it).
+  participant_ =
+      factory->create_participant(domain_id_, qos, peers_.get(), fdds::StatusMask::none());
   if (!participant_) {
     throw std::runtime_error(
         "cannot create a DDS participant on domain " + std::to_string(domain_id_) +

@@ -21,6 +21,7 @@
 
 #include <chrono>
 #include <cstdint>
+#include <memory>
 #include <optional>
 #include <set>
 #include <string>
@@ -181,6 +182,17 @@ class Participant {
   }
 
   int domain_id() const { return domain_id_; }
+  /// True when the participant runs DDS Security (ParticipantOptions::security_dir).
+  bool secure() const { return static_cast<bool>(peers_); }
+
+  /// With DDS Security, the remote participants (GUID prefixes) authenticated at least
+  /// `after` ago of which this one has learned no endpoint at all (participants refused
+  /// authentication never count). Every Qualm participant
+  /// has endpoints, so such a peer is one Fast DDS 2.9 left half-joined: in about 40
+  /// two-robot `qualm demo --secure` start-ups, 5 had a pair of participants that never
+  /// matched, with no error on either side. A new participant (a restarted service) joins
+  /// it anew; see StalledPeerWatch. Empty without security.
+  std::vector<std::string> stalled_peers(std::chrono::seconds after) const;
   eprosima::fastdds::dds::DomainParticipant* raw() const { return participant_; }
 
  private:
@@ -216,8 +228,11 @@ class Participant {
   static std::string writer_profile(QosKind kind);
   static std::string reader_profile(QosKind kind);
 
+  class PeerTracker;  // a DomainParticipantListener, for stalled_peers()
+
   int domain_id_ = 0;
   std::string qos_file_;
+  std::unique_ptr<PeerTracker> peers_;  // secure participants only
   eprosima::fastdds::dds::DomainParticipant* participant_ = nullptr;
   eprosima::fastdds::dds::Publisher* publisher_ = nullptr;
   eprosima::fastdds::dds::Subscriber* subscriber_ = nullptr;

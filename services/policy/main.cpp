@@ -5,6 +5,7 @@
 
 #include "install/paths.hpp"
 #include "install/version.hpp"
+#include "services/common/peer_watch.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -85,11 +86,14 @@ int main(int argc, char** argv) {
     qualm::dds::Participant participant(options);
     qualm::policy::PolicyService s(participant, weights, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
+    // DDS Security: a peer left half-joined ends the service for its supervisor to restart.
+    qualm::dds::StalledPeerWatch rejoin(participant, [&] { s.stop(); });
     spdlog::info("qualm-policy {}: {} ({} head, K={}, sigma={}, start noise {}) on domain {}",
                  s.service_id(), config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
                  q.start_noise_scale, options.domain_id);
     s.run();
     spdlog::info("qualm-policy: stopped after {} queries", s.answered());
+    if (rejoin.tripped()) return qualm::dds::kExitRejoin;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-policy: %s\n", e.what());
     return 1;

@@ -3,6 +3,7 @@
 #include "storage/database.hpp"
 
 #include "install/version.hpp"
+#include "services/common/peer_watch.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -49,10 +50,13 @@ int main(int argc, char** argv) {
     qualm::dds::Participant participant(options);
     qualm::storage_service::StorageService s(participant, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
+    // DDS Security: a peer left half-joined ends the service for its supervisor to restart.
+    qualm::dds::StalledPeerWatch rejoin(participant, [&] { s.stop(); });
     spdlog::info("qualm-storage: recording domain {} into {} (Ctrl-C to stop)", options.domain_id,
                  config.db_path);
     s.run();
     spdlog::info("qualm-storage: stopped; database consistent");
+    if (rejoin.tripped()) return qualm::dds::kExitRejoin;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-storage: %s\n", e.what());
     return 1;

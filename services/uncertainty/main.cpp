@@ -2,6 +2,7 @@
 #include "services/uncertainty/service.hpp"
 
 #include "install/version.hpp"
+#include "services/common/peer_watch.hpp"
 #include "services/common/service_flags.hpp"
 
 #include <spdlog/spdlog.h>
@@ -85,9 +86,12 @@ int main(int argc, char** argv) {
     qualm::dds::Participant participant(options);
     qualm::uncertainty::UncertaintyService s(participant, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
+    // DDS Security: a peer left half-joined ends the service for its supervisor to restart.
+    qualm::dds::StalledPeerWatch rejoin(participant, [&] { s.stop(); });
     spdlog::info("qualm-uncertainty: serving on domain {} (Ctrl-C to stop)", options.domain_id);
     s.run();
     spdlog::info("qualm-uncertainty: stopped");
+    if (rejoin.tripped()) return qualm::dds::kExitRejoin;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-uncertainty: %s\n", e.what());
     return 1;
