@@ -330,25 +330,30 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
   EXPECT_EQ(uncertainty.stop(SIGINT, 15s), 0) << logs();
 }
 
+// Every unit file in deploy/, read, by file name.
+std::map<std::string, Unit> deploy_units() {
+  std::map<std::string, Unit> units;
+  for (const auto& entry : fs::directory_iterator(fs::path(QUALM_SOURCE_TREE) / "deploy")) {
+    if (entry.path().extension() == ".service")
+      units.emplace(entry.path().filename().string(), read_unit(entry.path()));
+  }
+  return units;
+}
+
 // Every long-running unit is restarted by systemd when it dies of anything but a clean stop
 // (Restart=on-failure covers kill -9 and a crash), soon (RestartSec at most 5 s, the
 // robots' default answer deadline), and is stopped with SIGINT, which every service
 // handles by flushing and leaving its DDS participant cleanly.
 TEST(DeployUnits, EveryServiceUnitRestartsOnFailureAndStopsOnSigint) {
-  const fs::path deploy = fs::path(QUALM_SOURCE_TREE) / "deploy";
-  int units = 0;
-  for (const auto& entry : fs::directory_iterator(deploy)) {
-    if (entry.path().extension() != ".service") continue;
-    ++units;
-    const Unit unit = read_unit(entry.path());
-    const std::string name = entry.path().filename().string();
+  const auto units = deploy_units();
+  for (const auto& [name, unit] : units) {
     EXPECT_TRUE(unit.restart == "on-failure" || unit.restart == "always") << name;
     EXPECT_EQ(unit.kill_signal, "SIGINT") << name;
     if (!unit.restart_sec.empty()) {
       EXPECT_LE(std::stod(unit.restart_sec), 5.0) << name << ": RestartSec=" << unit.restart_sec;
     }
   }
-  EXPECT_GE(units, 5) << "the units of " << deploy;
+  EXPECT_GE(units.size(), 5u) << "the units of deploy/";
 }
 
 bool under(const fs::path& path, const fs::path& dir) {
@@ -370,12 +375,8 @@ TEST(DeployUnits, EveryServiceUnitRunsAsQualmAndWritesOnlyItsReadWritePaths) {
       {"/usr/bin/qualm-storage", {"--db"}}};
   // What /etc/qualm/qualm.env's QUALM_SECURITY names: keys the qualm group reads there.
   const fs::path security = "/etc/qualm/security";
-  int units = 0;
-  for (const auto& entry : fs::directory_iterator(deploy)) {
-    if (entry.path().extension() != ".service") continue;
-    ++units;
-    const Unit unit = read_unit(entry.path());
-    const std::string name = entry.path().filename().string();
+  const auto units = deploy_units();
+  for (const auto& [name, unit] : units) {
     EXPECT_EQ(unit.setting("User").value_or("(unset)"), "qualm") << name;
     EXPECT_EQ(unit.setting("Group").value_or("(unset)"), "qualm") << name;
     EXPECT_EQ(unit.setting("NoNewPrivileges").value_or("(unset)"), "yes") << name;
@@ -427,7 +428,7 @@ TEST(DeployUnits, EveryServiceUnitRunsAsQualmAndWritesOnlyItsReadWritePaths) {
       }
     }
   }
-  EXPECT_GE(units, 5) << "the units of " << deploy;
+  EXPECT_GE(units.size(), 5u) << "the units of " << deploy;
   // The commented line that says where the keys go.
   EXPECT_NE(read_file(deploy / "qualm.env").find("#QUALM_SECURITY=" + security.string()),
             std::string::npos);
