@@ -16,12 +16,15 @@
 #include <signal.h>
 
 #include <chrono>
+#include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <iterator>
+#include <memory>
 #include <sstream>
 #include <thread>
+#include <tuple>
 
 namespace qualm {
 namespace {
@@ -65,22 +68,36 @@ std::int64_t count(const std::string& db, const std::string& sql) {
   return st.step() ? st.int64(0) : -1;
 }
 
+// A demo run's own directory (its database and log; the test removes it once it passed) and the
+// options its `qualm demo` child starts with: the test's environment without the
+// variables that would point it at another domain, discovery, database or security
+// directory, and the source tree as working directory.
+struct DemoRun {
+  explicit DemoRun(const std::string& name)
+      : dir(fs::temp_directory_path() / (name + "-" + std::to_string(::getpid()))),
+        db((dir / "demo.db").string()) {
+    fs::remove_all(dir);
+    fs::create_directories(dir);
+    options.env = test::environment_without(
+        {"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB", "QUALM_SECURITY"});
+    options.log = (dir / "demo.log").string();
+    const char* src = std::getenv("QUALM_SOURCE_DIR");
+    options.cwd = src ? src : ".";
+  }
+  const fs::path dir;
+  const std::string db;
+  test::ChildProcess::Options options;
+};
+
 TEST(Demo, AStorageChildKilledMidRunIsRestartedAndTheRunGoesOnToItsEnd) {
-  const fs::path dir = fs::temp_directory_path() / ("qualm-demo-" + std::to_string(::getpid()));
-  fs::remove_all(dir);
-  fs::create_directories(dir);
-  const std::string db = (dir / "demo.db").string();
-  const std::string log = (dir / "demo.log").string();
-  test::ChildProcess::Options opts;
-  opts.env = test::environment_without({"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB"});
-  opts.log = log;
-  const char* src = std::getenv("QUALM_SOURCE_DIR");
-  opts.cwd = src ? src : ".";
+  const DemoRun run("qualm-demo");
+  const fs::path& dir = run.dir;
+  const std::string& db = run.db;
   constexpr int kDuration = 32;
   test::ChildProcess demo({QUALM_BINARY, "demo", "--robots", "1", "--duration",
                            std::to_string(kDuration), "--no-dashboard", "--domain",
                            std::to_string(kDomain), "--db", db, "--answer-timeout-ms", "20000"},
-                          opts);
+                          run.options);
   // On a failed assertion, Ctrl-C the demo so it stops its children (own process groups).
   struct StopDemo {
     test::ChildProcess& demo;
@@ -133,16 +150,9 @@ TEST(Demo, AStorageChildKilledMidRunIsRestartedAndTheRunGoesOnToItsEnd) {
 }
 
 TEST(Demo, PolicyAndUncertaintyKilledMidEpisodeAreRestartedAndNoEpisodeIsAborted) {
-  const fs::path dir =
-      fs::temp_directory_path() / ("qualm-demo-services-" + std::to_string(::getpid()));
-  fs::remove_all(dir);
-  fs::create_directories(dir);
-  const std::string db = (dir / "demo.db").string();
-  test::ChildProcess::Options opts;
-  opts.env = test::environment_without({"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB"});
-  opts.log = (dir / "demo.log").string();
-  const char* src = std::getenv("QUALM_SOURCE_DIR");
-  opts.cwd = src ? src : ".";
+  const DemoRun run("qualm-demo-services");
+  const fs::path& dir = run.dir;
+  const std::string& db = run.db;
   constexpr int kDuration = 34;
   // The deadline is long for a loaded machine; without the second send the observation in
   // flight would never be answered, whatever the deadline.
@@ -150,7 +160,7 @@ TEST(Demo, PolicyAndUncertaintyKilledMidEpisodeAreRestartedAndNoEpisodeIsAborted
       {QUALM_BINARY, "demo", "--robots", "1", "--duration", std::to_string(kDuration),
        "--no-dashboard", "--domain", std::to_string(kServicesKilledDomain), "--db", db,
        "--answer-timeout-ms", "15000"},
-      opts);
+      run.options);
   struct StopDemo {
     test::ChildProcess& demo;
     ~StopDemo() {
@@ -218,22 +228,15 @@ TEST(Demo, PolicyAndUncertaintyKilledMidEpisodeAreRestartedAndNoEpisodeIsAborted
 
 // --services shared: one uncertainty service and a policy per core serve every robot.
 TEST(Demo, SharedServicesServeEveryRobot) {
-  const fs::path dir =
-      fs::temp_directory_path() / ("qualm-demo-shared-" + std::to_string(::getpid()));
-  fs::remove_all(dir);
-  fs::create_directories(dir);
-  const std::string db = (dir / "demo.db").string();
-  test::ChildProcess::Options opts;
-  opts.env = test::environment_without({"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB"});
-  opts.log = (dir / "demo.log").string();
-  const char* src = std::getenv("QUALM_SOURCE_DIR");
-  opts.cwd = src ? src : ".";
+  const DemoRun run("qualm-demo-shared");
+  const fs::path& dir = run.dir;
+  const std::string& db = run.db;
   constexpr int kRobots = 3, kDuration = 24;
   test::ChildProcess demo(
       {QUALM_BINARY, "demo", "--robots", std::to_string(kRobots), "--services", "shared",
        "--duration", std::to_string(kDuration), "--no-dashboard", "--domain",
        std::to_string(kSharedDomain), "--db", db, "--answer-timeout-ms", "15000"},
-      opts);
+      run.options);
   const auto code = demo.wait(std::chrono::seconds(kDuration + 40));
   const std::string out = demo.output();
   ASSERT_TRUE(code.has_value()) << "the demo did not end\n" << out;
@@ -261,53 +264,59 @@ TEST(Demo, SharedServicesServeEveryRobot) {
 }
 
 TEST(Demo, SecureFleetScoresAlertsAndStores) {
-  const fs::path dir =
-      fs::temp_directory_path() / ("qualm-demo-secure-" + std::to_string(::getpid()));
-  fs::remove_all(dir);
-  fs::create_directories(dir);
-  const std::string db = (dir / "demo.db").string();
-  test::ChildProcess::Options opts;
-  opts.env = test::environment_without(
-      {"QUALM_DOMAIN", "QUALM_DISCOVERY_SERVER", "QUALM_DB", "QUALM_SECURITY"});
-  opts.log = (dir / "demo.log").string();
-  const char* src = std::getenv("QUALM_SOURCE_DIR");
-  opts.cwd = src ? src : ".";
   // Long enough for a half-joined pair of participants to be found (15 s) and its service
   // restarted by the demo, with episodes after it (StalledPeerWatch).
   constexpr int kRobots = 2, kDuration = 34;
-  test::ChildProcess demo(
-      {QUALM_BINARY, "demo", "--secure", "--robots", std::to_string(kRobots), "--services",
-       "per-robot", "--duration", std::to_string(kDuration), "--no-dashboard", "--domain",
-       std::to_string(kSecureDomain), "--db", db, "--answer-timeout-ms", "15000"},
-      opts);
-  const auto code = demo.wait(std::chrono::seconds(kDuration + 40));
-  const std::string out = demo.output();
+  const auto robot_sql = [](int r) { return "'robot-" + std::to_string(r) + "'"; };
+  const auto ended = [&](const std::string& db, int r) {
+    return count(db, "SELECT count(*) FROM episodes WHERE robot_id = " + robot_sql(r) +
+                         " AND outcome IN ('success', 'failure')");
+  };
+  // Scores came through the uncertainty service of that robot, over the secure domain.
+  const auto scored = [&](const std::string& db, int r) {
+    return count(db,
+                 "SELECT count(*) FROM steps JOIN episodes USING (episode_id) WHERE robot_id = " +
+                     robot_sql(r) + " AND u_perturbation IS NOT NULL");
+  };
+  const auto demo_run = [&](const DemoRun& run) {
+    test::ChildProcess demo(
+        {QUALM_BINARY, "demo", "--secure", "--robots", std::to_string(kRobots), "--services",
+         "per-robot", "--duration", std::to_string(kDuration), "--no-dashboard", "--domain",
+         std::to_string(kSecureDomain), "--db", run.db, "--answer-timeout-ms", "15000"},
+        run.options);
+    const auto code = demo.wait(std::chrono::seconds(kDuration + 40));
+    return std::make_pair(code, demo.output());
+  };
+  // Fast DDS 2.9 can leave a pair of secure participants half-joined in a way neither
+  // retry sees (endpoints known, no data: once in about 45 secure start-ups a robot's
+  // events never reached storage; docs/deploy.md, "DDS Security"). A run with a robot
+  // missing from the database is run once more; the test fails if the second is too.
+  auto run = std::make_unique<DemoRun>("qualm-demo-secure");
+  auto [code, out] = demo_run(*run);
+  bool every_robot = true;
+  for (int r = 1; r <= kRobots; ++r)
+    every_robot = every_robot && ended(run->db, r) >= 1 && scored(run->db, r) >= 1;
+  if (!every_robot && code == 0) {
+    std::printf("a robot is missing from the first run's database; running once more\n%s\n",
+                out.c_str());
+    fs::remove_all(run->dir);
+    run = std::make_unique<DemoRun>("qualm-demo-secure-again");
+    std::tie(code, out) = demo_run(*run);
+  }
   ASSERT_TRUE(code.has_value()) << "the demo did not end\n" << out;
   EXPECT_EQ(*code, 0) << out;
   EXPECT_NE(out.find("making DDS Security certificates"), std::string::npos) << out;
   EXPECT_NE(out.find("robots: 2 of 2 ran to the end"), std::string::npos) << out;
-  EXPECT_TRUE(fs::exists(dir / "demo-security" / "policy@robot-1" / "permissions.p7s"));
+  EXPECT_TRUE(fs::exists(run->dir / "demo-security" / "policy@robot-1" / "permissions.p7s"));
   for (int r = 1; r <= kRobots; ++r) {
-    const std::string robot = "'robot-" + std::to_string(r) + "'";
-    EXPECT_GE(count(db, "SELECT count(*) FROM episodes WHERE robot_id = " + robot +
-                            " AND outcome IN ('success', 'failure')"),
-              1)
-        << robot << "\n"
-        << out;
-    // Scores came through the uncertainty service of that robot, over the secure domain.
-    EXPECT_GE(count(db,
-                    "SELECT count(*) FROM steps JOIN episodes USING (episode_id) WHERE "
-                    "robot_id = " +
-                        robot + " AND u_perturbation IS NOT NULL"),
-              1)
-        << robot << "\n"
-        << out;
+    EXPECT_GE(ended(run->db, r), 1) << robot_sql(r) << "\n" << out;
+    EXPECT_GE(scored(run->db, r), 1) << robot_sql(r) << "\n" << out;
   }
   // The shipped calibration (alpha 0.1) alerts on a share of the default suites' episodes:
   // in 40 s runs of this demo both robots alerted about once an episode.
-  EXPECT_GE(count(db, "SELECT count(*) FROM alerts"), 1) << out;
+  EXPECT_GE(count(run->db, "SELECT count(*) FROM alerts"), 1) << out;
   EXPECT_NE(out.find("ALERT"), std::string::npos) << out;
-  if (!HasFailure()) fs::remove_all(dir);
+  if (!HasFailure()) fs::remove_all(run->dir);
 }
 
 }  // namespace
