@@ -5,10 +5,12 @@
 // refused at once, Host checks, percent-encoding, 414; and the database read by a user
 // who cannot write it. DDS tests use their own domain ids.
 #include "services/common/dds.hpp"
+#include "services/dashboard/api.hpp"
 #include "services/dashboard/fixture.hpp"
 #include "services/dashboard/front.hpp"
 #include "services/dashboard/server.hpp"
 #include "storage/database.hpp"
+#include "storage/writer.hpp"
 
 #include <gtest/gtest.h>
 #include <httplib.h>
@@ -240,7 +242,7 @@ TEST_F(DashboardTest, AlertsRobotsFacetsEvalAndReplay) {
   const json f = get_json("/api/facets");
   EXPECT_EQ(f["robots"].size(), std::size_t(kRobots));
   const json runs = get_json("/api/eval-runs");
-  ASSERT_EQ(runs["runs"].size(), 1u);
+  ASSERT_EQ(runs["runs"].size(), 2u);
   const json run = get_json("/api/eval-runs/" + runs["runs"][0]["run_id"].get<std::string>());
   EXPECT_TRUE(run["results"]["table1"].is_array());
   EXPECT_TRUE(run["results"]["roc"].is_object());
@@ -838,7 +840,7 @@ TEST(FleetState, FollowsEpisodesScoresAndAlerts) {
   auto s = fleet.snapshot().at("r");
   EXPECT_TRUE(s["running"].get<bool>());
   ASSERT_EQ(s["history"].size(), 1u);
-  EXPECT_EQ(s["history"][0], json({4, 0.01, nullptr, 0.02}));
+  EXPECT_EQ(s["history"][0], json({4, 0.01, nullptr, 0.02, nullptr}));
   EXPECT_EQ(s["alert"]["step"], 4);
   fleet.on_episode(
       {{"robot_id", "r"}, {"episode_id", "e1"}, {"phase", "end"}, {"outcome", "failure"}});
@@ -851,13 +853,156 @@ TEST(FleetState, FollowsEpisodesScoresAndAlerts) {
   EXPECT_TRUE(s["alert"].is_null());
 }
 
-TEST(Png, EncodesAValidSignatureAndSize) {
-  const std::vector<std::uint8_t> rgb(4 * 2 * 3, 128);
-  const auto png = encode_png(4, 2, rgb);
+TEST_F(DashboardTest, TimeRangesAreValidatedAtTheBoundary) {
+  expect_error("/api/episodes?since=20&until=10", 400, "'since' (20) is after 'until' (10)");
+  expect_error("/api/alerts?since=20&until=10", 400, "is after 'until'");
+  expect_error("/api/robots?since=20&until=10", 400, "is after 'until'");
+  expect_error("/api/alerts?until=yesterday", 400, "parameter 'until' must be an integer");
+  expect_error("/api/robots?since=-1", 400, "parameter 'since' must be an integer");
+  expect_error("/api/episodes.csv?until=1e9", 400, "parameter 'until' must be an integer");
+  expect_error("/api/robots?window=1h", 400, "unknown parameter 'window'");
+  // A window in the future holds no episode and no alert; the robots are still listed.
+  const std::string future = std::to_string(std::uint64_t(INT64_MAX) - 1);
+  EXPECT_EQ(get_json("/api/episodes?since=" + future)["total"], 0);
+  EXPECT_EQ(get_json("/api/alerts?since=" + future)["total"], 0);
+  const json robots = get_json("/api/robots?since=" + future);
+  ASSERT_EQ(robots["robots"].size(), std::size_t(kRobots));
+  EXPECT_EQ(robots["robots"][0]["counts"]["episodes"], 0);
+  EXPECT_EQ(robots["window"]["since_ns"].get<std::uint64_t>(), std::uint64_t(INT64_MAX) - 1);
+  // until bounds the alerts: everything up to the newest alert, nothing before the oldest.
+  const json all = get_json("/api/alerts?limit=500");
+  ASSERT_GT(all["total"].get<int>(), 1);
+  const auto newest = all["alerts"][0]["stamp_ns"].get<std::uint64_t>();
+  const auto oldest = all["alerts"].back()["stamp_ns"].get<std::uint64_t>();
+  EXPECT_EQ(get_json("/api/alerts?until=" + std::to_string(newest))["total"], all["total"]);
+  EXPECT_EQ(get_json("/api/alerts?until=" + std::to_string(oldest - 1))["total"], 0);
+  EXPECT_EQ(get_json("/api/alerts?since=" + std::to_string(oldest) +
+                     "&until=" + std::to_string(oldest))["total"],
+            1);
+}
+
+TEST_F(DashboardTest, AlertsAreOneRowPerEpisodeWithEachMethod) {
+  const json j = get_json("/api/alerts?limit=500");
+  std::set<std::string> episodes;
+  bool both = false;
+  for (const auto& a : j["alerts"]) {
+    EXPECT_TRUE(episodes.insert(a["episode_id"].get<std::string>()).second)
+        << a["episode_id"] << " is listed twice";
+    ASSERT_FALSE(a["methods"].empty());
+    EXPECT_EQ(a["method"], a["methods"][0]["method"]);  // the first alert on top
+    EXPECT_EQ(a["stamp_ns"], a["methods"][0]["stamp_ns"]);
+    both = both || a["methods"].size() == 2;
+  }
+  EXPECT_EQ(j["total"].get<std::size_t>(), episodes.size());
+  EXPECT_TRUE(both) << "the fixture has no episode where both methods alerted";
+  // With a method filter, only that method's alerts.
+  for (const auto& a : get_json("/api/alerts?method=sampling&limit=500")["alerts"]) {
+    ASSERT_EQ(a["methods"].size(), 1u);
+    EXPECT_EQ(a["methods"][0]["method"], "sampling");
+  }
+}
+
+TEST_F(DashboardTest, EpisodeRowsNameTheirTaskAndAlertingMethods) {
+  const json j = get_json("/api/episodes?alerted=true&limit=500");
+  ASSERT_GT(j["total"].get<int>(), 0);
+  for (const auto& e : j["episodes"]) {
+    EXPECT_FALSE(e["task_name"].get<std::string>().empty()) << e["suite"] << " task " << e["task"];
+    ASSERT_FALSE(e["alerts"].empty()) << e["episode_id"];
+    for (const auto& a : e["alerts"]) {
+      EXPECT_TRUE(a["method"] == "perturbation" || a["method"] == "sampling");
+    }
+  }
+  EXPECT_TRUE(get_json("/api/facets")["task_names"].contains("goal"));
+}
+
+TEST_F(DashboardTest, ThresholdsAreThoseTheStepsRecorded) {
+  const json j = get_json("/api/thresholds");
+  ASSERT_EQ(j["recorded"].size(), 2u);  // one model, both methods
+  for (const auto& t : j["recorded"]) {
+    EXPECT_EQ(t["model_id"], "qualm-vla-s");
+    EXPECT_DOUBLE_EQ(t["delta"].get<double>(), t["method"] == "perturbation" ? 0.012 : 0.02);
+    EXPECT_DOUBLE_EQ(t["alpha"].get<double>(), 0.1);
+    EXPECT_EQ(t["model"]["K"], 5);
+  }
+  expect_error("/api/thresholds?model=x", 400, "unknown parameter 'model'");
+}
+
+TEST_F(DashboardTest, FixtureFramesAreSimulatorPngs) {
+  const json d = get_json("/api/episodes/robot-1-001000");
+  ASSERT_FALSE(d["frames"]["steps"].empty());
+  auto res = client_->Get("/api/episodes/robot-1-001000/frames/0/agentview");
+  ASSERT_TRUE(res);
+  ASSERT_EQ(res->status, 200);
+  const std::string& png = res->body;
   ASSERT_GT(png.size(), 33u);
-  EXPECT_EQ(std::string(png.begin() + 1, png.begin() + 4), "PNG");
-  EXPECT_EQ(png[19], 4);  // IHDR width, big-endian
-  EXPECT_EQ(png[23], 2);  // IHDR height
+  EXPECT_EQ(png.substr(1, 3), "PNG");
+  EXPECT_EQ(std::uint8_t(png[19]), 96);  // IHDR width (FixtureOptions::frame_size)
+  // The scene's instruction, not a canned one: the frames and the text agree.
+  EXPECT_FALSE(d["episode"]["instruction"].get<std::string>().empty());
+}
+
+TEST(Csv, FieldsWithCommasQuotesAndLineBreaksAreQuoted) {
+  EXPECT_EQ(csv_field("plain"), "plain");
+  EXPECT_EQ(csv_field(""), "");
+  EXPECT_EQ(csv_field("a,b"), "\"a,b\"");
+  EXPECT_EQ(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
+  EXPECT_EQ(csv_field("line\nbreak"), "\"line\nbreak\"");
+  EXPECT_EQ(csv_field("cr\rhere"), "\"cr\rhere\"");
+  EXPECT_EQ(iso8601_utc(1'797'212'150'919'152'108ull), "2026-12-14T01:35:50.919Z");
+  EXPECT_EQ(iso8601_utc(0), "");
+}
+
+TEST_F(DashboardTest, EpisodesExportAsCsvWithTheListsFilters) {
+  auto res = client_->Get("/api/episodes.csv?outcome=failure&sort=episode_id&order=asc");
+  ASSERT_TRUE(res);
+  ASSERT_EQ(res->status, 200) << res->body;
+  EXPECT_EQ(res->get_header_value("Content-Type"), "text/csv; charset=utf-8; header=present");
+  EXPECT_NE(res->get_header_value("Content-Disposition").find("episodes.csv"), std::string::npos);
+  const std::string& csv = res->body;
+  ASSERT_TRUE(csv.starts_with("episode_id,robot_id,started_utc,"));
+  const json list = get_json("/api/episodes?outcome=failure&sort=episode_id&order=asc&limit=500");
+  std::size_t lines = 0;
+  for (std::size_t at = 0; (at = csv.find("\r\n", at)) != std::string::npos; at += 2) ++lines;
+  EXPECT_EQ(lines, list["total"].get<std::size_t>() + 1);
+  const std::string first = list["episodes"][0]["episode_id"];
+  EXPECT_NE(csv.find("\r\n" + first + ","), std::string::npos);
+  EXPECT_EQ(csv.find(",success,"), std::string::npos);
+  expect_error("/api/episodes.csv?limit=5", 400, "unknown parameter 'limit'");
+  expect_error("/api/episodes.csv?outcome=lost", 400, "parameter 'outcome'");
+}
+
+TEST_F(DashboardTest, CsvQuotesAnInstructionWithCommasQuotesAndLineBreaks) {
+  const std::string db = (DashboardEnv::dir / "quotes.db").string();
+  {
+    auto w = storage::EpisodeWriter::open(db, {});
+    ASSERT_TRUE(w.ok()) << w.status().message();
+    w.value()->put(storage::EpisodeStartRecord{"ep,1", "robot-q", "goal", "", 0, 7,
+                                               "put the \"cup\", then\r\nthe bowl", 300, "m",
+                                               1'797'212'150'000'000'000ull});
+    ASSERT_TRUE(w.value()->flush().ok());
+  }
+  DashboardConfig c;
+  c.db_path = db;
+  start(c);
+  auto res = client_->Get("/api/episodes.csv");
+  ASSERT_TRUE(res);
+  ASSERT_EQ(res->status, 200) << res->body;
+  EXPECT_NE(res->body.find("\r\n\"ep,1\",robot-q,2026-12-14T01:35:50.000Z,"), std::string::npos)
+      << res->body;
+  EXPECT_NE(res->body.find(",\"put the \"\"cup\"\", then\r\nthe bowl\","), std::string::npos)
+      << res->body;
+}
+
+TEST_F(DashboardTest, RobotsSayWhenTheDatabaseIsMissing) {
+  DashboardConfig c;
+  c.db_path = (DashboardEnv::dir / "not-there.db").string();
+  start(c);
+  const json j = get_json("/api/robots");
+  EXPECT_FALSE(j["database"]["ok"].get<bool>());
+  EXPECT_NE(j["database"]["error"].get<std::string>().find("database unavailable"),
+            std::string::npos);
+  EXPECT_FALSE(j["live_enabled"].get<bool>());
+  EXPECT_TRUE(j["robots"].empty());
 }
 
 }  // namespace

@@ -1,8 +1,12 @@
 #include "services/dashboard/api.hpp"
 
+#include "sim/scene.hpp"
+
 #include <algorithm>
 #include <charconv>
 #include <cmath>
+#include <cstdio>
+#include <ctime>
 #include <filesystem>
 
 namespace qualm::dashboard {
@@ -94,6 +98,114 @@ void check_camera(const std::string& camera) {
   if (!ok) throw ApiError(400, "camera must be 1..32 letters, digits, '_' or '-'");
 }
 
+// `since` and `until` (ns since the epoch, inclusive); `until` before `since` is refused.
+std::pair<std::optional<std::uint64_t>, std::optional<std::uint64_t>> time_range(
+    const Params& params) {
+  constexpr std::uint64_t kMaxNs = std::uint64_t(INT64_MAX);
+  std::optional<std::uint64_t> since, until;
+  if (auto v = get(params, "since")) since = parse_int<std::uint64_t>("since", *v, 0, kMaxNs);
+  if (auto v = get(params, "until")) until = parse_int<std::uint64_t>("until", *v, 0, kMaxNs);
+  if (since && until && *since > *until) {
+    throw ApiError(400, "'since' (" + std::to_string(*since) + ") is after 'until' (" +
+                            std::to_string(*until) + ")");
+  }
+  return {since, until};
+}
+
+// The filters list_episodes and episodes_csv share.
+storage::EpisodeFilter episode_filter(const Params& params) {
+  storage::EpisodeFilter f;
+  f.robot = get(params, "robot");
+  f.suite = get(params, "suite");
+  f.shift = get(params, "shift");
+  f.model = get(params, "model");
+  f.outcome = get(params, "outcome");
+  if (f.outcome && !storage::is_known_outcome(*f.outcome)) {
+    throw ApiError(400, "parameter 'outcome' must be running, success, failure or aborted, not '" +
+                            *f.outcome + "'");
+  }
+  if (auto v = get(params, "task")) f.task = parse_int<int>("task", *v, 0, 1'000'000);
+  if (auto v = get(params, "score_method")) {
+    if (*v != "perturbation" && *v != "sampling") {
+      throw ApiError(400,
+                     "parameter 'score_method' must be perturbation or sampling, not '" + *v + "'");
+    }
+    f.score_method = *v;
+  }
+  if (auto v = get(params, "min_score")) f.min_score = parse_double("min_score", *v);
+  if (auto v = get(params, "max_score")) f.max_score = parse_double("max_score", *v);
+  if (f.min_score && f.max_score && *f.min_score > *f.max_score) {
+    throw ApiError(400, "min_score is greater than max_score");
+  }
+  if (auto v = get(params, "alerted")) f.alerted = parse_bool("alerted", *v);
+  std::tie(f.since_ns, f.until_ns) = time_range(params);
+  if (auto v = get(params, "sort")) {
+    const auto& columns = storage::sortable_columns();
+    if (std::find(columns.begin(), columns.end(), *v) == columns.end()) {
+      std::string list;
+      for (const auto& c : columns) list += (list.empty() ? "" : ", ") + c;
+      throw ApiError(400, "cannot sort by '" + *v + "' (sortable: " + list + ")");
+    }
+    f.sort = *v;
+  }
+  if (auto v = get(params, "order")) {
+    if (*v != "asc" && *v != "desc") {
+      throw ApiError(400, "parameter 'order' must be asc or desc, not '" + *v + "'");
+    }
+    f.descending = *v == "desc";
+  }
+  return f;
+}
+
+// Each alerted episode's alerts, first first: [{method, step, score, threshold, alpha,
+// stamp_ns}], for the rows of a page (one query per alerted row, on the primary key).
+json alerts_of(EpisodeReader& db, const std::string& episode_id,
+               const std::optional<std::string>& method = std::nullopt) {
+  auto st = db.database().prepare(
+      "SELECT method, step, score, threshold, alpha, stamp_ns FROM alerts WHERE episode_id = ?1 "
+      "AND (?2 IS NULL OR method = ?2) ORDER BY stamp_ns, method");
+  st.bind(1, episode_id);
+  method ? void(st.bind(2, *method)) : void(st.bind_null(2));
+  json out = json::array();
+  while (st.step()) {
+    out.push_back({{"method", st.text(0)},
+                   {"step", st.int64(1)},
+                   {"score", number_or_null(st.real(2))},
+                   {"threshold", number_or_null(st.real(3))},
+                   {"alpha", number_or_null(st.real(4))},
+                   {"stamp_ns", st.int64(5)}});
+  }
+  return out;
+}
+
+// Task names per base suite from the simulator's scene files ({} if they are missing),
+// read once.
+const json& task_names() {
+  static const json names = [] {
+    json out = json::object();
+    try {
+      const sim::SceneLibrary lib(sim::default_scene_directory());
+      for (const auto& suite : lib.suites()) {
+        json list = json::array();
+        for (int t = 0; t < lib.num_tasks(suite); ++t)
+          list.push_back(lib.scene(suite, t).task_name);
+        out[suite] = std::move(list);
+      }
+    } catch (const std::exception&) {
+      // No scenes here: the pages show task indices.
+    }
+    return out;
+  }();
+  return names;
+}
+
+// "goal-env", 2 -> "put_bowl_on_plate" (or "" when the scenes do not say).
+std::string task_name(const std::string& suite, int task) {
+  const auto it = task_names().find(suite.substr(0, suite.find('-')));
+  if (it == task_names().end() || task < 0 || task >= int(it->size())) return "";
+  return (*it)[std::size_t(task)].get<std::string>();
+}
+
 std::pair<int, int> paging(const Params& params, int default_limit, int max_limit) {
   const auto limit = get(params, "limit");
   const auto offset = get(params, "offset");
@@ -159,48 +271,7 @@ json list_episodes(EpisodeReader& db, const Params& params) {
   check_params(params,
                {"robot", "suite", "shift", "task", "outcome", "model", "score_method", "min_score",
                 "max_score", "alerted", "since", "until", "sort", "order", "limit", "offset"});
-  storage::EpisodeFilter f;
-  f.robot = get(params, "robot");
-  f.suite = get(params, "suite");
-  f.shift = get(params, "shift");
-  f.model = get(params, "model");
-  f.outcome = get(params, "outcome");
-  if (f.outcome && !storage::is_known_outcome(*f.outcome)) {
-    throw ApiError(400, "parameter 'outcome' must be running, success, failure or aborted, not '" +
-                            *f.outcome + "'");
-  }
-  if (auto v = get(params, "task")) f.task = parse_int<int>("task", *v, 0, 1'000'000);
-  if (auto v = get(params, "score_method")) {
-    if (*v != "perturbation" && *v != "sampling") {
-      throw ApiError(400,
-                     "parameter 'score_method' must be perturbation or sampling, not '" + *v + "'");
-    }
-    f.score_method = *v;
-  }
-  if (auto v = get(params, "min_score")) f.min_score = parse_double("min_score", *v);
-  if (auto v = get(params, "max_score")) f.max_score = parse_double("max_score", *v);
-  if (f.min_score && f.max_score && *f.min_score > *f.max_score) {
-    throw ApiError(400, "min_score is greater than max_score");
-  }
-  if (auto v = get(params, "alerted")) f.alerted = parse_bool("alerted", *v);
-  constexpr std::uint64_t kMaxNs = std::uint64_t(INT64_MAX);
-  if (auto v = get(params, "since")) f.since_ns = parse_int<std::uint64_t>("since", *v, 0, kMaxNs);
-  if (auto v = get(params, "until")) f.until_ns = parse_int<std::uint64_t>("until", *v, 0, kMaxNs);
-  if (auto v = get(params, "sort")) {
-    const auto& columns = storage::sortable_columns();
-    if (std::find(columns.begin(), columns.end(), *v) == columns.end()) {
-      std::string list;
-      for (const auto& c : columns) list += (list.empty() ? "" : ", ") + c;
-      throw ApiError(400, "cannot sort by '" + *v + "' (sortable: " + list + ")");
-    }
-    f.sort = *v;
-  }
-  if (auto v = get(params, "order")) {
-    if (*v != "asc" && *v != "desc") {
-      throw ApiError(400, "parameter 'order' must be asc or desc, not '" + *v + "'");
-    }
-    f.descending = *v == "desc";
-  }
+  storage::EpisodeFilter f = episode_filter(params);
   std::tie(f.limit, f.offset) = paging(params, 50, 500);
 
   auto total = db.count_episodes(f);
@@ -211,6 +282,8 @@ json list_episodes(EpisodeReader& db, const Params& params) {
   for (const auto& r : rows.value()) {
     json e = storage::to_json(r);
     e.erase("seed");
+    e["alerts"] = r.alerted ? alerts_of(db, r.episode_id) : json::array();
+    e["task_name"] = task_name(r.suite, r.task);
     episodes.push_back(std::move(e));
   }
   return {{"total", total.value()},
@@ -230,6 +303,7 @@ json episode_detail(EpisodeReader& db, const std::string& id) {
   if (!detail.ok()) throw ApiError(500, detail.status().message());
   json j = storage::to_json(detail.value());
   for (auto& step : j["steps"]) step["nominal"] = rounded(step["nominal"]);
+  j["episode"]["task_name"] = task_name(detail.value().episode.suite, detail.value().episode.task);
   j["frames"] = {{"cameras", j["cameras"]},
                  {"steps", j["frame_steps"]},
                  {"url", "/api/episodes/" + url_encode(id) + "/frames/{step}/{camera}"}};
@@ -262,56 +336,57 @@ std::vector<std::uint8_t> episode_frame(EpisodeReader& db, const std::string& id
 }
 
 json list_alerts(EpisodeReader& db, const Params& params) {
-  check_params(params, {"robot", "method", "since", "limit", "offset"});
+  check_params(params, {"robot", "method", "since", "until", "limit", "offset"});
   const auto robot = get(params, "robot");
   const auto method = get(params, "method");
   if (method && *method != "perturbation" && *method != "sampling") {
     throw ApiError(400,
                    "parameter 'method' must be perturbation or sampling, not '" + *method + "'");
   }
-  const auto since = get(params, "since");
-  const std::int64_t since_ns = since ? parse_int<std::int64_t>("since", *since, 0, INT64_MAX) : 0;
+  const auto [since, until] = time_range(params);
   const auto [limit, offset] = paging(params, 100, 500);
+  // One row per alerted episode (both methods may alert in one episode), placed at its
+  // first alert inside the range.
   const std::string where =
-      " WHERE a.stamp_ns >= ?1 AND (?2 IS NULL OR a.robot_id = ?2) AND (?3 IS NULL OR a.method = "
-      "?3)";
+      " WHERE a.stamp_ns >= ?1 AND a.stamp_ns <= ?2 AND (?3 IS NULL OR a.robot_id = ?3) AND "
+      "(?4 IS NULL OR a.method = ?4)";
   auto bind = [&](storage::Statement& st) {
-    st.bind(1, since_ns);
-    robot ? void(st.bind(2, *robot)) : void(st.bind_null(2));
-    method ? void(st.bind(3, *method)) : void(st.bind_null(3));
+    st.bind(1, std::int64_t(since.value_or(0)));
+    st.bind(2, std::int64_t(until.value_or(std::uint64_t(INT64_MAX))));
+    robot ? void(st.bind(3, *robot)) : void(st.bind_null(3));
+    method ? void(st.bind(4, *method)) : void(st.bind_null(4));
   };
-  auto count = db.database().prepare("SELECT count(*) FROM alerts a" + where);
+  auto count = db.database().prepare("SELECT count(DISTINCT a.episode_id) FROM alerts a" + where);
   bind(count);
   const std::int64_t total = count.step() ? count.int64(0) : 0;
   auto st = db.database().prepare(
-      "SELECT a.episode_id, a.robot_id, a.method, a.step, a.score, a.threshold, a.alpha, "
-      "a.stamp_ns, e.suite, e.shift, e.task, e.outcome, e.max_steps, e.length, e.instruction "
-      "FROM alerts a LEFT JOIN episodes e ON e.episode_id = a.episode_id" +
-      where + " ORDER BY a.stamp_ns DESC, a.episode_id, a.method LIMIT ?4 OFFSET ?5");
+      "SELECT a.episode_id, min(a.stamp_ns) AS first, max(a.robot_id), e.suite, e.shift, e.task, "
+      "e.outcome, e.max_steps, e.length, e.instruction FROM alerts a LEFT JOIN episodes e ON "
+      "e.episode_id = a.episode_id" +
+      where + " GROUP BY a.episode_id ORDER BY first DESC, a.episode_id LIMIT ?5 OFFSET ?6");
   bind(st);
-  st.bind(4, limit).bind(5, offset);
+  st.bind(5, limit).bind(6, offset);
   json alerts = json::array();
   while (st.step()) {
-    alerts.push_back({{"episode_id", st.text(0)},
-                      {"robot_id", st.text(1)},
-                      {"method", st.text(2)},
-                      {"step", st.int64(3)},
-                      {"score", number_or_null(st.real(4))},
-                      {"threshold", number_or_null(st.real(5))},
-                      {"alpha", number_or_null(st.real(6))},
-                      {"stamp_ns", st.int64(7)},
-                      {"suite", st.text(8)},
-                      {"shift", st.text(9)},
-                      {"task", st.int64(10)},
-                      {"outcome", st.text(11)},
-                      {"max_steps", st.int64(12)},
-                      {"length", st.int64(13)},
-                      {"instruction", st.text(14)}});
+    json row = {{"episode_id", st.text(0)}, {"robot_id", st.text(2)}, {"suite", st.text(3)},
+                {"shift", st.text(4)},      {"task", st.int64(5)},    {"outcome", st.text(6)},
+                {"max_steps", st.int64(7)}, {"length", st.int64(8)},  {"instruction", st.text(9)}};
+    json methods = alerts_of(db, st.text(0), method);
+    if (!methods.empty()) {
+      // The first alert's fields at the top level, as a single FailureAlert has them.
+      for (const char* key : {"method", "step", "score", "threshold", "alpha", "stamp_ns"}) {
+        row[key] = methods[0][key];
+      }
+    }
+    row["methods"] = std::move(methods);
+    alerts.push_back(std::move(row));
   }
   return {{"total", total}, {"limit", limit}, {"offset", offset}, {"alerts", std::move(alerts)}};
 }
 
-json list_robots(EpisodeReader* db, const std::map<std::string, json>& live) {
+json list_robots(EpisodeReader* db, const std::map<std::string, json>& live, const Params& params) {
+  check_params(params, {"since", "until"});
+  const auto [since, until] = time_range(params);
   std::map<std::string, json> robots;
   if (db) {
     auto& d = db->database();
@@ -323,7 +398,13 @@ json list_robots(EpisodeReader* db, const std::map<std::string, json>& live) {
     auto counts = d.prepare(
         "SELECT robot_id, count(*), sum(outcome = 'success'), sum(outcome = 'failure'), "
         "sum(outcome = 'aborted'), sum(outcome = 'running'), sum(alerted) FROM episodes "
-        "GROUP BY robot_id");
+        "WHERE started_ns >= ?1 AND started_ns <= ?2 GROUP BY robot_id");
+    counts.bind(1, std::int64_t(since.value_or(0)));
+    counts.bind(2, std::int64_t(until.value_or(std::uint64_t(INT64_MAX))));
+    for (auto& [id, r] : robots) {
+      r["counts"] = {{"episodes", 0}, {"success", 0}, {"failure", 0},
+                     {"aborted", 0},  {"running", 0}, {"alerted", 0}};
+    }
     while (counts.step()) {
       json& r = robots[counts.text(0)];
       r["robot_id"] = counts.text(0);
@@ -336,8 +417,8 @@ json list_robots(EpisodeReader* db, const std::map<std::string, json>& live) {
         "length, max_steps, instruction, model_id FROM episodes WHERE robot_id = ?1 "
         "ORDER BY started_ns DESC, episode_id DESC LIMIT 12");
     auto curve = d.prepare(
-        "SELECT step, window_perturbation, window_sampling, threshold_perturbation FROM steps "
-        "WHERE episode_id = ?1 ORDER BY step");
+        "SELECT step, window_perturbation, window_sampling, threshold_perturbation, "
+        "threshold_sampling FROM steps WHERE episode_id = ?1 ORDER BY step");
     for (auto& [id, r] : robots) {
       recent.reset();
       recent.bind(1, id);
@@ -363,7 +444,8 @@ json list_robots(EpisodeReader* db, const std::map<std::string, json>& live) {
         json history = json::array();
         while (curve.step()) {
           history.push_back({curve.int64(0), number_or_null(curve.real(1)),
-                             number_or_null(curve.real(2)), number_or_null(curve.real(3))});
+                             number_or_null(curve.real(2)), number_or_null(curve.real(3)),
+                             number_or_null(curve.real(4))});
         }
         r["latest_history"] = std::move(history);
       }
@@ -382,7 +464,9 @@ json list_robots(EpisodeReader* db, const std::map<std::string, json>& live) {
     if (!r.contains("recent")) r["recent"] = json::array();
     out.push_back(std::move(r));
   }
-  return {{"robots", std::move(out)}};
+  json window = {{"since_ns", since ? json(*since) : json()},
+                 {"until_ns", until ? json(*until) : json()}};
+  return {{"robots", std::move(out)}, {"window", std::move(window)}};
 }
 
 json facets(EpisodeReader& db) {
@@ -405,6 +489,7 @@ json facets(EpisodeReader& db) {
           {"models", column("SELECT DISTINCT model_id FROM episodes WHERE model_id IS NOT NULL "
                             "ORDER BY 1")},
           {"outcomes", {"running", "success", "failure", "aborted"}},
+          {"task_names", task_names()},
           {"sortable", storage::sortable_columns()}};
 }
 
@@ -483,6 +568,137 @@ json replay_report(EpisodeReader& db, const std::string& id) {
   if (r["report"].is_null() && !st.is_null(3))
     r["report_error"] = "the report column is not valid JSON";
   return r;
+}
+
+std::string csv_field(const std::string& value) {
+  if (value.find_first_of(",\"\r\n") == std::string::npos) return value;
+  std::string out = "\"";
+  for (char c : value) {
+    if (c == '"') out += '"';
+    out += c;
+  }
+  return out + "\"";
+}
+
+std::string iso8601_utc(std::uint64_t ns) {
+  if (ns == 0) return "";
+  const std::time_t seconds = std::time_t(ns / 1'000'000'000ull);
+  std::tm tm{};
+  gmtime_r(&seconds, &tm);
+  char text[40];
+  std::snprintf(text, sizeof text, "%04d-%02d-%02dT%02d:%02d:%02d.%03dZ", tm.tm_year + 1900,
+                tm.tm_mon + 1, tm.tm_mday, tm.tm_hour, tm.tm_min, tm.tm_sec,
+                int(ns / 1'000'000ull % 1000));
+  return text;
+}
+
+std::string episodes_csv(EpisodeReader& db, const Params& params) {
+  check_params(params, {"robot", "suite", "shift", "task", "outcome", "model", "score_method",
+                        "min_score", "max_score", "alerted", "since", "until", "sort", "order"});
+  storage::EpisodeFilter f = episode_filter(params);
+  auto total = db.count_episodes(f);
+  if (!total.ok()) throw ApiError(500, total.status().message());
+  if (total.value() > kMaxCsvRows) {
+    throw ApiError(400,
+                   std::to_string(total.value()) + " episodes match; a CSV export takes at most " +
+                       std::to_string(kMaxCsvRows) + " (narrow the filters or the time range)");
+  }
+  auto number = [](double v) {
+    if (!std::isfinite(v)) return std::string();
+    char text[32];
+    std::snprintf(text, sizeof text, "%.6g", v);
+    return std::string(text);
+  };
+  std::string out =
+      "episode_id,robot_id,started_utc,ended_utc,suite,shift,task,task_name,instruction,model_id,"
+      "outcome,"
+      "reason,length,max_steps,score_perturbation,score_sampling,early_perturbation,"
+      "early_sampling,alerted,first_alert_step,alert_methods\r\n";
+  f.limit = 1000;
+  for (f.offset = 0;; f.offset += f.limit) {
+    auto rows = db.episodes(f);
+    if (!rows.ok()) throw ApiError(500, rows.status().message());
+    for (const auto& r : rows.value()) {
+      std::string methods;
+      if (r.alerted) {
+        for (const auto& a : alerts_of(db, r.episode_id)) {
+          methods += (methods.empty() ? "" : " ") + a["method"].get<std::string>();
+        }
+      }
+      const std::vector<std::string> fields = {
+          r.episode_id,
+          r.robot_id,
+          iso8601_utc(r.started_ns),
+          iso8601_utc(r.ended_ns),
+          r.suite,
+          r.shift,
+          std::to_string(r.task),
+          task_name(r.suite, r.task),
+          r.instruction,
+          r.model_id,
+          r.outcome,
+          r.reason,
+          std::to_string(r.length),
+          std::to_string(r.max_steps),
+          number(r.score_perturbation),
+          number(r.score_sampling),
+          number(r.early_perturbation),
+          number(r.early_sampling),
+          r.alerted ? "true" : "false",
+          r.first_alert_step >= 0 ? std::to_string(r.first_alert_step) : "",
+          methods};
+      for (std::size_t i = 0; i < fields.size(); ++i) {
+        out += (i ? "," : "") + csv_field(fields[i]);
+      }
+      out += "\r\n";
+    }
+    if (int(rows.value().size()) < f.limit) break;
+  }
+  return out;
+}
+
+json thresholds(EpisodeReader& db) {
+  // The thresholds the uncertainty services scored the latest episodes with, as the steps
+  // recorded them, per model; alpha from the alerts they raised.
+  auto st = db.database().prepare(
+      "WITH recent AS (SELECT episode_id, model_id, started_ns FROM episodes "
+      "ORDER BY started_ns DESC LIMIT 200) "
+      "SELECT r.model_id, s.threshold_perturbation, s.threshold_sampling, "
+      "count(DISTINCT r.episode_id), max(r.started_ns) FROM steps s JOIN recent r "
+      "ON r.episode_id = s.episode_id GROUP BY 1, 2, 3 ORDER BY 5 DESC");
+  auto alpha = db.database().prepare(
+      "SELECT a.alpha, count(*) FROM alerts a JOIN episodes e ON e.episode_id = a.episode_id "
+      "WHERE e.model_id = ?1 AND a.method = ?2 AND abs(a.threshold - ?3) <= 1e-12 + 1e-9 * "
+      "abs(?3) GROUP BY 1 ORDER BY 2 DESC LIMIT 1");
+  auto model = db.database().prepare("SELECT head, samples, sigma FROM models WHERE model_id = ?1");
+  json rows = json::array();
+  while (st.step()) {
+    const std::string model_id = st.text(0);
+    json m = json::object();
+    model.reset();
+    model.bind(1, model_id);
+    if (model.step()) {
+      m = {
+          {"head", model.text(0)}, {"K", model.int64(1)}, {"sigma", number_or_null(model.real(2))}};
+    }
+    for (const auto& [method, column] : {std::pair{"perturbation", 1}, std::pair{"sampling", 2}}) {
+      const double delta = st.real(column);
+      json a;
+      if (std::isfinite(delta)) {
+        alpha.reset();
+        alpha.bind(1, model_id).bind(2, std::string(method)).bind(3, delta);
+        if (alpha.step()) a = number_or_null(alpha.real(0));
+      }
+      rows.push_back({{"model_id", model_id},
+                      {"method", method},
+                      {"delta", number_or_null(delta)},
+                      {"alpha", a},
+                      {"model", m},
+                      {"episodes", st.int64(3)},
+                      {"last_started_ns", st.int64(4)}});
+    }
+  }
+  return {{"recorded", std::move(rows)}, {"recent_episodes", 200}};
 }
 
 }  // namespace qualm::dashboard

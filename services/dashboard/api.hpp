@@ -58,9 +58,21 @@ std::vector<std::uint8_t> episode_frame(storage::EpisodeReader& db, const std::s
                                         const std::string& step, const std::string& camera);
 /// GET /api/alerts
 nlohmann::json list_alerts(storage::EpisodeReader& db, const Params& params);
-/// GET /api/robots: the database's robots merged with what DDS said about them.
+/// GET /api/robots: the database's robots merged with what DDS said about them; `counts`
+/// over the episodes started in [since, until] when given.
 nlohmann::json list_robots(storage::EpisodeReader* db,
-                           const std::map<std::string, nlohmann::json>& live);
+                           const std::map<std::string, nlohmann::json>& live, const Params& params);
+/// GET /api/episodes.csv: the episodes list_episodes filters, every row, as RFC 4180 CSV
+/// (CRLF line ends, fields with a comma, quote, CR or LF quoted). Throws ApiError(400) past
+/// kMaxCsvRows rows.
+std::string episodes_csv(storage::EpisodeReader& db, const Params& params);
+inline constexpr std::int64_t kMaxCsvRows = 100'000;
+/// One CSV field, quoted (quotes doubled) when it holds a comma, quote, CR or LF.
+std::string csv_field(const std::string& value);
+/// "2026-12-14T10:15:30.123Z"; empty for 0.
+std::string iso8601_utc(std::uint64_t ns);
+/// GET /api/thresholds: the alert thresholds recorded with the latest episodes.
+nlohmann::json thresholds(storage::EpisodeReader& db);
 /// GET /api/facets: distinct values for the episode filters.
 nlohmann::json facets(storage::EpisodeReader& db);
 /// GET /api/stats (part of /api/status)

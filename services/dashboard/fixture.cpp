@@ -3,8 +3,13 @@
 #include "storage/database.hpp"
 #include "storage/writer.hpp"
 
-#include <zlib.h>
+#include "sim/episode.hpp"
+#include "sim/expert.hpp"
+#include "sim/scene.hpp"
+
 #include <nlohmann/json.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
 
 #include <algorithm>
 #include <array>
@@ -12,7 +17,9 @@
 #include <cmath>
 #include <deque>
 #include <filesystem>
+#include <memory>
 #include <random>
+#include <stdexcept>
 
 namespace qualm::dashboard {
 namespace {
@@ -41,118 +48,46 @@ const std::array<std::array<const char*, 4>, 4> kInstructions = {{
      "put the black bowl in the bottom drawer and close it", "put both moka pots on the stove"},
 }};
 
-std::uint32_t crc32_of(const std::string& type, const std::vector<std::uint8_t>& data) {
-  uLong crc = crc32(0L, reinterpret_cast<const Bytef*>(type.data()), uInt(type.size()));
-  if (!data.empty()) crc = crc32(crc, data.data(), uInt(data.size()));
-  return std::uint32_t(crc);
+// A frame as PNG bytes, as the storage service stores a camera's rgb8 image.
+std::vector<std::uint8_t> png_of(const sim::Rgb8Image& image) {
+  cv::Mat rgb(image.height, image.width, CV_8UC3, const_cast<std::uint8_t*>(image.pixels.data()));
+  cv::Mat bgr;
+  cv::cvtColor(rgb, bgr, cv::COLOR_RGB2BGR);
+  std::vector<std::uint8_t> png;
+  if (!cv::imencode(".png", bgr, png, {cv::IMWRITE_PNG_COMPRESSION, 3})) {
+    throw std::runtime_error("fixture: cv::imencode could not encode a frame as PNG");
+  }
+  return png;
 }
 
-void put32(std::vector<std::uint8_t>& out, std::uint32_t v) {
-  for (int s = 24; s >= 0; s -= 8) out.push_back(std::uint8_t(v >> s));
-}
-
-void chunk(std::vector<std::uint8_t>& out, const std::string& type,
-           const std::vector<std::uint8_t>& data) {
-  put32(out, std::uint32_t(data.size()));
-  out.insert(out.end(), type.begin(), type.end());
-  out.insert(out.end(), data.begin(), data.end());
-  put32(out, crc32_of(type, data));
-}
-
-// A tiny software painter for the fixture's camera frames.
-struct Canvas {
-  int w, h;
-  std::vector<std::uint8_t> rgb;
-  Canvas(int width, int height) : w(width), h(height), rgb(std::size_t(width * height * 3)) {}
-  void set(int x, int y, std::array<double, 3> c) {
-    if (x < 0 || y < 0 || x >= w || y >= h) return;
-    for (int k = 0; k < 3; ++k)
-      rgb[std::size_t((y * w + x) * 3 + k)] =
-          std::uint8_t(std::clamp(c[std::size_t(k)], 0.0, 255.0));
-  }
-  void rect(double x0, double y0, double x1, double y1, std::array<double, 3> c) {
-    for (int y = int(y0 * h); y < int(y1 * h); ++y)
-      for (int x = int(x0 * w); x < int(x1 * w); ++x) set(x, y, c);
-  }
-  void disc(double cx, double cy, double r, std::array<double, 3> c) {
-    for (int y = int((cy - r) * h); y <= int((cy + r) * h); ++y)
-      for (int x = int((cx - r) * w); x <= int((cx + r) * w); ++x) {
-        const double dx = (x + 0.5) / w - cx, dy = (y + 0.5) / h - cy;
-        if (dx * dx + dy * dy <= r * r) set(x, y, c);
-      }
-  }
-};
-
-struct Scene {
-  std::array<double, 3> table, wall, object, target;
-  double light = 1.0;
-};
-
-// Gripper position (image coordinates) along an episode: approach the object, carry it
-// to the target; a failing episode drifts away after `onset`.
-std::array<double, 2> gripper_at(double t, double onset, bool failing, double ox, double oy,
-                                 double tx, double ty) {
-  double x, y;
-  if (t < 0.45) {
-    const double a = t / 0.45;
-    x = 0.5 + (ox - 0.5) * a;
-    y = 0.35 + (oy - 0.35) * a;
-  } else {
-    const double a = (t - 0.45) / 0.55;
-    x = ox + (tx - ox) * a;
-    y = oy + (ty - oy) * a;
-  }
-  if (failing && t > onset) {
-    const double drift = (t - onset) * 0.6;
-    x += drift * std::sin(7.0 * t);
-    y -= drift * 0.4;
-  }
-  return {x, y};
-}
-
-std::vector<std::uint8_t> render(const Scene& s, bool wrist, int size, double t, double onset,
-                                 bool failing, double ox, double oy, double tx, double ty) {
-  Canvas c(size, size);
-  auto shade = [&](std::array<double, 3> col, double f) {
-    return std::array<double, 3>{col[0] * f * s.light, col[1] * f * s.light, col[2] * f * s.light};
-  };
-  const auto g = gripper_at(t, onset, failing, ox, oy, tx, ty);
-  const bool carrying = t >= 0.45 && !(failing && t > onset);
-  const double px = carrying ? g[0] : ox, py = carrying ? g[1] + 0.06 : oy;
-  if (!wrist) {
-    for (int y = 0; y < size; ++y) {
-      const double v = double(y) / size;
-      for (int x = 0; x < size; ++x)
-        c.set(x, y, v < 0.38 ? shade(s.wall, 0.8 + 0.4 * v) : shade(s.table, 0.7 + 0.5 * v));
+// The simulated episode behind an episode's frames: the scripted expert drives the
+// simulator's world (sim/expert.hpp); a failing episode's actions turn to noise after its
+// onset, so its frames show the arm wandering off.
+struct FrameSource {
+  std::unique_ptr<sim::Episode> episode;
+  sim::Expert expert;
+  FrameSource(const sim::SceneLibrary& lib, const std::string& suite, int task, std::uint64_t seed,
+              int size)
+      : expert(seed) {
+    // Not every suite has every shift; a combination the scenes lack is shown nominal.
+    try {
+      episode = std::make_unique<sim::Episode>(lib, suite, task, seed, sim::ObsConfig{size, size});
+    } catch (const std::invalid_argument&) {
+      episode = std::make_unique<sim::Episode>(lib, suite.substr(0, suite.find('-')), task, seed,
+                                               sim::ObsConfig{size, size});
     }
-    c.disc(tx, ty, 0.09, shade(s.target, 1.0));
-    c.disc(tx, ty, 0.05, shade(s.target, 0.8));
-    c.rect(px - 0.05, py - 0.05, px + 0.05, py + 0.05, shade(s.object, 1.0));
-    c.rect(px - 0.05, py - 0.05, px + 0.05, py - 0.035, shade(s.object, 1.3));
-    // Gripper: a palm and two fingers.
-    c.rect(g[0] - 0.06, g[1] - 0.13, g[0] + 0.06, g[1] - 0.09, {70, 72, 80});
-    c.rect(g[0] - 0.01, g[1] - 0.30, g[0] + 0.01, g[1] - 0.13, {90, 92, 100});
-    const double open = carrying ? 0.055 : 0.075;
-    c.rect(g[0] - open, g[1] - 0.09, g[0] - open + 0.02, g[1] - 0.01, {50, 52, 58});
-    c.rect(g[0] + open - 0.02, g[1] - 0.09, g[0] + open, g[1] - 0.01, {50, 52, 58});
-  } else {
-    // Wrist view: the table under the gripper, the object large when close.
-    for (int y = 0; y < size; ++y)
-      for (int x = 0; x < size; ++x) {
-        const double grain = 0.92 + 0.08 * std::sin(0.7 * x + 0.2 * y);
-        c.set(x, y, shade(s.table, grain));
-      }
-    const double dx = px - g[0], dy = py - g[1];
-    const double scale = 3.0;
-    c.disc(0.5 + (tx - g[0]) * scale, 0.5 + (ty - g[1]) * scale, 0.25, shade(s.target, 1.0));
-    const double cx = 0.5 + dx * scale, cy = 0.55 + dy * scale;
-    c.rect(cx - 0.16, cy - 0.16, cx + 0.16, cy + 0.16, shade(s.object, 1.0));
-    const double open = carrying ? 0.2 : 0.3;
-    c.rect(0.5 - open - 0.06, 0.0, 0.5 - open, 0.35, {45, 47, 52});
-    c.rect(0.5 + open, 0.0, 0.5 + open + 0.06, 0.35, {45, 47, 52});
   }
-  return encode_png(size, size, c.rgb);
-}
+  void advance(int steps, bool wander, std::mt19937_64& rng) {
+    std::normal_distribution<float> n01(0, 1);
+    for (int i = 0; i < steps; ++i) {
+      sim::Action a = expert.act(episode->world());
+      if (wander) {
+        for (int d = 0; d < 3; ++d) a[std::size_t(d)] = 0.8f * n01(rng);
+      }
+      episode->step(a);
+    }
+  }
+};
 
 // Binormal ROC with the given AUC, as [[fpr, tpr], ...] from (0,0) to (1,1).
 json roc_points(double auc) {
@@ -230,6 +165,11 @@ json eval_results(std::mt19937_64& rng) {
       roc[name] = {{"perturbation", roc_points(pf)}, {"sampling", roc_points(sf)}};
     }
   }
+  // `qualm eval` closes Table I with every episode pooled (eval/report.cpp); not a suite.
+  json pooled = table1[0];
+  pooled["suite"] = "pooled";
+  pooled["n"] = 100 * int(table1.size());
+  table1.push_back(pooled);
   json conformal = json::array();
   for (const char* m : {"perturbation", "sampling"}) {
     for (double alpha : {0.05, 0.1, 0.2}) {
@@ -261,29 +201,6 @@ json eval_results(std::mt19937_64& rng) {
 
 }  // namespace
 
-std::vector<std::uint8_t> encode_png(int width, int height, const std::vector<std::uint8_t>& rgb) {
-  std::vector<std::uint8_t> raw;
-  raw.reserve(std::size_t(height) * (std::size_t(width) * 3 + 1));
-  for (int y = 0; y < height; ++y) {
-    raw.push_back(0);  // filter: none
-    const auto* row = rgb.data() + std::size_t(y) * std::size_t(width) * 3;
-    raw.insert(raw.end(), row, row + std::size_t(width) * 3);
-  }
-  uLongf size = compressBound(uLong(raw.size()));
-  std::vector<std::uint8_t> z(size);
-  compress2(z.data(), &size, raw.data(), uLong(raw.size()), 6);
-  z.resize(size);
-  std::vector<std::uint8_t> png = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1a, '\n'};
-  std::vector<std::uint8_t> ihdr;
-  put32(ihdr, std::uint32_t(width));
-  put32(ihdr, std::uint32_t(height));
-  ihdr.insert(ihdr.end(), {8, 2, 0, 0, 0});  // 8-bit RGB, deflate, no filter, no interlace
-  chunk(png, "IHDR", ihdr);
-  chunk(png, "IDAT", z);
-  chunk(png, "IEND", {});
-  return png;
-}
-
 Status write_fixture(const std::string& path, const FixtureOptions& o) {
   if (std::filesystem::exists(path)) return Status::Error(path + ": already exists");
   if (o.robots < 1 || o.episodes < 0 || o.min_queries < 1 || o.max_queries < o.min_queries) {
@@ -294,6 +211,14 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
   auto opened = EpisodeWriter::open(path, wo);
   if (!opened.ok()) return opened.status();
   auto& writer = *opened.value();
+  std::unique_ptr<sim::SceneLibrary> scenes;
+  if (o.frame_every > 0) {
+    try {
+      scenes = std::make_unique<sim::SceneLibrary>(sim::default_scene_directory());
+    } catch (const std::exception& e) {
+      return Status::Error(std::string("fixture: the simulator's scenes: ") + e.what());
+    }
+  }
   std::mt19937_64 rng(o.seed);
   std::uniform_real_distribution<double> u01(0, 1);
   std::normal_distribution<double> n01(0, 1);
@@ -324,8 +249,14 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
     const std::string episode = id;
     std::string instruction = kInstructions[std::size_t(suite_index)][std::size_t(task)];
     if (shift == "lang") instruction = "could you " + instruction + ", please";
-    writer.put(EpisodeStartRecord{episode, robot, suite, shift, task, rng() % 100000, instruction,
-                                  max_steps, "qualm-vla-s", started});
+    const std::uint64_t seed = rng() % 100000;
+    std::unique_ptr<FrameSource> frames;
+    if (o.frame_every > 0) {
+      frames = std::make_unique<FrameSource>(*scenes, suite, task, seed, o.frame_size);
+      instruction = frames->episode->instruction();
+    }
+    writer.put(EpisodeStartRecord{episode, robot, suite, shift, task, seed, instruction, max_steps,
+                                  "qualm-vla-s", started});
 
     int queries =
         failing ? o.max_queries
@@ -333,19 +264,6 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
     if (running) queries = std::max(3, queries / 2);
     const double onset = 0.25 + 0.35 * u01(rng);  // fraction of the episode
     const double base = 0.003 + 0.002 * u01(rng);
-    Scene scene{{150, 118, 88}, {200, 205, 212}, {200, 60, 50}, {235, 235, 228}, 1.0};
-    const std::array<std::array<double, 3>, 4> objects = {
-        {{200, 60, 50}, {60, 140, 200}, {230, 180, 40}, {90, 170, 90}}};
-    scene.object = objects[std::size_t(task)];
-    if (shift == "env") {
-      scene.table = {90, 96, 110};
-      scene.wall = {120, 100, 140};
-      scene.light = 0.8;
-    }
-    if (shift == "obj") scene.object = {240, 120, 220};
-    double ox = 0.3 + 0.15 * u01(rng), oy = 0.62 + 0.1 * u01(rng);
-    double tx = 0.65 + 0.15 * u01(rng), ty = 0.6 + 0.15 * u01(rng);
-    if (shift == "pos") std::swap(ox, tx);
 
     std::deque<double> wp, ws;
     double mp = 0, ms = 0;
@@ -430,15 +348,17 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
         obs.step = s.step;
         obs.stamp_ns = s.stamp_ns;
         obs.proprio.assign(8, 0.f);
+        const sim::Observation& seen = frames->episode->observation();
         for (bool wrist : {false, true}) {
           FrameRecord f;
           f.camera = wrist ? "wrist" : "agentview";
           f.width = f.height = o.frame_size;
-          f.png = render(scene, wrist, o.frame_size, t, onset, failing, ox, oy, tx, ty);
+          f.png = png_of(wrist ? seen.wrist : seen.agentview);
           obs.frames.push_back(std::move(f));
         }
         writer.put(std::move(obs));
       }
+      if (frames) frames->advance(4, failing && t > onset, rng);
     }
     if (!running) {
       const std::string outcome = failing ? (u01(rng) < 0.1 ? "aborted" : "failure") : "success";
@@ -465,6 +385,17 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
           .bind(2, std::int64_t(now - 3600'000'000'000ull))
           .bind(3, "qualm eval --model models/qualm-vla-s.qwts --suites shifted --episodes 100")
           .bind(4, config.dump())
+          .bind(5, eval_results(rng).dump());
+      run.run();
+      // An earlier run of the same suites, for the page's comparison of two runs.
+      json earlier = config;
+      earlier["K"] = 3;
+      run.reset();
+      run.bind(1, "fixture-eval-0")
+          .bind(2, std::int64_t(now - 7200'000'000'000ull))
+          .bind(3,
+                "qualm eval --model models/qualm-vla-s.qwts --suites shifted --episodes 100 --K 3")
+          .bind(4, earlier.dump())
           .bind(5, eval_results(rng).dump());
       run.run();
       json episodes = json::array();

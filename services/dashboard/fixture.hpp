@@ -2,7 +2,8 @@
 // through the storage library (EpisodeWriter): robots running episodes of the four
 // suites and their shifts, per-query scores of both methods with the paper's Fig. 2
 // pattern (perturbation rises before a failure, sampling barely), nominal chunks,
-// stored frames of both cameras, alerts, one eval run and one replay report in the
+// stored frames of both cameras (rendered by the simulator, sim::Episode driven by the
+// scripted expert, encoded with cv::imencode), alerts, one eval run and one replay report in the
 // JSON shapes docs/api.md defines. Not a simulation: a fixture.
 #pragma once
 
@@ -31,8 +32,5 @@ struct FixtureOptions {
 
 /// Writes a new database at `path` (which must not exist yet).
 storage::Status write_fixture(const std::string& path, const FixtureOptions& options);
-
-/// An 8-bit RGB image ([height, width, 3], row-major) as PNG bytes.
-std::vector<std::uint8_t> encode_png(int width, int height, const std::vector<std::uint8_t>& rgb);
 
 }  // namespace qualm::dashboard

@@ -95,7 +95,8 @@ void FleetState::on_uncertainty(const nlohmann::json& u) {
   };
   const auto& p = u.contains("perturbation") ? u["perturbation"] : nlohmann::json();
   const auto& s = u.contains("sampling") ? u["sampling"] : nlohmann::json();
-  r.history.push_back({double(r.step), value(p, "U"), value(s, "U"), value(p, "threshold")});
+  r.history.push_back(
+      {double(r.step), value(p, "U"), value(s, "U"), value(p, "threshold"), value(s, "threshold")});
   while (r.history.size() > kHistory) r.history.pop_front();
 }
 

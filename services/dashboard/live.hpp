@@ -79,7 +79,7 @@ class FleetState {
     std::string outcome;  // of the last ended episode
     int step = 0;
     nlohmann::json last;                        // last Uncertainty sample
-    std::deque<std::array<double, 4>> history;  // step, U_pert, U_samp, threshold
+    std::deque<std::array<double, 5>> history;  // step, U_pert, U_samp, delta_pert, delta_samp
     nlohmann::json alert;                       // this episode's first alert, or null
     std::chrono::steady_clock::time_point heard;
   };

@@ -182,14 +182,19 @@ void DashboardServer::Impl::routes() {
              send_json(res, status());
            }));
   http.Get("/api/robots", api([this](const httplib::Request& req, httplib::Response& res) {
-             check_params(req.params, {});
              std::shared_ptr<storage::EpisodeReader> db;
+             json database = {{"path", config.db_path}, {"ok", true}, {"error", nullptr}};
              try {
                db = readers.acquire();
-             } catch (const ApiError&) {
+             } catch (const ApiError& e) {
                // No database yet: the robots DDS told us about are still worth showing.
+               database["ok"] = false;
+               database["error"] = e.what();
              }
-             send_json(res, list_robots(db.get(), fleet.snapshot()));
+             json out = list_robots(db.get(), fleet.snapshot(), req.params);
+             out["database"] = std::move(database);
+             out["live_enabled"] = bridge != nullptr;
+             send_json(res, out);
            }));
   http.Get("/api/facets", api([this](const httplib::Request& req, httplib::Response& res) {
              check_params(req.params, {});
@@ -197,6 +202,16 @@ void DashboardServer::Impl::routes() {
            }));
   http.Get("/api/episodes", api([this](const httplib::Request& req, httplib::Response& res) {
              send_json(res, list_episodes(*readers.acquire(), req.params));
+           }));
+  http.Get("/api/episodes.csv", api([this](const httplib::Request& req, httplib::Response& res) {
+             const std::string csv = episodes_csv(*readers.acquire(), req.params);
+             res.set_header("Cache-Control", "no-store");
+             res.set_header("Content-Disposition", "attachment; filename=\"episodes.csv\"");
+             res.set_content(csv, "text/csv; charset=utf-8; header=present");
+           }));
+  http.Get("/api/thresholds", api([this](const httplib::Request& req, httplib::Response& res) {
+             check_params(req.params, {});
+             send_json(res, thresholds(*readers.acquire()));
            }));
   http.Get(R"(/api/episodes/([^/]+)/frames/([^/]+)/([^/]+))",
            api([this](const httplib::Request& req, httplib::Response& res) {
@@ -325,7 +340,8 @@ void DashboardServer::Impl::serve_events(const httplib::Request& req, httplib::R
           stream->greeted = true;
           const json hello = {{"last_event_id", stream->after},
                               {"clients", http.sse_clients()},
-                              {"max_clients", config.max_sse_clients}};
+                              {"max_clients", config.max_sse_clients},
+                              {"live", bridge != nullptr}};
           const std::string text = "retry: 1000\nevent: hello\ndata: " + hello.dump() + "\n\n";
           return sink.write(text.data(), text.size());
         }
