@@ -29,6 +29,8 @@ set(QUALM_WARNINGS -Wall -Wextra)
 
 # First: every library and executable may ask where the shipped files are (qualm::install).
 add_subdirectory(install)
+# Then the conventions and small utilities every layer shares (qualm::base).
+add_subdirectory(base)
 add_subdirectory(idl)
 add_subdirectory(uq)
 add_subdirectory(services/common)

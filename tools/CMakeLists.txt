@@ -5,7 +5,7 @@ add_executable(qualm ${QUALM_VERB_SOURCES})
 target_compile_options(qualm PRIVATE ${QUALM_WARNINGS})
 target_include_directories(qualm PRIVATE ${PROJECT_SOURCE_DIR})
 target_link_libraries(qualm PRIVATE CLI11::CLI11 spdlog::spdlog nlohmann_json::nlohmann_json
-                                    qualm::install qualm::uq qualm::dds qualm::uncertainty_service qualm::storage qualm::calibration)
+                                    qualm::install qualm::base qualm::uq qualm::dds qualm::uncertainty_service qualm::storage qualm::calibration)
 foreach(lib model sim storage eval replay)
   if(TARGET qualm::${lib})
     target_link_libraries(qualm PRIVATE qualm::${lib})
@@ -19,5 +19,5 @@ find_package(OpenCV REQUIRED COMPONENTS core imgproc videoio)
 add_executable(qualm-camera-bridge camera_bridge/camera_bridge.cpp)
 target_compile_options(qualm-camera-bridge PRIVATE ${QUALM_WARNINGS})
 target_include_directories(qualm-camera-bridge PRIVATE ${PROJECT_SOURCE_DIR} ${OpenCV_INCLUDE_DIRS})
-target_link_libraries(qualm-camera-bridge PRIVATE qualm::dds qualm::install CLI11::CLI11 spdlog::spdlog
+target_link_libraries(qualm-camera-bridge PRIVATE qualm::dds qualm::install qualm::base CLI11::CLI11 spdlog::spdlog
                                                   ${OpenCV_LIBS})
