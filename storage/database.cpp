@@ -355,11 +355,31 @@ Statement Database::prepare(const std::string& sql) {
 
 Result<Statement> Database::try_prepare(const std::string& sql) {
   sqlite3_stmt* stmt = nullptr;
-  if (sqlite3_prepare_v2(db_, sql.c_str(), int(sql.size()), &stmt, nullptr) != SQLITE_OK) {
+  const char* tail = nullptr;
+  if (sqlite3_prepare_v2(db_, sql.c_str(), int(sql.size()), &stmt, &tail) != SQLITE_OK) {
     return Status::Error(sqlite_error(db_, "cannot prepare SQL (" + sql.substr(0, 80) + ")"));
   }
   if (!stmt) return Status::Error("empty SQL statement");
-  return Statement(db_, stmt);
+  Statement statement(db_, stmt);
+  // One statement per call: "SELECT 1; SELECT 2" would otherwise run only the first,
+  // silently. What follows may be only white space, semicolons and comments, which
+  // SQLite prepares to no statement at all.
+  const char* end = sql.c_str() + sql.size();
+  while (tail && tail < end) {
+    sqlite3_stmt* next = nullptr;
+    const char* rest = nullptr;
+    const int rc = sqlite3_prepare_v2(db_, tail, int(end - tail), &next, &rest);
+    if (next) sqlite3_finalize(next);
+    if (rc != SQLITE_OK || next) {
+      std::string rest_text(tail, end);
+      rest_text.erase(0, rest_text.find_first_not_of(" \t\r\n"));
+      return Status::Error("more than one SQL statement (then: " + rest_text.substr(0, 40) +
+                           "): run them one at a time");
+    }
+    if (rest == tail) break;
+    tail = rest;
+  }
+  return statement;
 }
 
 int Database::schema_version() {

@@ -253,20 +253,38 @@ Result<EpisodeDetail> EpisodeReader::episode(const std::string& id) {
   }
 }
 
-Result<std::vector<AlertRow>> EpisodeReader::alerts(int limit, int offset,
-                                                    std::optional<std::uint64_t> since_ns) {
-  if (limit < 1 || limit > 10000) return Status::Error("limit must be in 1..10000");
+Result<std::vector<AlertRow>> EpisodeReader::alerts(const AlertFilter& f) {
+  if (f.limit < 1 || f.limit > 10000) return Status::Error("limit must be in 1..10000");
+  if (f.offset < 0) return Status::Error("offset must be 0 or more");
   try {
+    // A NULL parameter switches its condition off, so one statement serves every filter.
     auto st = db_->prepare(
         "SELECT episode_id, robot_id, method, step, score, threshold, alpha, stamp_ns "
-        "FROM alerts WHERE stamp_ns >= ?1 ORDER BY stamp_ns DESC, episode_id LIMIT ?2 OFFSET ?3");
-    st.bind(1, std::int64_t(since_ns.value_or(0))).bind(2, limit).bind(3, offset);
+        "FROM alerts WHERE stamp_ns >= ?1 AND (?2 IS NULL OR stamp_ns <= ?2) "
+        "AND (?3 IS NULL OR robot_id = ?3) AND (?4 IS NULL OR method = ?4) "
+        "AND (?5 IS NULL OR episode_id = ?5) "
+        "ORDER BY stamp_ns DESC, episode_id LIMIT ?6 OFFSET ?7");
+    st.bind(1, std::int64_t(f.since_ns.value_or(0)));
+    if (f.until_ns) st.bind(2, std::int64_t(*f.until_ns));
+    if (f.robot) st.bind(3, *f.robot);
+    if (f.method) st.bind(4, *f.method);
+    if (f.episode) st.bind(5, *f.episode);
+    st.bind(6, f.limit).bind(7, f.offset);
     std::vector<AlertRow> rows;
     while (st.step()) rows.push_back(read_alert(st));
     return rows;
   } catch (const std::exception& e) {
     return Status::Error(e.what());
   }
+}
+
+Result<std::vector<AlertRow>> EpisodeReader::alerts(int limit, int offset,
+                                                    std::optional<std::uint64_t> since_ns) {
+  AlertFilter f;
+  f.limit = limit;
+  f.offset = offset;
+  f.since_ns = since_ns;
+  return alerts(f);
 }
 
 Result<DatabaseStats> EpisodeReader::stats() {
@@ -293,6 +311,12 @@ Result<DatabaseStats> EpisodeReader::stats() {
       if (!ec) s.file_bytes += std::int64_t(size);
     }
     s.bytes_per_episode = s.episodes ? double(s.file_bytes) / double(s.episodes) : 0.0;
+    s.first_started_ns = std::uint64_t(count("SELECT coalesce(min(started_ns), 0) FROM episodes"));
+    s.last_ended_ns = std::uint64_t(
+        count("SELECT coalesce(max(max(coalesce(ended_ns, 0), started_ns)), 0) FROM episodes"));
+    auto by_robot =
+        db_->prepare("SELECT robot_id, count(*) FROM episodes GROUP BY robot_id ORDER BY robot_id");
+    while (by_robot.step()) s.episodes_by_robot.emplace_back(by_robot.text(0), by_robot.int64(1));
     auto st = db_->prepare("SELECT name, value FROM ingest_counters ORDER BY name");
     while (st.step()) s.counters.emplace_back(st.text(0), st.int64(1));
     return s;
@@ -431,7 +455,12 @@ nlohmann::json to_json(const EpisodeDetail& d) {
 nlohmann::json to_json(const DatabaseStats& s) {
   nlohmann::json counters = nlohmann::json::object();
   for (const auto& [name, value] : s.counters) counters[name] = value;
+  nlohmann::json by_robot = nlohmann::json::object();
+  for (const auto& [robot, n] : s.episodes_by_robot) by_robot[robot] = n;
   return {{"robots", s.robots},
+          {"first_started_ns", s.first_started_ns},
+          {"last_ended_ns", s.last_ended_ns},
+          {"episodes_by_robot", by_robot},
           {"episodes", s.episodes},
           {"running", s.running},
           {"successes", s.successes},

@@ -65,6 +65,14 @@ struct AlertRow {
   std::uint64_t stamp_ns = 0;
 };
 
+/// Which alerts `alerts()` returns, newest first; every value bound as a parameter.
+struct AlertFilter {
+  std::optional<std::string> robot, method, episode;
+  std::optional<std::uint64_t> since_ns, until_ns;  // on the alert's stamp_ns
+  int limit = 100;                                  // 1..10000
+  int offset = 0;
+};
+
 struct EpisodeDetail {
   EpisodeRow episode;
   std::vector<StepRow> steps;
@@ -79,6 +87,8 @@ struct DatabaseStats {
   std::int64_t file_bytes = 0;  // database + WAL
   double bytes_per_episode = 0;
   std::int64_t frame_bytes = 0;                                // PNG payload
+  std::uint64_t first_started_ns = 0, last_ended_ns = 0;       // 0: no episode (yet)
+  std::vector<std::pair<std::string, std::int64_t>> episodes_by_robot;
   std::vector<std::pair<std::string, std::int64_t>> counters;  // ingest_counters
 };
 
@@ -96,6 +106,7 @@ class EpisodeReader {
   Result<std::int64_t> count_episodes(const EpisodeFilter& filter);
   /// One episode with its steps and alerts; an error Status if the id is unknown.
   Result<EpisodeDetail> episode(const std::string& episode_id);
+  Result<std::vector<AlertRow>> alerts(const AlertFilter& filter);
   Result<std::vector<AlertRow>> alerts(int limit = 100, int offset = 0,
                                        std::optional<std::uint64_t> since_ns = std::nullopt);
   Result<DatabaseStats> stats();

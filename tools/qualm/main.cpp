@@ -1,12 +1,12 @@
-// qualm: the one command-line tool. Verbs register themselves (see verbs.hpp).
+// qualm: the one command-line tool. Verbs register themselves (see verbs.hpp); the exit
+// status and message conventions are base/cli.hpp's.
+#include "base/cli.hpp"
 #include "install/version.hpp"
 #include "tools/qualm/verbs.hpp"
 
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
-#include <cstdio>
-#include <exception>
 
 namespace qualm::tools {
 std::vector<Verb>& verbs() {
@@ -22,6 +22,11 @@ int main(int argc, char** argv) {
   app.require_subcommand(1);
   app.set_version_flag("--version", qualm::install::version_line("qualm"));
   app.get_formatter()->column_width(34);
+  app.footer(qualm::base::exit_codes_help() +
+             "\nTimes (--since, --until) take a duration ago (30m, 2h, 7d) or ISO 8601 "
+             "(2026-12-20T08:00Z); tables print UTC, or local time with --local.\n"
+             "Shell completion: source <(qualm completion bash)");
+  qualm::base::set_log_pattern("qualm", false);
 
   auto& all = qualm::tools::verbs();
   std::sort(all.begin(), all.end(), [](const auto& a, const auto& b) { return a.name < b.name; });
@@ -29,17 +34,7 @@ int main(int argc, char** argv) {
     CLI::App* sub = app.add_subcommand(verb.name, verb.description);
     verb.configure(*sub);
   }
-
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::ParseError& e) {
-    return app.exit(e);
-  } catch (const qualm::tools::UsageError& e) {
-    std::fprintf(stderr, "qualm: %s\n", e.what());
-    return 2;
-  } catch (const std::exception& e) {
-    std::fprintf(stderr, "qualm: error: %s\n", e.what());
-    return 1;
-  }
-  return 0;
+  // The verbs run as CLI11 callbacks inside parse, so parse maps their errors too.
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm")) return *code;
+  return qualm::base::kExitOk;
 }

@@ -1,14 +1,15 @@
 // `qualm query`: read-only questions to the episode database. Results go to stdout as a
-// table, CSV or JSON (so they fit pipes); messages go to stderr.
+// table, CSV or JSON (base/table.hpp, so they fit pipes); messages go to stderr. Times
+// print as ISO 8601, UTC unless --local.
 #include "storage/query.hpp"
+#include "base/table.hpp"
+#include "base/time.hpp"
 #include "tools/qualm/episode_filter.hpp"
 #include "tools/qualm/verbs.hpp"
 
 #include <cmath>
 #include <cstdio>
-#include <cstdlib>
 #include <iostream>
-#include <sstream>
 
 namespace qualm::tools {
 namespace {
@@ -20,7 +21,14 @@ struct QueryOptions {
   bool ascending = false;
   std::string episode_id;
   std::string sql;
+  // alerts
+  std::string robot, method, since, until;
   int limit = 100;
+
+  base::Format output() const { return base::parse_format(format); }
+  std::string time(std::uint64_t ns) const {
+    return base::format_time(std::int64_t(ns), filter.local);
+  }
 };
 
 std::unique_ptr<storage::EpisodeReader> open_reader(const std::string& path) {
@@ -35,77 +43,10 @@ T need(storage::Result<T> r) {
   return std::move(r).value();
 }
 
-std::string cell(const nlohmann::json& v) {
-  if (v.is_null()) return "";
-  if (v.is_string()) return v.get<std::string>();
-  if (v.is_number_float()) {
-    char buf[32];
-    std::snprintf(buf, sizeof buf, "%.6g", v.get<double>());
-    return buf;
-  }
-  return v.dump();
-}
-
-std::string csv_escape(const std::string& s) {
-  if (s.find_first_of(",\"\n") == std::string::npos) return s;
-  std::string out = "\"";
-  for (char c : s) out += c == '"' ? std::string("\"\"") : std::string(1, c);
-  return out + "\"";
-}
-
-// Prints rows (arrays of JSON values) under `columns` in the chosen format.
-void print_table(const std::vector<std::string>& columns, const nlohmann::json& rows,
-                 const std::string& format) {
-  if (format == "json") {
-    nlohmann::json out = nlohmann::json::array();
-    for (const auto& row : rows) {
-      nlohmann::json obj = nlohmann::json::object();
-      for (std::size_t c = 0; c < columns.size(); ++c) obj[columns[c]] = row[c];
-      out.push_back(obj);
-    }
-    std::cout << out.dump(2) << "\n";
-    return;
-  }
-  if (format == "csv") {
-    for (std::size_t c = 0; c < columns.size(); ++c)
-      std::cout << (c ? "," : "") << csv_escape(columns[c]);
-    std::cout << "\n";
-    for (const auto& row : rows) {
-      for (std::size_t c = 0; c < columns.size(); ++c)
-        std::cout << (c ? "," : "") << csv_escape(cell(row[c]));
-      std::cout << "\n";
-    }
-    return;
-  }
-  std::vector<std::size_t> width(columns.size());
-  for (std::size_t c = 0; c < columns.size(); ++c) width[c] = columns[c].size();
-  for (const auto& row : rows) {
-    for (std::size_t c = 0; c < columns.size(); ++c)
-      width[c] = std::max(width[c], std::min<std::size_t>(48, cell(row[c]).size()));
-  }
-  auto line = [&](auto get) {
-    std::string s;
-    for (std::size_t c = 0; c < columns.size(); ++c) {
-      std::string v = get(c);
-      if (v.size() > 48) v = v.substr(0, 45) + "...";
-      s += v + std::string(width[c] - std::min(width[c], v.size()) + 2, ' ');
-    }
-    while (!s.empty() && s.back() == ' ') s.pop_back();
-    std::cout << s << "\n";
-  };
-  line([&](std::size_t c) { return columns[c]; });
-  for (const auto& row : rows) line([&](std::size_t c) { return cell(row[c]); });
-}
-
-void print_objects(const nlohmann::json& objects, const std::vector<std::string>& columns,
-                   const std::string& format) {
-  nlohmann::json rows = nlohmann::json::array();
-  for (const auto& o : objects) {
-    nlohmann::json row = nlohmann::json::array();
-    for (const auto& c : columns) row.push_back(o.contains(c) ? o[c] : nlohmann::json());
-    rows.push_back(row);
-  }
-  print_table(columns, rows, format);
+std::string mib(std::int64_t bytes) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%.1f MiB", double(bytes) / (1024.0 * 1024.0));
+  return buf;
 }
 
 void add_common(CLI::App& sub, QueryOptions& o) {
@@ -120,87 +61,190 @@ void episodes(QueryOptions& o) {
   auto reader = open_reader(o.db);
   storage::EpisodeFilter filter = o.filter.resolved();
   filter.descending = !o.ascending;
+  check_filter_names(*reader, filter, o.db);
   const auto rows = need(reader->episodes(filter));
   const auto total = need(reader->count_episodes(filter));
   nlohmann::json objects = nlohmann::json::array();
-  for (const auto& r : rows) objects.push_back(storage::to_json(r));
-  print_objects(
-      objects,
-      {"episode_id", "robot_id", "suite", "task", "seed", "outcome", "length", "score_perturbation",
-       "score_sampling", "early_perturbation", "alerted", "first_alert_step", "model_id"},
-      o.format);
+  for (const auto& r : rows) {
+    auto j = storage::to_json(r);
+    j["started"] = o.time(r.started_ns);
+    j["ended"] = o.time(r.ended_ns);
+    objects.push_back(std::move(j));
+  }
+  base::write_objects(
+      std::cout,
+      {"episode_id", "started", "robot_id", "suite", "task", "seed", "outcome", "length",
+       "score_perturbation", "score_sampling", "alerted", "first_alert_step", "model_id"},
+      objects, o.output());
   std::cout.flush();
-  std::fprintf(stderr, "%zu of %lld matching episodes (--limit/--offset to page)\n", rows.size(),
-               (long long)total);
+  std::fprintf(stderr, "qualm: %zu of %lld matching episodes%s\n", rows.size(), (long long)total,
+               std::int64_t(rows.size()) < total ? " (--limit / --offset to page)" : "");
 }
 
 void episode(QueryOptions& o) {
   auto reader = open_reader(o.db);
-  const auto d = need(reader->episode(o.episode_id));
+  auto detail = reader->episode(o.episode_id);
+  if (!detail.ok()) {
+    storage::EpisodeFilter recent;
+    recent.limit = 5;
+    std::string hint;
+    for (const auto& r : need(reader->episodes(recent)))
+      hint += (hint.empty() ? "" : ", ") + r.episode_id;
+    throw UsageError("no episode '" + o.episode_id + "' in " + o.db +
+                     (hint.empty() ? "" : "; the newest: " + hint) +
+                     " (qualm query episodes lists them)");
+  }
+  const auto& d = detail.value();
   const auto j = storage::to_json(d);
-  if (o.format == "json") {
+  const base::Format format = o.output();
+  if (format == base::Format::json) {
     std::cout << j.dump(2) << "\n";
     return;
   }
-  const auto& e = j["episode"];
-  std::fprintf(stderr, "episode %s  robot %s  %s%s%s task %d seed %s  outcome %s  length %d\n",
-               d.episode.episode_id.c_str(), d.episode.robot_id.c_str(), d.episode.suite.c_str(),
-               d.episode.shift.empty() ? "" : " shift ", d.episode.shift.c_str(), d.episode.task,
-               cell(e["seed"]).c_str(), d.episode.outcome.c_str(), d.episode.length);
-  std::fprintf(stderr, "instruction: %s\n", d.episode.instruction.c_str());
+  const bool table = format == base::Format::table;
+  if (table) {
+    const auto& e = d.episode;
+    std::printf("episode      %s\nrobot        %s\nmodel        %s\n", e.episode_id.c_str(),
+                e.robot_id.c_str(), e.model_id.c_str());
+    std::printf("suite        %s%s%s  task %d  seed %llu\n", e.suite.c_str(),
+                e.shift.empty() ? "" : "  shift ", e.shift.c_str(), e.task,
+                (unsigned long long)e.seed);
+    std::printf("instruction  %s\n", e.instruction.c_str());
+    std::printf("started      %s\nended        %s\n", o.time(e.started_ns).c_str(),
+                e.ended_ns ? o.time(e.ended_ns).c_str() : "(running)");
+    std::printf("outcome      %s%s%s  length %d steps, %d queries\n", e.outcome.c_str(),
+                e.reason.empty() ? "" : ": ", e.reason.c_str(), e.length, e.queries);
+    for (const auto& a : d.alerts)
+      std::printf("alert        %s at step %d, U = %s > delta = %s (alpha %s) at %s\n",
+                  a.method.c_str(), a.step, base::cell_text(a.score).c_str(),
+                  base::cell_text(a.threshold).c_str(), base::cell_text(a.alpha).c_str(),
+                  o.time(a.stamp_ns).c_str());
+    if (d.alerts.empty()) std::printf("alert        none\n");
+    std::printf("\n");
+  }
+  // The text table packs the executed chunk's first action into one cell for the eye;
+  // CSV gives each of its dimensions a column.
+  const int dims = d.steps.empty() ? 0 : std::min(d.steps.front().action_dim, 16);
+  std::vector<std::string> columns = {"step",       "time",   "u_pert", "U_pert",     "delta_pert",
+                                      "alert_pert", "u_samp", "U_samp", "delta_samp", "alert_samp"};
+  if (table)
+    columns.push_back("action[0]");
+  else
+    for (int i = 0; i < dims; ++i) columns.push_back("a" + std::to_string(i));
   nlohmann::json rows = nlohmann::json::array();
   for (const auto& s : j["steps"]) {
-    std::string action;
-    for (std::size_t i = 0; i < 7 && i < s["nominal"].size(); ++i) {
-      char buf[16];
-      std::snprintf(buf, sizeof buf, "%s%.2f", i ? " " : "", s["nominal"][i].get<double>());
-      action += buf;
-    }
     const auto& p = s["perturbation"];
     const auto& q = s["sampling"];
-    rows.push_back({s["step"], p["u"], p["U"], p["max"], p["alert"],
-                    q.is_null() ? nlohmann::json() : q["u"],
-                    q.is_null() ? nlohmann::json() : q["U"], action});
+    auto samp = [&](const char* key) { return q.is_null() ? nlohmann::json() : q[key]; };
+    nlohmann::json row = {s["step"],
+                          o.time(s["stamp_ns"].get<std::uint64_t>()),
+                          p["u"],
+                          p["U"],
+                          p["threshold"],
+                          p["alert"],
+                          samp("u"),
+                          samp("U"),
+                          samp("threshold"),
+                          samp("alert")};
+    const auto& nominal = s["nominal"];
+    if (table) {
+      std::string action;
+      for (int i = 0; i < dims && i < int(nominal.size()); ++i) {
+        char buf[16];
+        std::snprintf(buf, sizeof buf, "%s%.2f", i ? " " : "", nominal[i].get<double>());
+        action += buf;
+      }
+      row.push_back(action);
+    } else {
+      for (int i = 0; i < dims; ++i)
+        row.push_back(i < int(nominal.size()) ? nominal[i] : nlohmann::json());
+    }
+    rows.push_back(std::move(row));
   }
-  print_table({"step", "u_pert", "U_pert", "max_pert", "alert", "u_samp", "U_samp", "action[0]"},
-              rows, o.format);
-  for (const auto& a : d.alerts) {
-    std::fprintf(stderr, "alert: %s at step %d, U = %.6g > delta = %.6g\n", a.method.c_str(),
-                 a.step, a.score, a.threshold);
-  }
+  base::write_rows(std::cout, columns, rows, format);
 }
 
 void alerts(QueryOptions& o) {
   auto reader = open_reader(o.db);
+  storage::AlertFilter f;
+  f.limit = o.limit;
+  const std::int64_t now = base::now_ns();
+  if (!o.since.empty())
+    f.since_ns =
+        std::uint64_t(std::max<std::int64_t>(0, base::parse_time(o.since, now, o.filter.local)));
+  if (!o.until.empty())
+    f.until_ns =
+        std::uint64_t(std::max<std::int64_t>(0, base::parse_time(o.until, now, o.filter.local)));
+  if (!o.robot.empty()) {
+    base::require_known("robot", o.robot, known_values(*reader, "robot_id"), o.db);
+    f.robot = o.robot;
+  }
+  if (!o.method.empty()) f.method = o.method;
   nlohmann::json objects = nlohmann::json::array();
-  for (const auto& a : need(reader->alerts(o.limit))) objects.push_back(storage::to_json(a));
-  print_objects(
-      objects,
-      {"stamp_ns", "robot_id", "episode_id", "method", "step", "score", "threshold", "alpha"},
-      o.format);
+  for (const auto& a : need(reader->alerts(f))) {
+    auto j = storage::to_json(a);
+    j["time"] = o.time(a.stamp_ns);
+    objects.push_back(std::move(j));
+  }
+  base::write_objects(
+      std::cout,
+      {"time", "robot_id", "episode_id", "method", "step", "score", "threshold", "alpha"}, objects,
+      o.output());
 }
 
+// Like `ros2 bag info`: what the file spans and holds, at a glance.
 void stats(QueryOptions& o) {
   auto reader = open_reader(o.db);
   const auto s = need(reader->stats());
-  const auto j = storage::to_json(s);
-  if (o.format == "json") {
+  auto j = storage::to_json(s);
+  const base::Format format = o.output();
+  const double span_s = s.first_started_ns && s.last_ended_ns > s.first_started_ns
+                            ? double(s.last_ended_ns - s.first_started_ns) * 1e-9
+                            : 0.0;
+  if (format == base::Format::json) {
+    j["path"] = o.db;
+    j["start"] = o.time(s.first_started_ns);
+    j["end"] = o.time(s.last_ended_ns);
+    j["duration_s"] = span_s;
     std::cout << j.dump(2) << "\n";
     return;
   }
-  nlohmann::json rows = nlohmann::json::array();
-  for (const auto& [k, v] : j.items()) {
-    if (k == "counters") continue;
-    rows.push_back({k, v});
+  std::string robots;
+  for (const auto& [robot, n] : s.episodes_by_robot)
+    robots += (robots.empty() ? "" : ", ") + robot + " (" + std::to_string(n) + ")";
+  nlohmann::json rows = nlohmann::json::array({
+      {"path", o.db},
+      {"size", mib(s.file_bytes)},
+      {"duration", s.first_started_ns ? base::format_duration(span_s) : "no episode yet"},
+      {"start", o.time(s.first_started_ns)},
+      {"end", o.time(s.last_ended_ns)},
+      {"robots", std::to_string(s.robots) + (robots.empty() ? "" : ": " + robots)},
+      {"episodes", std::to_string(s.episodes) + ": " + std::to_string(s.successes) + " success, " +
+                       std::to_string(s.failures) + " failure, " + std::to_string(s.aborted) +
+                       " aborted, " + std::to_string(s.running) + " running"},
+      {"steps", s.steps},
+      {"chunks", s.chunks},
+      {"frames", std::to_string(s.frames) + " (" + mib(s.frame_bytes) + ")"},
+      {"alerts", s.alerts},
+      {"per episode", mib(std::int64_t(s.bytes_per_episode))},
+  });
+  for (const auto& [name, value] : s.counters) rows.push_back({"ingest." + name, value});
+  if (format == base::Format::table) {
+    // Key-value lines, no header: the shape of `ros2 bag info`.
+    std::size_t width = 0;
+    for (const auto& r : rows) width = std::max(width, r[0].get<std::string>().size() + 2);
+    for (const auto& r : rows)
+      std::printf("%-*s%s\n", int(width), (r[0].get<std::string>() + ":").c_str(),
+                  base::cell_text(r[1]).c_str());
+    return;
   }
-  for (const auto& [k, v] : j["counters"].items()) rows.push_back({"counter." + k, v});
-  print_table({"stat", "value"}, rows, o.format);
+  base::write_rows(std::cout, {"stat", "value"}, rows, format);
 }
 
 void sql(QueryOptions& o) {
   auto reader = open_reader(o.db);
   const auto t = need(reader->sql(o.sql));
-  print_table(t.columns, t.rows, o.format);
+  base::write_rows(std::cout, t.columns, t.rows, o.output());
 }
 
 void add_query(CLI::App& verb) {
@@ -216,18 +260,29 @@ void add_query(CLI::App& verb) {
   ep->add_flag("--ascending", o->ascending, "sort ascending (default descending)");
   ep->callback([o] { episodes(*o); });
 
-  auto* one = verb.add_subcommand("episode", "One episode: per-step u_t, U_t, alerts, actions");
+  auto* one = verb.add_subcommand(
+      "episode", "One episode: summary, per-step u_t, U_t and alert of both methods, actions");
   add_common(*one, *o);
   one->add_option("id", o->episode_id, "episode id")->required();
+  one->add_flag("--local", o->filter.local, "times in local time (default UTC)");
   one->callback([o] { episode(*o); });
 
   auto* al = verb.add_subcommand("alerts", "Failure alerts, newest first");
   add_common(*al, *o);
+  al->add_option("--robot", o->robot, "robot id");
+  al->add_option("--method", o->method, "perturbation | sampling")
+      ->check(CLI::IsMember({"perturbation", "sampling"}));
+  al->add_option("--since", o->since, "raised at or after: 30m, 2h, 7d or ISO 8601")
+      ->check(time_validator());
+  al->add_option("--until", o->until, "raised at or before (same forms)")->check(time_validator());
+  al->add_flag("--local", o->filter.local, "local time (in and out; default UTC)");
   al->add_option("--limit", o->limit, "rows")->capture_default_str()->check(CLI::Range(1, 10000));
   al->callback([o] { alerts(*o); });
 
-  auto* st = verb.add_subcommand("stats", "Counts, file size and bytes per episode");
+  auto* st = verb.add_subcommand(
+      "stats", "What the database spans and holds: duration, robots, outcomes, sizes");
   add_common(*st, *o);
+  st->add_flag("--local", o->filter.local, "local time (default UTC)");
   st->callback([o] { stats(*o); });
 
   auto* sq =

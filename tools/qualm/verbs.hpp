@@ -8,6 +8,8 @@
 // dropped by the linker.
 #pragma once
 
+#include "base/cli.hpp"
+
 #include <CLI/CLI.hpp>
 
 #include <functional>
@@ -34,8 +36,8 @@ struct VerbRegistrar {
 
 /// Thrown by a verb's callback for a user error (bad file, bad flag value): `qualm`
 /// prints the message and exits with status 2, without a stack of noise.
-struct UsageError : std::runtime_error {
-  using std::runtime_error::runtime_error;
-};
+using base::UsageError;
+/// Ends `qualm` with a given status (e.g. base::kExitCheckFailed for a failed gate).
+using base::ExitWith;
 
 }  // namespace qualm::tools
