@@ -22,7 +22,8 @@ const bin = {
   uncertainty: binary('services/uncertainty/qualm-uncertainty'),
   qualm: binary('tools/qualm'),
 };
-const domain = String(100 + (process.pid % 90));
+// The dashboard's browser tests own DDS domains 192-199.
+const domain = String(192 + (process.pid % 8));
 const tmp = fs.mkdtempSync(path.join(os.tmpdir(), 'qualm-browser-'));
 const children = [];
 
@@ -87,6 +88,11 @@ test('fleet page shows the robots of a live demo', async () => {
   }
   await until('points on the sparklines', async () => (await pixelsNear(page, '.card canvas.spark', ORANGE)) > 50);
   await until('a live alert on a card', () => page.locator('.card.alerting').count(), 30000);
+  // Both methods on each sparkline, each against its own threshold (U / δ).
+  const spark = await page.locator('.card[data-robot="robot-1"] canvas.spark').evaluate((c) => ({ scale: c.dataset.scale, methods: c.dataset.methods }));
+  assert(spark.scale === 'ratio' && spark.methods === 'perturbation,sampling', `the sparkline does not draw both methods against their δ: ${JSON.stringify(spark)}`);
+  assert((await pixelsNear(page, '.card canvas.spark', BLUE)) > 20, 'no sampling curve on the sparklines');
+  assert((await page.locator('#live-dot.on').count()) === 1, 'the live dot is not on with DDS');
   await page.screenshot({ path: path.join(shots, 'fleet.png') });
   context.fleetPage = page;
 });
@@ -104,6 +110,10 @@ test('the alert list updates live when an alert is published', async () => {
   await row.waitFor({ timeout: 30000 });
   assert((await page.locator('#alerts-table tbody tr').count()) > before, 'no row was added');
   assert((await page.locator('#alerts-table tbody tr').first().innerText()).includes('synthetic'), 'the new alert is not on top');
+  // The feed's episodes alert with both methods: still one row per episode.
+  await feed.catch(() => {});
+  const ids = await page.locator('#alerts-table tbody tr').evaluateAll((trs) => trs.map((t) => t.dataset.episode));
+  assert(new Set(ids).size === ids.length, 'an episode has two rows: ' + ids.join(' '));
   await page.screenshot({ path: path.join(shots, 'alerts.png') });
   await page.close();
 });
@@ -111,13 +121,17 @@ test('the alert list updates live when an alert is published', async () => {
 test('an episode page not yet in the database follows it live', async () => {
   await feed.catch(() => {});
   const page = await context.newPage();
+  // robot-2's episode 1 ended long ago (it now runs its second): the page says it does
+  // not know it, rather than show a running episode, and switches when it starts.
   await page.goto(base + '/episode.html?id=robot-2-synthetic-1');
   await page.locator('body[data-ready="1"]').waitFor();
-  await page.locator('#live-note').waitFor();
+  await page.locator('#not-found').waitFor();
+  assert((await page.locator('.badge.running').count()) === 0, 'an unknown episode is shown as running');
   await until('the live connection', () => page.locator('#live-text', { hasText: 'live' }).count());
-  const before = await pixelsNear(page, '#chart-u canvas', ORANGE);
   feed = run(bin.qualm, ['feed', '--domain', domain, '--robots', '3', '--episodes', '1', '--queries', '40', '--rate', '50', '--seed', '12', '--quiet']);
   feed.catch(() => {});
+  await page.locator('#live-note').waitFor({ timeout: 30000 });
+  const before = 0;
   await until('the live curve', async () => (await pixelsNear(page, '#chart-u canvas', ORANGE)) > before + 200, 30000);
   await page.screenshot({ path: path.join(shots, 'episode-live.png') });
   await page.close();
@@ -148,6 +162,11 @@ test('filtering episodes works', async () => {
   });
   await page.click('#clear');
   await until('all episodes again', async () => (await page.locator('#count').innerText()) === total);
+  // Time presets set the start of the range (in the address), "all" clears it.
+  await page.click('#range button[data-range="1h"]');
+  await until('a 1 h range in the address', () => page.url().includes('since='));
+  await page.click('#range button[data-range="all"]');
+  await until('no range in the address', () => !page.url().includes('since='));
   await page.screenshot({ path: path.join(shots, 'episodes.png') });
   await page.close();
 });
@@ -184,9 +203,160 @@ test('the evaluation page shows Table I, ROC curves and the replay report', asyn
   assert((await page.locator('#rocs canvas').count()) > 4, 'no ROC charts');
   assert((await pixelsNear(page, '#rocs canvas', ORANGE)) > 200, 'ROC curves are blank');
   assert((await page.locator('#report-body tbody tr').count()) > 3, 'no replay rows');
-  await page.screenshot({ path: path.join(shots, 'eval.png') });
+  // The mean is over the suites, not the pooled row.
+  const mean = await page.evaluate(() => {
+    const rows = [...document.querySelectorAll('#table1 tbody tr')];
+    const suites = rows.filter((r) => !r.dataset.role && r.cells[0].textContent !== 'pooled');
+    const v = suites.map((r) => parseFloat(r.cells[4].textContent));
+    const shown = parseFloat(rows.find((r) => r.dataset.role === 'mean').cells[4].textContent);
+    return { shown, computed: v.reduce((a, b) => a + b, 0) / v.length, pooled: rows.some((r) => r.cells[0].textContent === 'pooled') };
+  });
+  assert(mean.pooled && Math.abs(mean.shown - mean.computed) < 0.0015, `the mean row is not the mean of the suites: ${JSON.stringify(mean)}`);
+  assert((await page.locator('#table1 thead').innerText()).toLowerCase().includes('one-sided'), 'p is not said to be one-sided');
+  const summary = await page.locator('#run-summary').innerText();
+  assert(summary.includes('model qualm-vla-s.qwts') && summary.includes('suites'), 'the run header names no model or suites: ' + summary);
+  // Table II's last column is visible, not under the σ panel.
+  const hidden = await page.evaluate(() => {
+    const th = [...document.querySelectorAll('#table2 th')].pop().getBoundingClientRect();
+    const sweep = document.getElementById('sweep').closest('.panel').getBoundingClientRect();
+    return th.right > window.innerWidth || (th.bottom > sweep.top && th.top < sweep.bottom && th.right > sweep.left && th.left < sweep.right);
+  });
+  assert(!hidden, "Table II's last column is hidden");
+  // The σ axis spans the swept values (not decades around them); the ROC axes are labelled.
+  const axes = await page.evaluate(() => {
+    const c = window.__qualmCharts;
+    return { roc: [c.rocs[0].axes[0].label, c.rocs[0].axes[1].label], x: [c.sweep.scales.x.min, c.sweep.scales.x.max], sigmas: c.sweep.data[0] };
+  });
+  const [smin, smax] = [Math.min(...axes.sigmas), Math.max(...axes.sigmas)];
+  assert(axes.x[0] >= smin / 2 && axes.x[1] <= smax * 2, `the σ axis spans ${axes.x} for σ in ${axes.sigmas}`);
+  assert(axes.roc[0] === 'false-positive rate' && axes.roc[1] === 'true-positive rate', 'ROC axes have no labels: ' + axes.roc);
+  const deployment = await page.locator('#deployment').innerText();
+  assert(deployment.includes('perturbation') && deployment.includes('0.0120'), 'the deployment thresholds are not shown: ' + deployment);
+  // Two runs side by side.
+  await page.selectOption('#compare', 'fixture-eval-0');
+  await page.locator('#compare-table').waitFor();
+  assert((await page.locator('#compare-table td[data-role="delta"]').count()) > 4, 'no Table I deltas between the runs');
+  assert(page.url().includes('compare=fixture-eval-0'), 'the comparison is not in the address');
+  await page.screenshot({ path: path.join(shots, 'eval.png'), fullPage: true });
   await page.close();
 });
+test('episode rows: relative times with UTC on hover, task names, which method alerted, one score format', async () => {
+  const page = await context.newPage();
+  await page.goto(base + '/episodes.html?alerted=true');
+  await page.locator('body[data-ready="1"]').waitFor();
+  const t = page.locator('#episodes-table tbody tr time').first();
+  assert(/ago$/.test(await t.innerText()), 'Started is not a relative time: ' + await t.innerText());
+  assert(/^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ$/.test(await t.getAttribute('title')), 'no UTC time on hover: ' + await t.getAttribute('title'));
+  const task = await page.locator('#episodes-table tbody tr td[data-role="task"]').first().innerText();
+  assert(/[a-z]{3,}.*#\d/.test(task), 'the task is not named: ' + task);
+  const pills = await page.locator('#episodes-table tbody .badge.alert[data-method]').allInnerTexts();
+  assert(pills.length > 0 && pills.every((p) => /^(pert|samp)\. @ \d+$/.test(p.trim())), 'alert pills do not name the method: ' + pills.slice(0, 3));
+  const scores = (await page.locator('#episodes-table tbody tr td:nth-child(8)').allInnerTexts()).concat(
+    await page.locator('#episodes-table tbody tr td:nth-child(9)').allInnerTexts());
+  assert(scores.every((v) => /^(0|0\.\d+|\d+\.\d+|—)$/.test(v.trim())), 'mixed score formats: ' + scores.filter((v) => /e/.test(v)).slice(0, 3));
+  await page.close();
+});
+
+test('the filtered episodes export as CSV, quoted as RFC 4180 says', async () => {
+  const page = await context.newPage();
+  await page.goto(base + '/episodes.html?outcome=failure&robot=robot-1');
+  await page.locator('body[data-ready="1"]').waitFor();
+  const href = await page.locator('#csv').getAttribute('href');
+  assert(href.includes('outcome=failure') && href.includes('robot=robot-1'), 'the export does not carry the filters: ' + href);
+  const [download] = await Promise.all([page.waitForEvent('download'), page.click('#csv')]);
+  const csv = fs.readFileSync(await download.path(), 'utf8');
+  const lines = csv.split('\r\n').filter(Boolean);
+  const total = Number((await page.locator('#count').innerText()).replace(/\D/g, ''));
+  assert(lines[0].startsWith('episode_id,robot_id,started_utc'), 'no header line: ' + lines[0]);
+  assert(lines.length === total + 1, `${lines.length - 1} rows for ${total} matching episodes`);
+  assert(lines.slice(1).every((l) => l.startsWith('robot-1-') && l.includes(',failure,')), 'rows outside the filters');
+  await page.close();
+});
+
+test('the alert list filters by time range and shows times with UTC on hover', async () => {
+  const page = await context.newPage();
+  await page.goto(base + '/alerts.html');
+  await page.locator('body[data-ready="1"]').waitFor();
+  const all = await page.locator('#alerts-table tbody tr[data-episode]').count();
+  const times = await page.locator('#alerts-table tbody tr time').evaluateAll((ts) => ts.map((t) => [t.textContent, t.title]));
+  assert(times.every(([, title]) => /Z$/.test(title)), 'an alert time has no UTC title');
+  assert(new Set(times.map(([text]) => text)).size > 1, 'every alert reads the same time: ' + times[0][0]);
+  const methods = await page.locator('#alerts-table tbody tr').first().locator('[data-method]').count();
+  assert(methods >= 1, 'no method on the row');
+  await page.click('#range button[data-range="1h"]');
+  await until('the 1 h range in the address', () => page.url().includes('range=1h'));
+  await until('the 1 h range applied', async () => (await page.locator('#count').innerText()).includes('alerted episodes'));
+  // The fixture's alerts are all within the last hour; the feed's are seconds old.
+  assert((await page.locator('#alerts-table tbody tr[data-episode]').count()) <= all, 'more rows in 1 h than in all');
+  const res = await fetch(base + '/api/alerts?since=5&until=1');
+  assert(res.status === 400 && (await res.json()).error.includes('after'), 'a reversed range is not refused');
+  await page.close();
+});
+
+test('Greek letters in headers keep their case', async () => {
+  const page = await context.newPage();
+  await page.goto(base + '/alerts.html');
+  await page.locator('body[data-ready="1"]').waitFor();
+  const heads = await page.locator('#alerts-table th .nocase, #alerts-table th.nocase').allInnerTexts();
+  assert(heads.includes('α') && heads.includes('δ'), 'Greek headers are upper-cased: ' + heads.join(' '));
+  await page.close();
+});
+
+test('the fleet ranks robots by failure and alert rate over a window', async () => {
+  const page = await context.newPage();
+  await page.goto(base + '/index.html');
+  await page.locator('body[data-ready="1"]').waitFor();
+  await until('ranked robots', () => page.locator('#ranking tr[data-robot]').count());
+  const rates = async (role) => (await page.locator(`#ranking td[data-role="${role}"]`).allInnerTexts()).map((v) => parseFloat(v));
+  const desc = (v) => v.every((x, i) => i === 0 || x <= v[i - 1]);
+  assert(desc(await rates('failure-rate')), 'not ranked by failure rate: ' + await rates('failure-rate'));
+  await page.click('#ranking-table th[data-rank="alert_rate"]');
+  assert(desc(await rates('alert-rate')), 'not ranked by alert rate: ' + await rates('alert-rate'));
+  await page.selectOption('#window', '1h');
+  await until('the window in the address', () => page.url().includes('window=1h'));
+  await until('cards counting the last hour', async () => (await page.locator('.card .foot').allInnerTexts()).some((t) => t.includes('last 1 h')));
+  await page.close();
+});
+
+test('the header says when the dashboard has no DDS, and the fleet when it has no database', async () => {
+  const dash = start('qualm-dashboard (no DDS, no database)', bin.dashboard, ['--db', path.join(tmp, 'missing.db'), '--port', '0', '--no-dds']);
+  const port = await until('the second dashboard', () => (dash.output().match(/http:\/\/127\.0\.0\.1:(\d+)\//) || [])[1], 15000);
+  const page = await context.newPage();
+  await page.goto(`http://127.0.0.1:${port}/index.html`);
+  await page.locator('body[data-ready="1"]').waitFor();
+  await until('the no-DDS state', () => page.locator('#live-dot.nodds').count());
+  assert((await page.locator('#live-dot.on').count()) === 0, 'the live dot is green without DDS');
+  assert((await page.locator('#live-text').innerText()).includes('no DDS'), 'the header does not say there is no DDS');
+  const banner = page.locator('#db-banner');
+  assert(await banner.isVisible() && (await banner.innerText()).includes('cannot be read'), 'no banner for the missing database');
+  const empty = await page.locator('#cards').innerText();
+  assert(empty.includes('no database') && !empty.includes('nothing in the database'), 'a missing database reads as empty: ' + empty);
+  await page.screenshot({ path: path.join(shots, 'fleet-no-database.png') });
+  dash.kill('SIGINT');
+  await page.close();
+});
+
+test('the episode player has a speed control', async () => {
+  const res = await fetch(base + '/api/episodes?outcome=failure&limit=1');
+  const id = (await res.json()).episodes[0].episode_id;
+  const page = await context.newPage();
+  await page.goto(base + '/episode.html?id=' + encodeURIComponent(id));
+  await page.locator('body[data-ready="1"]').waitFor();
+  const advanced = async (speed) => {
+    await page.selectOption('#speed', speed);
+    await page.locator('#scrub').fill('0');
+    await page.click('#play');
+    await page.waitForTimeout(1000);
+    await page.click('#play');
+    return Number(await page.locator('#scrub').inputValue());
+  };
+  const slow = await advanced('1'), fast = await advanced('4');
+  assert(fast >= 2 * slow && slow >= 2, `4x advanced ${fast} frames in 1 s, 1x ${slow}`);
+  const started = await page.locator('#facts time').first().getAttribute('title');
+  assert(/Z$/.test(started || ''), 'the episode facts have no UTC time');
+  await page.close();
+});
+
 // Runs last: its second uncertainty service scores robot-2 beside the first one.
 test('a robot whose uncertainty service cannot alert shows the service\'s error on its card', async () => {
   await feed.catch(() => {});

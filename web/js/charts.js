@@ -43,7 +43,7 @@ export function markerPlugin(getMarkers) {
           if (m.label) {
             ctx.fillStyle = m.color;
             ctx.font = `${11 * devicePixelRatio}px system-ui, sans-serif`;
-            ctx.fillText(m.label, x + 4 * devicePixelRatio, u.bbox.top + 12 * devicePixelRatio);
+            ctx.fillText(m.label, x + 4 * devicePixelRatio, u.bbox.top + 12 * (1 + (m.row || 0)) * devicePixelRatio);
           }
           ctx.restore();
         }
@@ -53,8 +53,11 @@ export function markerPlugin(getMarkers) {
 }
 
 /**
- * Draws a sparkline of [[step, U_pert, U_samp, threshold], ...] into `canvas`: the
- * perturbation curve, the sampling curve faint, the threshold dashed, alert dot.
+ * Draws a sparkline of [[step, U_pert, U_samp, delta_pert, delta_samp], ...] into `canvas`.
+ * Each method is drawn against its own threshold, as U / delta, so one dashed line at 1
+ * is both methods' alert level (their scores differ in scale: sampling's runs several
+ * times perturbation's). A method without a threshold is left out and named; when neither
+ * has one, both are drawn as U on one scale without a line.
  */
 export function sparkline(canvas, history, alertStep = null) {
   const dpr = window.devicePixelRatio || 1;
@@ -63,42 +66,65 @@ export function sparkline(canvas, history, alertStep = null) {
   const ctx = canvas.getContext('2d');
   ctx.scale(dpr, dpr);
   ctx.clearRect(0, 0, w, h);
+  ctx.font = '10.5px system-ui, sans-serif';
   if (!history || history.length === 0) {
     ctx.fillStyle = color('faint');
     ctx.font = '12px system-ui, sans-serif';
     ctx.fillText('no scores yet', 10, h / 2 + 4);
     return;
   }
+  const finite = (v) => v !== null && v !== undefined && Number.isFinite(v);
+  const lastDelta = (idx) => { for (let i = history.length - 1; i >= 0; i--) if (finite(history[i][idx]) && history[i][idx] > 0) return history[i][idx]; return null; };
+  const methods = [
+    { name: 'perturbation', u: 1, d: 3, stroke: color('pert'), width: 1.8, fill: 'rgba(255,159,67,0.12)' },
+    { name: 'sampling', u: 2, d: 4, stroke: color('samp'), width: 1.4, fill: null },
+  ];
+  const ratio = methods.some((m) => lastDelta(m.d) !== null);
+  // y of a point for a method: U / delta (its own, per point, else its last known), or U.
+  const yOf = (m, p) => {
+    if (!finite(p[m.u])) return null;
+    if (!ratio) return p[m.u];
+    const d = finite(p[m.d]) && p[m.d] > 0 ? p[m.d] : lastDelta(m.d);
+    return d ? p[m.u] / d : null;
+  };
+  const drawn = methods.filter((m) => history.some((p) => yOf(m, p) !== null));
   const xs = history.map((p) => p[0]);
   const x0 = Math.min(...xs), x1 = Math.max(...xs, x0 + 1);
-  const thr = history.map((p) => p[3]).filter((v) => v !== null && Number.isFinite(v));
-  const threshold = thr.length ? thr[thr.length - 1] : null;
-  const vals = history.flatMap((p) => [p[1], p[2]]).filter((v) => v !== null && Number.isFinite(v));
-  const ymax = Math.max(...vals, threshold ?? 0, 1e-9) * 1.15;
+  const vals = drawn.flatMap((m) => history.map((p) => yOf(m, p))).filter(finite);
+  const ymax = Math.max(...vals, ratio ? 1 : 0, 1e-9) * 1.15;
   const px = (x) => 4 + ((x - x0) / (x1 - x0)) * (w - 8);
   const py = (y) => h - 4 - (y / ymax) * (h - 10);
-  const line = (idx, stroke, width, fill) => {
+  for (const m of drawn.slice().reverse()) {
     ctx.beginPath();
-    let started = false;
+    let started = false, lastX = null;
     for (const p of history) {
-      if (p[idx] === null || !Number.isFinite(p[idx])) continue;
-      if (!started) { ctx.moveTo(px(p[0]), py(p[idx])); started = true; } else ctx.lineTo(px(p[0]), py(p[idx]));
+      const y = yOf(m, p);
+      if (y === null) continue;
+      if (!started) { ctx.moveTo(px(p[0]), py(y)); started = true; } else ctx.lineTo(px(p[0]), py(y));
+      lastX = p[0];
     }
-    ctx.strokeStyle = stroke; ctx.lineWidth = width; ctx.stroke();
-    if (fill && started) {
-      ctx.lineTo(px(history[history.length - 1][0]), h - 4);
+    ctx.strokeStyle = m.stroke; ctx.lineWidth = m.width; ctx.stroke();
+    if (m.fill && started) {
+      ctx.lineTo(px(lastX), h - 4);
       ctx.lineTo(px(history[0][0]), h - 4);
-      ctx.closePath(); ctx.fillStyle = fill; ctx.fill();
+      ctx.closePath(); ctx.fillStyle = m.fill; ctx.fill();
     }
-  };
-  line(2, 'rgba(79,195,247,0.55)', 1, null);
-  line(1, color('pert'), 1.8, 'rgba(255,159,67,0.12)');
-  if (threshold !== null) {
+  }
+  if (ratio) {
     ctx.setLineDash([4, 3]);
     ctx.strokeStyle = color('thr'); ctx.lineWidth = 1;
-    ctx.beginPath(); ctx.moveTo(4, py(threshold)); ctx.lineTo(w - 4, py(threshold)); ctx.stroke();
+    ctx.beginPath(); ctx.moveTo(4, py(1)); ctx.lineTo(w - 4, py(1)); ctx.stroke();
     ctx.setLineDash([]);
+    ctx.fillStyle = color('thr');
+    ctx.fillText('δ', w - 12, py(1) - 3);
   }
+  const missing = methods.filter((m) => !drawn.includes(m) && history.some((p) => finite(p[m.u])));
+  if (missing.length) {
+    ctx.fillStyle = color('faint');
+    ctx.fillText(missing.map((m) => `${m.name}: no δ`).join(' · '), 8, 12);
+  }
+  canvas.dataset.scale = ratio ? 'ratio' : 'raw';
+  canvas.dataset.methods = drawn.map((m) => m.name).join(',');
   if (alertStep !== null && alertStep !== undefined) {
     ctx.strokeStyle = color('thr'); ctx.lineWidth = 1.5;
     ctx.beginPath(); ctx.moveTo(px(alertStep), 2); ctx.lineTo(px(alertStep), h - 2); ctx.stroke();

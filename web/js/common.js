@@ -48,11 +48,17 @@ export function live(handlers, topics = null) {
     if (text) text.textContent = label;
   };
   set('', 'connecting…');
-  source.addEventListener('hello', () => set('on', 'live'));
+  // The dashboard answers the stream even when it runs without DDS (--no-dds): then
+  // nothing live will come, and the header says so instead of a green dot.
+  let dds = true;
+  source.addEventListener('hello', (e) => {
+    try { dds = JSON.parse(e.data).live !== false; } catch { /* an older server */ }
+    if (dds) set('on', 'live'); else set('nodds', 'no DDS: database only');
+  });
   source.onerror = () => set('off', 'reconnecting…');
   for (const [type, fn] of Object.entries(handlers)) {
     source.addEventListener(type, (e) => {
-      set('on', 'live');
+      if (dds) set('on', 'live');
       try { fn(JSON.parse(e.data)); } catch (err) { console.error(err); }
     });
   }
@@ -64,25 +70,66 @@ export function esc(s) {
   return String(s ?? '').replace(/[&<>"']/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;', "'": '&#39;' }[c]));
 }
 
-export function fmtScore(v, digits = 4) {
+/** A score with 3 significant digits, always in decimal notation (0.00909, 0.0300). */
+export function fmtScore(v, digits = 3) {
   if (v === null || v === undefined || !Number.isFinite(v)) return '—';
-  if (Math.abs(v) > 0 && Math.abs(v) < 1e-3) return v.toExponential(2);
-  return v.toFixed(digits);
+  if (v === 0) return '0';
+  return Number(v).toPrecision(digits);
+}
+
+const nsToMs = (ns) => Number(BigInt(ns) / 1000000n);
+
+/** ISO 8601 in UTC, to the second: 2026-12-14T10:15:30Z. */
+export function isoTime(ns) {
+  if (!ns) return '';
+  return new Date(nsToMs(ns)).toISOString().replace(/\.\d{3}Z$/, 'Z');
 }
 
 export function fmtTime(ns) {
   if (!ns) return '—';
-  const d = new Date(Number(BigInt(ns) / 1000000n));
+  const d = new Date(nsToMs(ns));
   return d.toLocaleString(undefined, { month: 'short', day: 'numeric', hour: '2-digit', minute: '2-digit', second: '2-digit' });
 }
 
+/** Relative time with two units, so that rows minutes apart read apart: "6 min 12 s ago". */
 export function ago(ns) {
   if (!ns) return '—';
-  const s = (Date.now() - Number(BigInt(ns) / 1000000n)) / 1000;
-  if (s < 60) return `${Math.max(0, Math.round(s))} s ago`;
-  if (s < 3600) return `${Math.round(s / 60)} min ago`;
-  if (s < 86400) return `${Math.round(s / 3600)} h ago`;
-  return `${Math.round(s / 86400)} d ago`;
+  const s = Math.max(0, Math.round((Date.now() - nsToMs(ns)) / 1000));
+  const two = (a, ua, b, ub) => (b ? `${a} ${ua} ${b} ${ub} ago` : `${a} ${ua} ago`);
+  if (s < 60) return `${s} s ago`;
+  if (s < 3600) return two(Math.floor(s / 60), 'min', s % 60, 's');
+  if (s < 86400) return two(Math.floor(s / 3600), 'h', Math.floor((s % 3600) / 60), 'min');
+  return two(Math.floor(s / 86400), 'd', Math.floor((s % 86400) / 3600), 'h');
+}
+
+/** A relative time with the absolute UTC time on hover; kept current by the page. */
+export function timeHtml(ns) {
+  if (!ns) return '<span class="muted">—</span>';
+  const iso = isoTime(ns);
+  return `<time class="rel" datetime="${iso}" title="${iso}" data-ns="${esc(ns)}">${esc(ago(ns))}</time>`;
+}
+
+setInterval(() => {
+  for (const t of document.querySelectorAll('time.rel[data-ns]')) t.textContent = ago(t.dataset.ns);
+}, 5000);
+
+/** Time-range presets: [label, seconds or null for all]. */
+export const RANGES = [['1h', '1 h', 3600], ['24h', '24 h', 86400], ['7d', '7 d', 7 * 86400], ['all', 'all', null]];
+
+/** `since` in ns for a preset key ('1h', ...), '' for all or an unknown key. */
+export function sinceFor(key) {
+  const r = RANGES.find((x) => x[0] === key);
+  if (!r || r[2] === null) return '';
+  return String(BigInt(Date.now() - r[2] * 1000) * 1000000n);
+}
+
+/** Renders preset buttons into `el`; `onPick(key)` on a click. Returns a setter for the active key. */
+export function rangePresets(el, active, onPick) {
+  el.innerHTML = RANGES.map(([k, label]) => `<button type="button" data-range="${k}">${label}</button>`).join('');
+  const mark = (key) => { for (const b of el.querySelectorAll('button')) b.classList.toggle('active', b.dataset.range === key); };
+  for (const b of el.querySelectorAll('button')) b.onclick = () => { mark(b.dataset.range); onPick(b.dataset.range); };
+  mark(active);
+  return mark;
 }
 
 export function outcomeBadge(outcome) {

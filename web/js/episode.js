@@ -1,4 +1,4 @@
-import { header, api, live, esc, fmtScore, fmtTime, suiteTags, outcomeBadge, color, showError, ApiError } from './common.js';
+import { header, api, live, esc, fmtScore, timeHtml, suiteTags, outcomeBadge, color, showError, ApiError } from './common.js';
 import { uPlot, baseOptions, markerPlugin } from './charts.js';
 
 header('episodes.html');
@@ -14,22 +14,29 @@ function facts(d) {
   const e = d.episode, m = d.model || {};
   const rows = [
     ['Robot', esc(e.robot_id)], ['Suite', suiteTags(e.suite, e.shift) + ` <span class="muted">${esc(e.suite)}</span>`],
-    ['Task', e.task], ['Outcome', outcomeBadge(e.outcome) + (e.reason ? ` <span class="muted">${esc(e.reason)}</span>` : '')],
+    ['Task', e.task_name ? `${esc(e.task_name.replaceAll('_', ' '))} <span class="muted">#${e.task}</span>` : esc(e.task)], ['Outcome', outcomeBadge(e.outcome) + (e.reason ? ` <span class="muted">${esc(e.reason)}</span>` : '')],
     ['Length', `${e.length || '—'} / ${e.max_steps} steps · ${e.queries} queries${e.missing_queries ? ` · <span class="error">${e.missing_queries} missing</span>` : ''}`],
     ['Model', `${esc(e.model_id)}${m.head ? ` <span class="muted">${esc(m.head)} head · K=${m.samples} · σ=${m.sigma}</span>` : ''}`],
     ['Score (Eq. 7)', `<span style="color:var(--pert)">pert. ${fmtScore(e.score_perturbation)}</span> · <span style="color:var(--samp)">samp. ${fmtScore(e.score_sampling)}</span>`],
     ['Early score', `<span style="color:var(--pert)">pert. ${fmtScore(e.early_perturbation)}</span> · <span style="color:var(--samp)">samp. ${fmtScore(e.early_sampling)}</span>`],
     ['Alerts', d.alerts.length ? d.alerts.map((a) => `${esc(a.method)} at step ${a.step} (U ${fmtScore(a.score)} &gt; δ ${fmtScore(a.threshold)})`).join('<br>') : '<span class="muted">none</span>'],
-    ['Started', esc(fmtTime(e.started_ns))], ['Seed', e.seed ?? '—'],
+    ['Started', timeHtml(e.started_ns)], ['Ended', timeHtml(e.ended_ns)], ['Seed', e.seed ?? '—'],
   ];
   document.getElementById('facts').innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd>${v}</dd>`).join('');
+}
+
+// One pill per method that alerted: "perturbation alert at step 172".
+function alertPills(d) {
+  const seen = new Set();
+  return d.alerts.filter((a) => !seen.has(a.method) && seen.add(a.method)).map((a) =>
+    `<span class="badge alert ${a.method === 'sampling' ? 'samp' : 'pert'}" data-method="${esc(a.method)}">${esc(a.method)} alert at step ${a.step}</span>`).join(' ');
 }
 
 function title(d) {
   const e = d.episode;
   document.title = `${e.episode_id} · Qualm`;
   document.getElementById('title').innerHTML = `<h1><span class="mono" style="font-size:18px">${esc(e.episode_id)}</span>
-    ${outcomeBadge(e.outcome)} ${e.alerted ? `<span class="badge alert">alert at step ${e.first_alert_step}</span>` : ''}</h1>
+    ${outcomeBadge(e.outcome)} ${alertPills(d)}</h1>
     <p class="muted" style="margin:-8px 0 16px">${e.instruction ? `“${esc(e.instruction)}”` : ''}</p>
     ${d.live_only ? '<p class="muted" id="live-note">Not in the database (yet): showing what DDS publishes about this episode.</p>' : ''}`;
 }
@@ -38,7 +45,8 @@ function chartWidth(el) { return Math.max(320, el.clientWidth || el.parentElemen
 
 function markers() {
   const out = [];
-  for (const a of detail.alerts) out.push({ x: a.step, color: a.method === 'sampling' ? color('samp') : color('thr'), width: 1.5, label: `alert (${a.method})` });
+  // Each alert's label on its own line, so two alerts a few steps apart stay readable.
+  detail.alerts.forEach((a, i) => out.push({ x: a.step, color: a.method === 'sampling' ? color('samp') : color('thr'), width: 1.5, label: `alert (${a.method})`, row: i }));
   if (playhead !== null) out.push({ x: playhead, color: 'rgba(255,255,255,0.85)', width: 1 });
   return out;
 }
@@ -123,6 +131,9 @@ function framesPanel() {
   scrub.oninput = () => seek(positions[Number(scrub.value)], false);
   let timer = null;
   const play = document.getElementById('play');
+  const speed = document.getElementById('speed');
+  // One stored frame every 250 ms at 1x; a new speed applies at once while playing.
+  const period = () => 250 / Number(speed.value || 1);
   const toggle = () => {
     if (timer) { clearInterval(timer); timer = null; play.textContent = '▶'; return; }
     if (Number(scrub.value) >= positions.length - 1) scrub.value = 0;
@@ -132,9 +143,10 @@ function framesPanel() {
       if (i >= positions.length) { toggle(); return; }
       scrub.value = i;
       seek(positions[i], false);
-    }, 250);
+    }, period());
   };
   play.onclick = toggle;
+  speed.onchange = () => { if (timer) { toggle(); toggle(); } };
   document.addEventListener('keydown', (e) => { if (e.code === 'Space' && e.target === document.body) { e.preventDefault(); toggle(); } });
   return positions;
 }
@@ -154,6 +166,33 @@ function seek(step, moveSlider = true) {
   for (const c of charts) if (c) c.redraw(false, false);
 }
 
+function liveOnly() {
+  return {
+    live_only: true,
+    episode: { episode_id: id, robot_id: '', suite: '', shift: '', task: '—', outcome: 'running', instruction: '', max_steps: 0, queries: 0, length: 0 },
+    steps: [], alerts: [], model: null, frames: { cameras: [], steps: [], url: '' },
+  };
+}
+
+// Whether the dashboard's DDS side knows this episode (a robot's current or last one).
+async function heardLive(episodeId) {
+  try {
+    const data = await api('robots');
+    return data.robots.some((r) => r.live && r.live.episode && r.live.episode.episode_id === episodeId);
+  } catch { return false; }
+}
+
+function notFound(message) {
+  document.getElementById('title').innerHTML = `<h1><span class="mono" style="font-size:18px">${esc(id)}</span></h1>`;
+  content.className = '';
+  content.innerHTML = `<div class="panel empty error" id="not-found">${esc(message)}: not in the database, and no robot on DDS runs it.
+    <div class="muted" style="margin-top:8px">Check the id, or find the episode on the <a href="episodes.html">Episodes</a> page.</div></div>`;
+  document.body.dataset.ready = '1';
+  // Should it start after all (an id copied before its episode began), reload to follow it.
+  live({ uncertainty: (u) => { if (u.episode_id === id) location.reload(); },
+    episode: (e) => { if (e.episode_id === id) location.reload(); } });
+}
+
 async function main() {
   if (!id) { showError(content, new Error('no episode id in the address (episode.html?id=...)')); return; }
   let stored = true;
@@ -161,13 +200,12 @@ async function main() {
     detail = await api('episodes/' + encodeURIComponent(id));
   } catch (err) {
     if (!(err instanceof ApiError && err.status === 404)) { showError(content, err); return; }
-    // Not in the database (yet): follow it live if DDS speaks of it.
+    // Not in the database: a running episode storage has not recorded yet, if DDS speaks
+    // of it; otherwise (a mistyped or deleted id) say so, and still switch over should it
+    // start.
     stored = false;
-    detail = {
-      live_only: true,
-      episode: { episode_id: id, robot_id: '', suite: '', shift: '', task: '—', outcome: 'running', instruction: '', max_steps: 0, queries: 0, length: 0 },
-      steps: [], alerts: [], model: null, frames: { cameras: [], steps: [], url: '' },
-    };
+    if (!(await heardLive(id))) { notFound(err.message); return; }
+    detail = liveOnly();
   }
   steps = detail.steps;
   title(detail);

@@ -1,4 +1,4 @@
-import { header, api, esc, fmtScore, fmtTime, suiteTags, episodeLink, outcomeBadge } from './common.js';
+import { header, api, esc, fmtScore, timeHtml, suiteTags, episodeLink, outcomeBadge, rangePresets, sinceFor } from './common.js';
 
 header('episodes.html');
 const form = document.getElementById('filters');
@@ -14,6 +14,9 @@ const fromNs = (ns) => {
   const d = new Date(Number(BigInt(ns) / 1000000n));
   return new Date(d.getTime() - d.getTimezoneOffset() * 60000).toISOString().slice(0, 16);
 };
+
+let taskNames = {};
+const taskName = (e) => e.task_name || (taskNames[(e.suite || '').split('-')[0]] || [])[e.task] || '';
 
 function params() {
   const p = { sort: state.sort, order: state.order, limit: state.limit, offset: state.offset };
@@ -47,6 +50,7 @@ let seq = 0;
 async function load() {
   const p = params();
   toUrl(p);
+  document.getElementById('csv').href = csvHref();
   const mine = ++seq;
   try {
     const data = await api('episodes', p);
@@ -69,19 +73,28 @@ async function load() {
   }
 }
 
+// The alert pill names each method that alerted and its step.
+function alertPills(e) {
+  if (!e.alerted) return '<span class="muted">—</span>';
+  const list = e.alerts && e.alerts.length ? e.alerts : [{ method: 'perturbation', step: e.first_alert_step }];
+  return list.map((a) => `<span class="badge alert ${a.method === 'sampling' ? 'samp' : 'pert'}" data-method="${esc(a.method)}"
+    title="${esc(a.method)} alerted at step ${a.step}">${a.method === 'sampling' ? 'samp.' : 'pert.'} @ ${a.step ?? '?'}</span>`).join(' ');
+}
+
 function rowHtml(e) {
+  const name = taskName(e);
   return `<tr data-episode="${esc(e.episode_id)}">
-    <td>${esc(fmtTime(e.started_ns))}</td>
+    <td>${timeHtml(e.started_ns)}</td>
     <td>${episodeLink(e.episode_id)}</td>
     <td>${esc(e.robot_id)}</td>
     <td>${suiteTags(e.suite, e.shift)}</td>
-    <td class="num">${e.task}</td>
+    <td data-role="task" title="task ${e.task}${e.instruction ? ': ' + esc(e.instruction) : ''}">${name ? esc(name.replaceAll('_', ' ')) : ''} <span class="muted">#${e.task}</span></td>
     <td>${outcomeBadge(e.outcome)}</td>
     <td class="num">${e.length || '—'}<span class="muted"> / ${e.max_steps}</span></td>
     <td class="num">${fmtScore(e.score_perturbation)}</td>
     <td class="num">${fmtScore(e.score_sampling)}</td>
     <td class="num">${fmtScore(e.early_perturbation)}</td>
-    <td class="num">${e.alerted ? `<span class="badge alert">step ${e.first_alert_step ?? '?'}</span>` : '<span class="muted">—</span>'}</td></tr>`;
+    <td class="num">${alertPills(e)}</td></tr>`;
 }
 
 async function facets() {
@@ -94,6 +107,8 @@ async function facets() {
     fill('robot', f.robots);
     fill('suite', f.suites.filter((s) => s !== ''));
     fill('shift', f.shifts, (s) => (s === '' ? '(nominal)' : s));
+    taskNames = f.task_names || {};
+    // A task index means a different task in each suite: name them when one suite is chosen.
     fill('task', f.tasks);
     fill('model', f.models);
     // The nominal shift is the empty string, which the API reads as "any": not selectable.
@@ -103,10 +118,28 @@ async function facets() {
   }
 }
 
+function csvHref() {
+  const p = params();
+  for (const k of ['limit', 'offset']) delete p[k];
+  const q = new URLSearchParams();
+  for (const [k, v] of Object.entries(p)) if (v !== '' && v !== undefined) q.set(k, v);
+  return '/api/episodes.csv' + (q.toString() ? '?' + q : '');
+}
+
+// Presets fill the Since field (and clear Until); editing them by hand clears the preset.
+const markRange = rangePresets(document.getElementById('range'), '', (key) => {
+  const since = sinceFor(key);
+  form.elements.since_local.value = since ? fromNs(since) : '';
+  form.elements.until_local.value = '';
+  state.offset = 0;
+  load();
+});
+for (const name of ['since_local', 'until_local']) form.elements[name].addEventListener('input', () => markRange(''));
+
 let timer = null;
 form.addEventListener('input', () => { clearTimeout(timer); state.offset = 0; timer = setTimeout(load, 200); });
 form.addEventListener('submit', (e) => e.preventDefault());
-document.getElementById('clear').onclick = () => { HTMLFormElement.prototype.reset.call(form); state.offset = 0; load(); };
+document.getElementById('clear').onclick = () => { HTMLFormElement.prototype.reset.call(form); markRange(''); state.offset = 0; load(); };
 document.getElementById('prev').onclick = () => { state.offset = Math.max(0, state.offset - state.limit); load(); };
 document.getElementById('next').onclick = () => { state.offset += state.limit; load(); };
 limitSel.onchange = () => { state.limit = Number(limitSel.value); state.offset = 0; load(); };
@@ -121,4 +154,5 @@ for (const th of document.querySelectorAll('th.sortable')) {
 
 await facets();
 fromUrl();
-load();
+await load();
+document.body.dataset.ready = '1';

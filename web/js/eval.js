@@ -1,19 +1,26 @@
-import { header, api, esc, fmtScore, fmtTime, episodeLink, outcomeBadge, color, showError } from './common.js';
+import { header, api, esc, fmtScore, fmtTime, timeHtml, episodeLink, outcomeBadge, color, showError } from './common.js';
 import { uPlot, baseOptions } from './charts.js';
 
 header('eval.html');
 const runSel = document.getElementById('run');
 const runBody = document.getElementById('run-body');
+const compareSel = document.getElementById('compare');
 const reportSel = document.getElementById('report');
+// `qualm eval` adds a row "pooled" (all suites' episodes together) to Table I; it is not
+// a suite, so the mean over suites leaves it out.
+const isSuite = (r) => r.suite !== 'pooled';
+const runs = new Map();  // run_id -> the run as GET /api/eval-runs/{id} returned it
 const reportBody = document.getElementById('report-body');
 const f3 = (v) => (v === null || v === undefined ? '—' : Number(v).toFixed(3));
-const ci = (c) => (Array.isArray(c) ? `<span class="muted">[${f3(c[0])}, ${f3(c[1])}]</span>` : '');
+// The 95 % interval under its value (a second line keeps Table I within the page).
+const ci = (c) => (Array.isArray(c) ? `<br><span class="muted ci">[${f3(c[0])}, ${f3(c[1])}]</span>` : '');
 const signed = (v) => (v === null || v === undefined ? '—' : (v >= 0 ? '+' : '') + f3(v));
 const pval = (p) => (p === null || p === undefined ? '—' : Number(p).toPrecision(2));
 const mean = (xs) => { const v = xs.filter((x) => Number.isFinite(x)); return v.length ? v.reduce((a, b) => a + b, 0) / v.length : null; };
 
 function table1(rows) {
-  if (!rows || !rows.length) return '';
+  if (!rows || !rows.length) return '<div class="empty">This run has no Table I.</div>';
+  const suites = rows.filter(isSuite);
   const best = (a, b) => (a !== null && b !== null && a > b ? ' style="color:var(--text);font-weight:600"' : '');
   const body = rows.map((r) => {
     const s = r.sampling || {}, p = r.perturbation || {}, d = r.paired || {};
@@ -23,13 +30,35 @@ function table1(rows) {
       <td class="num">${signed(d.diff_full ?? d.diff)} ${ci(d.ci_full ?? d.ci)}</td><td class="num">${pval(d.p_full ?? d.p)}</td>
       <td class="num">${signed(d.diff_early)} ${ci(d.ci_early)}</td><td class="num">${pval(d.p_early)}</td></tr>`;
   }).join('');
-  const m = (k, j) => f3(mean(rows.map((r) => (r[k] || {})[j])));
+  const m = (k, j) => f3(mean(suites.map((r) => (r[k] || {})[j])));
   return `<div class="panel" style="padding:0"><table class="grid" id="table1">
     <thead><tr><th>Suite</th><th class="num">Episodes</th><th class="num">Success</th>
       <th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th><th class="num">Sampling early</th><th class="num">Perturbation early</th>
-      <th class="num">Δ full (paired)</th><th class="num nocase">p</th><th class="num">Δ early</th><th class="num nocase">p</th></tr></thead>
-    <tbody>${body}<tr style="font-weight:600"><td>mean</td><td></td><td></td><td class="num">${m('sampling', 'auc_full')}</td><td class="num">${m('perturbation', 'auc_full')}</td>
-      <td class="num">${m('sampling', 'auc_early')}</td><td class="num">${m('perturbation', 'auc_early')}</td><td></td><td></td><td></td><td></td></tr></tbody></table></div>`;
+      <th class="num">Δ full (paired)</th><th class="num"><span class="nocase">p</span> (one-sided)</th><th class="num">Δ early</th><th class="num"><span class="nocase">p</span> (one-sided)</th></tr></thead>
+    <tbody>${body}<tr style="font-weight:600" data-role="mean"><td title="the mean of the suites' AUCs (those with a value); the pooled row is not a suite">mean over suites</td><td></td><td></td><td class="num">${m('sampling', 'auc_full')}</td><td class="num">${m('perturbation', 'auc_full')}</td>
+      <td class="num">${m('sampling', 'auc_early')}</td><td class="num">${m('perturbation', 'auc_early')}</td><td></td><td></td><td></td><td></td></tr></tbody></table></div>
+    <p class="legend-note">Δ: perturbation minus sampling AUC on the same episodes, with its 95 % interval. <span class="nocase">p</span> is one-sided:
+      the chance of a Δ this large if perturbation were no better than sampling, so a negative Δ gives <span class="nocase">p</span> near 1.
+      “pooled” is every episode of the run together; the mean is over the suites only.</p>`;
+}
+
+// Table I of two runs side by side: each AUC of this run, the other's, and the change.
+function compareTable(a, b, nameA, nameB) {
+  const rowsA = (a.table1 || []), rowsB = new Map((b.table1 || []).map((r) => [r.suite, r]));
+  const suites = rowsA.filter((r) => rowsB.has(r.suite));
+  if (!suites.length) return `<div class="empty" id="compare-table">The two runs share no suite.</div>`;
+  const cols = [['perturbation', 'auc_full', 'Perturbation AUC'], ['sampling', 'auc_full', 'Sampling AUC'],
+    ['perturbation', 'auc_early', 'Perturbation early'], ['sampling', 'auc_early', 'Sampling early']];
+  const cell = (x, y) => {
+    const d = Number.isFinite(x) && Number.isFinite(y) ? x - y : null;
+    const cls = d === null ? '' : d > 0 ? 'delta-up' : d < 0 ? 'delta-down' : '';
+    return `<td class="num">${f3(x)}</td><td class="num muted">${f3(y)}</td><td class="num ${cls}" data-role="delta">${signed(d)}</td>`;
+  };
+  return `<div class="panel scroll-x" style="padding:0"><table class="grid" id="compare-table"><thead>
+    <tr><th rowspan="2">Suite</th>${cols.map(([, , l]) => `<th class="num" colspan="3">${l}</th>`).join('')}</tr>
+    <tr>${cols.map(() => `<th class="num nocase">${esc(nameA)}</th><th class="num nocase">${esc(nameB)}</th><th class="num">Δ</th>`).join('')}</tr></thead>
+    <tbody>${suites.map((r) => { const o = rowsB.get(r.suite); return `<tr><td>${esc(r.suite)}</td>${cols.map(([m, k]) => cell((r[m] || {})[k], (o[m] || {})[k])).join('')}</tr>`; }).join('')}</tbody></table></div>
+    <p class="legend-note">Δ = ${esc(nameA)} minus ${esc(nameB)}, per suite both runs evaluated.</p>`;
 }
 
 // Table II: AUC against K, the mean over suites when rows are per suite.
@@ -79,7 +108,8 @@ function rocChart(el, name, curves) {
       { label: 'sampling', stroke: color('samp'), width: 2, spanGaps: true },
       { label: 'perturbation', stroke: color('pert'), width: 2, spanGaps: true },
       { label: 'chance', stroke: 'rgba(255,255,255,0.2)', dash: [4, 4], width: 1 }],
-    axes: [{ ...baseOptions(0, 0).axes[0], size: 30 }, { ...baseOptions(0, 0).axes[1], size: 36 }],
+    axes: [{ ...baseOptions(0, 0).axes[0], size: 30, label: 'false-positive rate', labelSize: 18 },
+      { ...baseOptions(0, 0).axes[1], size: 36, label: 'true-positive rate', labelSize: 18 }],
   });
   return new uPlot(opts, [xs, at(s), at(p), xs], el);
 }
@@ -99,36 +129,85 @@ function sweepChart(el, rows) {
       series.push({ label: `${g} ${label}`, stroke: palette[i % palette.length], width: 2, dash, points: { show: true, size: 6 }, value: (u, v) => f3(v) });
     }
   });
+  // The axis spans the swept values (a factor 1.5 beyond each end), not uPlot's default
+  // decades, so that two or three σ do not sit as dots on a 0.01..10 axis.
+  const lo = sigmas[0] / 1.5, hi = sigmas[sigmas.length - 1] * 1.5;
   const opts = baseOptions(el.clientWidth || 400, 230, {
-    scales: { x: { time: false, distr: 3 } },
+    scales: { x: { time: false, distr: 3, range: () => [lo, hi] }, y: { range: (u, mn, mx) => [Math.max(0, Math.min(mn, 0.5) - 0.05), Math.min(1, mx + 0.05)] } },
     series,
-    axes: [{ ...baseOptions(0, 0).axes[0], label: 'σ (log)' }, { ...baseOptions(0, 0).axes[1], label: 'AUC', size: 50 }],
+    axes: [{ ...baseOptions(0, 0).axes[0], label: 'σ (log scale)', splits: () => sigmas, filter: (u, splits) => splits, values: (u, v) => v.map((x) => (x == null ? '' : String(+x.toPrecision(2)))) },
+      { ...baseOptions(0, 0).axes[1], label: 'AUC', size: 50 }],
   });
   return new uPlot(opts, data, el);
 }
 
+// The deployment's thresholds: those the uncertainty services scored the latest episodes
+// with (GET /api/thresholds), and this run's split-conformal thresholds if it has any.
+function deploymentHtml(th, r) {
+  const recorded = ((th && th.recorded) || []).filter((x) => x.delta !== null);
+  let out = '<h2>Deployment thresholds</h2>';
+  if (recorded.length) {
+    out += `<div class="panel" style="padding:0"><table class="grid" id="deployment"><thead><tr><th>Model</th><th>Method</th>
+      <th class="num nocase">δ</th><th class="num nocase">α</th><th class="num">K</th><th class="num nocase">σ</th><th class="num">Episodes</th><th>Last used</th></tr></thead>
+      <tbody>${recorded.map((x) => `<tr><td>${esc(x.model_id)}</td><td>${esc(x.method)}</td><td class="num">${fmtScore(x.delta)}</td>
+        <td class="num">${x.alpha ?? '—'}</td><td class="num">${x.model.K ?? '—'}</td><td class="num">${x.model.sigma ?? '—'}</td>
+        <td class="num">${x.episodes}</td><td>${timeHtml(x.last_started_ns)}</td></tr>`).join('')}</tbody></table></div>
+      <p class="legend-note">As the uncertainty services recorded them with each step of the last ${th.recent_episodes} episodes in the database
+        (their calibration file or --threshold flags); α from the alerts raised at that δ.</p>`;
+  } else {
+    out += '<div class="empty" id="deployment">No calibration recorded: the latest episodes were scored without an alert threshold.</div>';
+  }
+  if (r.conformal && r.conformal.length) out += `<h2>This run's conformal thresholds</h2>${conformalTable(r.conformal)}`;
+  return out;
+}
+
+function runSummary(run) {
+  const r = run.results || {}, c = run.config || {};
+  const model = c.model ? String(c.model).split('/').pop() : r.model_id;
+  const suites = Array.isArray(c.suites) ? c.suites.join(', ') : c.suites || (r.table1 || []).filter(isSuite).map((x) => x.suite).join(', ');
+  return [model && `model ${model}`, (c.head || r.head) && `${c.head || r.head} head`, suites && `suites ${suites}`,
+    c.episodes && `${c.episodes} episodes per suite`, (r.K ?? c.K) && `K = ${r.K ?? c.K}`, (r.sigma ?? c.sigma) && `σ = ${r.sigma ?? c.sigma}`,
+    (r.window ?? c.window) && `T_w = ${r.window ?? c.window}`].filter(Boolean).join(' · ');
+}
+
+async function getRun(id) {
+  if (!runs.has(id)) runs.set(id, await api('eval-runs/' + encodeURIComponent(id)));
+  return runs.get(id);
+}
+
 async function showRun(id) {
   try {
-    const run = await api('eval-runs/' + encodeURIComponent(id));
+    const [run, th] = await Promise.all([getRun(id), api('thresholds').catch(() => null)]);
     document.getElementById('run-command').textContent = run.command ? '$ ' + run.command : '';
     const r = run.results || {};
     if (!run.results) { runBody.innerHTML = `<div class="empty error">${esc(run.results_error || 'this run has no results')}</div>`; return; }
-    const cfg = [r.model_id && `model ${r.model_id}`, r.head && `${r.head} head`, r.K && `K = ${r.K}`, r.sigma && `σ = ${r.sigma}`, r.window && `T_w = ${r.window}`, `created ${fmtTime(run.created_ns)}`].filter(Boolean).join(' · ');
-    runBody.innerHTML = `<p class="muted" style="margin:0">${esc(cfg)}</p>
-      <h2>Table I — failure detection AUC per shifted suite (full and early)</h2>${table1(r.table1)}
+    let compare = '';
+    if (compareSel.value && compareSel.value !== id) {
+      const other = await getRun(compareSel.value);
+      compare = `<h2>Compared with ${esc(other.run_id)} <span class="muted" style="font-weight:400">(${esc(runSummary(other))})</span></h2>
+        ${compareTable(r, other.results || {}, run.run_id, other.run_id)}`;
+    }
+    runBody.innerHTML = `<p style="margin:0" id="run-summary"><b>${esc(run.run_id)}</b> <span class="muted">${esc(runSummary(run))} · created ${timeHtml(run.created_ns)}</span></p>
+      <h2>Table I — failure detection AUC per suite (full and early)</h2>${table1(r.table1)}
+      ${compare}
       <h2>ROC curves</h2><div class="small-multiples" id="rocs"></div>
       <p class="legend-note"><span style="color:var(--pert)">perturbation</span> · <span style="color:var(--samp)">sampling</span> · chance dashed</p>
-      <div class="row"><div style="flex:1;min-width:480px"><h2>Table II — AUC against K</h2>${table2(r.table2)}</div>
-        <div class="panel" style="flex:2;min-width:360px"><h2>σ sweep <span class="muted" style="font-weight:400">(perturbation AUC, mean over suites)</span></h2><div id="sweep"></div></div></div>
-      ${r.conformal ? `<h2>Conformal thresholds (deployment)</h2>${conformalTable(r.conformal)}` : ''}`;
+      <h2>Table II — AUC against K</h2><div class="scroll-x">${table2(r.table2)}</div>
+      <div class="panel"><h2>σ sweep <span class="muted" style="font-weight:400">(perturbation AUC, mean over suites)</span></h2><div id="sweep"></div></div>
+      ${deploymentHtml(th, r)}`;
     const rocs = document.getElementById('rocs');
+    // The charts, for the browser tests (uPlot draws axis labels on the canvas).
+    const charts = window.__qualmCharts = { rocs: [], sweep: null };
     for (const [name, curves] of Object.entries(r.roc || {})) {
       const div = document.createElement('div');
       div.className = 'panel';
       rocs.appendChild(div);
-      rocChart(div, name, curves);
+      charts.rocs.push(rocChart(div, name, curves));
     }
-    if (r.sigma_sweep && r.sigma_sweep.length) sweepChart(document.getElementById('sweep'), r.sigma_sweep);
+    const sweep = document.getElementById('sweep');
+    const sigmas = [...new Set((r.sigma_sweep || []).map((x) => x.sigma))];
+    if (sigmas.length > 1) charts.sweep = sweepChart(sweep, r.sigma_sweep);
+    else sweep.innerHTML = `<div class="empty">This run scored ${sigmas.length ? 'one σ (' + +Number(sigmas[0]).toPrecision(2) + ')' : 'no σ sweep'}: nothing to plot against σ (qualm eval run --sigmas adds scales).</div>`;
   } catch (err) {
     showError(runBody, err);
   }
@@ -157,14 +236,27 @@ async function showReport(id) {
 async function main() {
   try {
     const [runs, reports] = await Promise.all([api('eval-runs'), api('replay-reports')]);
-    for (const r of runs.runs) runSel.add(new Option(`${r.run_id} (${fmtTime(r.created_ns)})`, r.run_id));
+    compareSel.add(new Option('— none —', ''));
+    for (const r of runs.runs) {
+      runSel.add(new Option(`${r.run_id} (${fmtTime(r.created_ns)})`, r.run_id));
+      compareSel.add(new Option(r.run_id, r.run_id));
+    }
+    const q = new URLSearchParams(location.search);
+    if (q.get('run') && runs.runs.some((r) => r.run_id === q.get('run'))) runSel.value = q.get('run');
+    if (q.get('compare') && runs.runs.some((r) => r.run_id === q.get('compare'))) compareSel.value = q.get('compare');
     for (const r of reports.reports) reportSel.add(new Option(`${r.report_id} (${fmtTime(r.created_ns)})`, r.report_id));
-    if (runs.runs.length) await showRun(runs.runs[0].run_id); else runBody.innerHTML = '<div class="empty">No eval runs yet (qualm eval writes them).</div>';
+    if (runs.runs.length) await showRun(runSel.value); else runBody.innerHTML = '<div class="empty">No eval runs yet (qualm eval writes them).</div>';
     if (reports.reports.length) await showReport(reports.reports[0].report_id); else reportBody.innerHTML = '<div class="empty">No replay reports yet (qualm replay writes them).</div>';
   } catch (err) {
     showError(runBody, err);
   }
-  runSel.onchange = () => showRun(runSel.value);
+  const remember = () => {
+    const u = new URLSearchParams();
+    if (runSel.value) u.set('run', runSel.value);
+    if (compareSel.value) u.set('compare', compareSel.value);
+    history.replaceState(null, '', 'eval.html?' + u);
+  };
+  runSel.onchange = compareSel.onchange = () => { remember(); showRun(runSel.value); };
   reportSel.onchange = () => showReport(reportSel.value);
   document.body.dataset.ready = '1';
 }

@@ -1,10 +1,15 @@
-import { header, api, live, esc, fmtScore, ago, suiteTags, episodeLink, showError } from './common.js';
+import { header, api, live, esc, fmtScore, ago, timeHtml, suiteTags, episodeLink, showError, RANGES, sinceFor } from './common.js';
 import { sparkline } from './charts.js';
 
 header('index.html');
 const robots = new Map();  // robot_id -> the /api/robots entry, updated live
 const cardsEl = document.getElementById('cards');
 const ONLINE_SECONDS = 15;
+let database = { ok: true, error: null };  // /api/robots says whether the database opened
+let liveEnabled = true;
+const windowSel = document.getElementById('window');
+const rankEl = document.getElementById('ranking');
+let rankBy = 'failure_rate';
 
 function view(r) {
   const l = r.live;
@@ -32,6 +37,13 @@ function problems(r) {
   return (r.live && r.live.problems) || [];
 }
 
+// U / δ of a history point for one method ("—" without a threshold), e.g. "0.62".
+function ratio(point, u, d) {
+  if (!point || !Number.isFinite(point[u])) return '—';
+  if (!Number.isFinite(point[d]) || point[d] <= 0) return `U ${fmtScore(point[u])}, no δ`;
+  return (point[u] / point[d]).toFixed(2);
+}
+
 function card(r) {
   const v = view(r);
   const e = v.episode || {};
@@ -45,7 +57,7 @@ function card(r) {
     <div class="head">
       <span class="name">${esc(r.robot_id)}</span>
       <span class="badge ${v.state === 'alert' ? 'alert' : v.state}" data-role="state">${esc(v.label)}</span>
-      <span class="muted" style="margin-left:auto;font-size:12px">${v.online ? 'heard now' : r.last_seen_ns ? 'seen ' + ago(r.last_seen_ns) : ''}</span>
+      <span class="muted" style="margin-left:auto;font-size:12px">${v.online ? 'heard now' : r.last_seen_ns ? 'seen ' + timeHtml(r.last_seen_ns) : ''}</span>
     </div>
     ${problems(r).map((p) => `<div class="service-banner ${esc(p.state)}" data-role="service-state" title="${esc(p.service_id)}">
       <b>${esc(p.service_id)}: ${esc(p.state)}</b> ${esc(p.detail)}</div>`).join('')}
@@ -55,16 +67,23 @@ function card(r) {
     <canvas class="spark" data-robot="${esc(r.robot_id)}"></canvas>
     <div class="progress" title="step ${step} of ${maxSteps || '?'}"><div style="width:${pct}%"></div></div>
     <div class="foot">
-      <span>step ${step}${maxSteps ? ' / ' + maxSteps : ''} · U ${fmtScore(last && last[1])}${last && last[3] !== null ? ' / δ ' + fmtScore(last[3]) : ''}</span>
+      <span title="each method's last windowed score U over its threshold δ (1 = alert level)">step ${step}${maxSteps ? ' / ' + maxSteps : ''} · U/δ
+        <span style="color:var(--pert)">${ratio(last, 1, 3)}</span> · <span style="color:var(--samp)">${ratio(last, 2, 4)}</span></span>
       <span class="outcomes" title="last outcomes, oldest first">${recent.map((o) =>
         `<a class="o-${esc(o.outcome)}" href="episode.html?id=${encodeURIComponent(o.episode_id)}" title="${esc(o.episode_id)}: ${esc(o.outcome)}"></a>`).join('')}</span>
     </div>
-    <div class="foot"><span>${counts.episodes ?? 0} episodes · ${counts.success ?? 0} ok · ${counts.failure ?? 0} failed · ${counts.alerted ?? 0} alerted</span></div>`;
+    <div class="foot"><span>${windowLabel()}: ${counts.episodes ?? 0} episodes · ${counts.success ?? 0} ok · ${counts.failure ?? 0} failed · ${counts.alerted ?? 0} alerted</span></div>`;
 }
 
 function render() {
+  const banner = document.getElementById('db-banner');
+  banner.hidden = database.ok;
+  banner.textContent = database.ok ? '' : `The episode database cannot be read (${database.error}): only what DDS says is shown.`;
   if (robots.size === 0) {
-    cardsEl.innerHTML = '<div class="empty">No robots yet: nothing in the database and nothing heard on DDS.</div>';
+    const db = database.ok ? 'nothing in the database' : 'no database';
+    const dds = liveEnabled ? 'nothing heard on DDS' : 'DDS is off (--no-dds)';
+    cardsEl.innerHTML = `<div class="empty">No robots yet: ${db}, ${dds}.</div>`;
+    ranking();
     return;
   }
   const ids = [...robots.keys()].sort();
@@ -74,6 +93,30 @@ function render() {
     if (!el) { el = document.createElement('div'); el.className = 'card'; el.dataset.robot = id; cardsEl.appendChild(el); }
     drawCard(el, robots.get(id));
   }
+  ranking();
+}
+
+function windowLabel() {
+  const r = RANGES.find((x) => x[0] === windowSel.value);
+  return r && r[2] !== null ? 'last ' + r[1] : 'all time';
+}
+
+// Robots ranked by failure rate (failures over ended episodes) or alert rate (alerted
+// over all episodes) in the chosen window.
+function ranking() {
+  const rate = (a, b) => (b ? a / b : null);
+  const list = [...robots.values()].filter((r) => r.counts).map((r) => {
+    const c = r.counts, ended = c.success + c.failure + c.aborted;
+    return { id: r.robot_id, c, ended, failure_rate: rate(c.failure + c.aborted, ended), alert_rate: rate(c.alerted, c.episodes) };
+  });
+  list.sort((a, b) => (b[rankBy] ?? -1) - (a[rankBy] ?? -1) || a.id.localeCompare(b.id));
+  const pct = (v) => (v === null ? '—' : (100 * v).toFixed(1) + ' %');
+  for (const th of document.querySelectorAll('#ranking-table th[data-rank]')) th.classList.toggle('sorted', th.dataset.rank === rankBy);
+  rankEl.innerHTML = list.length ? list.map((x, i) => `<tr data-robot="${esc(x.id)}"><td class="num">${i + 1}</td><td>${esc(x.id)}</td>
+    <td class="num">${x.c.episodes}</td><td class="num">${x.ended}</td><td class="num">${x.c.failure + x.c.aborted}</td>
+    <td class="num" data-role="failure-rate">${pct(x.failure_rate)}</td><td class="num">${x.c.alerted}</td><td class="num" data-role="alert-rate">${pct(x.alert_rate)}</td>
+    <td><a href="episodes.html?robot=${encodeURIComponent(x.id)}&outcome=failure">failures</a> · <a href="alerts.html?range=${esc(windowSel.value)}">alerts</a></td></tr>`).join('')
+    : `<tr><td colspan="9" class="empty">${database.ok ? 'No episodes in this window.' : 'No database.'}</td></tr>`;
 }
 
 function drawCard(el, r) {
@@ -106,7 +149,9 @@ function ensure(id) {
 
 async function refresh() {
   try {
-    const data = await api('robots');
+    const data = await api('robots', { since: sinceFor(windowSel.value) });
+    database = data.database || { ok: true };
+    liveEnabled = data.live_enabled !== false;
     robots.clear();
     for (const r of data.robots) robots.set(r.robot_id, r);
     render();
@@ -145,7 +190,7 @@ live({
     }
     r.live.running = true; r.live.step = u.step;
     const p = u.perturbation || {}, s = u.sampling || {};
-    r.live.history.push([u.step, p.U ?? null, s.U ?? null, p.threshold ?? null]);
+    r.live.history.push([u.step, p.U ?? null, s.U ?? null, p.threshold ?? null, s.threshold ?? null]);
     if (r.live.history.length > 240) r.live.history.shift();
     redraw(u.robot_id);
   },
@@ -184,7 +229,7 @@ function heardSeconds(s) { return (Date.now() - s.heardAt) / 1000; }
 
 function renderServices() {
   if (services.size === 0) {
-    servicesEl.innerHTML = '<tr><td colspan="6" class="empty">No ServiceStatus heard on DDS yet.</td></tr>';
+    servicesEl.innerHTML = `<tr><td colspan="7" class="empty">${liveEnabled ? 'No ServiceStatus heard on DDS yet.' : 'DDS is off (--no-dds): no service statuses.'}</td></tr>`;
     return;
   }
   const ids = [...services.keys()].sort();
@@ -199,7 +244,8 @@ function renderServices() {
       <td class="num">${esc(st.received ?? 0)}</td>
       <td class="num">${esc(st.published ?? 0)}</td>
       <td><span class="drops">${drops.length ? drops.map(([reason, n]) => `<span class="tag nocase" data-reason="${esc(reason)}">${esc(reason)} ${esc(n)}</span>`).join('') : '<span class="muted">none</span>'}</span></td>
-      <td class="num" title="seconds since its last status">${Math.round(age)} s</td></tr>`;
+      <td class="num" title="seconds since its last status">${Math.round(age)} s ago</td>
+      <td class="detail" data-role="detail">${st.detail ? esc(st.detail) : '<span class="muted">—</span>'}</td></tr>`;
   }).join('');
 }
 
@@ -212,7 +258,7 @@ async function refreshServices() {
     }
     renderServices();
   } catch (err) {
-    if (services.size === 0) servicesEl.innerHTML = `<tr><td colspan="6" class="error">${esc(err.message)}</td></tr>`;
+    if (services.size === 0) servicesEl.innerHTML = `<tr><td colspan="7" class="error">${esc(err.message)}</td></tr>`;
   }
 }
 
@@ -221,7 +267,14 @@ function onServiceStatus(st) {
   renderServices();
 }
 
-refresh();
+windowSel.value = new URLSearchParams(location.search).get('window') || 'all';
+windowSel.onchange = () => {
+  history.replaceState(null, '', windowSel.value === 'all' ? 'index.html' : 'index.html?window=' + windowSel.value);
+  refresh();
+};
+for (const th of document.querySelectorAll('#ranking-table th[data-rank]')) th.onclick = () => { rankBy = th.dataset.rank; ranking(); };
+await refresh();
+document.body.dataset.ready = '1';
 setInterval(refresh, 10000);
 refreshServices();
 // Statuses arrive live; the poll only catches what came while the stream was down.
