@@ -42,6 +42,8 @@ export function markerPlugin(getMarkers) {
           ctx.stroke();
           if (m.label) {
             ctx.fillStyle = m.color;
+            ctx.textAlign = 'left';  // uPlot leaves the axes' alignment on the context
+            ctx.textBaseline = 'alphabetic';
             ctx.font = `${11 * devicePixelRatio}px system-ui, sans-serif`;
             ctx.fillText(m.label, x + 4 * devicePixelRatio, u.bbox.top + 12 * (1 + (m.row || 0)) * devicePixelRatio);
           }

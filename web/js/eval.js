@@ -246,7 +246,8 @@ async function main() {
     if (q.get('compare') && runs.runs.some((r) => r.run_id === q.get('compare'))) compareSel.value = q.get('compare');
     for (const r of reports.reports) reportSel.add(new Option(`${r.report_id} (${fmtTime(r.created_ns)})`, r.report_id));
     if (runs.runs.length) await showRun(runSel.value); else runBody.innerHTML = '<div class="empty">No eval runs yet (qualm eval writes them).</div>';
-    if (reports.reports.length) await showReport(reports.reports[0].report_id); else reportBody.innerHTML = '<div class="empty">No replay reports yet (qualm replay writes them).</div>';
+    if (reports.reports.length) await showReport(reports.reports[0].report_id);
+    else { reportSel.closest('label').hidden = true; reportBody.innerHTML = '<div class="empty">No replay reports yet (qualm replay writes them).</div>'; }
   } catch (err) {
     showError(runBody, err);
   }

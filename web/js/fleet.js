@@ -245,7 +245,7 @@ function renderServices() {
       <td class="num">${esc(st.published ?? 0)}</td>
       <td><span class="drops">${drops.length ? drops.map(([reason, n]) => `<span class="tag nocase" data-reason="${esc(reason)}">${esc(reason)} ${esc(n)}</span>`).join('') : '<span class="muted">none</span>'}</span></td>
       <td class="num" title="seconds since its last status">${Math.round(age)} s ago</td>
-      <td class="detail" data-role="detail">${st.detail ? esc(st.detail) : '<span class="muted">—</span>'}</td></tr>`;
+      <td class="status-detail" data-role="detail">${st.detail ? esc(st.detail) : '<span class="muted">—</span>'}</td></tr>`;
   }).join('');
 }
 
