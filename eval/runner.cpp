@@ -1,18 +1,17 @@
 #include "eval/runner.hpp"
 
+#include "base/parallel.hpp"
 #include "model/layers.hpp"
 
 #ifdef _OPENMP
 #include <omp.h>
 #endif
 
-#include <atomic>
 #include <chrono>
 #include <fstream>
 #include <map>
 #include <mutex>
 #include <stdexcept>
-#include <thread>
 
 namespace qualm::eval {
 
@@ -54,45 +53,28 @@ std::vector<EpisodeOutcome> run_episodes(const model::Weights& weights,
   if (!out) throw std::runtime_error("cannot append to " + jsonl_path);
 
   std::mutex mutex;
-  std::atomic<std::size_t> next{0};
-  std::exception_ptr error;
   const auto start = std::chrono::steady_clock::now();
   const int already = int(specs.size() - todo.size());
   int finished = 0;
-  auto worker = [&] {
+  base::parallel_for(todo.size(), threads, [&](std::size_t i) {
     use_one_thread_per_query();  // parallel over episodes, not inside one query
-    for (;;) {
-      const std::size_t i = next++;
-      if (i >= todo.size()) return;
-      try {
-        EpisodeOutcome o = run_rollout(weights, library, *todo[i], config);
-        std::lock_guard lock(mutex);
-        out << to_json(o).dump() << '\n';
-        out.flush();
-        ++finished;
-        const std::string key = o.spec.key();
-        auto& stored = done[key] = std::move(o);
-        if (progress) {
-          RunProgress p;
-          p.done = already + finished;
-          p.total = int(specs.size());
-          p.elapsed_s =
-              std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
-          p.eta_s = p.elapsed_s / finished * double(todo.size() - std::size_t(finished));
-          p.last = &stored;
-          progress(p);
-        }
-      } catch (...) {
-        std::lock_guard lock(mutex);
-        if (!error) error = std::current_exception();
-        next = todo.size();
-      }
+    EpisodeOutcome o = run_rollout(weights, library, *todo[i], config);
+    std::lock_guard lock(mutex);
+    out << to_json(o).dump() << '\n';
+    out.flush();
+    ++finished;
+    const std::string key = o.spec.key();
+    auto& stored = done[key] = std::move(o);
+    if (progress) {
+      RunProgress p;
+      p.done = already + finished;
+      p.total = int(specs.size());
+      p.elapsed_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - start).count();
+      p.eta_s = p.elapsed_s / finished * double(todo.size() - std::size_t(finished));
+      p.last = &stored;
+      progress(p);
     }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 0; t < std::max(1, threads); ++t) pool.emplace_back(worker);
-  for (auto& t : pool) t.join();
-  if (error) std::rethrow_exception(error);
+  });
 
   std::vector<EpisodeOutcome> all;
   for (const auto& s : specs) all.push_back(done.at(s.key()));

@@ -2,7 +2,7 @@
 # backbone + flow / L1 heads, perturbation and sampling queries, weights file, trainer.
 file(GLOB QUALM_MODEL_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
 qualm_library(model SOURCES ${QUALM_MODEL_SOURCES}
-              DEPS Eigen3::Eigen nlohmann_json::nlohmann_json)
+              DEPS Eigen3::Eigen nlohmann_json::nlohmann_json PRIVATE_DEPS qualm::base)
 
 # The model's translation units see Eigen under a private namespace (model/eigen.hpp), so
 # they can be compiled for the host's SIMD width without clashing (ODR) with the Eigen

@@ -1,5 +1,7 @@
 #include "model/trainer.hpp"
 
+#include "base/time.hpp"
+
 #include "model/layers.hpp"
 #include "model/rng.hpp"
 #include "model/vla.hpp"
@@ -40,13 +42,6 @@ double lr_at(const TrainConfig& t, int step) {
   const double p = double(step - t.warmup) / double(std::max(1, t.steps - t.warmup));
   const double cosv = 0.5 * (1 + std::cos(3.141592653589793 * std::min(1.0, p)));
   return t.lr * (t.min_lr_ratio + (1 - t.min_lr_ratio) * cosv);
-}
-
-std::string fmt_duration(double s) {
-  const int total = int(s + 0.5);
-  char buf[32];
-  std::snprintf(buf, sizeof buf, "%d:%02d:%02d", total / 3600, total / 60 % 60, total % 60);
-  return buf;
 }
 
 // Fills batch entries [0, samples.size()) from the demos.
@@ -385,7 +380,7 @@ TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const
                       "step %6d/%d  loss %.4f (flow %.4f l1 %.4f wp %.4f)  lr %.2e  "
                       "%.1f samples/s  elapsed %s  ETA %s%s",
                       step + 1, t.steps, L.total, L.flow, L.l1, L.waypoint, lr, sps,
-                      fmt_duration(elapsed).c_str(), fmt_duration(eta).c_str(),
+                      base::format_duration(elapsed).c_str(), base::format_duration(eta).c_str(),
                       s.val >= 0 ? ("  val " + std::to_string(s.val)).c_str() : "");
         t.log(line);
       }

@@ -1,5 +1,5 @@
 file(GLOB QUALM_SIM_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
 find_package(Bullet REQUIRED)
 find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs videoio)
-qualm_library(sim SOURCES ${QUALM_SIM_SOURCES} DEPS Eigen3::Eigen nlohmann_json::nlohmann_json PRIVATE_DEPS qualm::install ${OpenCV_LIBS} ${BULLET_LIBRARIES} Threads::Threads)
+qualm_library(sim SOURCES ${QUALM_SIM_SOURCES} DEPS Eigen3::Eigen nlohmann_json::nlohmann_json PRIVATE_DEPS qualm::install qualm::base ${OpenCV_LIBS} ${BULLET_LIBRARIES} Threads::Threads)
 target_include_directories(qualm_sim PRIVATE ${BULLET_INCLUDE_DIRS} ${OpenCV_INCLUDE_DIRS})

@@ -7,6 +7,8 @@
 // (image[s] - image[s-1]) mod 256 per byte (step 0 holds the image itself).
 #include "sim/dataset.hpp"
 
+#include "base/parallel.hpp"
+
 #include <algorithm>
 #include <atomic>
 #include <cstring>
@@ -312,26 +314,11 @@ std::vector<Demo> read_dataset(const std::string& path) {
     parse_demo(r, w, h, false);
   }
   std::vector<Demo> out(starts.size());
-  unsigned n_threads = std::max(1u, std::min(4u, std::thread::hardware_concurrency()));
-  std::atomic<std::size_t> next{0};
-  std::vector<std::exception_ptr> errors(n_threads);
-  auto work = [&](unsigned t) {
-    try {
-      for (std::size_t i = next++; i < starts.size(); i = next++) {
-        Reader ri{path, data, starts[i], static_cast<int>(i)};
-        out[i] = parse_demo(ri, w, h, true);
-      }
-    } catch (...) {
-      errors[t] = std::current_exception();
-      next = starts.size();
-    }
-  };
-  std::vector<std::thread> threads;
-  for (unsigned t = 1; t < n_threads; ++t) threads.emplace_back(work, t);
-  work(0);
-  for (auto& t : threads) t.join();
-  for (auto& e : errors)
-    if (e) std::rethrow_exception(e);
+  const int threads = int(std::max(1u, std::min(4u, std::thread::hardware_concurrency())));
+  base::parallel_for(starts.size(), threads, [&](std::size_t i) {
+    Reader ri{path, data, starts[i], static_cast<int>(i)};
+    out[i] = parse_demo(ri, w, h, true);
+  });
   return out;
 }
 

@@ -2,18 +2,17 @@
 // written to a dataset file (docs/dataset.md). Resumable: demos already in the file are
 // skipped, so rerunning the same command after an interruption completes it.
 #include <algorithm>
-#include <atomic>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
 #include <memory>
 #include <mutex>
 #include <random>
-#include <sstream>
 #include <string>
-#include <thread>
 #include <vector>
 
+#include "base/parallel.hpp"
+#include "base/progress.hpp"
 #include "eval/rollout.hpp"
 #include "eval/runner.hpp"
 #include "model/vla.hpp"
@@ -30,7 +29,7 @@ using namespace qualm::sim;
 
 struct DatasetOptions {
   std::string scenes;
-  std::string suites = "spatial,object,goal,long";
+  std::vector<std::string> suites{"spatial", "object", "goal", "long"};
   int episodes_per_task = 50;
   std::string out = "data/demos.qds";
   int size = 64;
@@ -49,6 +48,7 @@ struct DatasetOptions {
   float takeover_success_share = 0.25f;
   int threads = 1;  // takeover rollouts in parallel
   bool check = false;
+  bool quiet = false;
 };
 
 // A learned policy as qualm-robot runs it: the nominal chunk of `weights`, one query per
@@ -218,24 +218,6 @@ void check(const std::string& path) {
               secs);
 }
 
-std::vector<std::string> split(const std::string& s) {
-  std::vector<std::string> out;
-  std::stringstream ss(s);
-  std::string item;
-  while (std::getline(ss, item, ','))
-    if (!item.empty()) out.push_back(item);
-  return out;
-}
-
-void progress(int done, int total, int failed, double secs) {
-  int width = 40;
-  int filled = total > 0 ? width * done / total : width;
-  std::fprintf(stderr, "\r[%s%s] %d/%d demos, %d expert failures skipped, %.0f s",
-               std::string(filled, '#').c_str(), std::string(width - filled, '.').c_str(), done,
-               total, failed, secs);
-  std::fflush(stderr);
-}
-
 // Loads the model a DAgger or takeover run drives with, checking it fits the options.
 std::unique_ptr<qualm::model::Weights> load_policy(const std::string& path, const std::string& flag,
                                                    const DatasetOptions& o) {
@@ -268,14 +250,12 @@ void run_takeovers(const DatasetOptions& o, const SceneLibrary& lib,
   int total = 0;
   for (const auto& s : suites) total += lib.num_tasks(s) * o.episodes_per_task;
   int done = 0, policy_failures = 0, takeovers = 0, kept = 0, skipped = 0;
-  auto t0 = std::chrono::steady_clock::now();
+  qualm::base::Progress progress("qualm dataset", total, {.quiet = o.quiet});
   auto report = [&] {
-    const double secs =
-        std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-    std::fprintf(stderr,
-                 "\r%d/%d rollouts, %d policy failures, %d takeovers, %d demos kept, %.0f s   ",
-                 done, total, policy_failures, takeovers, kept, secs);
-    std::fflush(stderr);
+    progress.note(std::to_string(policy_failures) + " policy failures, " +
+                  std::to_string(takeovers) + " takeovers, " + std::to_string(kept) +
+                  " demos kept");
+    progress.advance(0);
   };
   for (const auto& suite : suites) {
     for (int task = 0; task < lib.num_tasks(suite); ++task) {
@@ -283,43 +263,32 @@ void run_takeovers(const DatasetOptions& o, const SceneLibrary& lib,
       std::vector<std::uint64_t> seeds;
       for (int i = 0; i < o.episodes_per_task; ++i) {
         const std::uint64_t seed = o.first_seed + std::uint64_t(i);
-        if (writer.contains(suite, task, seed))
+        if (writer.contains(suite, task, seed)) {
           ++done, ++skipped;
-        else
+          progress.advance();
+        } else {
           seeds.push_back(seed);
+        }
       }
       std::vector<TakeoverResult> results(seeds.size());
-      std::atomic<std::size_t> next{0};
       std::mutex mutex;
-      std::exception_ptr error;
-      auto worker = [&] {
+      qualm::base::parallel_for(seeds.size(), o.threads, [&](std::size_t i) {
         qualm::eval::use_one_thread_per_query();
-        for (std::size_t i; (i = next++) < seeds.size();) {
-          try {
-            results[i] = takeover_rollout(*policy, scene, suite, task, seeds[i], o);
-            std::lock_guard lock(mutex);
-            ++done;
-            policy_failures += results[i].policy_success ? 0 : 1;
-            takeovers += results[i].takeovers;
-            kept += int(results[i].kept.size());
-            report();
-          } catch (...) {
-            std::lock_guard lock(mutex);
-            if (!error) error = std::current_exception();
-            next = seeds.size();
-          }
-        }
-      };
-      std::vector<std::thread> pool;
-      for (int t = 0; t < std::max(1, o.threads); ++t) pool.emplace_back(worker);
-      for (auto& t : pool) t.join();
-      if (error) std::rethrow_exception(error);
+        results[i] = takeover_rollout(*policy, scene, suite, task, seeds[i], o);
+        std::lock_guard lock(mutex);
+        ++done;
+        policy_failures += results[i].policy_success ? 0 : 1;
+        takeovers += results[i].takeovers;
+        kept += int(results[i].kept.size());
+        progress.advance();
+        report();
+      });
       for (const auto& r : results)
         for (const auto& d : r.kept) writer.append(d);
     }
   }
   report();
-  std::fprintf(stderr, "\n");
+  progress.finish();
   std::printf(
       "%s: %d demos (%d rollout seeds were already there); %d rollouts, %d policy failures, "
       "%d takeovers, %d finished by the expert and kept\n",
@@ -328,7 +297,7 @@ void run_takeovers(const DatasetOptions& o, const SceneLibrary& lib,
 
 void run(const DatasetOptions& o) {
   SceneLibrary lib(o.scenes.empty() ? default_scene_directory() : o.scenes);
-  std::vector<std::string> suites = split(o.suites);
+  const std::vector<std::string>& suites = o.suites;
   for (const auto& s : suites)
     if (!parse_suite_name(s).shifts.empty())
       throw qualm::tools::UsageError("datasets hold nominal suites only, got '" + s + "'");
@@ -343,10 +312,7 @@ void run(const DatasetOptions& o) {
   int total = 0;
   for (const auto& s : suites) total += lib.num_tasks(s) * o.episodes_per_task;
   int done = 0, failed = 0, skipped = 0;
-  auto t0 = std::chrono::steady_clock::now();
-  auto secs = [&] {
-    return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
-  };
+  qualm::base::Progress progress("qualm dataset", total, {.quiet = o.quiet});
   for (const auto& suite : suites) {
     for (int task = 0; task < lib.num_tasks(suite); ++task) {
       Scene scene = lib.scene(suite, task);
@@ -357,6 +323,7 @@ void run(const DatasetOptions& o) {
            kept < o.episodes_per_task && seed < o.first_seed + 3ull * o.episodes_per_task; ++seed) {
         if (writer.contains(suite, task, seed)) {
           ++kept, ++done, ++skipped;
+          progress.advance();
           continue;
         }
         Episode ep(scene, seed, {o.size, o.size});
@@ -373,12 +340,11 @@ void run(const DatasetOptions& o) {
         }
         writer.append(demo);
         ++kept, ++done;
-        progress(done, total, failed, secs());
+        progress.advance(1, std::to_string(failed) + " expert failures skipped");
       }
     }
   }
-  progress(done, total, failed, secs());
-  std::fprintf(stderr, "\n");
+  progress.finish();
   std::printf("%s: %d demos (%d were already there), %d expert failures skipped\n", o.out.c_str(),
               writer.size(), skipped, failed);
 }
@@ -387,7 +353,9 @@ void add_dataset(CLI::App& app) {
   auto o = std::make_shared<DatasetOptions>();
   app.add_option("--scenes", o->scenes,
                  "Scene directory (default " + default_scene_directory() + ")");
-  app.add_option("--suite", o->suites, "Comma-separated nominal suites");
+  app.add_option("--suite", o->suites, "Comma-separated nominal suites")
+      ->delimiter(',')
+      ->capture_default_str();
   app.add_option("--episodes-per-task", o->episodes_per_task, "Successful demos per task")
       ->check(CLI::Range(1, 100000));
   app.add_option("--out", o->out, "Dataset file (appended to and resumed if it exists)");
@@ -467,6 +435,7 @@ void add_dataset(CLI::App& app) {
       ->check(CLI::Range(1, 64))
       ->capture_default_str();
   app.add_flag("--check", o->check, "Only read --out back and print its size and read time");
+  app.add_flag("-q,--quiet", o->quiet, "No progress lines");
   app.callback([o] {
     try {
       if (o->check) return check(o->out);
@@ -475,9 +444,7 @@ void add_dataset(CLI::App& app) {
       if (o->expert.miss_min > o->expert.miss_max)
         throw qualm::tools::UsageError("--miss-min must not exceed --miss-max");
       run(*o);
-    } catch (const std::invalid_argument& e) {
-      throw qualm::tools::UsageError(e.what());
-    } catch (const std::runtime_error& e) {
+    } catch (const std::invalid_argument& e) {  // a bad scene or suite name
       throw qualm::tools::UsageError(e.what());
     }
   });

@@ -3,6 +3,8 @@
 // `report` turns a run into Table I / Table II / the sigma sweep / conformal alert
 // metrics (text, results.json, episodes.csv, and the database); `calibrate` writes the
 // alert thresholds file the uncertainty service loads.
+#include "base/progress.hpp"
+#include "base/time.hpp"
 #include "eval/report.hpp"
 #include "eval/runner.hpp"
 #include "install/paths.hpp"
@@ -25,24 +27,14 @@ namespace {
 
 namespace fs = std::filesystem;
 
-std::vector<std::string> split_list(const std::string& s) {
-  std::vector<std::string> out;
-  std::stringstream in(s);
-  std::string item;
-  while (std::getline(in, item, ',')) {
-    if (!item.empty()) out.push_back(item);
-  }
-  return out;
-}
-
 struct RunOptions {
   std::string model_path = install::deployed_model_file();
-  std::string suites = "goal";
+  std::vector<std::string> suites{"goal"};
   int episodes = 200;
   bool quick = false;
   int K = 5;
   float sigma = 0.25f;
-  std::string extra_sigmas;
+  std::vector<float> extra_sigmas;
   std::string head;  // default: flow if the model has it
   int site_begin = 0, site_end = -1;
   int open_loop = 4;
@@ -52,18 +44,11 @@ struct RunOptions {
   std::string seeds = "test";
   std::string out;
   std::string db;
+  std::string run_id;  // default: --out's basename
+  bool replace = false;
+  bool quiet = false;
   std::string scenes;
 };
-
-std::string format_duration(double s) {
-  char buf[32];
-  if (s >= 3600) {
-    std::snprintf(buf, sizeof buf, "%dh%02dm", int(s / 3600), int(s / 60) % 60);
-  } else {
-    std::snprintf(buf, sizeof buf, "%dm%02ds", int(s / 60), int(s) % 60);
-  }
-  return buf;
-}
 
 std::string fmt(double v, const char* f = "%.3f") {
   if (!std::isfinite(v)) return "  -  ";
@@ -143,12 +128,33 @@ void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval:
   std::fflush(stdout);
 }
 
+// Throws UsageError when `run_id` is in the database already as another run (other
+// settings) and `replace` is off: eval_runs is keyed by id, and a second run of the same
+// name would silently take the first one's place. The same run stored again (resumed,
+// same settings) replaces its earlier, shorter self.
+void check_run_id(storage::Database& d, const std::string& db_path, const std::string& run_id,
+                  const nlohmann::json& config, bool replace) {
+  auto st = d.prepare("SELECT created_ns, config FROM eval_runs WHERE id = ?1");
+  st.bind(1, run_id);
+  if (!st.step() || replace) return;
+  nlohmann::json stored;
+  try {
+    stored = nlohmann::json::parse(st.text(1));
+  } catch (const std::exception&) {
+  }
+  if (stored == config) return;
+  throw UsageError("run '" + run_id + "' is in " + db_path + " already (stored " +
+                   base::format_time(st.int64(0)) +
+                   ", other settings); name this one with --run-id, or --replace it");
+}
+
 void store_in_db(const std::string& db_path, const std::string& run_id,
                  const nlohmann::json& config, const nlohmann::json& results,
-                 const std::vector<eval::EpisodeOutcome>& episodes) {
+                 const std::vector<eval::EpisodeOutcome>& episodes, bool replace) {
   auto db = storage::Database::open(db_path);
   if (!db.ok()) throw UsageError(db.status().message());
   auto& d = *db.value();
+  check_run_id(d, db_path, run_id, config, replace);
   d.exec("BEGIN");
   auto run = d.prepare("INSERT OR REPLACE INTO eval_runs VALUES (?1, ?2, ?3, ?4, ?5)");
   const auto now = std::chrono::duration_cast<std::chrono::nanoseconds>(
@@ -176,7 +182,7 @@ void store_in_db(const std::string& db_path, const std::string& run_id,
     }
   }
   d.exec("COMMIT");
-  std::fprintf(stderr, "stored run '%s' in %s\n", run_id.c_str(), db_path.c_str());
+  std::fprintf(stderr, "qualm eval: stored run '%s' in %s\n", run_id.c_str(), db_path.c_str());
 }
 
 void run(RunOptions o) {
@@ -196,10 +202,8 @@ void run(RunOptions o) {
   rc.head = model::parse_head(head);
   rc.K = o.K;
   rc.sigma = o.sigma;
-  for (const auto& s : split_list(o.extra_sigmas)) {
-    const float v = std::stof(s);
+  for (const float v : o.extra_sigmas)
     if (std::abs(v - o.sigma) > 1e-6f) rc.extra_sigmas.push_back(v);
-  }
   rc.site_begin = o.site_begin;
   rc.site_end = o.site_end;
   rc.open_loop = o.open_loop;
@@ -209,7 +213,7 @@ void run(RunOptions o) {
 
   std::vector<eval::EpisodeSpec> specs;
   const auto base = o.seeds == "test" ? eval::kTestSeedBase : eval::kCalibrationSeedBase;
-  for (const auto& suite : split_list(o.suites)) {
+  for (const auto& suite : o.suites) {
     try {
       for (auto& s : eval::spread_episodes(library, suite, o.episodes, base)) specs.push_back(s);
     } catch (const std::exception& e) {
@@ -219,7 +223,7 @@ void run(RunOptions o) {
   fs::create_directories(o.out);
   nlohmann::json config = {{"model", o.model_path},
                            {"head", head},
-                           {"suites", split_list(o.suites)},
+                           {"suites", o.suites},
                            {"episodes", o.episodes},
                            {"K", o.K},
                            {"sigma", o.sigma},
@@ -235,7 +239,7 @@ void run(RunOptions o) {
   // The scene files' digest per suite: a resumed run must not mix episodes of two
   // versions of a suite.
   nlohmann::json scenes = nlohmann::json::object();
-  for (const auto& suite : split_list(o.suites)) scenes[suite] = library.digest(suite);
+  for (const auto& suite : o.suites) scenes[suite] = library.digest(suite);
   config["scenes"] = scenes;
   // The build: episodes are bit-identical across runs only on the same instruction set
   // and model thread count (model/build_info.hpp). Not a setting: a run resumed on
@@ -292,21 +296,22 @@ void run(RunOptions o) {
                specs.size(), head.c_str(), o.K, o.sigma, rc.extra_sigmas.empty() ? "" : " + sweep",
                o.threads, o.out.c_str());
   int successes = 0, counted = 0;
+  std::unique_ptr<base::Progress> progress;  // made at the first episode: it knows `already`
   const auto outcomes = eval::run_episodes(
       weights, library, specs, rc, o.threads, (fs::path(o.out) / "episodes.jsonl").string(),
       [&](const eval::RunProgress& p) {
+        if (!progress)
+          progress = std::make_unique<base::Progress>(
+              "qualm eval", p.total, base::ProgressOptions{.quiet = o.quiet}, p.done - 1);
         successes += p.last->success;
         ++counted;
-        const int width = 30, filled = p.total ? width * p.done / p.total : width;
-        std::fprintf(stderr,
-                     "\r[%s%s] %d/%d  %-16s %s  success %d/%d  %.1fs/ep  elapsed %s  ETA %s   ",
-                     std::string(filled, '#').c_str(), std::string(width - filled, '.').c_str(),
-                     p.done, p.total, p.last->spec.suite.c_str(), p.last->success ? "ok  " : "FAIL",
-                     successes, counted, p.last->seconds, format_duration(p.elapsed_s).c_str(),
-                     format_duration(p.eta_s).c_str());
-        std::fflush(stderr);
+        char note[96];
+        std::snprintf(note, sizeof note, "%s %s, success %d/%d, %.1f s/episode",
+                      p.last->spec.suite.c_str(), p.last->success ? "ok" : "FAIL", successes,
+                      counted, p.last->seconds);
+        progress->advance(1, note);
       });
-  std::fprintf(stderr, "\n");
+  if (progress) progress->finish();
   eval::ReportConfig report;
   report.K = o.K;
   report.sigma = o.sigma;
@@ -314,17 +319,21 @@ void run(RunOptions o) {
   const auto results = eval::results_json(outcomes, report);
   std::ofstream(fs::path(o.out) / "results.json") << results.dump(2) << "\n";
   eval::write_csv((fs::path(o.out) / "episodes.csv").string(), outcomes);
-  std::fprintf(stderr, "wrote %s/results.json and %s/episodes.csv\n", o.out.c_str(), o.out.c_str());
+  std::fprintf(stderr, "qualm eval: wrote %s/results.json and %s/episodes.csv\n", o.out.c_str(),
+               o.out.c_str());
   if (!o.db.empty())
-    store_in_db(o.db, fs::path(o.out).filename().string(), config, results, outcomes);
+    store_in_db(o.db, o.run_id.empty() ? fs::path(o.out).filename().string() : o.run_id, config,
+                results, outcomes, o.replace);
 }
 
 struct ReportOptions {
   std::vector<std::string> runs;
   std::string calibration_run;
-  std::string alphas = "0.05,0.1,0.2";
+  std::vector<double> alphas{0.05, 0.1, 0.2};
   std::string out;
   std::string db;
+  std::string run_id;  // default: the output directory's basename
+  bool replace = false;
   int bootstrap = 2000;
 };
 
@@ -348,9 +357,7 @@ void report(const ReportOptions& o) {
   std::vector<eval::ConformalRow> conformal;
   std::map<std::string, double> thresholds;
   if (!o.calibration_run.empty()) {
-    std::vector<double> alphas;
-    for (const auto& a : split_list(o.alphas)) alphas.push_back(std::stod(a));
-    conformal = eval::conformal(load_run(o.calibration_run), episodes, alphas);
+    conformal = eval::conformal(load_run(o.calibration_run), episodes, o.alphas);
     for (const auto& r : conformal) {
       if (std::abs(r.alpha - 0.1) < 1e-9) thresholds[r.method] = r.threshold.delta;
     }
@@ -361,17 +368,19 @@ void report(const ReportOptions& o) {
   fs::create_directories(out);
   std::ofstream(fs::path(out) / "results.json") << results.dump(2) << "\n";
   eval::write_csv((fs::path(out) / "episodes.csv").string(), episodes, thresholds);
-  std::fprintf(stderr, "wrote %s/results.json and %s/episodes.csv\n", out.c_str(), out.c_str());
+  std::fprintf(stderr, "qualm eval: wrote %s/results.json and %s/episodes.csv\n", out.c_str(),
+               out.c_str());
   if (!o.db.empty()) {
     nlohmann::json config = {
         {"runs", o.runs}, {"calibration_run", o.calibration_run}, {"alphas", o.alphas}};
-    store_in_db(o.db, fs::path(out).filename().string(), config, results, episodes);
+    store_in_db(o.db, o.run_id.empty() ? fs::path(out).filename().string() : o.run_id, config,
+                results, episodes, o.replace);
   }
 }
 
 struct CalibrateOptions {
   std::string run;
-  std::string alphas = "0.05,0.1,0.2";
+  std::vector<double> alphas{0.05, 0.1, 0.2};
   std::string out = "calibration.json";
   std::string model_id;
 };
@@ -382,12 +391,11 @@ void calibrate(const CalibrateOptions& o) {
   const auto config = nlohmann::json::parse(in);
   if (config.value("seeds", "") != "calibration") {
     std::fprintf(stderr,
-                 "warning: %s was not run with --seeds calibration; its seeds may overlap the test "
-                 "episodes\n",
+                 "qualm eval: warning: %s was not run with --seeds calibration; its seeds may "
+                 "overlap the test episodes\n",
                  o.run.c_str());
   }
-  std::vector<double> alphas;
-  for (const auto& a : split_list(o.alphas)) alphas.push_back(std::stod(a));
+  const std::vector<double>& alphas = o.alphas;
   const std::string model_id =
       o.model_id.empty() ? fs::path(config.value("model", "")).stem().string() : o.model_id;
   const auto c = eval::make_calibration(episodes, alphas, config.value("window", 5), model_id);
@@ -398,7 +406,7 @@ void calibrate(const CalibrateOptions& o) {
                 std::isfinite(t.delta) ? "" : "  +inf: too few successes for this alpha");
   }
   uncertainty::save_calibration(c, o.out);
-  std::fprintf(stderr, "wrote %s (model %s)\n", o.out.c_str(), c.model_id.c_str());
+  std::fprintf(stderr, "qualm eval: wrote %s (model %s)\n", o.out.c_str(), c.model_id.c_str());
 }
 
 void add_eval(CLI::App& verb) {
@@ -408,6 +416,7 @@ void add_eval(CLI::App& verb) {
       verb.add_subcommand("run", "Roll a model out on suites; both detectors on the same rollouts");
   r->add_option("--model", ro->model_path, "weights file")->capture_default_str();
   r->add_option("--suites", ro->suites, "comma-separated suites, e.g. goal-pos,goal-env,long")
+      ->delimiter(',')
       ->capture_default_str();
   r->add_option("--episodes", ro->episodes, "episodes per suite (tasks and seeds spread evenly)")
       ->capture_default_str()
@@ -419,7 +428,9 @@ void add_eval(CLI::App& verb) {
       ->check(CLI::Range(1, 64));
   r->add_option("--sigma", ro->sigma, "main perturbation scale")->capture_default_str();
   r->add_option("--sigmas", ro->extra_sigmas,
-                "extra scales scored on the same rollouts, e.g. 0.05,0.1,0.5,1.0");
+                "extra scales scored on the same rollouts, e.g. 0.05,0.1,0.5,1.0")
+      ->delimiter(',')
+      ->check(CLI::PositiveNumber);
   r->add_option("--head", ro->head, "flow | l1 (default: flow when the model has it)");
   r->add_option("--site-begin", ro->site_begin, "first perturbed backbone layer")
       ->capture_default_str();
@@ -448,6 +459,10 @@ void add_eval(CLI::App& verb) {
                                "also store the run in this episode database (without a value: "
                                "$QUALM_DB, else data/qualm.db)")
                      ->expected(0, 1);
+  r->add_option("--run-id", ro->run_id, "the run's id in the database (default: --out's name)");
+  r->add_flag("--replace", ro->replace,
+              "replace a stored run of the same id made with other settings (default: refuse)");
+  r->add_flag("-q,--quiet", ro->quiet, "no progress lines");
   r->add_option("--scenes", ro->scenes,
                 "scene directory (default: " + sim::default_scene_directory() + ")");
   r->callback([ro, run_db] {
@@ -461,13 +476,20 @@ void add_eval(CLI::App& verb) {
   p->add_option("--calibration-run", po->calibration_run,
                 "nominal run (calibration seeds) for conformal alerts")
       ->check(CLI::ExistingDirectory);
-  p->add_option("--alphas", po->alphas, "target false-alarm rates")->capture_default_str();
+  p->add_option("--alphas", po->alphas, "target false-alarm rates")
+      ->delimiter(',')
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 1.0));
   p->add_option("--out", po->out,
                 "where results.json and episodes.csv go (default: the first run)");
   auto* report_db = p->add_option("--db", po->db,
                                   "also store the report in this episode database (without a "
                                   "value: $QUALM_DB, else data/qualm.db)")
                         ->expected(0, 1);
+  p->add_option("--run-id", po->run_id,
+                "the report's id in the database (default: the output directory's name)");
+  p->add_flag("--replace", po->replace,
+              "replace a stored run of the same id made with other settings (default: refuse)");
   p->add_option("--bootstrap", po->bootstrap, "bootstrap resamples")->capture_default_str();
   p->callback([po, report_db] {
     if (report_db->count() > 0 && po->db.empty()) po->db = storage::default_database_path();
@@ -480,7 +502,10 @@ void add_eval(CLI::App& verb) {
   c->add_option("--run", co->run, "nominal run directory (use --seeds calibration)")
       ->required()
       ->check(CLI::ExistingDirectory);
-  c->add_option("--alphas", co->alphas, "target false-alarm rates")->capture_default_str();
+  c->add_option("--alphas", co->alphas, "target false-alarm rates")
+      ->delimiter(',')
+      ->capture_default_str()
+      ->check(CLI::Range(0.0, 1.0));
   c->add_option("--out", co->out, "calibration file for qualm-uncertainty --calibration")
       ->capture_default_str();
   c->add_option("--model-id", co->model_id,

@@ -9,6 +9,7 @@
 #include "sim/dataset.hpp"
 #include "tools/qualm/verbs.hpp"
 
+#include <algorithm>
 #include <cstdio>
 #include <filesystem>
 #include <sstream>
@@ -20,17 +21,18 @@ struct TrainOptions {
   std::string dataset = "data/demos.qds";
   std::string flow_out = "models/flow.qvla";
   std::string l1_out = "models/l1.qvla";
-  std::string heads = "flow,l1";
+  std::vector<std::string> heads{"flow", "l1"};
   model::ModelConfig model;
   model::TrainConfig train;
   int threads = 0;
   int max_demos = -1;
+  bool quiet = false;
 };
 
 void run_train(const TrainOptions& o) {
   model::ModelConfig mc = o.model;
-  mc.flow_head = o.heads.find("flow") != std::string::npos;
-  mc.l1_head = o.heads.find("l1") != std::string::npos;
+  mc.flow_head = std::find(o.heads.begin(), o.heads.end(), "flow") != o.heads.end();
+  mc.l1_head = std::find(o.heads.begin(), o.heads.end(), "l1") != o.heads.end();
   if (!mc.flow_head && !mc.l1_head) throw UsageError("--heads must name flow, l1 or both");
   try {
     mc.validate();
@@ -60,7 +62,10 @@ void run_train(const TrainOptions& o) {
                mc.layers, o.train.batch, o.train.steps, model::threads(), o.train.shards);
 
   model::TrainConfig tc = o.train;
-  tc.log = [](const std::string& line) { std::fprintf(stderr, "%s\n", line.c_str()); };
+  if (!o.quiet)
+    tc.log = [](const std::string& line) {
+      std::fprintf(stderr, "qualm train: %s\n", line.c_str());
+    };
   model::TrainResult r;
   try {
     r = model::train(demos, mc, tc);
@@ -126,7 +131,10 @@ void add_train(CLI::App& app) {
                                 "weights of the L1 variant ('' = skip; naming only --flow-out "
                                 "skips it too)")
                      ->capture_default_str();
-  app.add_option("--heads", o->heads, "heads to train: flow,l1 | flow | l1")->capture_default_str();
+  app.add_option("--heads", o->heads, "heads to train: flow,l1 | flow | l1")
+      ->delimiter(',')
+      ->check(CLI::IsMember({"flow", "l1"}))
+      ->capture_default_str();
   app.add_option("--steps", o->train.steps, "optimizer steps")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
@@ -146,6 +154,7 @@ void add_train(CLI::App& app) {
       ->capture_default_str();
   app.add_option("--val-every", o->train.val_every, "steps between validation losses")
       ->capture_default_str();
+  app.add_flag("-q,--quiet", o->quiet, "no progress lines");
   app.add_option("--log-every", o->train.log_every, "steps between progress lines")
       ->capture_default_str();
   app.add_option("--checkpoint", o->train.checkpoint,
