@@ -527,9 +527,9 @@ TEST(DdsConfig, ServiceFlagsParseIntoParticipantOptionsAndRefuseAnUnknownLogLeve
 
   dds::ServiceFlags bad;
   EXPECT_THROW(parse({"--log-level", "loud"}, bad), CLI::ValidationError);
-  EXPECT_EQ(dds::parse_robot_list("robot-1,,robot-2,robot-1"),
+  EXPECT_EQ(dds::robot_set({"robot-1", "", "robot-2", "robot-1"}),
             (std::set<std::string>{"robot-1", "robot-2"}));
-  EXPECT_TRUE(dds::parse_robot_list("").empty());
+  EXPECT_TRUE(dds::robot_set({}).empty());
 }
 
 TEST(DdsConfig, MissingQosFileIsAClearError) {

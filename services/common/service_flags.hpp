@@ -13,8 +13,8 @@
 
 #include <optional>
 #include <set>
-#include <sstream>
 #include <string>
+#include <vector>
 
 namespace qualm::dds {
 
@@ -60,14 +60,12 @@ struct ServiceFlags {
   }
 };
 
-/// "robot-1,robot-2" -> {"robot-1", "robot-2"}; empty items are skipped, so "" is the
-/// empty set (serve every robot).
-inline std::set<std::string> parse_robot_list(const std::string& csv) {
+/// The robots a `--robots a,b` list names (CLI11 splits it at the commas); empty items
+/// are skipped and repeats merged, so no list is the empty set (serve every robot).
+inline std::set<std::string> robot_set(const std::vector<std::string>& list) {
   std::set<std::string> robots;
-  std::stringstream list(csv);
-  for (std::string r; std::getline(list, r, ',');) {
+  for (const auto& r : list)
     if (!r.empty()) robots.insert(r);
-  }
   return robots;
 }
 

@@ -3,6 +3,7 @@
 
 #include "model/layers.hpp"
 
+#include "base/cli.hpp"
 #include "install/paths.hpp"
 #include "install/version.hpp"
 #include "services/common/peer_watch.hpp"
@@ -22,8 +23,8 @@ int main(int argc, char** argv) {
       "qualm-policy: answers each Observation with a PolicyOutput: the nominal action chunk,\n"
       "K chunks under per-episode activation perturbations and K sampled chunks."};
   app.set_version_flag("--version", qualm::install::version_line("qualm-policy"));
-  std::string model_path = qualm::install::deployed_model_file(), model_id, head, robots,
-              robot_config;
+  std::string model_path = qualm::install::deployed_model_file(), model_id, head, robot_config;
+  std::vector<std::string> robots;
   qualm::dds::ServiceFlags flags;
   int threads = 1;
   double status_seconds = 10;
@@ -49,7 +50,8 @@ int main(int argc, char** argv) {
                  "deterministic); sampled chunks keep 1")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 4.0));
-  app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)");
+  app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)")
+      ->delimiter(',');
   app.add_option("--robot-config", robot_config,
                  "per-robot settings JSON (see deploy/robot-config.json)")
       ->check(CLI::ExistingFile);
@@ -67,12 +69,15 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   flags.add_to(app);
-  CLI11_PARSE(app, argc, argv);
+  app.footer(qualm::base::exit_codes_help() +
+             " 75: restart me (a peer stalled half-joined in a secure domain).");
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm-policy")) return *code;
+  qualm::base::set_log_pattern("qualm-policy", true);
 
   try {
     // First: it sets the log level everything after it logs at.
     const qualm::dds::ParticipantOptions options =
-        flags.apply("qualm-policy", "policy", qualm::dds::parse_robot_list(robots));
+        flags.apply("qualm-policy", "policy", qualm::dds::robot_set(robots));
     qualm::model::set_threads(threads);
     const auto weights = qualm::model::Weights::load(model_path);
     q.head =
@@ -81,7 +86,7 @@ int main(int argc, char** argv) {
     config.model_id =
         model_id.empty() ? std::filesystem::path(model_path).stem().string() : model_id;
     if (!robot_config.empty()) qualm::policy::load_robot_config(robot_config, config);
-    config.robots = qualm::dds::parse_robot_list(robots);
+    config.robots = qualm::dds::robot_set(robots);
     config.status_period = std::chrono::milliseconds(std::int64_t(status_seconds * 1000));
     qualm::dds::Participant participant(options);
     qualm::policy::PolicyService s(participant, weights, config);

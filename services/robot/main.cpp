@@ -2,6 +2,7 @@
 #include "services/common/dispatcher.hpp"
 #include "services/robot/robot_service.hpp"
 
+#include "base/cli.hpp"
 #include "install/version.hpp"
 #include "services/common/service_flags.hpp"
 
@@ -21,7 +22,8 @@ int main(int argc, char** argv) {
       "episodes, publishing EpisodeEvents and Observations and executing the policy's chunks."};
   app.set_version_flag("--version", qualm::install::version_line("qualm-robot"));
   qualm::robot::RobotConfig config;
-  std::string suites = "goal", schedule_file, scenes;
+  std::vector<std::string> suites{"goal"};
+  std::string schedule_file, scenes;
   int episodes = 3, timeout_ms = 5000;
   double wait_services_s = 30;
   std::uint64_t first_seed = 3'000'000;
@@ -29,6 +31,7 @@ int main(int argc, char** argv) {
   app.add_option("--robot-id", config.robot_id, "this robot's id (the DDS key)")
       ->capture_default_str();
   app.add_option("--suites", suites, "comma-separated suites, e.g. goal,goal-env")
+      ->delimiter(',')
       ->capture_default_str();
   app.add_option("--episodes", episodes, "episodes per suite (tasks cycled)")
       ->capture_default_str()
@@ -64,7 +67,9 @@ int main(int argc, char** argv) {
   app.add_option("--scenes", scenes,
                  "scene directory (default: " + qualm::sim::default_scene_directory() + ")");
   flags.add_to(app);
-  CLI11_PARSE(app, argc, argv);
+  app.footer(qualm::base::exit_codes_help());
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm-robot")) return *code;
+  qualm::base::set_log_pattern("qualm-robot", true);
 
   try {
     // First: it sets the log level everything after it logs at.
@@ -77,12 +82,7 @@ int main(int argc, char** argv) {
     if (!schedule_file.empty()) {
       config.schedule = qualm::robot::load_schedule(schedule_file);
     } else {
-      std::vector<std::string> list;
-      std::stringstream in(suites);
-      for (std::string s; std::getline(in, s, ',');) {
-        if (!s.empty()) list.push_back(s);
-      }
-      config.schedule = qualm::robot::make_schedule(library, list, episodes, first_seed);
+      config.schedule = qualm::robot::make_schedule(library, suites, episodes, first_seed);
     }
     // With DDS Security, a start-up that sees its services matched on nothing joins again
     // with a new participant (RobotConfig::rejoin_after), within the same wait_services.

@@ -2,6 +2,7 @@
 #include "services/storage/storage_service.hpp"
 #include "storage/database.hpp"
 
+#include "base/cli.hpp"
 #include "install/version.hpp"
 #include "services/common/peer_watch.hpp"
 #include "services/common/service_flags.hpp"
@@ -40,7 +41,10 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   flags.add_to(app);
-  CLI11_PARSE(app, argc, argv);
+  app.footer(qualm::base::exit_codes_help() +
+             " 75: restart me (a peer stalled half-joined in a secure domain).");
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm-storage")) return *code;
+  qualm::base::set_log_pattern("qualm-storage", true);
 
   try {
     // First: it sets the log level everything after it logs at.

@@ -1,6 +1,7 @@
 // qualm-uncertainty: the per-robot (or per-fleet) uncertainty service.
 #include "services/uncertainty/service.hpp"
 
+#include "base/cli.hpp"
 #include "install/version.hpp"
 #include "services/common/peer_watch.hpp"
 #include "services/common/service_flags.hpp"
@@ -42,8 +43,10 @@ int main(int argc, char** argv) {
                  "early cut as a fraction of the episode's max steps")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 1.0));
-  std::string robots, model_id, robot_config;
-  app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)");
+  std::string model_id, robot_config;
+  std::vector<std::string> robots;
+  app.add_option("--robots", robots, "comma-separated robot ids to serve (default: every robot)")
+      ->delimiter(',');
   app.add_option("--model-id", model_id,
                  "the model the policy service serves (its --model-id, default the weights "
                  "file's stem); refuses to start when the calibration is another model's");
@@ -59,17 +62,20 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
   flags.add_to(app);
-  CLI11_PARSE(app, argc, argv);
+  app.footer(qualm::base::exit_codes_help() +
+             " 75: restart me (a peer stalled half-joined in a secure domain).");
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm-uncertainty")) return *code;
+  qualm::base::set_log_pattern("qualm-uncertainty", true);
 
   try {
     // First: it sets the log level everything after it logs at.
     const qualm::dds::ParticipantOptions options =
-        flags.apply(config.service_id, "uncertainty", qualm::dds::parse_robot_list(robots));
+        flags.apply(config.service_id, "uncertainty", qualm::dds::robot_set(robots));
     if (!calibration_file.empty()) {
       config.tracker.calibration = qualm::uncertainty::load_calibration(calibration_file);
     }
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
-    config.robots = qualm::dds::parse_robot_list(robots);
+    config.robots = qualm::dds::robot_set(robots);
     std::optional<qualm::dds::RobotConfigFile> per_robot;
     if (!robot_config.empty()) {
       per_robot = qualm::dds::read_robot_config(robot_config);

@@ -9,6 +9,7 @@
 // the --proprio values, unchanged) and execute the nominal chunk's actions (here they are
 // printed). The step counter advances by --open-loop per answer, as if the first
 // open-loop actions had been executed, so steps mean what they mean for qualm-robot.
+#include "base/cli.hpp"
 #include "install/version.hpp"
 #include "services/common/dispatcher.hpp"
 #include "services/common/service_flags.hpp"
@@ -304,13 +305,6 @@ int CameraBridge::run() {
   return answers_ > 0 ? 0 : 1;
 }
 
-std::vector<float> parse_floats(const std::string& csv) {
-  std::vector<float> out;
-  std::stringstream in(csv);
-  for (std::string item; std::getline(in, item, ',');) out.push_back(std::stof(item));
-  return out;
-}
-
 }  // namespace
 }  // namespace qualm::bridge
 
@@ -326,7 +320,7 @@ int main(int argc, char** argv) {
   app.get_formatter()->column_width(30);
   qualm::bridge::BridgeConfig c;
   qualm::dds::ServiceFlags flags;
-  std::string proprio;
+  std::vector<float> proprio;
   int answer_timeout_ms = 5000, discovery_timeout_ms = 20000;
   auto* camera = app.add_option("--camera", c.camera, "camera index (/dev/videoN)")
                      ->check(CLI::NonNegativeNumber);
@@ -361,7 +355,8 @@ int main(int argc, char** argv) {
       ->check(CLI::Range(8, 1024));
   app.add_option("--proprio", proprio,
                  "8 comma-separated values sent as the arm's state (EEF position 3, axis-angle "
-                 "3, fingers 2; default zeros: this example has no arm)");
+                 "3, fingers 2; default zeros: this example has no arm)")
+      ->delimiter(',');
   app.add_option("--rate", c.rate_hz, "queries per second (0: as fast as the policy answers)")
       ->capture_default_str()
       ->check(CLI::Range(0.0, 1000.0));
@@ -376,23 +371,22 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::IsMember({"success", "failure", "aborted"}));
   flags.add_to(app);
-  CLI11_PARSE(app, argc, argv);
+  app.footer(qualm::base::exit_codes_help());
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm-camera-bridge")) return *code;
+  qualm::base::set_log_pattern("qualm-camera-bridge", true);
   if (!c.camera && c.video.empty()) {
     std::fprintf(stderr, "qualm-camera-bridge: give --camera N or --video FILE\n");
-    return 2;
+    return qualm::base::kExitUsage;
+  }
+  if (!proprio.empty() && proprio.size() != 8) {
+    std::fprintf(stderr,
+                 "qualm-camera-bridge: --proprio needs 8 comma-separated numbers, got %zu\n",
+                 proprio.size());
+    return qualm::base::kExitUsage;
   }
 
   try {
-    if (!proprio.empty()) {
-      try {
-        c.proprio = qualm::bridge::parse_floats(proprio);
-      } catch (const std::exception&) {
-        c.proprio.clear();
-      }
-      if (c.proprio.size() != 8)
-        throw std::runtime_error("--proprio needs 8 comma-separated numbers, got '" + proprio +
-                                 "'");
-    }
+    if (!proprio.empty()) c.proprio = proprio;
     c.answer_timeout = std::chrono::milliseconds(answer_timeout_ms);
     c.discovery_timeout = std::chrono::milliseconds(discovery_timeout_ms);
     // First: it sets the log level everything after it logs at.

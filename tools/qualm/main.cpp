@@ -7,6 +7,8 @@
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
+#include <cstdio>
+#include <string>
 
 namespace qualm::tools {
 std::vector<Verb>& verbs() {
@@ -33,6 +35,16 @@ int main(int argc, char** argv) {
   for (auto& verb : all) {
     CLI::App* sub = app.add_subcommand(verb.name, verb.description);
     verb.configure(*sub);
+  }
+  // CLI11 would call a misspelt verb "A subcommand is required": name it and the verbs.
+  const auto is_verb = [&](const std::string& word) {
+    return std::any_of(all.begin(), all.end(), [&](const auto& v) { return v.name == word; });
+  };
+  if (argc > 1 && argv[1][0] != '-' && !is_verb(argv[1])) {
+    std::string names;
+    for (const auto& verb : all) names += (names.empty() ? "" : ", ") + verb.name;
+    std::fprintf(stderr, "qualm: unknown verb '%s'; the verbs: %s\n", argv[1], names.c_str());
+    return qualm::base::kExitUsage;
   }
   // The verbs run as CLI11 callbacks inside parse, so parse maps their errors too.
   if (auto code = qualm::base::parse(app, argc, argv, "qualm")) return *code;
