@@ -16,6 +16,13 @@ namespace {
 
 nlohmann::json number(double v) { return std::isfinite(v) ? nlohmann::json(v) : nlohmann::json(); }
 
+nlohmann::json threshold_json(const AlertThreshold& t) {
+  nlohmann::json j = {{"source", t.source.empty() ? nlohmann::json() : nlohmann::json(t.source)},
+                      {"delta", number(t.delta)}};
+  if (!t.file.empty()) j["file"] = t.file;
+  return j;
+}
+
 nlohmann::json step_or_null(int step) {
   return step >= 0 ? nlohmann::json(step) : nlohmann::json();
 }
@@ -127,6 +134,18 @@ ActionDeviation action_deviation(const RecordedEpisode& recorded,
   return d;
 }
 
+std::string alerts_not_comparable(const RecordedEpisode& recorded,
+                                  const CandidateEpisode& candidate) {
+  if (!std::isfinite(recorded.threshold[kPerturbation])) {
+    return "the recording has no perturbation threshold (recorded without a calibration)";
+  }
+  const AlertThreshold& t = candidate.threshold[kPerturbation];
+  if (t.source.empty() || std::isnan(t.delta)) {
+    return t.note.empty() ? "the candidate has no perturbation threshold" : t.note;
+  }
+  return "";
+}
+
 std::string simd_of(const std::string& build_isa) {
   const auto space = build_isa.rfind(' ');
   return space == std::string::npos ? build_isa : build_isa.substr(space + 1);
@@ -202,7 +221,9 @@ nlohmann::json report_json(const ReportHeader& header,
   nlohmann::json list = nlohmann::json::array();
   std::vector<double> base_full, cand_full, base_early, cand_early, base_samp, cand_samp;
   std::vector<std::string> base_outcomes, cand_outcomes;
-  int agree = 0, gained = 0, lost = 0, outcome_changed = 0;
+  int agree = 0, gained = 0, lost = 0, outcome_changed = 0, compared = 0, detections_lost = 0;
+  int base_successes = 0, cand_successes = 0, with_verdict = 0;
+  nlohmann::json not_comparable_reasons = nlohmann::json::array();
   double dev_sum = 0, dev_max = 0;
   int dev_steps = 0;
   for (const auto& e : episodes) {
@@ -210,11 +231,27 @@ nlohmann::json report_json(const ReportHeader& header,
     const auto& c = e.candidate;
     const bool old_alert = e.recorded->alerted[kPerturbation];
     const bool new_alert = c.alerted[kPerturbation];
-    agree += old_alert == new_alert;
-    gained += !old_alert && new_alert;
-    lost += old_alert && !new_alert;
+    const std::string why_not = alerts_not_comparable(*e.recorded, c);
     const std::string cand_outcome = c.outcome.value_or(row.outcome);
+    if (why_not.empty()) {
+      ++compared;
+      agree += old_alert == new_alert;
+      gained += !old_alert && new_alert;
+      lost += old_alert && !new_alert;
+      // A failure (on both sides) the baseline detected and the candidate does not.
+      detections_lost +=
+          old_alert && !new_alert && row.outcome == "failure" && cand_outcome == "failure";
+    } else if (std::find(not_comparable_reasons.begin(), not_comparable_reasons.end(), why_not) ==
+               not_comparable_reasons.end()) {
+      not_comparable_reasons.push_back(why_not);
+    }
     outcome_changed += cand_outcome != row.outcome;
+    // Success rate over the episodes the recording gave a verdict, on both sides.
+    if (row.outcome == "success" || row.outcome == "failure") {
+      ++with_verdict;
+      base_successes += row.outcome == "success";
+      cand_successes += cand_outcome == "success";
+    }
     base_full.push_back(e.baseline.score[kPerturbation]);
     cand_full.push_back(c.score[kPerturbation]);
     base_early.push_back(e.baseline.early[kPerturbation]);
@@ -236,7 +273,8 @@ nlohmann::json report_json(const ReportHeader& header,
         {"sampling",
          {{"score", number(c.score[kSampling])}, {"early", number(c.early[kSampling])}}},
         {"episode_id", c.episode_id},
-        {"queries", c.queries.size()}};
+        {"queries", c.queries.size()},
+        {"threshold", threshold_json(c.threshold[kPerturbation])}};
     if (c.outcome) {
       candidate["outcome"] = *c.outcome;
       candidate["length"] = c.length;
@@ -262,25 +300,40 @@ nlohmann::json report_json(const ReportHeader& header,
           {{"mean", number(e.deviation.mean)},
            {"max", number(e.deviation.max)},
            {"steps", e.deviation.steps}}},
-         {"alert_change", old_alert == new_alert ? "" : (new_alert ? "gained" : "lost")}});
+         {"alert_change", !why_not.empty()         ? nlohmann::json()
+                          : old_alert == new_alert ? ""
+                          : new_alert              ? "gained"
+                                                   : "lost"}});
+    if (!why_not.empty()) list.back()["alert_not_comparable"] = why_not;
   }
   const int n = int(episodes.size());
-  nlohmann::json summary = {{"episodes", n},
-                            {"auc",
-                             {{"baseline", number(auc_of(base_full, base_outcomes))},
-                              {"candidate", number(auc_of(cand_full, cand_outcomes))}}},
-                            {"auc_early",
-                             {{"baseline", number(auc_of(base_early, base_outcomes))},
-                              {"candidate", number(auc_of(cand_early, cand_outcomes))}}},
-                            {"auc_sampling",
-                             {{"baseline", number(auc_of(base_samp, base_outcomes))},
-                              {"candidate", number(auc_of(cand_samp, cand_outcomes))}}},
-                            {"alert_agreement", n ? double(agree) / n : 0.0},
-                            {"alerts_gained", gained},
-                            {"alerts_lost", lost},
-                            {"action_deviation",
-                             {{"mean", number(dev_steps ? dev_sum / dev_steps : std::nan(""))},
-                              {"max", number(dev_steps ? dev_max : std::nan(""))}}}};
+  nlohmann::json summary = {
+      {"episodes", n},
+      {"auc",
+       {{"baseline", number(auc_of(base_full, base_outcomes))},
+        {"candidate", number(auc_of(cand_full, cand_outcomes))}}},
+      {"auc_early",
+       {{"baseline", number(auc_of(base_early, base_outcomes))},
+        {"candidate", number(auc_of(cand_early, cand_outcomes))}}},
+      {"auc_sampling",
+       {{"baseline", number(auc_of(base_samp, base_outcomes))},
+        {"candidate", number(auc_of(cand_samp, cand_outcomes))}}},
+      // Over the episodes whose alerts are comparable; null for none.
+      {"alert_agreement", compared ? nlohmann::json(double(agree) / compared) : nlohmann::json()},
+      {"alerts_gained", compared ? nlohmann::json(gained) : nlohmann::json()},
+      {"alerts_lost", compared ? nlohmann::json(lost) : nlohmann::json()},
+      {"detections_lost", compared ? nlohmann::json(detections_lost) : nlohmann::json()},
+      {"alerts_compared", compared},
+      {"alerts_not_comparable", {{"episodes", n - compared}, {"reasons", not_comparable_reasons}}},
+      {"success_rate",
+       {{"baseline",
+         with_verdict ? nlohmann::json(double(base_successes) / with_verdict) : nlohmann::json()},
+        {"candidate", with_verdict && header.mode == "resim"
+                          ? nlohmann::json(double(cand_successes) / with_verdict)
+                          : nlohmann::json()}}},
+      {"action_deviation",
+       {{"mean", number(dev_steps ? dev_sum / dev_steps : std::nan(""))},
+        {"max", number(dev_steps ? dev_max : std::nan(""))}}}};
   if (header.mode == "resim") summary["outcomes_changed"] = outcome_changed;
   nlohmann::json report = {
       {"source", {{"database", header.database}, {"episodes", n}, {"filter", header.filter}}},
@@ -308,6 +361,7 @@ std::string report_table(const nlohmann::json& r) {
     const auto& c = e["candidate"];
     std::string alert = b["alerted"].get<bool>() ? "yes" : "no";
     alert += c["alerted"].get<bool>() ? "->yes" : "->no";
+    if (e["alert_change"].is_null()) alert += '*';  // not comparable (summary below)
     std::string id = e["episode_id"].get<std::string>();
     if (id.size() > 28) {  // keep the end, where ids differ
       id.erase(0, id.size() - 25);
@@ -345,17 +399,38 @@ std::string report_table(const nlohmann::json& r) {
       fmt(s["auc_sampling"]["baseline"], "%.3f").c_str(),
       fmt(s["auc_sampling"]["candidate"], "%.3f").c_str());
   out += line;
-  std::snprintf(line, sizeof line,
-                "alerts: agreement %.0f %%, gained %s, lost %s   action deviation mean %s max %s",
-                100.0 * s["alert_agreement"].get<double>(), fmt(s["alerts_gained"]).c_str(),
-                fmt(s["alerts_lost"]).c_str(), fmt(s["action_deviation"]["mean"], "%.3e").c_str(),
+  const auto& nc = s["alerts_not_comparable"];
+  const int not_compared = nc["episodes"].get<int>();
+  std::string alerts;
+  if (s["alerts_compared"].get<int>() == 0) {
+    alerts = "alerts: not comparable";
+  } else {
+    std::snprintf(line, sizeof line,
+                  "alerts: agreement %.0f %%, gained %s, lost %s (%s on failures)",
+                  100.0 * s["alert_agreement"].get<double>(), fmt(s["alerts_gained"]).c_str(),
+                  fmt(s["alerts_lost"]).c_str(), fmt(s["detections_lost"]).c_str());
+    alerts = line;
+    if (not_compared > 0) alerts += " (of " + fmt(s["alerts_compared"]) + " episodes)";
+  }
+  std::snprintf(line, sizeof line, "%s   action deviation mean %s max %s", alerts.c_str(),
+                fmt(s["action_deviation"]["mean"], "%.3e").c_str(),
                 fmt(s["action_deviation"]["max"], "%.3e").c_str());
   out += line;
   if (s.contains("outcomes_changed")) {
     out += "   outcomes changed ";
     out += fmt(s["outcomes_changed"]);
+    std::snprintf(line, sizeof line, "   success %s -> %s",
+                  fmt(s["success_rate"]["baseline"], "%.3f").c_str(),
+                  fmt(s["success_rate"]["candidate"], "%.3f").c_str());
+    out += line;
   }
   out += "\n";
+  if (not_compared > 0) {
+    out += "* alerts not compared for " + std::to_string(not_compared) + " episode" +
+           (not_compared == 1 ? "" : "s") + ":";
+    for (const auto& why : nc["reasons"]) out += "\n    " + why.get<std::string>();
+    out += "\n";
+  }
   if (r.contains("reproduction")) {
     const auto& p = r["reproduction"];
     std::snprintf(line, sizeof line,

@@ -29,6 +29,15 @@ struct CandidateQuery {
   std::vector<float> nominal;               // [H, d]; empty if no PolicyOutput came
 };
 
+/// The alert threshold delta a candidate ran with for one method, where it came from,
+/// and, when it has none or the recorded one did not fit, why (a sentence for stderr).
+struct AlertThreshold {
+  std::string source;           // "flag" | "calibration" | "recorded" | "service"; "" none
+  std::string file;             // the calibration file (source "calibration")
+  double delta = kNoThreshold;  // NaN: none, the candidate cannot alert
+  std::string note;             // empty when the candidate alerts at the recorded delta
+};
+
 /// What a replay produced for one recorded episode.
 struct CandidateEpisode {
   std::string episode_id;  // as replayed (suffixed over DDS; the recorded id offline)
@@ -39,9 +48,10 @@ struct CandidateEpisode {
   std::array<double, 2> score{kNoScore, kNoScore}, early{kNoScore, kNoScore};  // Eq. 7
   std::array<bool, 2> alerted{};
   std::array<int, 2> first_alert_step{-1, -1};
-  std::optional<std::string> outcome;  // closed-loop re-simulation only
-  int length = 0;                      // control steps (re-simulation)
-  std::vector<std::string> notes;      // what went wrong (timeouts, skipped steps)
+  std::array<AlertThreshold, 2> threshold;  // per method
+  std::optional<std::string> outcome;       // closed-loop re-simulation only
+  int length = 0;                           // control steps (re-simulation)
+  std::vector<std::string> notes;           // what went wrong (timeouts, skipped steps)
 
   /// Fills score/early of each method from the queries' U_t (uq::episode_score and
   /// uq::early_episode_score, as the storage writer summarises an episode).
@@ -66,6 +76,17 @@ struct ActionDeviation {
 };
 ActionDeviation action_deviation(const RecordedEpisode& recorded,
                                  const CandidateEpisode& candidate);
+
+/// Why the recorded and the candidate's perturbation alerts of one episode cannot be
+/// compared, or "" when they can. They can when both sides had a threshold made for their
+/// own settings: the recording's (the service matched it to the recorded model, K and
+/// sigma) and the candidate's from a flag, a calibration entry for the candidate's
+/// (model, K, sigma, alpha, T_w), the running service, or the recorded one when the
+/// candidate runs the recorded model, K and sigma. A threshold calibrated at K = 5,
+/// sigma = 0.25 says nothing about U_t at K = 2, sigma = 0.1, so "gained" and "lost"
+/// against it would mean nothing.
+std::string alerts_not_comparable(const RecordedEpisode& recorded,
+                                  const CandidateEpisode& candidate);
 
 struct EpisodeComparison {
   const RecordedEpisode* recorded = nullptr;

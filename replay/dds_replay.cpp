@@ -5,6 +5,7 @@
 #include <spdlog/spdlog.h>
 
 #include <algorithm>
+#include <cmath>
 #include <stdexcept>
 #include <thread>
 
@@ -111,6 +112,19 @@ void Replayer::drain(const std::string& robot, const std::string& episode, Candi
       q.valid[i] = m[i]->valid();
       q.chunk[i] = m[i]->chunk();
       q.window[i] = m[i]->window();
+      // The running service chose delta for the candidate's settings (+inf: it has none).
+      if (!m[i]->valid()) continue;
+      AlertThreshold& t = out.threshold[i];
+      t.source = "service";
+      if (std::isfinite(m[i]->threshold())) {
+        t.delta = m[i]->threshold();
+        t.note.clear();
+      } else if (std::isnan(t.delta)) {
+        t.source.clear();
+        t.note = std::string("the running qualm-uncertainty has no ") +
+                 (i == kPerturbation ? "perturbation" : "sampling") +
+                 " threshold for the candidate's settings: alerts are not compared";
+      }
     }
   }
   for (const auto& a : alerts_.take()) {

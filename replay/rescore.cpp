@@ -3,6 +3,8 @@
 #include "services/common/topics.hpp"
 
 #include <cmath>
+#include <cstdio>
+#include <limits>
 #include <stdexcept>
 
 namespace qualm::replay {
@@ -61,17 +63,103 @@ void take(const uncertainty::TrackerOutput& t, CandidateEpisode& out) {
   }
 }
 
+std::string settings(const std::string& model_id, int K, double sigma) {
+  char buf[64];
+  std::snprintf(buf, sizeof buf, " K=%d sigma=%g", K, sigma);
+  return model_id + buf;
+}
+
+std::string fmt_g(double v) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%g", v);
+  return buf;
+}
+
 }  // namespace
+
+std::array<AlertThreshold, 2> choose_thresholds(const ThresholdChoice& choice,
+                                                const RecordedEpisode& recorded,
+                                                const std::string& model_id, int K, double sigma) {
+  std::array<AlertThreshold, 2> out;
+  const char* names[2] = {"perturbation", "sampling"};
+  const std::string candidate = settings(model_id, K, sigma);
+  const std::string made_for = settings(recorded.model_id, recorded.K, recorded.sigma);
+  // The sampling baseline does not depend on sigma, and the tracker ignores it there.
+  auto same_settings = [&](int m) {
+    return recorded.model_id == model_id && recorded.K == K &&
+           (m == kSampling || std::abs(recorded.sigma - sigma) < 1e-6);
+  };
+  auto entry_of = [&](const uncertainty::Calibration& c, int m) {
+    // sigma travels as a float (PolicyOutput.sigma), as the tracker compares it.
+    return c.find(names[m], K, double(float(sigma)), choice.alpha, model_id, choice.window);
+  };
+  for (int m = 0; m < 2; ++m) {
+    AlertThreshold& t = out[m];
+    if (choice.flag[m]) {
+      t.source = "flag";
+      t.delta = *choice.flag[m];
+      continue;
+    }
+    if (choice.calibration) {
+      t.source = "calibration";
+      t.file = choice.calibration_file;
+      if (auto e = entry_of(*choice.calibration, m)) {
+        t.delta = e->delta;
+      } else {
+        t.note = "--calibration " + choice.calibration_file + " has no " + names[m] +
+                 " threshold for the candidate's " + candidate + " at alpha " +
+                 fmt_g(choice.alpha) + ": the candidate does not alert";
+      }
+      continue;
+    }
+    if (!choice.recorded || !std::isfinite(recorded.threshold[m])) continue;
+    if (same_settings(m)) {
+      t.source = "recorded";
+      t.delta = recorded.threshold[m];
+      continue;
+    }
+    const std::string mismatch = std::string(names[m]) + " thresholds recorded for " + made_for +
+                                 " do not fit the candidate's " + candidate;
+    if (choice.model_calibration) {
+      if (auto e = entry_of(*choice.model_calibration, m)) {
+        t.source = "calibration";
+        t.file = choice.model_calibration_file;
+        t.delta = e->delta;
+        t.note = mismatch + ": the candidate alerts at " + choice.model_calibration_file +
+                 "'s threshold for its settings instead";
+        continue;
+      }
+    }
+    t.note = mismatch + ", and no calibration has one for " + candidate +
+             " (--calibration FILE): alerts are not compared";
+  }
+  return out;
+}
 
 CandidateEpisode rescore_offline(const model::Weights& weights, const RecordedEpisode& recorded,
                                  const OfflineConfig& config) {
   const auto& row = recorded.row;
   uncertainty::TrackerConfig tc = config.tracker;
-  if (config.recorded_thresholds && !tc.calibration && !tc.perturbation_threshold &&
-      !tc.sampling_threshold) {
-    if (std::isfinite(recorded.threshold[0])) tc.perturbation_threshold = recorded.threshold[0];
-    if (std::isfinite(recorded.threshold[1])) tc.sampling_threshold = recorded.threshold[1];
-  }
+  ThresholdChoice choice;
+  choice.flag = {tc.perturbation_threshold, tc.sampling_threshold};
+  if (tc.calibration) choice.calibration = &*tc.calibration;
+  choice.calibration_file = config.calibration_file;
+  choice.recorded = config.recorded_thresholds;
+  choice.model_calibration = config.model_calibration;
+  choice.model_calibration_file = config.model_calibration_file;
+  choice.alpha = tc.alpha;
+  choice.window = tc.window;
+  const auto thresholds =
+      choose_thresholds(choice, recorded, config.model_id, config.query.K, config.query.sigma);
+  // The tracker alerts at exactly what was chosen (the calibration lookups are the same).
+  tc.calibration.reset();
+  tc.perturbation_threshold.reset();
+  tc.sampling_threshold.reset();
+  // None is +inf (never alerts), which also keeps the tracker from logging "scores only"
+  // once per episode.
+  constexpr double kNever = std::numeric_limits<double>::infinity();
+  tc.perturbation_threshold = std::isnan(thresholds[0].delta) ? kNever : thresholds[0].delta;
+  tc.sampling_threshold = std::isnan(thresholds[1].delta) ? kNever : thresholds[1].delta;
   uncertainty::UncertaintyTracker tracker(tc);
   tracker.on_episode_event(start_event(recorded));
 
@@ -83,6 +171,7 @@ CandidateEpisode rescore_offline(const model::Weights& weights, const RecordedEp
   out.head = model::head_name(config.query.head);
   out.K = config.query.K;
   out.sigma = config.query.sigma;
+  out.threshold = thresholds;
   const int size = weights.config.image_size;
   model::QueryResult result;
   for (std::size_t i = std::size_t(std::max(0, config.start_offset)); i < recorded.queries.size();
@@ -140,15 +229,13 @@ CandidateEpisode resimulate(const model::Weights& weights, const sim::SceneLibra
   out.sigma = config.rollout.sigma;
   out.outcome = rollout.success ? "success" : "failure";
   out.length = rollout.length;
-  const std::optional<double> threshold[2] = {
-      config.threshold_perturbation
-          ? config.threshold_perturbation
-          : (std::isfinite(recorded.threshold[0]) ? std::optional(recorded.threshold[0])
-                                                  : std::nullopt),
-      config.threshold_sampling
-          ? config.threshold_sampling
-          : (std::isfinite(recorded.threshold[1]) ? std::optional(recorded.threshold[1])
-                                                  : std::nullopt)};
+  ThresholdChoice choice = config.thresholds;
+  choice.window = config.rollout.window;
+  out.threshold = choose_thresholds(choice, recorded, config.model_id, out.K, out.sigma);
+  std::optional<double> threshold[2];
+  for (int m = 0; m < 2; ++m) {
+    if (!std::isnan(out.threshold[m].delta)) threshold[m] = out.threshold[m].delta;
+  }
   const std::vector<double>* windows[2] = {&rollout.window_perturbation, &rollout.window_sampling};
   for (std::size_t i = 0; i < rollout.query_steps.size(); ++i) {
     CandidateQuery q;

@@ -17,18 +17,53 @@
 #include "replay/recording.hpp"
 #include "services/uncertainty/tracker.hpp"
 
+#include <array>
 #include <optional>
 #include <string>
 
 namespace qualm::replay {
 
+/// How a candidate's alert threshold delta is chosen, per method, in this order:
+///  1. `flag` (--threshold-perturbation / --threshold-sampling);
+///  2. `calibration` (--calibration): its entry for the candidate's (model, K, sigma,
+///     alpha, T_w), or none (no alerts) when it has no such entry;
+///  3. the recording's delta, when the candidate runs the recorded model, K and sigma
+///     (`recorded`);
+///  4. `model_calibration` (the candidate model's own, <model>.calibration.json): its
+///     entry for the candidate's settings;
+///  5. none: the recorded delta was made for other settings and nothing has one for the
+///     candidate's, so the candidate does not alert and its alerts are not compared.
+/// Whenever the recorded delta did not fit, AlertThreshold::note says so, naming both
+/// settings.
+struct ThresholdChoice {
+  std::array<std::optional<double>, 2> flag;  // per method
+  const uncertainty::Calibration* calibration = nullptr;
+  std::string calibration_file;
+  bool recorded = true;
+  const uncertainty::Calibration* model_calibration = nullptr;
+  std::string model_calibration_file;
+  double alpha = 0.1;
+  int window = 5;  // T_w, which a calibration entry must match
+};
+
+/// The candidate's threshold per method (kPerturbation, kSampling) for `recorded` run
+/// with (model_id, K, sigma).
+std::array<AlertThreshold, 2> choose_thresholds(const ThresholdChoice& choice,
+                                                const RecordedEpisode& recorded,
+                                                const std::string& model_id, int K, double sigma);
+
 struct OfflineConfig {
-  std::string model_id = "model";      // written into the PolicyOutputs (calibration lookup)
-  model::QueryConfig query;            // head, K, sigma, site range, sampling
-  uncertainty::TrackerConfig tracker;  // window, early cut, thresholds / calibration
-  /// With no threshold or calibration in `tracker`, alert at the recording's thresholds
-  /// (so "alerts gained / lost" compares like with like).
+  std::string model_id = "model";  // written into the PolicyOutputs (calibration lookup)
+  model::QueryConfig query;        // head, K, sigma, site range, sampling
+  /// Window and early cut. Its thresholds and calibration are the flags and --calibration
+  /// of choose_thresholds (the tracker then alerts at what it chose).
+  uncertainty::TrackerConfig tracker;
+  /// Fall back to the recording's thresholds when they were made for the candidate's
+  /// settings (so "alerts gained / lost" compares like with like).
   bool recorded_thresholds = true;
+  /// The candidate model's own calibration (used after the recorded thresholds).
+  const uncertainty::Calibration* model_calibration = nullptr;
+  std::string model_calibration_file, calibration_file;
   int start_offset = 0;  // skip the first N query steps
 };
 
@@ -41,8 +76,8 @@ CandidateEpisode rescore_offline(const model::Weights& weights, const RecordedEp
 struct ResimConfig {
   std::string model_id = "model";
   eval::RolloutConfig rollout;  // head, K, sigma, site range, open loop, window, early cut
-  /// Alert threshold on U_t (perturbation, sampling); none: the recording's, if any.
-  std::optional<double> threshold_perturbation, threshold_sampling;
+  /// How the alert thresholds are chosen (`window` is taken from `rollout`).
+  ThresholdChoice thresholds;
 };
 
 /// Runs the recorded episode's (suite, task, seed) again in the simulator with `weights`.

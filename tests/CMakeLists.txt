@@ -54,6 +54,12 @@ if(TARGET qualm::replay AND TARGET qualm::robot_service AND TARGET qualm::policy
   qualm_test(replay_test SOURCES replay_test.cpp
              DEPS qualm::replay qualm::robot_service qualm::policy_service qualm::storage_service
                   qualm::uncertainty_service qualm::storage)
+  # `qualm replay --gate` end to end (exit 0 / 2 / 3) on the recorded test database.
+  target_compile_definitions(replay_test PRIVATE QUALM_BINARY="$<TARGET_FILE:qualm>")
+  add_dependencies(replay_test qualm)
+  # Release gates and alert comparability; the JUnit XML read back with Fast DDS's tinyxml2.
+  find_package(tinyxml2 REQUIRED)
+  qualm_test(replay_gate_test SOURCES replay_gate_test.cpp DEPS qualm::replay tinyxml2::tinyxml2)
 endif()
 
 # Three hosts as three network namespaces joined by veth links (robot 1, robot 2, a base

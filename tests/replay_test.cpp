@@ -18,6 +18,7 @@
 #include "services/storage/storage_service.hpp"
 #include "services/uncertainty/service.hpp"
 #include "storage/writer.hpp"
+#include "tests/child_process.hpp"
 #include "tests/tiny_model.hpp"
 #include "uq/uncertainty.hpp"
 
@@ -28,6 +29,7 @@
 #include <cmath>
 #include <cstdlib>
 #include <filesystem>
+#include <fstream>
 #include <thread>
 
 namespace qualm {
@@ -404,6 +406,144 @@ TEST_F(ReplayTest, MissingFramesNameTheEpisodeAndStep) {
     EXPECT_NE(std::string(e.what()).find("'robot-1-e1' step 8"), std::string::npos) << e.what();
     EXPECT_NE(std::string(e.what()).find("frame-every"), std::string::npos) << e.what();
   }
+}
+
+// A replay at settings the recorded thresholds were not made for: the candidate gets no
+// threshold (the tiny model has no calibration), says so naming both settings, and the
+// report compares its scores but not its alerts.
+TEST_F(ReplayTest, OtherKIsNotComparedAgainstTheRecordedThresholds) {
+  const auto eps = load();
+  auto settings = recorded_settings();
+  settings.query.K = 2;
+  std::vector<replay::EpisodeComparison> comparisons;
+  for (const auto& rec : eps) {
+    replay::EpisodeComparison c;
+    c.recorded = &rec;
+    c.candidate = replay::rescore_offline(*weights_, rec, settings);
+    c.baseline = replay::baseline_scores(rec, 0);
+    const auto& t = c.candidate.threshold[replay::kPerturbation];
+    EXPECT_EQ(t.source, "");
+    EXPECT_NE(t.note.find("recorded for tiny K=3 sigma=0.25"), std::string::npos) << t.note;
+    EXPECT_NE(t.note.find("candidate's tiny K=2 sigma=0.25"), std::string::npos) << t.note;
+    EXPECT_FALSE(c.candidate.alerted[0]);  // no threshold: it cannot alert
+    EXPECT_EQ(replay::alerts_not_comparable(rec, c.candidate), t.note);
+    comparisons.push_back(std::move(c));
+  }
+  replay::ReportHeader h;
+  h.mode = "offline";
+  h.baseline = {"recorded", "tiny", "flow", kK, kSigma};
+  h.candidate = {"K=2", "tiny", "flow", 2, kSigma};
+  const auto report = replay::report_json(h, comparisons);
+  EXPECT_TRUE(report["summary"]["alerts_lost"].is_null());
+  EXPECT_EQ(report["summary"]["alerts_compared"], 0);
+  EXPECT_EQ(report["summary"]["alerts_not_comparable"]["episodes"], 2);
+  EXPECT_TRUE(report["summary"]["auc"].contains("candidate"));
+  // The recorded settings again: the recorded thresholds, compared.
+  const auto same = replay::rescore_offline(*weights_, eps[0], recorded_settings());
+  EXPECT_EQ(same.threshold[replay::kPerturbation].source, "recorded");
+  EXPECT_EQ(replay::alerts_not_comparable(eps[0], same), "");
+}
+
+// `qualm replay --offline --gate` as a CI runs it: its exit status, the gates on stderr,
+// in the JSON report and in the JUnit file.
+class ReplayGateCli : public ReplayTest {
+ protected:
+  struct Run {
+    int code;
+    std::string output;  // stdout and stderr
+  };
+  static Run replay_cli(const std::vector<std::string>& extra) {
+    const fs::path model = *dir_ / "tiny.qvla";  // model id "tiny", as recorded
+    if (!fs::exists(model)) weights_->save(model.string());
+    // The recording ran at QueryConfig's start noise 1, not the deployed 0.5.
+    std::vector<std::string> args = {QUALM_BINARY,    "replay",  "--db",         db(),
+                                     "--offline",     "--model", model.string(), "--no-store",
+                                     "--start-noise", "1"};
+    args.insert(args.end(), extra.begin(), extra.end());
+    const std::string log = (*dir_ / "cli.log").string();
+    fs::remove(log);
+    test::ChildProcess child(args, {test::environment_without({}), dir_->string(), log});
+    const auto code = child.wait(std::chrono::seconds(120));
+    EXPECT_TRUE(code) << "qualm replay did not end";
+    return {code.value_or(-1), child.output()};
+  }
+  static nlohmann::json read_json(const fs::path& path) {
+    std::ifstream in(path);
+    return nlohmann::json::parse(in);
+  }
+  static std::string read_text(const fs::path& path) {
+    std::ifstream in(path);
+    return {std::istreambuf_iterator<char>(in), {}};
+  }
+};
+
+TEST_F(ReplayGateCli, PassingGatesExitZeroAndFailingOnesExitThree) {
+  const fs::path report = *dir_ / "gate.json", junit = *dir_ / "gate.xml";
+  // The recording's own model and settings: nothing changed, every gate holds. (Both
+  // recorded episodes have the same outcome, so there is no AUC to gate on here.)
+  auto run = replay_cli({"--gate", "action_deviation_max<=0,alerts_lost<=0", "--report",
+                         report.string(), "--junit", junit.string()});
+  EXPECT_EQ(run.code, 0) << run.output;
+  EXPECT_NE(run.output.find("gate action_deviation_max<=0"), std::string::npos) << run.output;
+  EXPECT_NE(run.output.find("action_deviation_max = 0, bound <= 0: pass"), std::string::npos)
+      << run.output;
+  auto j = read_json(report);
+  EXPECT_EQ(j["gate"]["passed"], true);
+  EXPECT_EQ(j["gate"]["expression"], "action_deviation_max<=0,alerts_lost<=0");
+  ASSERT_EQ(j["gate"]["results"].size(), 2u);
+  EXPECT_EQ(j["gate"]["results"][1]["value"], 0);
+  EXPECT_EQ(read_text(junit).find("<failure"), std::string::npos);
+
+  // A candidate that never alerts loses both recorded alerts: <= 2 holds at the bound,
+  // <= 1 fails with exit 3, and the report and JUnit file still come out.
+  run = replay_cli({"--threshold-perturbation", "1e9", "--gate", "alerts_lost<=2"});
+  EXPECT_EQ(run.code, 0) << run.output;
+  run =
+      replay_cli({"--threshold-perturbation", "1e9", "--gate", "action_deviation_mean<=0", "--gate",
+                  "alerts_lost<=1", "--report", report.string(), "--junit", junit.string()});
+  EXPECT_EQ(run.code, 3) << run.output;
+  EXPECT_NE(run.output.find("alerts_lost = 2, bound <= 1: FAIL"), std::string::npos) << run.output;
+  EXPECT_NE(run.output.find("1 of 2 gates"), std::string::npos) << run.output;
+  j = read_json(report);
+  EXPECT_EQ(j["gate"]["passed"], false);
+  EXPECT_EQ(j["gate"]["results"][0]["passed"], true);
+  EXPECT_EQ(j["gate"]["results"][1]["passed"], false);
+  const std::string xml = read_text(junit);
+  EXPECT_NE(xml.find("testsuite name=\"qualm-replay-gate\" tests=\"2\" failures=\"1\""),
+            std::string::npos)
+      << xml;
+  EXPECT_NE(xml.find("<failure message=\"alerts_lost = 2, bound &lt;= 1: FAIL\""),
+            std::string::npos)
+      << xml;
+}
+
+TEST_F(ReplayGateCli, OtherKWarnsAndItsAlertGateFails) {
+  const auto run = replay_cli({"--K", "2", "--gate", "action_deviation_max<=100,alerts_lost<=100"});
+  EXPECT_EQ(run.code, 3) << run.output;
+  EXPECT_NE(run.output.find("thresholds recorded for tiny K=3 sigma=0.25 do not fit the "
+                            "candidate's tiny K=2 sigma=0.25"),
+            std::string::npos)
+      << run.output;
+  EXPECT_NE(run.output.find("alerts: not comparable"), std::string::npos) << run.output;
+  // Scores and actions are still compared: only the alert gate fails.
+  EXPECT_NE(run.output.find("bound <= 100: pass"), std::string::npos) << run.output;
+  EXPECT_NE(run.output.find("1 of 2 gates"), std::string::npos) << run.output;
+  EXPECT_NE(run.output.find("alerts_lost = n/a"), std::string::npos) << run.output;
+}
+
+TEST_F(ReplayGateCli, BadGatesAreUsageErrorsBeforeAnyReplay) {
+  auto run = replay_cli({"--gate", "auc>=0,recall>=0.5"});
+  EXPECT_EQ(run.code, 2) << run.output;
+  EXPECT_NE(run.output.find("unknown metric 'recall'"), std::string::npos) << run.output;
+  EXPECT_NE(run.output.find("success, auc, auc_early"), std::string::npos) << run.output;
+  EXPECT_EQ(run.output.find("[1/2]"), std::string::npos) << "replayed anyway: " << run.output;
+  run = replay_cli({"--gate", "auc=>0"});
+  EXPECT_EQ(run.code, 2) << run.output;
+  run = replay_cli({"--gate", "success>=-0.02"});  // no outcomes change offline
+  EXPECT_EQ(run.code, 2) << run.output;
+  EXPECT_NE(run.output.find("--resim"), std::string::npos) << run.output;
+  run = replay_cli({"--junit", (*dir_ / "x.xml").string()});
+  EXPECT_EQ(run.code, 2) << run.output;
 }
 
 dds::ParticipantOptions on(int domain, const std::string& name) {

@@ -13,6 +13,7 @@
 #include "model/layers.hpp"
 #include "replay/compare.hpp"
 #include "replay/dds_replay.hpp"
+#include "replay/gate.hpp"
 #include "replay/recording.hpp"
 #include "replay/rescore.hpp"
 #include "services/common/dispatcher.hpp"
@@ -75,6 +76,8 @@ struct ReplayOptions {
   double early_fraction = 0.7;
   // report
   std::string report_path, report_id, label;
+  std::vector<std::string> gates;  // --gate, each a comma-separated list
+  std::string junit_path;
   bool no_store = false;
   bool strict = false;
 };
@@ -125,6 +128,29 @@ uncertainty::TrackerConfig tracker_config(const ReplayOptions& o) {
   return t;
 }
 
+// The candidate model's own thresholds, beside its weights as qualm demo expects them
+// (models/flow-kp3.qvla -> models/flow-kp3.calibration.json): used when the recorded
+// thresholds were made for other settings (replay/rescore.hpp, ThresholdChoice).
+std::optional<uncertainty::Calibration> model_calibration(const ReplayOptions& o,
+                                                          std::string& file) {
+  if (o.model_path.empty() || !o.calibration.empty() || o.threshold_perturbation) return {};
+  file = (fs::path(o.model_path).parent_path() / fs::path(o.model_path).stem()).string() +
+         ".calibration.json";
+  if (!fs::exists(file)) return {};
+  try {
+    return uncertainty::load_calibration(file);
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "qualm replay: ignoring %s: %s\n", file.c_str(), e.what());
+    return {};
+  }
+}
+
+std::string joined_gates(const ReplayOptions& o) {
+  std::string all;
+  for (const auto& g : o.gates) all += (all.empty() ? "" : ",") + g;
+  return all;
+}
+
 nlohmann::json config_json(const ReplayOptions& o) {
   nlohmann::json j = {{"mode", mode_of(o)},
                       {"start_offset", o.start_offset},
@@ -145,6 +171,7 @@ nlohmann::json config_json(const ReplayOptions& o) {
   if (o.resim) j["open_loop"] = o.open_loop;
   if (o.offline || o.resim) j["start_noise"] = o.start_noise;
   if (!o.calibration.empty()) j["calibration"] = o.calibration;
+  if (!o.gates.empty()) j["gate"] = joined_gates(o);
   return j;
 }
 
@@ -163,6 +190,19 @@ void run_replay(ReplayOptions& o) {
     throw UsageError("--start-offset does not apply to --resim (a re-simulation starts at step 0)");
   }
   const bool report = o.compare || o.offline || o.resim;
+  // Gates are checked before anything runs: a typo must not cost a replay.
+  std::vector<replay::Gate> gates;
+  if (!o.gates.empty()) {
+    if (!report) throw UsageError("--gate needs a report: add --compare (or --offline / --resim)");
+    try {
+      gates = replay::parse_gates(joined_gates(o));
+      replay::check_gates_for_mode(gates, mode_of(o));
+    } catch (const std::invalid_argument& e) {
+      throw UsageError(std::string("--gate: ") + e.what());
+    }
+  } else if (!o.junit_path.empty()) {
+    throw UsageError("--junit writes the gates' results: it needs --gate");
+  }
 
   // Signals first, before any thread exists (DDS, OpenMP), so every thread inherits the mask.
   std::optional<dds::StopOnSignals> signals;
@@ -261,6 +301,16 @@ void run_replay(ReplayOptions& o) {
   };
 
   const auto tracker = tracker_config(o);
+  std::string own_calibration_file;
+  const auto own_calibration = model_calibration(o, own_calibration_file);
+  replay::ThresholdChoice choice;
+  choice.flag = {tracker.perturbation_threshold, tracker.sampling_threshold};
+  if (tracker.calibration) choice.calibration = &*tracker.calibration;
+  choice.calibration_file = o.calibration;
+  if (own_calibration) choice.model_calibration = &*own_calibration;
+  choice.model_calibration_file = own_calibration_file;
+  choice.alpha = o.alpha;
+  choice.window = o.window;
   // One replay of one recorded episode, by mode.
   auto in_process = [&](const replay::RecordedEpisode& rec, int) {
     if (o.offline) {
@@ -268,6 +318,9 @@ void run_replay(ReplayOptions& o) {
       oc.model_id = o.model_id;
       oc.query = query_for(o, weights, rec);
       oc.tracker = tracker;
+      oc.calibration_file = o.calibration;
+      oc.model_calibration = choice.model_calibration;
+      oc.model_calibration_file = own_calibration_file;
       oc.start_offset = o.start_offset;
       return replay::rescore_offline(weights, rec, oc);
     }
@@ -284,11 +337,22 @@ void run_replay(ReplayOptions& o) {
     rc.rollout.window = o.window;
     rc.rollout.early_fraction = o.early_fraction;
     rc.rollout.image_size = weights.config.image_size;
-    rc.threshold_perturbation = o.threshold_perturbation;
-    rc.threshold_sampling = o.threshold_sampling;
+    rc.thresholds = choice;
     return replay::resimulate(weights, *library, rec, rc);
   };
   const auto stopped = [&] { return signals && signals->received() != 0; };
+  // What the candidate's perturbation threshold says about comparing alerts, once per
+  // distinct sentence (replay/rescore.hpp, ThresholdChoice).
+  std::set<std::string> said;
+  auto warn_thresholds = [&](const replay::RecordedEpisode& rec,
+                             const replay::CandidateEpisode& cand) {
+    std::string note = cand.threshold[replay::kPerturbation].note;
+    if (note.empty()) note = replay::alerts_not_comparable(rec, cand);
+    if (!note.empty() && said.insert(note).second) {
+      std::fprintf(stderr, "qualm replay: alerts: %s (first: episode '%s')\n", note.c_str(),
+                   rec.row.episode_id.c_str());
+    }
+  };
   auto run_all = [&](const std::function<replay::CandidateEpisode(const replay::RecordedEpisode&,
                                                                   int)>& replay_one) {
     std::vector<replay::EpisodeComparison> out;
@@ -308,6 +372,7 @@ void run_replay(ReplayOptions& o) {
         } catch (const std::invalid_argument& e) {
           throw UsageError("episode '" + rec.row.episode_id + "': " + e.what());
         }
+        warn_thresholds(rec, c.candidate);
         c.baseline = replay::baseline_scores(rec, o.start_offset, o.window, o.early_fraction);
         c.deviation = replay::action_deviation(rec, c.candidate);
         const double s = std::chrono::duration<double>(clock::now() - t0).count();
@@ -389,9 +454,22 @@ void run_replay(ReplayOptions& o) {
   if (o.offline || o.resim) {
     header.replay_build = {model::build_isa(), model::cpu_model(), model::threads()};
   }
-  const auto json = replay::report_json(header, comparisons);
+  auto json = replay::report_json(header, comparisons);
+  std::vector<replay::GateResult> gate_results;
+  if (!gates.empty()) {
+    gate_results = replay::evaluate_gates(gates, json);
+    json["gate"] = replay::gates_json(joined_gates(o), gate_results);
+  }
   std::cout << replay::report_table(json);
   std::cout.flush();
+  for (const auto& r : gate_results) {
+    std::fprintf(stderr, "qualm replay: gate %-28s %s\n", r.gate.text.c_str(), r.message.c_str());
+  }
+  if (!o.junit_path.empty()) {
+    std::ofstream out(o.junit_path);
+    if (!(out << replay::junit_xml(gate_results))) throw UsageError("cannot write " + o.junit_path);
+    std::fprintf(stderr, "qualm replay: wrote %s\n", o.junit_path.c_str());
+  }
   if (!o.report_path.empty()) {
     std::ofstream out(o.report_path);
     if (!(out << json.dump(2) << "\n")) throw UsageError("cannot write " + o.report_path);
@@ -405,6 +483,17 @@ void run_replay(ReplayOptions& o) {
     }
     std::fprintf(stderr, "qualm replay: stored report '%s' in %s (dashboard: Evaluation page)\n",
                  id.c_str(), o.db.c_str());
+  }
+  if (!gates.empty()) {
+    int failed = 0;
+    for (const auto& r : gate_results) failed += !r.passed;
+    if (failed > 0) {
+      throw ExitWith(base::kExitCheckFailed, "replay gate failed: " + std::to_string(failed) +
+                                                 " of " + std::to_string(gate_results.size()) +
+                                                 " gates (exit " +
+                                                 std::to_string(base::kExitCheckFailed) + ")");
+    }
+    std::fprintf(stderr, "qualm replay: gate passed (%zu gates)\n", gate_results.size());
   }
 }
 
@@ -430,6 +519,10 @@ void add_replay(CLI::App& verb) {
       "      --model models/flow-kp3.qvla --K 2\n"
       "  qualm replay --suite goal-env --compare --rate 0 --report r.json\n"
       "  qualm replay --episode robot-1-1765-3 --resim --model new.qvla\n"
+      "  qualm replay --offline --model models/flow-kp3.qvla \\\n"
+      "      --gate 'auc>=-0.01,alerts_lost<=2' --junit gate.xml\n"
+      "Exit status: 0 ok (every gate passed), 1 error, 2 usage error (also an unknown or\n"
+      "malformed gate, or one this mode cannot measure), 3 a gate failed.\n"
       "Report shape: docs/api.md (replay_reports.report); guide: docs/replay.md");
 
   verb.add_option("--db", o->db, "episode database (default: $QUALM_DB, else data/qualm.db)")
@@ -523,6 +616,13 @@ void add_replay(CLI::App& verb) {
   verb.add_option("--report-id", o->report_id, "replay_reports id (default: replay-<unix ms>)");
   verb.add_option("--label", o->label, "the candidate's name in the report");
   verb.add_flag("--no-store", o->no_store, "do not insert the report into the database");
+  std::string metrics;
+  for (const auto& m : replay::gate_metrics()) metrics += (metrics.empty() ? "" : ", ") + m.name;
+  verb.add_option("--gate", o->gates,
+                  "release gate on the report's changes, e.g. \"success>=-0.02,auc>=-0.01,"
+                  "alerts_lost<=2\" (repeatable; exit 3 when one fails). Metrics: " +
+                      metrics);
+  verb.add_option("--junit", o->junit_path, "write the gates' results as JUnit XML to FILE");
   verb.callback([o] { run_replay(*o); });
 }
 
