@@ -1,6 +1,7 @@
 #include "base/time.hpp"
 
 #include <chrono>
+#include <climits>
 #include <cmath>
 #include <cstdio>
 #include <ctime>
@@ -82,6 +83,12 @@ std::int64_t parse_time(const std::string& text, std::int64_t now, bool local) {
   }
   // timegm / mktime normalise 2026-02-31 into March: a date that moved was not a date.
   if (tm.tm_mday != asked.tm_mday || tm.tm_mon != asked.tm_mon) refuse(text);
+  // int64 nanoseconds end in 2262 and start in 1677.
+  if (seconds > std::time_t(INT64_MAX / kSecond) - 1 ||
+      seconds < std::time_t(INT64_MIN / kSecond) + 1)
+    throw std::invalid_argument("'" + text +
+                                "' is outside 1678..2261, the years Qualm's "
+                                "nanosecond times hold");
   std::int64_t ns = std::int64_t(seconds) * kSecond;
   if (m[7].matched) {
     std::string fraction = m[7];

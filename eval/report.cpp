@@ -1,5 +1,7 @@
 #include "eval/report.hpp"
 
+#include "base/table.hpp"
+
 #include <algorithm>
 #include <cmath>
 #include <fstream>
@@ -195,8 +197,14 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
                const std::map<std::string, double>& thresholds) {
   std::ofstream out(path);
   if (!out) throw std::runtime_error("cannot write " + path);
-  out << "episode_id,suite,shift,task,seed,success,length,max_steps,method,K,sigma,score_full,"
-         "score_early,first_alert_step\n";
+  base::write_csv_record(
+      out, {"episode_id", "suite", "shift", "task", "seed", "success", "length", "max_steps",
+            "method", "K", "sigma", "score_full", "score_early", "first_alert_step"});
+  auto number = [](const char* format, double v) {
+    char buf[64];
+    std::snprintf(buf, sizeof buf, format, v);
+    return std::string(buf);
+  };
   for (const auto& e : episodes) {
     for (const auto& s : e.scores) {
       // The stored windows are those of K_max at the main sigma: alerts only for those.
@@ -206,17 +214,12 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
         const auto& w = s.method == "perturbation" ? e.window_perturbation : e.window_sampling;
         alert = std::to_string(first_alert_step(w, e.query_steps, t->second));
       }
-      char buf[64];
-      out << e.spec.key() << ',' << e.spec.suite.substr(0, e.spec.suite.find('-')) << ','
-          << shift_of(e.spec.suite) << ',' << e.spec.task << ',' << e.spec.seed << ','
-          << int(e.success) << ',' << e.length << ',' << e.max_steps << ',' << s.method << ','
-          << s.K << ',';
-      std::snprintf(buf, sizeof buf, "%g", double(s.sigma));
-      out << buf << ',';
-      std::snprintf(buf, sizeof buf, "%.9g", s.full);
-      out << buf << ',';
-      std::snprintf(buf, sizeof buf, "%.9g", s.early);
-      out << buf << ',' << alert << '\n';
+      base::write_csv_record(
+          out,
+          {e.spec.key(), e.spec.suite.substr(0, e.spec.suite.find('-')), shift_of(e.spec.suite),
+           std::to_string(e.spec.task), std::to_string(e.spec.seed), std::to_string(int(e.success)),
+           std::to_string(e.length), std::to_string(e.max_steps), s.method, std::to_string(s.K),
+           number("%g", double(s.sigma)), number("%.9g", s.full), number("%.9g", s.early), alert});
     }
   }
 }

@@ -12,8 +12,8 @@ target_include_directories(qualm_dashboard PRIVATE ${OpenCV_INCLUDE_DIRS})
 
 add_executable(qualm-dashboard main.cpp)
 target_compile_options(qualm-dashboard PRIVATE ${QUALM_WARNINGS})
-target_link_libraries(qualm-dashboard PRIVATE qualm::dashboard qualm::install CLI11::CLI11)
+target_link_libraries(qualm-dashboard PRIVATE qualm::dashboard qualm::install qualm::base CLI11::CLI11)
 
 add_executable(qualm-dashboard-fixture fixture_main.cpp)
 target_compile_options(qualm-dashboard-fixture PRIVATE ${QUALM_WARNINGS})
-target_link_libraries(qualm-dashboard-fixture PRIVATE qualm::dashboard qualm::install CLI11::CLI11)
+target_link_libraries(qualm-dashboard-fixture PRIVATE qualm::dashboard qualm::install qualm::base CLI11::CLI11)

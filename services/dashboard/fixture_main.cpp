@@ -1,5 +1,6 @@
 // qualm-dashboard-fixture: writes a synthetic episode database for the dashboard's
 // tests, benchmark and screenshots (see fixture.hpp).
+#include "base/cli.hpp"
 #include "install/version.hpp"
 #include "services/dashboard/fixture.hpp"
 
@@ -30,7 +31,9 @@ int main(int argc, char** argv) {
   app.add_option("--seed", o.seed, "random seed")->capture_default_str();
   bool no_eval = false;
   app.add_flag("--no-eval", no_eval, "without the eval run and replay report");
-  CLI11_PARSE(app, argc, argv);
+  app.footer(qualm::base::exit_codes_help());
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm-dashboard-fixture")) return *code;
+  qualm::base::set_log_pattern("qualm-dashboard-fixture", false);
   o.eval_run = !no_eval;
   const auto t0 = std::chrono::steady_clock::now();
   const auto status = qualm::dashboard::write_fixture(out, o);

@@ -1,4 +1,5 @@
 // qualm-dashboard: the fleet dashboard (HTTP + JSON API + live updates + web pages).
+#include "base/cli.hpp"
 #include "install/version.hpp"
 #include "services/common/dispatcher.hpp"
 #include "services/common/service_flags.hpp"
@@ -52,7 +53,9 @@ int main(int argc, char** argv) {
                  "a name browsers may reach the dashboard by, besides localhost (loopback) or "
                  "this machine's name and addresses (0.0.0.0); repeatable. Requests with "
                  "another Host header get 421 (DNS rebinding)");
-  CLI11_PARSE(app, argc, argv);
+  app.footer(qualm::base::exit_codes_help());
+  if (auto code = qualm::base::parse(app, argc, argv, "qualm-dashboard")) return *code;
+  qualm::base::set_log_pattern("qualm-dashboard", true);
 
   try {
     const qualm::dds::ParticipantOptions dds =

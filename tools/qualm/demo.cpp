@@ -193,13 +193,30 @@ void stop_all(std::vector<Child>& children, std::chrono::milliseconds grace) {
   }
 }
 
+// One robot's line in the status print: its current episode's scores, per method.
 struct RobotView {
+  struct Method {
+    double U = 0, max = 0, threshold = INFINITY;
+    bool valid = false;
+  };
   std::string episode, suite;
   std::uint32_t step = 0;
-  double U = 0, max = 0, threshold = INFINITY;
+  Method perturbation, sampling;
   int episodes = 0, successes = 0, alerts = 0;
-  bool alerted = false;
+  std::string alerted_by;  // the methods that alerted in this episode, "" none
 };
+
+std::string method_status(const char* name, const RobotView::Method& m) {
+  if (!m.valid) return std::string(name) + " -";
+  char buf[96];
+  std::snprintf(buf, sizeof buf, "%s U %.3g (max %.3g", name, m.U, m.max);
+  std::string out = buf;
+  if (std::isfinite(m.threshold)) {
+    std::snprintf(buf, sizeof buf, ", delta %.3g", m.threshold);
+    out += buf;
+  }
+  return out + ")";
+}
 
 // A security directory for robot-1 .. robot-<robots> (scripts/make-certs; on a second run
 // it keeps the directory's CAs and re-issues the identities).
@@ -396,10 +413,12 @@ void run_demo(const DemoOptions& o) {
     for (const auto& e : events.take()) {
       auto& v = view[e.robot_id()];
       if (e.phase() == topics::EPISODE_START) {
+        // A new episode's line starts empty: the last episode's U is not this one's.
         v.episode = e.episode_id();
         v.suite = e.suite() + " task " + std::to_string(e.task());
-        v.alerted = false;
-        v.max = 0;
+        v.alerted_by.clear();
+        v.step = 0;
+        v.perturbation = v.sampling = {};
       } else if (e.episode_id() == v.episode) {
         ++v.episodes;
         v.successes += e.outcome() == topics::OUTCOME_SUCCESS;
@@ -409,26 +428,28 @@ void run_demo(const DemoOptions& o) {
       auto& v = view[u.robot_id()];
       if (u.episode_id() != v.episode) continue;
       v.step = u.step();
-      v.U = u.perturbation().window();
-      v.max = u.perturbation().running_max();
-      v.threshold = u.perturbation().threshold();
+      auto take = [](const topics::MethodScore& m) {
+        return RobotView::Method{m.window(), m.running_max(), m.threshold(), m.valid()};
+      };
+      v.perturbation = take(u.perturbation());
+      v.sampling = take(u.sampling());
     }
     for (const auto& a : alerts.take()) {
       auto& v = view[a.robot_id()];
       ++v.alerts;
-      if (a.episode_id() == v.episode) v.alerted = true;
+      if (a.episode_id() == v.episode && v.alerted_by.find(a.method()) == std::string::npos)
+        v.alerted_by += (v.alerted_by.empty() ? "" : ", ") + a.method();
       std::printf("  ALERT %s %s step %u: %s U=%.4g > delta=%.4g\n", a.robot_id().c_str(),
                   a.episode_id().c_str(), a.step(), a.method().c_str(), a.score(), a.threshold());
     }
     const double t = std::chrono::duration<double>(Clock::now() - start).count();
     for (const auto& [robot, v] : view) {
-      std::printf(
-          "[%5.0fs] %-8s %-20s step %3u  U %.4g (max %.4g%s)%s  episodes %d (%d ok)  alerts %d\n",
-          t, robot.c_str(), v.suite.c_str(), v.step, v.U, v.max,
-          std::isfinite(v.threshold)
-              ? (", delta " + std::to_string(v.threshold).substr(0, 7)).c_str()
-              : "",
-          v.alerted ? " ALERTED" : "", v.episodes, v.successes, v.alerts);
+      std::printf("[%5.0fs] %-8s %-20s step %3u  %s  %s%s  episodes %d (%d ok)  alerts %d\n", t,
+                  robot.c_str(), v.suite.c_str(), v.step,
+                  method_status("pert", v.perturbation).c_str(),
+                  method_status("samp", v.sampling).c_str(),
+                  v.alerted_by.empty() ? "" : ("  ALERTED by " + v.alerted_by).c_str(), v.episodes,
+                  v.successes, v.alerts);
     }
     std::fflush(stdout);
     if (o.duration_s > 0 && t >= o.duration_s) break;
@@ -464,7 +485,7 @@ void run_demo(const DemoOptions& o) {
       total, restarts.c_str(), int(robots.size()) - robots_exited, int(robots.size()),
       robots_exited ? " (the others exited on their own; see their logs)" : "");
   // A robot's failure is the run's failure (exit 1), after the fleet stopped cleanly.
-  if (!failed.empty()) throw std::runtime_error("qualm demo: " + failed + "; see " + logs.string());
+  if (!failed.empty()) throw std::runtime_error("demo: " + failed + "; see " + logs.string());
   std::fprintf(stderr, "qualm demo: stopped. Try: qualm query episodes --db %s\n", o.db.c_str());
 }
 
