@@ -1,6 +1,7 @@
 # One GoogleTest binary per component; a component's tests are built only when its
 # library exists in this tree.
 qualm_test(uq_test SOURCES uq_test.cpp DEPS qualm::uq)
+qualm_test(base_test SOURCES base_test.cpp DEPS qualm::base)
 qualm_test(uncertainty_test SOURCES uncertainty_test.cpp DEPS qualm::uncertainty_service qualm::calibration)
 qualm_test(storage_test SOURCES storage_test.cpp DEPS qualm::storage)
 qualm_test(dds_test SOURCES dds_test.cpp DEPS qualm::dds qualm::uncertainty_service qualm::uq)
@@ -41,6 +42,12 @@ if(TARGET qualm::robot_service AND TARGET qualm::policy_service)
   # Start-up readiness (ServiceStatus) of a robot; domains 91 and 93.
   qualm_test(robot_test SOURCES robot_test.cpp
              DEPS qualm::robot_service qualm::policy_service qualm::uncertainty_service)
+endif()
+if(TARGET qualm AND TARGET qualm::dashboard)
+  # The qualm command's conventions end to end on a fixture database (no DDS).
+  qualm_test(cli_test SOURCES cli_test.cpp DEPS qualm::dashboard)
+  target_compile_definitions(cli_test PRIVATE QUALM_BINARY="$<TARGET_FILE:qualm>")
+  add_dependencies(cli_test qualm)
 endif()
 if(TARGET qualm AND TARGET qualm-robot AND TARGET qualm-storage)
   # `qualm demo` with its real children: storage, then policy and uncertainty killed mid-run,
