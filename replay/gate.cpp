@@ -159,7 +159,7 @@ void check_gates_for_mode(const std::vector<Gate>& gates, const std::string& mod
     if (m.open_loop) modes += "open loop (--compare)";
     if (m.offline) modes += std::string(modes.empty() ? "" : ", ") + "--offline";
     if (m.resim) modes += std::string(modes.empty() ? "" : ", ") + "--resim";
-    throw std::invalid_argument("gate '" + g.text + "': a " + mode + " replay has no " + g.metric +
+    throw std::invalid_argument("gate '" + g.text + "': the " + mode + " mode has no " + g.metric +
                                 " (" + m.meaning + "); it is measured by " + modes);
   }
 }

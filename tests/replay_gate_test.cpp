@@ -106,7 +106,7 @@ TEST(ReplayGateMode, AMetricTheModeCannotMeasureIsRefused) {
     replay::check_gates_for_mode(success, "offline");
     FAIL() << "success accepted offline";
   } catch (const std::invalid_argument& e) {
-    EXPECT_TRUE(contains(e.what(), "offline replay has no success")) << e.what();
+    EXPECT_TRUE(contains(e.what(), "the offline mode has no success")) << e.what();
     EXPECT_TRUE(contains(e.what(), "--resim")) << e.what();
   }
   EXPECT_THROW(replay::check_gates_for_mode(success, "open-loop"), std::invalid_argument);
