@@ -941,17 +941,7 @@ TEST_F(DashboardTest, FixtureFramesAreSimulatorPngs) {
   EXPECT_FALSE(d["episode"]["instruction"].get<std::string>().empty());
 }
 
-TEST(Csv, FieldsWithCommasQuotesAndLineBreaksAreQuoted) {
-  EXPECT_EQ(csv_field("plain"), "plain");
-  EXPECT_EQ(csv_field(""), "");
-  EXPECT_EQ(csv_field("a,b"), "\"a,b\"");
-  EXPECT_EQ(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
-  EXPECT_EQ(csv_field("line\nbreak"), "\"line\nbreak\"");
-  EXPECT_EQ(csv_field("cr\rhere"), "\"cr\rhere\"");
-  EXPECT_EQ(iso8601_utc(1'797'212'150'919'152'108ull), "2026-12-14T01:35:50.919Z");
-  EXPECT_EQ(iso8601_utc(0), "");
-}
-
+// The quoting itself: base_test (Table.CsvQuotesPerRfc4180).
 TEST_F(DashboardTest, EpisodesExportAsCsvWithTheListsFilters) {
   auto res = client_->Get("/api/episodes.csv?outcome=failure&sort=episode_id&order=asc");
   ASSERT_TRUE(res);
@@ -987,7 +977,7 @@ TEST_F(DashboardTest, CsvQuotesAnInstructionWithCommasQuotesAndLineBreaks) {
   auto res = client_->Get("/api/episodes.csv");
   ASSERT_TRUE(res);
   ASSERT_EQ(res->status, 200) << res->body;
-  EXPECT_NE(res->body.find("\r\n\"ep,1\",robot-q,2026-12-14T01:35:50.000Z,"), std::string::npos)
+  EXPECT_NE(res->body.find("\r\n\"ep,1\",robot-q,2026-12-14T01:35:50Z,"), std::string::npos)
       << res->body;
   EXPECT_NE(res->body.find(",\"put the \"\"cup\"\", then\r\nthe bowl\","), std::string::npos)
       << res->body;

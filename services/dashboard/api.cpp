@@ -1,5 +1,8 @@
 #include "services/dashboard/api.hpp"
 
+#include "base/table.hpp"
+#include "base/time.hpp"
+
 #include "sim/scene.hpp"
 
 #include <algorithm>
@@ -570,28 +573,6 @@ json replay_report(EpisodeReader& db, const std::string& id) {
   return r;
 }
 
-std::string csv_field(const std::string& value) {
-  if (value.find_first_of(",\"\r\n") == std::string::npos) return value;
-  std::string out = "\"";
-  for (char c : value) {
-    if (c == '"') out += '"';
-    out += c;
-  }
-  return out + "\"";
-}
-
-std::string iso8601_utc(std::uint64_t ns) {
-  if (ns == 0) return "";
-  const std::time_t seconds = std::time_t(ns / 1'000'000'000ull);
-  std::tm tm{};
-  gmtime_r(&seconds, &tm);
-  char text[40];
-  std::snprintf(text, sizeof text, "%04d-%02d-%02dT%02d:%02d:%02d.%03dZ", tm.tm_year + 1900,
-                tm.tm_mon + 1, tm.tm_mday, tm.tm_hour, tm.tm_min, tm.tm_sec,
-                int(ns / 1'000'000ull % 1000));
-  return text;
-}
-
 std::string episodes_csv(EpisodeReader& db, const Params& params) {
   check_params(params, {"robot", "suite", "shift", "task", "outcome", "model", "score_method",
                         "min_score", "max_score", "alerted", "since", "until", "sort", "order"});
@@ -628,8 +609,8 @@ std::string episodes_csv(EpisodeReader& db, const Params& params) {
       const std::vector<std::string> fields = {
           r.episode_id,
           r.robot_id,
-          iso8601_utc(r.started_ns),
-          iso8601_utc(r.ended_ns),
+          base::format_time(std::int64_t(r.started_ns)),
+          base::format_time(std::int64_t(r.ended_ns)),
           r.suite,
           r.shift,
           std::to_string(r.task),
@@ -648,7 +629,7 @@ std::string episodes_csv(EpisodeReader& db, const Params& params) {
           r.first_alert_step >= 0 ? std::to_string(r.first_alert_step) : "",
           methods};
       for (std::size_t i = 0; i < fields.size(); ++i) {
-        out += (i ? "," : "") + csv_field(fields[i]);
+        out += (i ? "," : "") + base::csv_field(fields[i]);
       }
       out += "\r\n";
     }

@@ -63,14 +63,10 @@ nlohmann::json list_alerts(storage::EpisodeReader& db, const Params& params);
 nlohmann::json list_robots(storage::EpisodeReader* db,
                            const std::map<std::string, nlohmann::json>& live, const Params& params);
 /// GET /api/episodes.csv: the episodes list_episodes filters, every row, as RFC 4180 CSV
-/// (CRLF line ends, fields with a comma, quote, CR or LF quoted). Throws ApiError(400) past
-/// kMaxCsvRows rows.
+/// (CRLF line ends, fields quoted by base::csv_field, times by base::format_time). Throws
+/// ApiError(400) past kMaxCsvRows rows.
 std::string episodes_csv(storage::EpisodeReader& db, const Params& params);
 inline constexpr std::int64_t kMaxCsvRows = 100'000;
-/// One CSV field, quoted (quotes doubled) when it holds a comma, quote, CR or LF.
-std::string csv_field(const std::string& value);
-/// "2026-12-14T10:15:30.123Z"; empty for 0.
-std::string iso8601_utc(std::uint64_t ns);
 /// GET /api/thresholds: the alert thresholds recorded with the latest episodes.
 nlohmann::json thresholds(storage::EpisodeReader& db);
 /// GET /api/facets: distinct values for the episode filters.

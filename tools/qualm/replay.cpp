@@ -80,6 +80,7 @@ struct ReplayOptions {
   std::string junit_path;
   bool no_store = false;
   bool strict = false;
+  bool quiet = false;  // no line per replayed episode
 };
 
 std::string mode_of(const ReplayOptions& o) {
@@ -378,13 +379,15 @@ void run_replay(ReplayOptions& o) {
         const double s = std::chrono::duration<double>(clock::now() - t0).count();
         std::string outcome;
         if (c.candidate.outcome) outcome = ", " + rec.row.outcome + " -> " + *c.candidate.outcome;
-        std::fprintf(stderr, "[%zu/%d] %s -> %s: %zu queries, score %s -> %s%s (%.1f s)\n",
-                     out.size() + 1, total, rec.row.episode_id.c_str(),
-                     c.candidate.episode_id.c_str(), c.candidate.queries.size(),
-                     fmt_score(c.baseline.score[0]).c_str(),
-                     fmt_score(c.candidate.score[0]).c_str(), outcome.c_str(), s);
-        for (const auto& note : c.candidate.notes)
-          std::fprintf(stderr, "    note: %s\n", note.c_str());
+        if (!o.quiet) {
+          std::fprintf(
+              stderr, "qualm replay: [%zu/%d] %s -> %s: %zu queries, score %s -> %s%s (%.1f s)\n",
+              out.size() + 1, total, rec.row.episode_id.c_str(), c.candidate.episode_id.c_str(),
+              c.candidate.queries.size(), fmt_score(c.baseline.score[0]).c_str(),
+              fmt_score(c.candidate.score[0]).c_str(), outcome.c_str(), s);
+          for (const auto& note : c.candidate.notes)
+            std::fprintf(stderr, "qualm replay:     note: %s\n", note.c_str());
+        }
         out.push_back(std::move(c));
         free_frames(recorded.back());
       }
@@ -616,6 +619,7 @@ void add_replay(CLI::App& verb) {
   verb.add_option("--report-id", o->report_id, "replay_reports id (default: replay-<unix ms>)");
   verb.add_option("--label", o->label, "the candidate's name in the report");
   verb.add_flag("--no-store", o->no_store, "do not insert the report into the database");
+  verb.add_flag("-q,--quiet", o->quiet, "no line per replayed episode (warnings and gates stay)");
   std::string metrics;
   for (const auto& m : replay::gate_metrics()) metrics += (metrics.empty() ? "" : ", ") + m.name;
   verb.add_option("--gate", o->gates,

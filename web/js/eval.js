@@ -223,7 +223,7 @@ async function showReport(id) {
         <div class="tile"><div class="label">Episodes</div><div class="value">${s.episodes ?? eps.length}</div></div>
         <div class="tile"><div class="label">AUC ${esc(b.label || 'baseline')}</div><div class="value">${f3(s.auc && s.auc.baseline)}</div></div>
         <div class="tile"><div class="label">AUC ${esc(c.label || 'candidate')}</div><div class="value">${f3(s.auc && s.auc.candidate)}</div></div>
-        <div class="tile"><div class="label">Alert agreement</div><div class="value">${s.alert_agreement !== undefined ? Math.round(100 * s.alert_agreement) + ' %' : '—'}</div></div></div>
+        <div class="tile"><div class="label">Alert agreement</div><div class="value">${s.alert_agreement != null ? Math.round(100 * s.alert_agreement) + ' %' : '—'}</div></div></div>
       <p class="muted">${esc(b.label || 'baseline')}: ${esc(b.model_id || '')} K=${b.K ?? '?'} σ=${b.sigma ?? '?'} → ${esc(c.label || 'candidate')}: ${esc(c.model_id || '')} K=${c.K ?? '?'} σ=${c.sigma ?? '?'} · created ${timeHtml(rep.created_ns)}</p>
       <div class="panel" style="padding:0"><table class="grid"><thead><tr><th>Episode</th><th>Suite</th><th>Outcome</th><th class="num">Score ${esc(b.label || 'baseline')}</th><th class="num">Score ${esc(c.label || 'candidate')}</th><th class="num">Δ</th></tr></thead>
       <tbody>${eps.map((e) => { const x = (e.baseline || {}).score, y = (e.candidate || {}).score; return `<tr><td>${episodeLink(e.episode_id)}</td><td>${esc(e.suite)}</td><td>${outcomeBadge(e.outcome)}</td>
