@@ -55,31 +55,6 @@ class LevelWord : public spdlog::custom_flag_formatter {
 
 }  // namespace
 
-std::optional<int> parse(CLI::App& app, int argc, char** argv, const std::string& program) {
-  try {
-    app.parse(argc, argv);
-  } catch (const CLI::CallForHelp& e) {
-    return app.exit(e);
-  } catch (const CLI::CallForAllHelp& e) {
-    return app.exit(e);
-  } catch (const CLI::CallForVersion& e) {
-    return app.exit(e);
-  } catch (const CLI::ParseError& e) {
-    print_usage_error(program, e.what());
-    return kExitUsage;
-  } catch (const UsageError& e) {  // a subcommand's callback refusing a value
-    std::fprintf(stderr, "%s: %s\n", program.c_str(), e.what());
-    return kExitUsage;
-  } catch (const ExitWith& e) {
-    if (*e.what()) std::fprintf(stderr, "%s: %s\n", program.c_str(), e.what());
-    return e.code;
-  } catch (const std::exception& e) {
-    std::fprintf(stderr, "%s: error: %s\n", program.c_str(), e.what());
-    return kExitRuntime;
-  }
-  return std::nullopt;
-}
-
 int run_main(const std::string& program, const std::function<int()>& body) {
   try {
     return body();
@@ -96,6 +71,22 @@ int run_main(const std::string& program, const std::function<int()>& body) {
     std::fprintf(stderr, "%s: error: %s\n", program.c_str(), e.what());
     return kExitRuntime;
   }
+}
+
+std::optional<int> parse(CLI::App& app, int argc, char** argv, const std::string& program) {
+  std::optional<int> stop;
+  // Subcommand callbacks run inside app.parse, so their errors are mapped here as well.
+  const int code = run_main(program, [&] {
+    try {
+      app.parse(argc, argv);
+    } catch (const CLI::Success& e) {  // --help, --help-all, --version: printed, status 0
+      stop = app.exit(e);
+    }
+    return kExitOk;
+  });
+  if (stop) return stop;
+  if (code != kExitOk) return code;
+  return std::nullopt;
 }
 
 void set_log_pattern(const std::string& program, bool with_time) {
