@@ -66,17 +66,16 @@ int main(int argc, char** argv) {
     config.security_dir = dds.security_dir;
     config.live = !no_dds;
     if (!std::filesystem::exists(config.db_path)) {
-      spdlog::warn("qualm-dashboard: {} does not exist yet; the API answers 503 until it does",
-                   config.db_path);
+      spdlog::warn("{} does not exist yet; the API answers 503 until it does", config.db_path);
     }
     qualm::dashboard::DashboardServer s(config);
     auto stopping = signals.stop_with([&] { s.stop(); });
-    spdlog::info("qualm-dashboard: http://{}:{}/ (database {}, live updates {})", config.host,
-                 s.port(), config.db_path, config.live ? "on" : "off");
+    spdlog::info("http://{}:{}/ (database {}, live updates {})", config.host, s.port(),
+                 config.db_path, config.live ? "on" : "off");
     std::fflush(stdout);
     s.run();
     s.stop();
-    spdlog::info("qualm-dashboard: stopped");
+    spdlog::info("stopped");
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-dashboard: %s\n", e.what());
     return 1;

@@ -450,7 +450,7 @@ void DashboardServer::start() {
 
 void DashboardServer::run() {
   if (!impl_->http.run() && !impl_->stopped.load()) {
-    spdlog::error("qualm-dashboard: the HTTP server stopped unexpectedly");
+    spdlog::error("the HTTP server stopped unexpectedly");
   }
 }
 

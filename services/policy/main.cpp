@@ -93,11 +93,11 @@ int main(int argc, char** argv) {
     auto stopping = signals.stop_with([&] { s.stop(); });
     // DDS Security: a peer left half-joined ends the service for its supervisor to restart.
     qualm::dds::StalledPeerWatch rejoin(participant, [&] { s.stop(); });
-    spdlog::info("qualm-policy {}: {} ({} head, K={}, sigma={}, start noise {}) on domain {}",
-                 s.service_id(), config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
+    spdlog::info("{}: {} ({} head, K={}, sigma={}, start noise {}) on domain {}", s.service_id(),
+                 config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
                  q.start_noise_scale, options.domain_id);
     s.run();
-    spdlog::info("qualm-policy: stopped after {} queries", s.answered());
+    spdlog::info("stopped after {} queries", s.answered());
     if (rejoin.tripped()) return qualm::dds::kExitRejoin;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-policy: %s\n", e.what());

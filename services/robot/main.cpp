@@ -100,9 +100,9 @@ int main(int argc, char** argv) {
       qualm::dds::Participant participant(options);
       qualm::robot::RobotService s(participant, library, attempt);
       auto stopping = signals.stop_with([&] { s.stop(); });
-      spdlog::info("qualm-robot {}: {} episodes{} on domain {}, policy answer deadline {} ms",
-                   config.robot_id, config.schedule.size(), config.loop ? " (looping)" : "",
-                   options.domain_id, timeout_ms);
+      spdlog::info("{}: {} episodes{} on domain {}, policy answer deadline {} ms", config.robot_id,
+                   config.schedule.size(), config.loop ? " (looping)" : "", options.domain_id,
+                   timeout_ms);
       try {
         done = s.run();
         break;
@@ -113,7 +113,7 @@ int main(int argc, char** argv) {
     }
     int ok = 0;
     for (const auto& e : done) ok += e.outcome == qualm::topics::OUTCOME_SUCCESS;
-    spdlog::info("qualm-robot {}: {} of {} episodes succeeded", config.robot_id, ok, done.size());
+    spdlog::info("{}: {} of {} episodes succeeded", config.robot_id, ok, done.size());
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-robot: %s\n", e.what());
     return 1;

@@ -56,10 +56,9 @@ int main(int argc, char** argv) {
     auto stopping = signals.stop_with([&] { s.stop(); });
     // DDS Security: a peer left half-joined ends the service for its supervisor to restart.
     qualm::dds::StalledPeerWatch rejoin(participant, [&] { s.stop(); });
-    spdlog::info("qualm-storage: recording domain {} into {} (Ctrl-C to stop)", options.domain_id,
-                 config.db_path);
+    spdlog::info("recording domain {} into {} (Ctrl-C to stop)", options.domain_id, config.db_path);
     s.run();
-    spdlog::info("qualm-storage: stopped; database consistent");
+    spdlog::info("stopped; database consistent");
     if (rejoin.tripped()) return qualm::dds::kExitRejoin;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-storage: %s\n", e.what());

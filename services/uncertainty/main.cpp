@@ -87,16 +87,16 @@ int main(int argc, char** argv) {
     // Before any DDS entity: a deployment that could never alert must not look healthy.
     for (const auto& why : qualm::uncertainty::check_deployment(
              config.tracker, model_id, per_robot ? &*per_robot : nullptr, config.robots)) {
-      spdlog::warn("qualm-uncertainty: {}", why);
+      spdlog::warn("{}", why);
     }
     qualm::dds::Participant participant(options);
     qualm::uncertainty::UncertaintyService s(participant, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
     // DDS Security: a peer left half-joined ends the service for its supervisor to restart.
     qualm::dds::StalledPeerWatch rejoin(participant, [&] { s.stop(); });
-    spdlog::info("qualm-uncertainty: serving on domain {} (Ctrl-C to stop)", options.domain_id);
+    spdlog::info("serving on domain {} (Ctrl-C to stop)", options.domain_id);
     s.run();
-    spdlog::info("qualm-uncertainty: stopped");
+    spdlog::info("stopped");
     if (rejoin.tripped()) return qualm::dds::kExitRejoin;
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm-uncertainty: %s\n", e.what());
