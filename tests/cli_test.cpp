@@ -138,6 +138,24 @@ TEST_F(Cli, StatsSaySpanRobotsOutcomesAndSizes) {
   EXPECT_NE(r.out.find("robot-1 (4)"), std::string::npos) << r.out;
 }
 
+// eval_runs is keyed by run id (the --out directory's name): a second run of that name
+// with other settings is refused before it rolls anything out, unless --replace or
+// --run-id; the same run stored again (resumed) is not a clash.
+TEST_F(Cli, EvalRunRefusesToOverwriteAnotherStoredRun) {
+  const std::string db = "--db '" + (dir_ / "eval.db").string() + "'";
+  const std::string run = "eval run --suites goal --episodes 1 --quiet " + db;
+  const std::string first = (dir_ / "one" / "nightly").string();
+  const std::string second = (dir_ / "two" / "nightly").string();
+  ASSERT_EQ(qualm(run + " --out '" + first + "'").code, 0);
+  EXPECT_EQ(qualm(run + " --out '" + first + "'").code, 0);  // resumed: the same run
+  const Outcome clash = qualm(run + " --K 3 --out '" + second + "'");
+  EXPECT_EQ(clash.code, 2) << clash.err;
+  EXPECT_NE(clash.err.find("run 'nightly' is in"), std::string::npos) << clash.err;
+  EXPECT_FALSE(fs::exists(fs::path(second) / "episodes.jsonl")) << "refused before the rollouts";
+  EXPECT_EQ(qualm(run + " --K 3 --out '" + second + "' --run-id nightly-k3").code, 0);
+  EXPECT_EQ(qualm(run + " --K 3 --out '" + second + "' --replace").code, 0);
+}
+
 TEST_F(Cli, CompletionScriptIsValidBashAndKnowsTheFlags) {
   const Outcome r = qualm("completion bash");
   ASSERT_EQ(r.code, 0) << r.err;

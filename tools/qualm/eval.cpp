@@ -134,7 +134,7 @@ void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval:
 // same settings) replaces its earlier, shorter self.
 void check_run_id(storage::Database& d, const std::string& db_path, const std::string& run_id,
                   const nlohmann::json& config, bool replace) {
-  auto st = d.prepare("SELECT created_ns, config FROM eval_runs WHERE id = ?1");
+  auto st = d.prepare("SELECT created_ns, config FROM eval_runs WHERE run_id = ?1");
   st.bind(1, run_id);
   if (!st.step() || replace) return;
   nlohmann::json stored;
@@ -295,6 +295,13 @@ void run(RunOptions o) {
                "qualm eval: %zu episodes (%s head, K=%d, sigma=%g%s) on %d threads into %s\n",
                specs.size(), head.c_str(), o.K, o.sigma, rc.extra_sigmas.empty() ? "" : " + sweep",
                o.threads, o.out.c_str());
+  // Refused before the rollouts, not after them: a clash of run ids costs nothing yet.
+  const std::string run_id = o.run_id.empty() ? fs::path(o.out).filename().string() : o.run_id;
+  if (!o.db.empty() && fs::exists(o.db)) {
+    auto db = storage::Database::open(o.db);
+    if (!db.ok()) throw UsageError(db.status().message());
+    check_run_id(*db.value(), o.db, run_id, config, o.replace);
+  }
   int successes = 0, counted = 0;
   std::unique_ptr<base::Progress> progress;  // made at the first episode: it knows `already`
   const auto outcomes = eval::run_episodes(
@@ -321,9 +328,7 @@ void run(RunOptions o) {
   eval::write_csv((fs::path(o.out) / "episodes.csv").string(), outcomes);
   std::fprintf(stderr, "qualm eval: wrote %s/results.json and %s/episodes.csv\n", o.out.c_str(),
                o.out.c_str());
-  if (!o.db.empty())
-    store_in_db(o.db, o.run_id.empty() ? fs::path(o.out).filename().string() : o.run_id, config,
-                results, outcomes, o.replace);
+  if (!o.db.empty()) store_in_db(o.db, run_id, config, results, outcomes, o.replace);
 }
 
 struct ReportOptions {

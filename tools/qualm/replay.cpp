@@ -236,6 +236,7 @@ void run_replay(ReplayOptions& o) {
   auto reader = std::move(opened).value();
   replay::Selection selection;
   selection.filter = o.filter.resolved();
+  check_filter_names(*reader, selection.filter, o.db);
   selection.episode_ids = o.episode_ids;
   selection.include_running = o.include_running;
   auto rows = replay::select_episodes(*reader, selection);
