@@ -71,7 +71,7 @@ TEST_F(Cli, TenErrorCasesExitWithTheirKind) {
     std::string says;  // in the message
   };
   const Case cases[] = {
-      {"", 2, "A subcommand is required"},
+      {"", 2, "give a verb: completion, dataset"},
       {"nosuch", 2, "unknown verb 'nosuch'"},
       {"query episodes " + db() + " --limit 0", 2, "--limit"},
       {"query episodes " + db() + " --robot robot-9", 2, "known: robot-1, robot-2"},
@@ -91,6 +91,10 @@ TEST_F(Cli, TenErrorCasesExitWithTheirKind) {
     EXPECT_NE(r.err.find(c.says), std::string::npos) << "qualm " << c.args << "\n" << r.err;
     EXPECT_TRUE(r.out.empty()) << "qualm " << c.args << ": nothing on stdout\n" << r.out;
   }
+  // Output that cannot be written is a runtime error, not a silent success.
+  const Outcome full = qualm("query episodes " + db() + " --format csv >/dev/full");
+  EXPECT_EQ(full.code, 1) << full.err;
+  EXPECT_NE(full.err.find("could not write the output"), std::string::npos) << full.err;
   EXPECT_EQ(qualm("--help").code, 0);
   EXPECT_EQ(qualm("--version").code, 0);
 }

@@ -8,6 +8,7 @@
 
 #include <algorithm>
 #include <cstdio>
+#include <iostream>
 #include <string>
 
 namespace qualm::tools {
@@ -40,13 +41,23 @@ int main(int argc, char** argv) {
   const auto is_verb = [&](const std::string& word) {
     return std::any_of(all.begin(), all.end(), [&](const auto& v) { return v.name == word; });
   };
-  if (argc > 1 && argv[1][0] != '-' && !is_verb(argv[1])) {
-    std::string names;
-    for (const auto& verb : all) names += (names.empty() ? "" : ", ") + verb.name;
+  std::string names;
+  for (const auto& verb : all) names += (names.empty() ? "" : ", ") + verb.name;
+  if (argc == 1) {
+    std::fprintf(stderr, "qualm: give a verb: %s (qualm --help says more)\n", names.c_str());
+    return qualm::base::kExitUsage;
+  }
+  if (argv[1][0] != '-' && !is_verb(argv[1])) {
     std::fprintf(stderr, "qualm: unknown verb '%s'; the verbs: %s\n", argv[1], names.c_str());
     return qualm::base::kExitUsage;
   }
   // The verbs run as CLI11 callbacks inside parse, so parse maps their errors too.
   if (auto code = qualm::base::parse(app, argc, argv, "qualm")) return *code;
+  // Data that never reached stdout (a full disk, a closed pipe) is an error, not success.
+  std::cout.flush();
+  if (!std::cout || std::fflush(stdout) != 0 || std::ferror(stdout)) {
+    std::fprintf(stderr, "qualm: error: could not write the output to stdout\n");
+    return qualm::base::kExitRuntime;
+  }
   return qualm::base::kExitOk;
 }
