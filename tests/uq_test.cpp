@@ -13,9 +13,11 @@
 
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <limits>
 #include <random>
+#include <vector>
 
 namespace qualm::uq {
 namespace {
@@ -47,6 +49,66 @@ TEST(ChunkDisagreement, RejectsWrongSize) {
   std::vector<float> chunks(10);
   EXPECT_THROW(chunk_disagreement(chunks, {2, 8, 7}), std::invalid_argument);
   EXPECT_THROW(chunk_disagreement(chunks, {0, 5, 2}), std::invalid_argument);
+}
+
+// Small exact floats: sums of quarters of squared differences, exact in double.
+TEST(OverlapDisagreement, HandComputed) {
+  // H = 3, d = 2, shift 1: previous rows 1..2 against current rows 0..1.
+  const std::vector<float> previous = {9.f, 9.f, 1.f, 2.f, 3.f, 4.f};
+  const std::vector<float> current = {1.f, 4.f, 5.f, 4.f, 7.f, 7.f};
+  // Differences 0, -2, -2, 0 -> (a - b)^2 / 4 = 0, 1, 1, 0; mean over 4 entries: 0.5. The
+  // previous chunk's executed row (9, 9) and the current one's last row (7, 7) do not count.
+  EXPECT_DOUBLE_EQ(overlap_disagreement(previous, current, 1, 3, 2), 0.5);
+  // shift 2: previous row 2 (3, 4) against current row 0 (1, 4): (4 + 0) / 4 / 2 = 0.5.
+  EXPECT_DOUBLE_EQ(overlap_disagreement(previous, current, 2, 3, 2), 0.5);
+}
+
+TEST(OverlapDisagreement, EqualsChunkDisagreementOfTheOverlapPair) {
+  // The same scale as Eq. 5: the K = 2 population variance over the overlapping steps.
+  std::mt19937_64 rng(7);
+  std::normal_distribution<float> n(0.f, 1.f);
+  const int H = 8, d = 7, shift = 4;
+  std::vector<float> previous(H * d), current(H * d);
+  for (auto& v : previous) v = n(rng);
+  for (auto& v : current) v = n(rng);
+  std::vector<float> pair(previous.begin() + shift * d, previous.end());
+  pair.insert(pair.end(), current.begin(), current.begin() + (H - shift) * d);
+  EXPECT_NEAR(overlap_disagreement(previous, current, shift, H, d),
+              chunk_disagreement(pair, {2, H - shift, d}), 1e-12);
+}
+
+TEST(OverlapDisagreement, IdenticalPlansGiveZeroAndOrderDoesNotMatter) {
+  // A policy that keeps its plan: the current chunk is the previous one moved by `shift`.
+  const int H = 8, d = 7, shift = 4;
+  std::vector<float> previous(H * d), current(H * d, -5.f);
+  for (int i = 0; i < H * d; ++i) previous[i] = 0.1f * float(i);
+  std::copy(previous.begin() + shift * d, previous.end(), current.begin());
+  EXPECT_DOUBLE_EQ(overlap_disagreement(previous, current, shift, H, d), 0.0);
+  // Symmetric: exchanging the two plans of the overlapping steps (the previous chunk's rows
+  // [shift, H) with the current chunk's rows [0, H - shift)) gives the same value, exactly
+  // ((a - b)^2 = (b - a)^2 in every term, summed in the same order).
+  std::mt19937_64 rng(3);
+  std::normal_distribution<float> n(0.f, 1.f);
+  for (auto& v : previous) v = n(rng);
+  for (auto& v : current) v = n(rng);
+  std::vector<float> swapped_previous(H * d, 0.f), swapped_current(H * d, 0.f);
+  std::copy(current.begin(), current.begin() + (H - shift) * d,
+            swapped_previous.begin() + shift * d);
+  std::copy(previous.begin() + shift * d, previous.end(), swapped_current.begin());
+  const double u = overlap_disagreement(previous, current, shift, H, d);
+  EXPECT_GT(u, 0.0);
+  EXPECT_EQ(u, overlap_disagreement(swapped_previous, swapped_current, shift, H, d));
+}
+
+TEST(OverlapDisagreement, RejectsBadSizesAndShifts) {
+  const std::vector<float> chunk(8 * 7), short_chunk(8 * 7 - 1);
+  EXPECT_THROW(overlap_disagreement(short_chunk, chunk, 4, 8, 7), std::invalid_argument);
+  EXPECT_THROW(overlap_disagreement(chunk, short_chunk, 4, 8, 7), std::invalid_argument);
+  EXPECT_THROW(overlap_disagreement(chunk, chunk, 8, 8, 7), std::invalid_argument);  // no overlap
+  EXPECT_THROW(overlap_disagreement(chunk, chunk, 9, 8, 7), std::invalid_argument);
+  EXPECT_THROW(overlap_disagreement(chunk, chunk, 0, 8, 7), std::invalid_argument);
+  EXPECT_THROW(overlap_disagreement(chunk, chunk, 4, 0, 7), std::invalid_argument);
+  EXPECT_NO_THROW(overlap_disagreement(chunk, chunk, 7, 8, 7));
 }
 
 // Means of small integers, maxima and integer step limits: exact.

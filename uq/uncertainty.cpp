@@ -30,6 +30,33 @@ double chunk_disagreement(std::span<const float> chunks, const ChunkShape& shape
   return sum_of_variances / double(n);
 }
 
+double overlap_disagreement(std::span<const float> previous, std::span<const float> current,
+                            int shift, int horizon, int action_dim) {
+  if (horizon < 1 || action_dim < 1) {
+    throw std::invalid_argument("overlap_disagreement: H and d must be positive");
+  }
+  const std::size_t size = std::size_t(horizon) * action_dim;
+  if (previous.size() != size || current.size() != size) {
+    throw std::invalid_argument("overlap_disagreement: got " + std::to_string(previous.size()) +
+                                " and " + std::to_string(current.size()) +
+                                " values, expected H*d = " + std::to_string(size) + " each");
+  }
+  if (shift < 1 || shift >= horizon) {
+    throw std::invalid_argument("overlap_disagreement: shift " + std::to_string(shift) +
+                                " must be in 1..H-1 = 1.." + std::to_string(horizon - 1) +
+                                " (shift >= H leaves no overlap)");
+  }
+  // previous[shift + h] and current[h] are the same future step h of the current query.
+  const std::size_t offset = std::size_t(shift) * action_dim;
+  const std::size_t n = size - offset;
+  double sum = 0.0;
+  for (std::size_t i = 0; i < n; ++i) {
+    const double diff = double(previous[offset + i]) - double(current[i]);
+    sum += diff * diff / 4.0;  // population variance of the pair {a, b}
+  }
+  return sum / double(n);
+}
+
 WindowedScore::WindowedScore(int window) : window_(window) {
   if (window < 1) throw std::invalid_argument("windowed_score: window must be >= 1");
 }

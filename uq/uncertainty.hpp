@@ -25,6 +25,18 @@ struct ChunkShape {
 /// Throws std::invalid_argument if chunks.size() != shape.size() or K < 1.
 double chunk_disagreement(std::span<const float> chunks, const ChunkShape& shape);
 
+/// Temporal consistency of the executed policy (Sentinel's STAC idea, no extra model
+/// call): after the robot executed `shift` actions of the `previous` query's chunk, that
+/// chunk's steps [shift, H) and the `current` chunk's steps [0, H - shift) plan the same
+/// future steps. Returns the mean over those (H - shift) * d entries of the population
+/// variance of the two values, (a - b)^2 / 4: Eq. 5 with K = 2 over the overlap, so
+/// Eq. 6-7, the early cut and the conformal thresholds apply unchanged. Symmetric in
+/// the two chunks; identical chunks give 0. Both chunks are F32 [H, d], row-major.
+/// Throws std::invalid_argument if H or d < 1, a chunk's size is not H*d, or shift is
+/// not in 1..H-1 (shift >= H leaves no overlap; the robot executes at least one action).
+double overlap_disagreement(std::span<const float> previous, std::span<const float> current,
+                            int shift, int horizon, int action_dim);
+
 /// Eq. 6, streaming: the mean of the last `window` values pushed (fewer at the start
 /// of an episode: the mean is over the values that exist).
 class WindowedScore {
