@@ -91,8 +91,11 @@ std::optional<int> parse(CLI::App& app, int argc, char** argv, const std::string
 
 void set_log_pattern(const std::string& program, bool with_time) {
   // Messages on stderr: stdout carries a command's data (tables, JSON) and nothing else.
+  const auto level =
+      spdlog::default_logger() ? spdlog::default_logger()->level() : spdlog::level::info;
+  spdlog::drop(program);  // a second call replaces the logger rather than throwing
   auto logger = spdlog::stderr_color_mt(program);
-  logger->set_level(spdlog::default_logger()->level());
+  logger->set_level(level);
   spdlog::set_default_logger(std::move(logger));
   auto formatter = std::make_unique<spdlog::pattern_formatter>();
   formatter->add_flag<LevelWord>('*');

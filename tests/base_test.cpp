@@ -7,6 +7,7 @@
 #include "base/time.hpp"
 
 #include <gtest/gtest.h>
+#include <spdlog/spdlog.h>
 
 #include <atomic>
 #include <cstdio>
@@ -215,6 +216,19 @@ TEST(Cli, ExitStatusesFollowTheConvention) {
   EXPECT_EQ(exit_of({"go"}, [] { throw std::runtime_error("disk full"); }), base::kExitRuntime);
   EXPECT_EQ(exit_of({"go"}, [] { throw base::ExitWith(base::kExitCheckFailed, "gate"); }),
             base::kExitCheckFailed);
+}
+
+TEST(Cli, LogLinesStartWithTheProgramsNameAndGoToStderr) {
+  testing::internal::CaptureStdout();
+  testing::internal::CaptureStderr();
+  base::set_log_pattern("qualm-test", false);
+  base::set_log_pattern("qualm-test", false);  // again: replaced, not an error
+  spdlog::warn("disk {}% full", 91);
+  spdlog::info("ready");
+  spdlog::default_logger()->flush();
+  EXPECT_EQ(testing::internal::GetCapturedStdout(), "");
+  EXPECT_EQ(testing::internal::GetCapturedStderr(),
+            "qualm-test: warning: disk 91% full\nqualm-test: ready\n");
 }
 
 TEST(Cli, UnknownValuesAreNamedWithTheKnownOnes) {
