@@ -19,8 +19,9 @@ constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 const MethodEpisodeScore* find_score(const EpisodeOutcome& e, const std::string& method, int K,
                                      float sigma) {
   for (const auto& s : e.scores) {
-    if (s.method == method && s.K == K &&
-        (method == "sampling" || std::abs(s.sigma - sigma) < 1e-6f)) {
+    // Only perturbation has a sigma; consistency is stored at K = 0 whatever K is asked.
+    if (s.method == method && (method == "consistency" || s.K == K) &&
+        (method != "perturbation" || std::abs(s.sigma - sigma) < 1e-6f)) {
       return &s;
     }
   }
@@ -49,6 +50,13 @@ AucSummary summarise(const std::vector<double>& scores, const std::vector<std::u
 
 nlohmann::json num(double v) { return std::isfinite(v) ? nlohmann::json(v) : nlohmann::json(); }
 nlohmann::json interval(const uq::Interval& i) { return {num(i.low), num(i.high)}; }
+
+// The U_t series an outcome keeps for a method: K_max at the main sigma, or consistency's.
+const std::vector<double>& stored_windows(const EpisodeOutcome& e, const std::string& method) {
+  if (method == "perturbation") return e.window_perturbation;
+  if (method == "sampling") return e.window_sampling;
+  return e.window_consistency;
+}
 
 std::string shift_of(const std::string& suite) {
   const auto dash = suite.find('-');
@@ -91,12 +99,28 @@ std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& unordered, const
     collect(mine, "sampling", c.K, 0, false, ss, fs);
     collect(mine, "sampling", c.K, 0, true, ss_early, fs);
     row.perturbation = {summarise(sp, fp, c), summarise(sp_early, fp, c)};
+    const MethodSummary none{{kNaN, {kNaN, kNaN}}, {kNaN, {kNaN, kNaN}}};
+    std::vector<double> sc, sc_early;
+    std::vector<std::uint8_t> fc;
+    collect(mine, "consistency", 0, 0, false, sc, fc);
+    collect(mine, "consistency", 0, 0, true, sc_early, fc);
+    // Every episode has a perturbation score; consistency is shown only when every episode
+    // has one too (not for runs made before it, or with open_loop = H), so it is paired.
+    if (!sc.empty() && sc.size() == sp.size()) {
+      row.consistency = {summarise(sc, fc, c), summarise(sc_early, fc, c)};
+      row.consistency_full = uq::compare_auc_paired(sc, sp, fc, c.bootstrap, 0.95, c.seed);
+      row.consistency_early =
+          uq::compare_auc_paired(sc_early, sp_early, fc, c.bootstrap, 0.95, c.seed);
+    } else {
+      row.consistency = none;
+      row.consistency_full.difference = row.consistency_early.difference = kNaN;
+    }
     if (!ss.empty()) {
       row.sampling = {summarise(ss, fs, c), summarise(ss_early, fs, c)};
       row.paired_full = uq::compare_auc_paired(sp, ss, fp, c.bootstrap, 0.95, c.seed);
       row.paired_early = uq::compare_auc_paired(sp_early, ss_early, fp, c.bootstrap, 0.95, c.seed);
     } else {
-      row.sampling = {{kNaN, {kNaN, kNaN}}, {kNaN, {kNaN, kNaN}}};
+      row.sampling = none;
       row.paired_full.difference = row.paired_early.difference = kNaN;
     }
     return row;
@@ -118,7 +142,9 @@ std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& unordered, const
 std::vector<int> ks_of(const std::vector<EpisodeOutcome>& episodes) {
   std::set<int> ks;
   for (const auto& e : episodes) {
-    for (const auto& s : e.scores) ks.insert(s.K);
+    for (const auto& s : e.scores) {
+      if (s.method != "consistency") ks.insert(s.K);
+    }
   }
   return {ks.begin(), ks.end()};
 }
@@ -145,9 +171,9 @@ std::vector<ConformalRow> conformal(const std::vector<EpisodeOutcome>& nominal,
                                     const std::vector<EpisodeOutcome>& shifted,
                                     const std::vector<double>& alphas) {
   std::vector<ConformalRow> rows;
-  for (const std::string method : {"perturbation", "sampling"}) {
+  for (const std::string method : {"perturbation", "sampling", "consistency"}) {
     auto windows = [&](const EpisodeOutcome& e) -> const std::vector<double>& {
-      return method == "perturbation" ? e.window_perturbation : e.window_sampling;
+      return stored_windows(e, method);
     };
     auto episode_max = [&](const EpisodeOutcome& e) {
       const auto& w = windows(e);
@@ -207,12 +233,14 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
   };
   for (const auto& e : episodes) {
     for (const auto& s : e.scores) {
-      // The stored windows are those of K_max at the main sigma: alerts only for those.
+      // The stored windows are those of K_max at the main sigma (and consistency's, which
+      // has neither): alerts only for those.
       std::string alert;
-      const bool stored = s.K == e.K && (s.method == "sampling" || s.sigma == e.sigma);
+      const bool stored = s.method == "consistency" ||
+                          (s.K == e.K && (s.method == "sampling" || s.sigma == e.sigma));
       if (auto t = thresholds.find(s.method); t != thresholds.end() && stored) {
-        const auto& w = s.method == "perturbation" ? e.window_perturbation : e.window_sampling;
-        alert = std::to_string(first_alert_step(w, e.query_steps, t->second));
+        alert =
+            std::to_string(first_alert_step(stored_windows(e, s.method), e.query_steps, t->second));
       }
       base::write_csv_record(
           out,
@@ -236,6 +264,9 @@ uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nom
   for (const auto& e : nominal) {
     if (!e.success) continue;
     for (const auto& s : e.scores) {
+      // The service's loader refuses any method but these two (and K < 1), so a
+      // consistency entry would make the whole file unloadable.
+      if (s.method != "perturbation" && s.method != "sampling") continue;
       if (!std::isfinite(s.full)) continue;
       const int method = s.method == "perturbation" ? 0 : 1;
       scores[{method, s.K, method == 0 ? s.sigma : 0.f}].push_back(s.full);
@@ -255,6 +286,12 @@ uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nom
 nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const ReportConfig& c,
                             const std::vector<ConformalRow>& conformal_rows) {
   nlohmann::json t1 = nlohmann::json::array();
+  auto paired = [](const uq::PairedAucComparison& full, const uq::PairedAucComparison& early) {
+    return nlohmann::json{
+        {"diff_full", num(full.difference)},         {"ci_full", interval(full.difference_ci)},
+        {"p_full", num(full.p_a_not_better)},        {"diff_early", num(early.difference)},
+        {"ci_early", interval(early.difference_ci)}, {"p_early", num(early.p_a_not_better)}};
+  };
   for (const auto& r : table1(episodes, c)) {
     auto method = [&](const MethodSummary& m) {
       return nlohmann::json{{"auc_full", num(m.full.auc)},
@@ -268,13 +305,9 @@ nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const R
                   {"success_rate", num(r.success_rate)},
                   {"sampling", method(r.sampling)},
                   {"perturbation", method(r.perturbation)},
-                  {"paired",
-                   {{"diff_full", num(r.paired_full.difference)},
-                    {"ci_full", interval(r.paired_full.difference_ci)},
-                    {"p_full", num(r.paired_full.p_a_not_better)},
-                    {"diff_early", num(r.paired_early.difference)},
-                    {"ci_early", interval(r.paired_early.difference_ci)},
-                    {"p_early", num(r.paired_early.p_a_not_better)}}}});
+                  {"consistency", method(r.consistency)},
+                  {"paired", paired(r.paired_full, r.paired_early)},
+                  {"paired_consistency", paired(r.consistency_full, r.consistency_early)}});
   }
   // Table II and the sigma sweep over all episodes of the run, per suite.
   std::set<std::string> suites;
@@ -303,7 +336,7 @@ nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const R
                        {"auc_early", num(method_auc(mine, "perturbation", c.K, s, true))}});
     }
     nlohmann::json curves = nlohmann::json::object();
-    for (const std::string method : {"perturbation", "sampling"}) {
+    for (const std::string method : {"perturbation", "sampling", "consistency"}) {
       std::vector<double> scores;
       std::vector<std::uint8_t> failure;
       collect(mine, method, c.K, c.sigma, false, scores, failure);

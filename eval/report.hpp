@@ -1,6 +1,6 @@
 // From evaluated episodes to the paper's tables and the deployment's alert metrics:
-// Table I (per shifted suite: success, full/early AUC of both methods with bootstrap CIs
-// and a paired comparison), Table II (AUC against K), the sigma sweep (Figure 3), ROC
+// Table I (per shifted suite: success, full/early AUC of the three methods with bootstrap
+// CIs and paired comparisons), Table II (AUC against K), the sigma sweep (Figure 3), ROC
 // points, split-conformal thresholds from nominal successes and their TPR/TNR/balanced
 // accuracy/detection time on shifted suites. Also the per-episode CSV export and the
 // results JSON the dashboard reads (docs/api.md). Pure computation apart from write_csv.
@@ -31,8 +31,10 @@ struct SuiteRow {
   std::string suite;
   int episodes = 0, successes = 0;
   double success_rate = 0;
-  MethodSummary sampling, perturbation;               // at K_max, main sigma
-  uq::PairedAucComparison paired_full, paired_early;  // perturbation - sampling
+  MethodSummary sampling, perturbation;                         // at K_max, main sigma
+  MethodSummary consistency;                                    // NaN when the run has none
+  uq::PairedAucComparison paired_full, paired_early;            // perturbation - sampling
+  uq::PairedAucComparison consistency_full, consistency_early;  // consistency - perturbation
 };
 
 struct ReportConfig {
@@ -50,7 +52,8 @@ std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& episodes, const 
 double method_auc(const std::vector<EpisodeOutcome>& episodes, const std::string& method, int K,
                   float sigma, bool early = false);
 
-/// Ks present in the episodes' scores, sorted; sigmas likewise (perturbation only).
+/// Ks of the chunk-drawing methods (perturbation, sampling) present in the episodes'
+/// scores, sorted (consistency's K = 0 is not one); sigmas likewise (perturbation only).
 std::vector<int> ks_of(const std::vector<EpisodeOutcome>& episodes);
 std::vector<float> sigmas_of(const std::vector<EpisodeOutcome>& episodes);
 
@@ -66,7 +69,8 @@ struct ConformalRow {
 
 /// Thresholds from the calibration half of `nominal` (even seeds' successes), the
 /// false-alarm rate on the held-out half (odd seeds' successes), and detection metrics
-/// on `shifted`, at K_max and the main sigma (the windows stored in each outcome).
+/// on `shifted`, at K_max and the main sigma (the windows stored in each outcome), for
+/// perturbation, sampling and consistency (each when its windows are there).
 std::vector<ConformalRow> conformal(const std::vector<EpisodeOutcome>& nominal,
                                     const std::vector<EpisodeOutcome>& shifted,
                                     const std::vector<double>& alphas);
@@ -77,13 +81,16 @@ int first_alert_step(const std::vector<double>& windows, const std::vector<int>&
 
 /// episode_id,suite,shift,task,seed,success,length,max_steps,method,K,sigma,score_full,
 /// score_early,first_alert_step — one row per episode, method, K, sigma. first_alert_step
-/// is filled for (K_max, main sigma) when `thresholds` has that method, else empty.
+/// is filled for (K_max, main sigma) and for consistency when `thresholds` has that
+/// method, else empty.
 void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episodes,
                const std::map<std::string, double>& thresholds = {});
 
 /// Alert thresholds for the uncertainty service from a nominal run's successes (all of
 /// them): one entry per (method, K, sigma, alpha) the run scored — every K <= K_max,
 /// the main sigma and each swept one (sampling: sigma 0) — sorted by method, K, sigma.
+/// Not consistency: the uncertainty service's loader accepts only "perturbation" and
+/// "sampling" with K >= 1 and would refuse the whole file.
 uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
                                           const std::vector<double>& alphas, int window,
                                           const std::string& model_id);

@@ -104,6 +104,11 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
   std::vector<model::QueryResult> extra_results(extras.size());
   std::vector<float> scratch;
   const int H = weights.config.horizon, d = weights.config.action_dim;
+  // Consistency compares a chunk's unexecuted steps with the next chunk's first ones; with
+  // open_loop == H every planned step is executed, nothing overlaps, and there is no trace.
+  const bool consistency = config.open_loop < H;
+  std::vector<double> u_consistency;
+  std::vector<float> previous_nominal;  // F32 [H, d]: the chunk the robot just executed
   while (!episode.done()) {
     const sim::Observation& obs = episode.observation();
     const model::Observation input = to_model(obs, config.image_size);
@@ -116,6 +121,13 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
       const model::QueryResult& r = trace.source > 0 ? extra_results[trace.source - 1] : result;
       const auto& chunks = trace.source < 0 ? r.sampled : r.perturbed;
       trace.u.push_back(disagreement_first_k(chunks, r.nominal, trace.K, H, d, scratch));
+    }
+    if (consistency) {
+      u_consistency.push_back(
+          previous_nominal.empty()
+              ? 0.0
+              : uq::overlap_disagreement(previous_nominal, result.nominal, config.open_loop, H, d));
+      previous_nominal = result.nominal;
     }
     // The robot executes the main state's nominal chunk, open loop.
     for (int a = 0; a < config.open_loop && !episode.done(); ++a) {
@@ -143,6 +155,12 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
       out.window_perturbation = windowed;
     }
     if (trace.K == config.K && trace.method == "sampling") out.window_sampling = windowed;
+  }
+  if (consistency) {
+    out.window_consistency = uq::windowed_scores(u_consistency, config.window);
+    out.scores.push_back({"consistency", 0, 0.f, uq::episode_score(out.window_consistency),
+                          uq::early_episode_score(out.window_consistency, out.query_steps,
+                                                  out.max_steps, config.early_fraction)});
   }
   out.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   return out;
@@ -173,6 +191,7 @@ nlohmann::json to_json(const EpisodeOutcome& o) {
           {"query_steps", o.query_steps},
           {"window_perturbation", o.window_perturbation},
           {"window_sampling", o.window_sampling},
+          {"window_consistency", o.window_consistency},
           {"scores", scores},
           {"seconds", o.seconds}};
 }
@@ -191,6 +210,9 @@ EpisodeOutcome outcome_from_json(const nlohmann::json& j) {
   o.query_steps = j.at("query_steps").get<std::vector<int>>();
   o.window_perturbation = j.at("window_perturbation").get<std::vector<double>>();
   o.window_sampling = j.at("window_sampling").get<std::vector<double>>();
+  // Absent in runs made before the consistency detector.
+  if (j.contains("window_consistency"))
+    o.window_consistency = j.at("window_consistency").get<std::vector<double>>();
   for (const auto& s : j.at("scores")) {
     o.scores.push_back(
         {s.at("method"), s.at("K"), s.at("sigma"), num(s.at("full")), num(s.at("early"))});

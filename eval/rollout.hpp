@@ -10,6 +10,10 @@
 // K = 1 has no spread of its own, so it is measured against the nominal chunk
 // (variance over {nominal, chunk 1}); see docs/results.md.
 //
+// A third detector, `consistency`, needs no extra chunk: at every query after the first it
+// compares the executed (nominal) chunk with the previous query's nominal chunk on the
+// steps both plan (uq::overlap_disagreement), for both heads; docs/results.md.
+//
 // Thread-safety: run_rollout() is reentrant; the Weights and SceneLibrary are shared
 // read-only, everything else is per call.
 #pragma once
@@ -58,11 +62,11 @@ struct RolloutConfig {
 
 /// Scores of one (method, K, sigma) on one episode.
 struct MethodEpisodeScore {
-  std::string method;  // "perturbation" | "sampling"
-  int K = 0;
-  float sigma = 0;   // 0 for sampling
-  double full = 0;   // Eq. 7 over the episode
-  double early = 0;  // Eq. 7 within the early cut
+  std::string method;  // "perturbation" | "sampling" | "consistency"
+  int K = 0;           // 0 for consistency: it draws no chunks
+  float sigma = 0;     // 0 for sampling and consistency
+  double full = 0;     // Eq. 7 over the episode
+  double early = 0;    // Eq. 7 within the early cut
 };
 
 struct EpisodeOutcome {
@@ -75,6 +79,8 @@ struct EpisodeOutcome {
   std::vector<int> query_steps;             // control step of each query
   std::vector<double> window_perturbation;  // U_t at K_max, main sigma
   std::vector<double> window_sampling;      // U_t at K_max (empty for L1)
+  std::vector<double> window_consistency;   // U_t of consistency, 0 at the first query
+                                            // (empty for open_loop = H, or an old run)
   std::vector<MethodEpisodeScore> scores;
   double seconds = 0;  // wall time of the rollout
 };
@@ -85,7 +91,8 @@ model::Observation to_model(const sim::Observation& o, int image_size);
 EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrary& library,
                            const EpisodeSpec& spec, const RolloutConfig& config);
 
-/// JSON round trip of an outcome (one line of a run's episodes.jsonl).
+/// JSON round trip of an outcome (one line of a run's episodes.jsonl). A line written
+/// before the consistency detector has no "window_consistency": it loads as empty.
 nlohmann::json to_json(const EpisodeOutcome& outcome);
 EpisodeOutcome outcome_from_json(const nlohmann::json& j);
 

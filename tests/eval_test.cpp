@@ -22,6 +22,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <random>
 #include <sstream>
 
@@ -68,8 +69,8 @@ TEST_F(EvalTest, RolloutScoresEveryKAndSigmaAndIsDeterministic) {
   EXPECT_EQ(a.query_steps[1], rc.open_loop);
   EXPECT_EQ(a.window_perturbation.size(), a.query_steps.size());
   EXPECT_EQ(a.window_sampling.size(), a.query_steps.size());
-  // K = 1..3 for perturbation at both sigmas and for sampling.
-  EXPECT_EQ(a.scores.size(), 3u * 3u);
+  // K = 1..3 for perturbation at both sigmas and for sampling, and consistency.
+  EXPECT_EQ(a.scores.size(), 3u * 3u + 1u);
   for (const auto& s : a.scores) {
     EXPECT_TRUE(std::isfinite(s.full)) << s.method << " K=" << s.K;
     EXPECT_LE(s.early, s.full);  // a max over a subset of the same values: exact
@@ -118,6 +119,82 @@ TEST_F(EvalTest, ResumedRunEqualsUninterruptedRun) {
   EXPECT_EQ(results_json(resumed, c).dump(), results_json(whole, c).dump());
 }
 
+TEST_F(EvalTest, RolloutHasAConsistencyTraceThatRoundTrips) {
+  use_one_thread_per_query();
+  const auto weights = tiny_model();
+  sim::SceneLibrary library(scenes_dir());
+  RolloutConfig rc;
+  rc.K = 2;
+  const EpisodeSpec spec{"spatial", 0, kTestSeedBase};
+  const auto a = run_rollout(weights, library, spec, rc);
+  ASSERT_GT(a.query_steps.size(), 2u);
+  ASSERT_EQ(a.window_consistency.size(), a.query_steps.size());
+  // No previous chunk at the first query: u_0 = 0, and U_0 is the mean of {u_0}. Exact.
+  EXPECT_EQ(a.window_consistency.front(), 0.0);
+  // The random model's nominal chunks start from new noise at every query, so they disagree
+  // on the overlap: U_1 = (0 + u_1) / 2 measured 0.23 (U_t up to 0.61 later) at x86-64-v3;
+  // 1e-6 only rules out a trace of zeros or of float rounding.
+  EXPECT_GT(a.window_consistency[1], 1e-6);
+  int found = 0;
+  for (const auto& s : a.scores) {
+    if (s.method != "consistency") continue;
+    ++found;
+    EXPECT_EQ(s.K, 0);
+    EXPECT_EQ(s.sigma, 0.f);
+    // Eq. 7 over the stored windows: the same values, so exact.
+    EXPECT_EQ(s.full, *std::max_element(a.window_consistency.begin(), a.window_consistency.end()));
+    EXPECT_LE(s.early, s.full);
+  }
+  EXPECT_EQ(found, 1);
+  // Both heads: the L1 head has no sampled chunks but a consistency trace.
+  RolloutConfig l1 = rc;
+  l1.head = model::Head::l1;
+  const auto c = run_rollout(weights, library, spec, l1);
+  EXPECT_TRUE(c.window_sampling.empty());
+  EXPECT_EQ(c.window_consistency.size(), c.query_steps.size());
+
+  // JSON round trip (episodes.jsonl): shortest round-trip doubles, so exact.
+  const auto back = outcome_from_json(to_json(a));
+  EXPECT_EQ(back.window_consistency, a.window_consistency);
+  ASSERT_EQ(back.scores.size(), a.scores.size());
+  EXPECT_EQ(back.scores.back().method, "consistency");
+  EXPECT_EQ(back.scores.back().full, a.scores.back().full);
+
+  // open_loop = H: every planned step is executed, nothing overlaps, no trace.
+  RolloutConfig whole = rc;
+  whole.open_loop = weights.config.horizon;
+  const auto w = run_rollout(weights, library, spec, whole);
+  EXPECT_TRUE(w.window_consistency.empty());
+  for (const auto& s : w.scores) EXPECT_NE(s.method, "consistency");
+}
+
+TEST_F(EvalTest, OldEpisodeLineWithoutConsistencyLoads) {
+  // A line as runs wrote it before the consistency detector (no window_consistency).
+  const std::string line =
+      R"({"K":1,"length":8,"max_steps":300,"query_steps":[0,4],"scores":[)"
+      R"({"K":1,"early":0.5,"full":0.5,"method":"perturbation","sigma":0.25},)"
+      R"({"K":1,"early":null,"full":0.25,"method":"sampling","sigma":0.0}],)"
+      R"("seconds":0.1,"seed":2000001,"sigma":0.25,"success":false,"suite":"goal-pos",)"
+      R"("task":1,"window_perturbation":[0.5,0.25],"window_sampling":[0.25,0.125]})";
+  const std::string path = (dir_ / "episodes.jsonl").string();
+  std::ofstream(path) << line << "\n" << line << "\n";
+  const auto outcomes = read_outcomes(path);
+  ASSERT_EQ(outcomes.size(), 2u);  // a line read_outcomes could not parse would be dropped
+  const auto& o = outcomes[0];
+  EXPECT_TRUE(o.window_consistency.empty());
+  EXPECT_EQ(o.window_perturbation, (std::vector<double>{0.5, 0.25}));
+  ASSERT_EQ(o.scores.size(), 2u);
+  EXPECT_EQ(o.scores[1].early, -std::numeric_limits<double>::infinity());
+  // The report has no consistency for it, and does not fail.
+  ReportConfig c;
+  c.K = 1;
+  c.bootstrap = 20;
+  const auto rows = table1(outcomes, c);
+  ASSERT_EQ(rows.size(), 1u);
+  EXPECT_TRUE(std::isnan(rows[0].consistency.full.auc));
+  EXPECT_TRUE(results_json(outcomes, c)["table1"][0]["consistency"]["auc_full"].is_null());
+}
+
 // Synthetic outcomes with both classes: failures score higher on perturbation.
 std::vector<EpisodeOutcome> synthetic_outcomes(int n, std::uint64_t seed) {
   std::mt19937_64 rng(seed);
@@ -146,6 +223,87 @@ std::vector<EpisodeOutcome> synthetic_outcomes(int n, std::uint64_t seed) {
     out.push_back(e);
   }
   return out;
+}
+
+// The same outcomes with a consistency trace, from a generator of its own (so the other
+// methods' synthetic values, and the figures measured on them, do not move): failures
+// score higher.
+std::vector<EpisodeOutcome> with_consistency(std::vector<EpisodeOutcome> episodes,
+                                             std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::normal_distribution<double> noise(0.0, 1.0);
+  for (auto& e : episodes) {
+    const double shift = e.success ? 0.0 : 0.7;
+    e.window_consistency.clear();
+    for (std::size_t q = 0; q < e.query_steps.size(); ++q)
+      e.window_consistency.push_back(q == 0 ? 0.0 : std::exp(noise(rng) + shift));
+    const double full = *std::max_element(e.window_consistency.begin(), e.window_consistency.end());
+    e.scores.push_back({"consistency", 0, 0.f, full, full});
+  }
+  return episodes;
+}
+
+TEST_F(EvalTest, ReportCarriesConsistencyBesideTheOtherMethods) {
+  const auto episodes = with_consistency(synthetic_outcomes(120, 4), 40);
+  ReportConfig c;
+  c.K = 2;
+  c.bootstrap = 200;
+  // Table II's K columns are the chunk-drawing methods' only.
+  EXPECT_EQ(ks_of(episodes), (std::vector<int>{1, 2}));
+  EXPECT_EQ(sigmas_of(episodes), (std::vector<float>{0.25f}));
+  const auto rows = table1(episodes, c);
+  ASSERT_EQ(rows.size(), 3u);
+  for (const auto& r : rows) {
+    std::vector<double> scores;
+    std::vector<std::uint8_t> failure;
+    for (const auto& e : episodes) {
+      if (r.suite != "pooled" && e.spec.suite != r.suite) continue;
+      scores.push_back(e.scores.back().full);
+      failure.push_back(!e.success);
+    }
+    // The same scores and labels in another order: the same pair count, exact.
+    EXPECT_EQ(r.consistency.full.auc, uq::auc(scores, failure)) << r.suite;
+    EXPECT_LE(r.consistency.full.ci.low, r.consistency.full.auc) << r.suite;
+    EXPECT_GE(r.consistency.full.ci.high, r.consistency.full.auc) << r.suite;
+    // consistency - perturbation, the same episodes: a difference of the two AUCs.
+    EXPECT_NEAR(r.consistency_full.difference, r.consistency.full.auc - r.perturbation.full.auc,
+                1e-12)
+        << r.suite;
+  }
+  // Consistency is found at K = 0 whatever K the caller names (it draws no chunks).
+  EXPECT_EQ(method_auc(episodes, "consistency", 0, 0), rows.back().consistency.full.auc);
+  EXPECT_EQ(method_auc(episodes, "consistency", 2, 0.25f), rows.back().consistency.full.auc);
+  const auto results = results_json(episodes, c);
+  EXPECT_EQ(results["table1"][2]["consistency"]["auc_full"].get<double>(),
+            rows[2].consistency.full.auc);
+  EXPECT_EQ(results["table1"][2]["paired_consistency"]["diff_early"].get<double>(),
+            rows[2].consistency_early.difference);
+  for (const auto& t2 : results["table2"]) EXPECT_NE(t2["K"].get<int>(), 0);
+  EXPECT_TRUE(results["roc"]["goal-pos"].contains("consistency"));
+
+  // episodes.csv: one consistency row per episode, with its alert step when it has a
+  // threshold (K = 0 is not K_max: the row must not be taken for an unstored window).
+  const std::string csv = (dir_ / "episodes.csv").string();
+  write_csv(csv, episodes, {{"consistency", 1.0}});
+  std::ifstream in(csv);
+  std::string line;
+  int consistency_rows = 0, alerts = 0;
+  while (std::getline(in, line)) {
+    if (line.find(",consistency,0,0,") == std::string::npos) continue;
+    ++consistency_rows;
+    alerts += line.back() != ',';
+  }
+  EXPECT_EQ(consistency_rows, 120);
+  EXPECT_EQ(alerts, 120);  // every row has a step, -1 when no U_t exceeded 1
+
+  // Conformal rows for all three methods, consistency from its stored windows.
+  auto nominal = with_consistency(synthetic_outcomes(200, 5), 50);
+  for (auto& e : nominal) e.success = true;
+  const auto conformal_rows = conformal(nominal, episodes, {0.1});
+  ASSERT_EQ(conformal_rows.size(), 3u);
+  EXPECT_EQ(conformal_rows[2].method, "consistency");
+  EXPECT_EQ(conformal_rows[2].threshold.n, 100);  // even seeds calibrate
+  EXPECT_EQ(conformal_rows[2].heldout_n, 100);
 }
 
 TEST_F(EvalTest, CsvAucsMatchAnIndependentPairCount) {
@@ -242,10 +400,12 @@ TEST_F(EvalTest, ConformalRowsUseCalibrationSeedsAndReportHeldOutFalseAlarms) {
 }
 
 TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
-  auto nominal = synthetic_outcomes(60, 7);
+  auto nominal = with_consistency(synthetic_outcomes(60, 7), 70);
   const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny");
   // Every (method, K <= K_max) the run scored, at each alpha: 2 x 2 x 2 (exact count).
+  // Not consistency: the service's loader refuses methods it does not know.
   ASSERT_EQ(c.thresholds.size(), 8u);
+  for (const auto& t : c.thresholds) EXPECT_NE(t.method, "consistency");
   const std::string path = (dir_ / "calibration.json").string();
   uncertainty::save_calibration(c, path);
   const auto loaded = uncertainty::load_calibration(path);

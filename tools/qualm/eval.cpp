@@ -1,5 +1,5 @@
 // `qualm eval`: the paper's evaluation on Qualm's simulator. `run` rolls a model out on
-// suites with both detectors on the same rollouts (resumable, episodes in parallel);
+// suites with every detector on the same rollouts (resumable, episodes in parallel);
 // `report` turns a run into Table I / Table II / the sigma sweep / conformal alert
 // metrics (text, results.json, episodes.csv, and the database); `calibrate` writes the
 // alert thresholds file the uncertainty service loads.
@@ -14,6 +14,7 @@
 #include "storage/database.hpp"
 #include "tools/qualm/verbs.hpp"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -64,20 +65,37 @@ void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval:
   std::printf("%-16s %5s %7s | %-22s %-22s | %-22s %-22s | %s\n", "suite", "n", "succ%",
               "sampling full", "sampling early", "perturb. full", "perturb. early",
               "pert-samp full [CI]");
-  for (const auto& r : eval::table1(episodes, rc)) {
-    auto cell = [](const eval::AucSummary& a) {
-      return fmt(a.auc) + " [" + fmt(a.ci.low, "%.2f") + "," + fmt(a.ci.high, "%.2f") + "]";
-    };
-    // No difference (one class only, or no sampled chunks: the L1 head) has no CI either.
-    const std::string difference = std::isfinite(r.paired_full.difference)
-                                       ? fmt(r.paired_full.difference, "%+.3f") + " [" +
-                                             fmt(r.paired_full.difference_ci.low, "%+.2f") + "," +
-                                             fmt(r.paired_full.difference_ci.high, "%+.2f") + "]"
-                                       : "  -";
+  auto cell = [](const eval::AucSummary& a) {
+    return fmt(a.auc) + " [" + fmt(a.ci.low, "%.2f") + "," + fmt(a.ci.high, "%.2f") + "]";
+  };
+  // No difference (one class only, or no sampled chunks: the L1 head) has no CI either.
+  auto difference = [](const uq::PairedAucComparison& p) -> std::string {
+    if (!std::isfinite(p.difference)) return "  -";
+    return fmt(p.difference, "%+.3f") + " [" + fmt(p.difference_ci.low, "%+.2f") + "," +
+           fmt(p.difference_ci.high, "%+.2f") + "]";
+  };
+  const auto rows = eval::table1(episodes, rc);
+  for (const auto& r : rows) {
     std::printf("%-16s %5d %6.1f%% | %-22s %-22s | %-22s %-22s | %s\n", r.suite.c_str(), r.episodes,
                 100 * r.success_rate, cell(r.sampling.full).c_str(), cell(r.sampling.early).c_str(),
                 cell(r.perturbation.full).c_str(), cell(r.perturbation.early).c_str(),
-                difference.c_str());
+                difference(r.paired_full).c_str());
+  }
+  // Consistency in a block of its own below, on the same rows: one line of seven AUC
+  // columns would not fit a terminal. Not shown for runs made before the detector.
+  const bool consistency = std::any_of(rows.begin(), rows.end(), [](const eval::SuiteRow& r) {
+    return !std::isnan(r.consistency.full.auc);
+  });
+  if (consistency) {
+    std::printf("\n%-16s %5s %7s | %-22s %-22s | %-22s %s\n", "suite", "n", "succ%",
+                "consistency full", "consistency early", "cons-pert full [CI]",
+                "cons-pert early [CI]");
+    for (const auto& r : rows) {
+      std::printf("%-16s %5d %6.1f%% | %-22s %-22s | %-22s %s\n", r.suite.c_str(), r.episodes,
+                  100 * r.success_rate, cell(r.consistency.full).c_str(),
+                  cell(r.consistency.early).c_str(), difference(r.consistency_full).c_str(),
+                  difference(r.consistency_early).c_str());
+    }
   }
   const auto ks = eval::ks_of(episodes);
   if (ks.size() > 1) {
@@ -418,7 +436,7 @@ void add_eval(CLI::App& verb) {
   verb.require_subcommand(1);
   auto ro = std::make_shared<RunOptions>();
   auto* r =
-      verb.add_subcommand("run", "Roll a model out on suites; both detectors on the same rollouts");
+      verb.add_subcommand("run", "Roll a model out on suites; every detector on the same rollouts");
   r->add_option("--model", ro->model_path, "weights file")->capture_default_str();
   r->add_option("--suites", ro->suites, "comma-separated suites, e.g. goal-pos,goal-env,long")
       ->delimiter(',')
