@@ -51,11 +51,16 @@ void route(const std::string& path, const qd::Params& params) {
   if (path == "/api/status") {
     send(qd::database_stats(db));
   } else if (path == "/api/robots") {
-    send(qd::list_robots(&db, {}));
+    send(qd::list_robots(&db, {}, params));
   } else if (path == "/api/facets") {
     send(qd::facets(db));
   } else if (path == "/api/episodes") {
     send(qd::list_episodes(db, params));
+  } else if (path == "/api/episodes.csv") {
+    (void)qd::episodes_csv(db, params);
+  } else if (path == "/api/thresholds") {
+    qd::check_params(params, {});
+    send(qd::thresholds(db));
   } else if (std::regex_match(path, m, frame)) {
     qd::check_params(params, {});
     (void)qd::episode_frame(db, m[1], m[2], m[3]);

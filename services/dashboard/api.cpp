@@ -346,7 +346,9 @@ json list_alerts(EpisodeReader& db, const Params& params) {
     throw ApiError(400,
                    "parameter 'method' must be perturbation or sampling, not '" + *method + "'");
   }
-  const auto [since, until] = time_range(params);
+  // Not a structured binding: clang before 16 cannot capture one in the lambdas below.
+  std::optional<std::uint64_t> since, until;
+  std::tie(since, until) = time_range(params);
   const auto [limit, offset] = paging(params, 100, 500);
   // One row per alerted episode (both methods may alert in one episode), placed at its
   // first alert inside the range.
@@ -389,7 +391,9 @@ json list_alerts(EpisodeReader& db, const Params& params) {
 
 json list_robots(EpisodeReader* db, const std::map<std::string, json>& live, const Params& params) {
   check_params(params, {"since", "until"});
-  const auto [since, until] = time_range(params);
+  // Not a structured binding: clang before 16 cannot capture one in the lambdas below.
+  std::optional<std::uint64_t> since, until;
+  std::tie(since, until) = time_range(params);
   std::map<std::string, json> robots;
   if (db) {
     auto& d = db->database();
