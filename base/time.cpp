@@ -12,10 +12,15 @@ namespace {
 
 constexpr std::int64_t kSecond = 1'000'000'000;
 
+// The value as a message quotes it: at most 40 characters of it.
+std::string quoted(const std::string& text) {
+  return "'" + (text.size() > 40 ? text.substr(0, 40) + "..." : text) + "'";
+}
+
 [[noreturn]] void refuse(const std::string& text) {
   throw std::invalid_argument(
-      "'" + text +
-      "' is not a time: use a duration ago (90s, 30m, 1h, 2d, 1w) or ISO 8601 "
+      quoted(text) +
+      " is not a time: use a duration ago (90s, 30m, 1h, 2d, 1w) or ISO 8601 "
       "(2026-12-20, 2026-12-20T01:02:03Z, 2026-12-20T01:02+01:00)");
 }
 
@@ -34,7 +39,7 @@ std::int64_t duration_ns(const std::string& text) {
                                                         : 7 * 86400;
   const double ns = value * seconds * double(kSecond);
   // Beyond ~292 years an int64 of nanoseconds overflows; nobody means that.
-  if (!(ns < 9.0e18)) throw std::invalid_argument("'" + text + "' is too long ago");
+  if (!(ns < 9.0e18)) throw std::invalid_argument(quoted(text) + " is too long ago");
   return std::int64_t(ns);
 }
 
@@ -86,9 +91,8 @@ std::int64_t parse_time(const std::string& text, std::int64_t now, bool local) {
   // int64 nanoseconds end in 2262 and start in 1677.
   if (seconds > std::time_t(INT64_MAX / kSecond) - 1 ||
       seconds < std::time_t(INT64_MIN / kSecond) + 1)
-    throw std::invalid_argument("'" + text +
-                                "' is outside 1678..2261, the years Qualm's "
-                                "nanosecond times hold");
+    throw std::invalid_argument(quoted(text) +
+                                " is outside 1678..2261, the years Qualm's nanosecond times hold");
   std::int64_t ns = std::int64_t(seconds) * kSecond;
   if (m[7].matched) {
     std::string fraction = m[7];

@@ -51,6 +51,16 @@ TEST(Time, RefusesWhatIsNotATime) {
   }
 }
 
+TEST(Time, ARefusalQuotesAtMostFortyCharactersOfTheValue) {
+  try {
+    base::parse_time(std::string(5000, 'a'), kNow);
+    FAIL();
+  } catch (const std::invalid_argument& e) {
+    EXPECT_LT(std::string(e.what()).size(), 300u);
+    EXPECT_NE(std::string(e.what()).find(std::string(40, 'a') + "..."), std::string::npos);
+  }
+}
+
 TEST(Time, FormatsIsoUtcAndReadsItBack) {
   EXPECT_EQ(base::format_time(kNow), "2026-12-20T08:00:00Z");
   EXPECT_EQ(base::format_time(0), "");

@@ -78,6 +78,7 @@ TEST_F(Cli, TenErrorCasesExitWithTheirKind) {
       {"query episodes " + db() + " --suite nosuch", 2, "no suite 'nosuch'"},
       {"query episodes " + db() + " --since yesterday", 2, "is not a time"},
       {"query episode " + db() + " no-such-episode", 2, "no episode 'no-such-episode'"},
+      {"query alerts " + db() + " --since 1h --until 2h", 2, "is after --until"},
       {"query sql " + db() + " 'select 1; select 2'", 2, "more than one SQL statement"},
       {"query stats --db /nonexistent/fleet.db", 2, "no such database"},
       {"eval run --out '" + (dir_ / "run").string() + "' --suites nosuch --episodes 1", 2,

@@ -43,6 +43,14 @@ T need(storage::Result<T> r) {
   return std::move(r).value();
 }
 
+// A range that ends before it starts matches nothing: say so instead of printing nothing.
+void check_range(const std::optional<std::uint64_t>& since,
+                 const std::optional<std::uint64_t>& until, const QueryOptions& o) {
+  if (since && until && *since > *until)
+    throw UsageError("--since (" + o.time(*since) + ") is after --until (" + o.time(*until) +
+                     "): the range holds nothing");
+}
+
 std::string mib(std::int64_t bytes) {
   char buf[32];
   std::snprintf(buf, sizeof buf, "%.1f MiB", double(bytes) / (1024.0 * 1024.0));
@@ -61,6 +69,7 @@ void episodes(QueryOptions& o) {
   auto reader = open_reader(o.db);
   storage::EpisodeFilter filter = o.filter.resolved();
   filter.descending = !o.ascending;
+  check_range(filter.since_ns, filter.until_ns, o);
   check_filter_names(*reader, filter, o.db);
   const auto rows = need(reader->episodes(filter));
   const auto total = need(reader->count_episodes(filter));
@@ -175,6 +184,7 @@ void alerts(QueryOptions& o) {
   if (!o.until.empty())
     f.until_ns =
         std::uint64_t(std::max<std::int64_t>(0, base::parse_time(o.until, now, o.filter.local)));
+  check_range(f.since_ns, f.until_ns, o);
   if (!o.robot.empty()) {
     base::require_known("robot", o.robot, known_values(*reader, "robot_id"), o.db);
     f.robot = o.robot;
