@@ -86,8 +86,8 @@ struct DatabaseStats {
   std::int64_t steps = 0, chunks = 0, frames = 0, alerts = 0;
   std::int64_t file_bytes = 0;  // database + WAL
   double bytes_per_episode = 0;
-  std::int64_t frame_bytes = 0;                                // PNG payload
-  std::uint64_t first_started_ns = 0, last_ended_ns = 0;       // 0: no episode (yet)
+  std::int64_t frame_bytes = 0;                           // PNG payload
+  std::uint64_t first_started_ns = 0, last_ended_ns = 0;  // 0: no episode (yet)
   std::vector<std::pair<std::string, std::int64_t>> episodes_by_robot;
   std::vector<std::pair<std::string, std::int64_t>> counters;  // ingest_counters
 };
