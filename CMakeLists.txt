@@ -33,6 +33,9 @@ add_subdirectory(install)
 add_subdirectory(base)
 add_subdirectory(idl)
 add_subdirectory(uq)
+# The demonstration types and dataset format (qualm::demos): `qualm dataset` writes them from
+# the simulator, the model trainer reads them; before both, as it depends on neither.
+add_subdirectory(demos)
 add_subdirectory(services/common)
 foreach(dir model sim storage eval)
   if(EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/${dir}/CMakeLists.txt)

@@ -1,8 +1,10 @@
 # qualm::model — the reference VLA: layers with hand-written forward/backward over Eigen,
 # backbone + flow / L1 heads, perturbation and sampling queries, weights file, trainer.
+# qualm::demos is public: the trainer's header takes its demonstrations (demos::Demo).
 file(GLOB QUALM_MODEL_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/*.cpp)
 qualm_library(model SOURCES ${QUALM_MODEL_SOURCES}
-              DEPS Eigen3::Eigen nlohmann_json::nlohmann_json PRIVATE_DEPS qualm::base)
+              DEPS Eigen3::Eigen nlohmann_json::nlohmann_json qualm::demos
+              PRIVATE_DEPS qualm::base)
 
 # The model's translation units see Eigen under a private namespace (model/eigen.hpp), so
 # they can be compiled for the host's SIMD width without clashing (ODR) with the Eigen

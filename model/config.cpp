@@ -26,8 +26,8 @@ void ModelConfig::validate() const {
   need(layers >= 1 && layers <= 64, "layers must be 1..64");
   need(mlp > 0 && head_mlp > 0, "mlp sizes must be positive");
   need(max_words >= 1 && max_words <= 256, "max_words must be 1..256");
-  need(proprio_dim == 8, "proprio_dim must be 8 (sim::DemoStep)");
-  need(action_dim == 7, "action_dim must be 7 (sim::DemoStep)");
+  need(proprio_dim == 8, "proprio_dim must be 8 (demos::DemoStep)");
+  need(action_dim == 7, "action_dim must be 7 (demos::DemoStep)");
   need(horizon >= 1 && horizon <= 64, "horizon must be 1..64");
   need(head_layers >= 1 && head_layers <= 16, "head_layers must be 1..16");
   need(time_dim >= 2 && time_dim % 2 == 0, "time_dim must be even");

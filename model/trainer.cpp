@@ -16,7 +16,7 @@
 
 namespace qualm::model {
 
-void action_chunk(const sim::Demo& demo, int t, int H, float* out) {
+void action_chunk(const demos::Demo& demo, int t, int H, float* out) {
   const int n = static_cast<int>(demo.steps.size());
   for (int h = 0; h < H; ++h) {
     const auto& a = demo.steps[std::min(t + h, n - 1)].action;
@@ -46,7 +46,7 @@ double lr_at(const TrainConfig& t, int step) {
 
 // Fills batch entries [0, samples.size()) from the demos.
 void fill_batch(Batch<float>& b, const ModelConfig& c, const Vocabulary& vocab,
-                const std::vector<sim::Demo>& demos, const std::vector<Sample>& samples,
+                const std::vector<demos::Demo>& demos, const std::vector<Sample>& samples,
                 Rng& noise_rng) {
   const int B = static_cast<int>(samples.size());
   const int ppc = c.patches_per_camera(), pd = c.patch_dim(), CP = c.cameras * ppc;
@@ -60,8 +60,8 @@ void fill_batch(Batch<float>& b, const ModelConfig& c, const Vocabulary& vocab,
   b.time.resize(B);
   b.waypoint.resize(c.waypoint_head ? std::size_t(B) * 3 : 0);
   for (int i = 0; i < B; ++i) {
-    const sim::Demo& d = demos[samples[i].demo];
-    const sim::DemoStep& s = d.steps[samples[i].step];
+    const demos::Demo& d = demos[samples[i].demo];
+    const demos::DemoStep& s = d.steps[samples[i].step];
     float* p = b.patches.data() + std::size_t(i) * CP * pd;
     patchify(p, s.agentview.data(), c.image_size, c.image_size, c.patch);
     if (c.cameras > 1)
@@ -158,7 +158,7 @@ Losses ShardedGraph::run(const float* params, float* grads, const Batch<float>& 
   return mean;
 }
 
-TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const TrainConfig& t) {
+TrainResult train(const std::vector<demos::Demo>& demos, ModelConfig config, const TrainConfig& t) {
   if (demos.empty()) throw std::runtime_error("train: the dataset has no demos");
   if (t.steps < 1 || t.batch < 1) throw std::runtime_error("train: steps and batch must be >= 1");
   for (std::size_t i = 0; i < demos.size(); ++i) {

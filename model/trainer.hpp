@@ -1,4 +1,4 @@
-// Behaviour cloning of the reference VLA on expert demonstrations (sim/dataset.hpp).
+// Behaviour cloning of the reference VLA on expert demonstrations (demos/dataset.hpp).
 //
 // Samples are (demo, step) pairs; the target is the action chunk a[t : t+H], padded past
 // the episode's end by repeating its last action. Both heads present in the config are
@@ -8,7 +8,7 @@
 // the backbone invariance to exactly the visual shifts (env, obj) the detector must see.
 //
 // With `config.waypoint_head` the backbone also learns the expert's waypoint relative to
-// the TCP (sim::DemoStep::waypoint, so the dataset must record it), squashed as
+// the TCP (demos::DemoStep::waypoint, so the dataset must record it), squashed as
 // o / (|o| + 5 cm) (squash_waypoint, model/vla.hpp): linear (×20) within a few centimetres, where
 // grasps are won or lost, and bounded further out. Loss = flow + L1 + waypoint_weight · MSE; the
 // validation loss reported is the action part (flow + L1), comparable with models trained without
@@ -18,10 +18,10 @@
 // (seed, s) only, so a resumed run continues bit for bit (for a fixed thread and shard count).
 #pragma once
 
+#include "demos/dataset.hpp"
 #include "model/config.hpp"
 #include "model/vla.hpp"
 #include "model/weights.hpp"
-#include "sim/dataset.hpp"
 
 #include <cstdint>
 #include <functional>
@@ -97,10 +97,10 @@ struct TrainResult {
 /// Trains on `demos` (the vocabulary and proprio normalisation come from the training
 /// split). Throws std::runtime_error for an empty dataset, demos whose images do not
 /// match `config.image_size`, or a checkpoint that does not match on resume.
-TrainResult train(const std::vector<sim::Demo>& demos, ModelConfig config, const TrainConfig& t);
+TrainResult train(const std::vector<demos::Demo>& demos, ModelConfig config, const TrainConfig& t);
 
 /// Target chunk of step t: a[t .. t+H), repeating the demo's last action past its end.
 /// out F32 [H, 7].
-void action_chunk(const sim::Demo& demo, int t, int H, float* out);
+void action_chunk(const demos::Demo& demo, int t, int H, float* out);
 
 }  // namespace qualm::model

@@ -13,6 +13,8 @@ qualm_test(validation_test SOURCES validation_test.cpp
            DEPS qualm::dds qualm::uncertainty_service qualm::storage_service qualm::storage
                 qualm::policy_service)
 
+# The dataset file format (qualm::demos), without the simulator.
+qualm_test(demos_test SOURCES demos_test.cpp DEPS qualm::demos)
 if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim_test.cpp)
   qualm_test(sim_test SOURCES sim_test.cpp DEPS qualm::sim)
 endif()

@@ -9,6 +9,7 @@
 // rounding, sized from the arithmetic and checked against what scripts/test-isa measured at
 // v2 / v3 / v4 / native; or a training / sampling outcome, with the measured values and
 // the margin they leave. Measurements were taken on an AMD EPYC (AVX-512) at all four.
+#include "demos/dataset.hpp"
 #include "model/layers.hpp"
 #include "model/rng.hpp"
 #include "model/trainer.hpp"
@@ -904,11 +905,11 @@ TEST(Query, RejectsBadConfigAndInput) {
 
 namespace {
 // A tiny dataset: 2 tasks with distinct images, instructions and action patterns.
-std::vector<qualm::sim::Demo> tiny_demos(int per_task, int steps) {
-  std::vector<qualm::sim::Demo> demos;
+std::vector<qualm::demos::Demo> tiny_demos(int per_task, int steps) {
+  std::vector<qualm::demos::Demo> demos;
   for (int task = 0; task < 2; ++task)
     for (int e = 0; e < per_task; ++e) {
-      qualm::sim::Demo d;
+      qualm::demos::Demo d;
       d.suite = "goal";
       d.task = task;
       d.seed = std::uint64_t(task * 100 + e);
@@ -916,7 +917,7 @@ std::vector<qualm::sim::Demo> tiny_demos(int per_task, int steps) {
       d.image_width = d.image_height = 16;
       d.success = true;
       for (int s = 0; s < steps; ++s) {
-        qualm::sim::DemoStep st;
+        qualm::demos::DemoStep st;
         st.agentview = test_image(16, task * 10 + s);
         st.wrist = test_image(16, task * 10 + s + 5);
         for (int i = 0; i < 8; ++i) st.proprio[i] = 0.1f * float(s) + 0.05f * float(i * (task + 1));

@@ -13,11 +13,11 @@
 
 #include "base/parallel.hpp"
 #include "base/progress.hpp"
+#include "demos/dataset.hpp"
 #include "eval/rollout.hpp"
 #include "eval/runner.hpp"
 #include "model/vla.hpp"
 #include "model/weights.hpp"
-#include "sim/dataset.hpp"
 #include "sim/episode.hpp"
 #include "sim/expert.hpp"
 #include "sim/scene.hpp"
@@ -25,6 +25,7 @@
 
 namespace {
 
+using namespace qualm::demos;  // Demo, DemoStep, DatasetWriter, read_dataset
 using namespace qualm::sim;
 
 struct DatasetOptions {

@@ -1,12 +1,12 @@
 // `qualm train`: behaviour cloning of the reference VLA on a `qualm dataset` file.
 // Trains the flow and L1 heads jointly on one backbone (model/trainer.hpp) and writes
 // the `flow` and `l1` variants as separate weights files.
-#if defined(QUALM_HAVE_MODEL) && defined(QUALM_HAVE_SIM)
+#if defined(QUALM_HAVE_MODEL)
 
+#include "demos/dataset.hpp"
 #include "model/layers.hpp"
 #include "model/trainer.hpp"
 #include "model/weights.hpp"
-#include "sim/dataset.hpp"
 #include "tools/qualm/verbs.hpp"
 
 #include <algorithm>
@@ -44,9 +44,9 @@ void run_train(const TrainOptions& o) {
   if (o.threads > 0) model::set_threads(o.threads);
 
   std::fprintf(stderr, "qualm train: reading %s\n", o.dataset.c_str());
-  std::vector<sim::Demo> demos;
+  std::vector<demos::Demo> demos;
   try {
-    demos = sim::read_dataset(o.dataset);
+    demos = demos::read_dataset(o.dataset);
   } catch (const std::exception& e) {
     throw UsageError(e.what());
   }
@@ -209,4 +209,4 @@ VerbRegistrar reg{"train", "Train the reference VLA (flow and L1 heads) on exper
 }  // namespace
 }  // namespace qualm::tools
 
-#endif  // QUALM_HAVE_MODEL && QUALM_HAVE_SIM
+#endif  // QUALM_HAVE_MODEL

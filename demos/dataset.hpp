@@ -1,9 +1,13 @@
-// Expert demonstration datasets: what `qualm dataset` writes and `qualm train` reads.
+// qualm::demos — expert demonstration datasets: what `qualm dataset` writes and
+// `qualm train` reads.
 //
 // A dataset is a list of demonstrations; each demonstration is one expert episode on a
 // nominal scene with a training instruction. The file format is documented in
-// docs/dataset.md (implemented in sim/dataset.cpp). This header is the contract between
-// the simulator (writer) and the model trainer (reader): keep it small and stable.
+// docs/dataset.md (implemented in demos/dataset.cpp). This header is the contract between
+// `qualm dataset`, which records the simulator's expert (writer), and the model trainer
+// (reader). It is a library of its own, depending on neither qualm::sim nor qualm::model,
+// so the trainer includes no simulator header and the simulator nothing of training:
+// keep it small and stable.
 #pragma once
 
 #include <array>
@@ -11,7 +15,7 @@
 #include <string>
 #include <vector>
 
-namespace qualm::sim {
+namespace qualm::demos {
 
 /// One control step of a demonstration (20 Hz).
 struct DemoStep {
@@ -35,7 +39,7 @@ struct Demo {
   // one was executed) or "executed" (the noisy action; files written before labels had a
   // name hold this).
   std::string label = "clean";
-  // Whether steps carry the expert's waypoint (Expert::last_waypoint; files written
+  // Whether steps carry the expert's waypoint (sim::Expert::last_waypoint; files written
   // before it was recorded do not, and read with zeros).
   bool has_waypoints = false;
   std::vector<DemoStep> steps;
@@ -68,4 +72,4 @@ class DatasetWriter {
 /// demo index and byte offset when the file is truncated or corrupt.
 std::vector<Demo> read_dataset(const std::string& path);
 
-}  // namespace qualm::sim
+}  // namespace qualm::demos

@@ -5,7 +5,7 @@
 //                   u32 n | PNG agentview | u32 n | PNG wrist
 // All integers and floats little-endian. PNGs are RGB; the agent view PNG of step s > 0 holds
 // (image[s] - image[s-1]) mod 256 per byte (step 0 holds the image itself).
-#include "sim/dataset.hpp"
+#include "demos/dataset.hpp"
 
 #include "base/parallel.hpp"
 
@@ -25,7 +25,7 @@
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
 
-namespace qualm::sim {
+namespace qualm::demos {
 namespace {
 
 constexpr char kMagic[8] = {'Q', 'U', 'A', 'L', 'M', 'D', 'S', '1'};
@@ -322,4 +322,4 @@ std::vector<Demo> read_dataset(const std::string& path) {
   return out;
 }
 
-}  // namespace qualm::sim
+}  // namespace qualm::demos
