@@ -50,8 +50,12 @@ double plain_loop(const std::string& path, const std::vector<qualm::storage::Rec
       nullptr, nullptr, nullptr);
   sqlite3_stmt* st = nullptr;
   sqlite3_prepare_v2(
-      db, "INSERT INTO steps VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,?10,?11,?12,?13,?14,?15)", -1, &st,
-      nullptr);
+      db,
+      "INSERT INTO steps (episode_id, step, query, stamp_ns, u_perturbation, "
+      "window_perturbation, max_perturbation, threshold_perturbation, alert_perturbation, "
+      "sampling_valid, u_sampling, window_sampling, max_sampling, threshold_sampling, "
+      "alert_sampling) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,?10,?11,?12,?13,?14,?15)",
+      -1, &st, nullptr);
   const auto t0 = std::chrono::steady_clock::now();
   sqlite3_exec(db, "BEGIN", nullptr, nullptr, nullptr);
   for (const auto& r : records) {

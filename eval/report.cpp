@@ -1,12 +1,14 @@
 #include "eval/report.hpp"
 
 #include "base/table.hpp"
+#include "uq/uncertainty.hpp"
 
 #include <algorithm>
 #include <cmath>
 #include <fstream>
 #include <limits>
 #include <map>
+#include <optional>
 #include <set>
 #include <stdexcept>
 #include <tuple>
@@ -19,8 +21,9 @@ constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 const MethodEpisodeScore* find_score(const EpisodeOutcome& e, const std::string& method, int K,
                                      float sigma) {
   for (const auto& s : e.scores) {
-    // Only perturbation has a sigma; consistency is stored at K = 0 whatever K is asked.
-    if (s.method == method && (method == "consistency" || s.K == K) &&
+    // Only perturbation has a sigma; consistency (K = 0) and fused (K_max) are found
+    // whatever K is asked: each has one score per episode.
+    if (s.method == method && (method == "consistency" || method == "fused" || s.K == K) &&
         (method != "perturbation" || std::abs(s.sigma - sigma) < 1e-6f)) {
       return &s;
     }
@@ -51,11 +54,27 @@ AucSummary summarise(const std::vector<double>& scores, const std::vector<std::u
 nlohmann::json num(double v) { return std::isfinite(v) ? nlohmann::json(v) : nlohmann::json(); }
 nlohmann::json interval(const uq::Interval& i) { return {num(i.low), num(i.high)}; }
 
-// The U_t series an outcome keeps for a method: K_max at the main sigma, or consistency's.
+// The U_t series an outcome keeps for a method: K_max at the main sigma, consistency's,
+// or fused's f(t).
 const std::vector<double>& stored_windows(const EpisodeOutcome& e, const std::string& method) {
   if (method == "perturbation") return e.window_perturbation;
   if (method == "sampling") return e.window_sampling;
+  if (method == "fused") return e.window_fused;
   return e.window_consistency;
+}
+
+double max_of(const std::vector<double>& windows) {
+  return windows.empty() ? -std::numeric_limits<double>::infinity()
+                         : *std::max_element(windows.begin(), windows.end());
+}
+
+MethodEpisodeScore* find_mutable(EpisodeOutcome& e, const std::string& method) {
+  for (auto& s : e.scores) {
+    if (s.method != method) continue;
+    if (method == "consistency" || method == "fused") return &s;
+    if (s.K == e.K && (method == "sampling" || std::abs(s.sigma - e.sigma) < 1e-6f)) return &s;
+  }
+  return nullptr;
 }
 
 std::string shift_of(const std::string& suite) {
@@ -123,6 +142,24 @@ std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& unordered, const
       row.sampling = none;
       row.paired_full.difference = row.paired_early.difference = kNaN;
     }
+    std::vector<double> sf, sf_early;
+    std::vector<std::uint8_t> ff;
+    collect(mine, "fused", 0, 0, false, sf, ff);
+    collect(mine, "fused", 0, 0, true, sf_early, ff);
+    if (!sf.empty() && sf.size() == sp.size()) {
+      row.fused = {summarise(sf, ff, c), summarise(sf_early, ff, c)};
+      // Sampling is the baseline only when it is strictly ahead (and paired: it exists).
+      const bool versus_sampling =
+          ss.size() == sp.size() && row.sampling.full.auc > row.perturbation.full.auc;
+      row.fused_versus = versus_sampling ? "sampling" : "perturbation";
+      row.fused_full =
+          uq::compare_auc_paired(sf, versus_sampling ? ss : sp, ff, c.bootstrap, 0.95, c.seed);
+      row.fused_early = uq::compare_auc_paired(sf_early, versus_sampling ? ss_early : sp_early, ff,
+                                               c.bootstrap, 0.95, c.seed);
+    } else {
+      row.fused = none;
+      row.fused_full.difference = row.fused_early.difference = kNaN;
+    }
     return row;
   };
   std::vector<SuiteRow> rows;
@@ -143,7 +180,7 @@ std::vector<int> ks_of(const std::vector<EpisodeOutcome>& episodes) {
   std::set<int> ks;
   for (const auto& e : episodes) {
     for (const auto& s : e.scores) {
-      if (s.method != "consistency") ks.insert(s.K);
+      if (s.method != "consistency" && s.method != "fused") ks.insert(s.K);
     }
   }
   return {ks.begin(), ks.end()};
@@ -167,9 +204,150 @@ int first_alert_step(const std::vector<double>& windows, const std::vector<int>&
   return -1;
 }
 
+std::vector<std::string> fusion_members(const std::vector<EpisodeOutcome>& episodes) {
+  std::vector<std::string> members{"perturbation"};
+  for (const std::string method : {"sampling", "consistency"}) {
+    const bool everywhere =
+        !episodes.empty() && std::all_of(episodes.begin(), episodes.end(), [&](const auto& e) {
+          return !stored_windows(e, method).empty();
+        });
+    if (everywhere) members.push_back(method);
+  }
+  return members;
+}
+
+uq::Fusion make_fusion(const std::vector<EpisodeOutcome>& calibration,
+                       const std::vector<std::string>& members, uq::FusionRule rule,
+                       const std::function<bool(const EpisodeOutcome&)>& take) {
+  std::vector<uq::FusionMember> list;
+  for (const auto& method : members) {
+    uq::FusionMember m{method, {}};
+    for (const auto& e : calibration) {
+      if (!e.success || (take && !take(e))) continue;
+      const auto& w = stored_windows(e, method);
+      if (!w.empty()) m.reference.push_back(max_of(w));
+    }
+    if (m.reference.empty()) {
+      throw std::invalid_argument("the calibration run has no success with " + method +
+                                  " scores to fuse against");
+    }
+    list.push_back(std::move(m));
+  }
+  return uq::Fusion(std::move(list), rule);
+}
+
+namespace {
+
+std::vector<double> fused_trace(const EpisodeOutcome& e, const uq::Fusion& fusion) {
+  std::vector<std::span<const double>> windows;
+  for (const auto& m : fusion.members()) windows.emplace_back(stored_windows(e, m.method));
+  return fusion.trace(windows);
+}
+
+}  // namespace
+
+void add_fused(std::vector<EpisodeOutcome>& episodes, const uq::Fusion& fusion,
+               double early_fraction) {
+  for (auto& e : episodes) {
+    e.window_fused = fused_trace(e, fusion);
+    std::erase_if(e.scores, [](const auto& s) { return s.method == "fused"; });
+    e.scores.push_back(
+        {"fused", e.K, e.sigma, uq::episode_score(e.window_fused),
+         uq::early_episode_score(e.window_fused, e.query_steps, e.max_steps, early_fraction)});
+  }
+}
+
+void rewindow(std::vector<EpisodeOutcome>& episodes, int window, double early_fraction) {
+  for (auto& e : episodes) {
+    if (e.chunk_perturbation.empty()) {
+      throw std::invalid_argument("episode " + e.spec.key() +
+                                  " has no per-query traces to re-window (a run made before "
+                                  "they were kept)");
+    }
+    std::vector<MethodEpisodeScore> kept;
+    for (auto [method, chunks, windows] :
+         {std::tuple{"perturbation", &e.chunk_perturbation, &e.window_perturbation},
+          std::tuple{"sampling", &e.chunk_sampling, &e.window_sampling},
+          std::tuple{"consistency", &e.chunk_consistency, &e.window_consistency}}) {
+      if (chunks->empty()) continue;
+      *windows = uq::windowed_scores(*chunks, window);
+      if (MethodEpisodeScore* s = find_mutable(e, method)) {
+        s->full = uq::episode_score(*windows);
+        s->early = uq::early_episode_score(*windows, e.query_steps, e.max_steps, early_fraction);
+        kept.push_back(*s);
+      }
+    }
+    e.scores = std::move(kept);
+    e.window_fused.clear();
+  }
+}
+
+namespace {
+
+// The fused rows of the conformal table: references (and Fisher's threshold) from the
+// calibration half of `nominal` only, false alarms on its held-out half.
+void append_fused_rows(const std::vector<EpisodeOutcome>& nominal,
+                       const std::vector<EpisodeOutcome>& shifted,
+                       const std::vector<double>& alphas, uq::FusionRule rule,
+                       std::vector<ConformalRow>& rows) {
+  std::vector<EpisodeOutcome> both = nominal;
+  both.insert(both.end(), shifted.begin(), shifted.end());
+  if (nominal.empty() || shifted.empty()) return;
+  const auto members = fusion_members(both);
+  const bool fisher = rule == uq::FusionRule::fisher;
+  // Fisher needs a second calibration set for its threshold: the even seeds split in two.
+  auto reference = [&](const EpisodeOutcome& e) {
+    return fisher ? e.spec.seed % 4 == 0 : e.spec.seed % 2 == 0;
+  };
+  std::optional<uq::Fusion> fusion;
+  try {
+    fusion = make_fusion(nominal, members, rule, reference);
+  } catch (const std::invalid_argument&) {
+    return;  // no calibration success to fuse against
+  }
+  std::vector<std::vector<double>> held_back;
+  std::vector<double> heldout_scores;
+  for (const auto& e : nominal) {
+    if (!e.success) continue;
+    if (e.spec.seed % 2 == 1) {
+      heldout_scores.push_back(max_of(fused_trace(e, *fusion)));
+    } else if (fisher && e.spec.seed % 4 == 2) {
+      std::vector<double> scores;
+      for (const auto& m : members) scores.push_back(max_of(stored_windows(e, m)));
+      held_back.push_back(scores);
+    }
+  }
+  std::vector<std::pair<const EpisodeOutcome*, std::vector<double>>> traces;
+  for (const auto& e : shifted) traces.emplace_back(&e, fused_trace(e, *fusion));
+  for (double alpha : alphas) {
+    ConformalRow row;
+    row.method = "fused";
+    row.alpha = alpha;
+    row.threshold = uq::fusion_threshold(*fusion, alpha, held_back);
+    int alarms = 0;
+    for (double v : heldout_scores) alarms += v > row.threshold.delta;
+    row.heldout_n = int(heldout_scores.size());
+    row.heldout_false_alarm =
+        heldout_scores.empty() ? kNaN : double(alarms) / double(heldout_scores.size());
+    std::map<std::string, std::vector<uq::AlertedEpisode>> by_suite;
+    std::vector<uq::AlertedEpisode> pooled;
+    for (const auto& [e, trace] : traces) {
+      const uq::AlertedEpisode a{
+          !e->success, first_alert_step(trace, e->query_steps, row.threshold.delta), e->length};
+      by_suite[e->spec.suite].push_back(a);
+      pooled.push_back(a);
+    }
+    for (const auto& [suite, list] : by_suite) row.by_suite[suite] = uq::detection_metrics(list);
+    row.pooled = uq::detection_metrics(pooled);
+    rows.push_back(row);
+  }
+}
+
+}  // namespace
+
 std::vector<ConformalRow> conformal(const std::vector<EpisodeOutcome>& nominal,
                                     const std::vector<EpisodeOutcome>& shifted,
-                                    const std::vector<double>& alphas) {
+                                    const std::vector<double>& alphas, uq::FusionRule rule) {
   std::vector<ConformalRow> rows;
   for (const std::string method : {"perturbation", "sampling", "consistency"}) {
     auto windows = [&](const EpisodeOutcome& e) -> const std::vector<double>& {
@@ -216,6 +394,7 @@ std::vector<ConformalRow> conformal(const std::vector<EpisodeOutcome>& nominal,
       rows.push_back(row);
     }
   }
+  append_fused_rows(nominal, shifted, alphas, rule, rows);
   return rows;
 }
 
@@ -236,7 +415,7 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
       // The stored windows are those of K_max at the main sigma (and consistency's, which
       // has neither): alerts only for those.
       std::string alert;
-      const bool stored = s.method == "consistency" ||
+      const bool stored = s.method == "consistency" || s.method == "fused" ||
                           (s.K == e.K && (s.method == "sampling" || s.sigma == e.sigma));
       if (auto t = thresholds.find(s.method); t != thresholds.end() && stored) {
         alert =
@@ -252,32 +431,84 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
   }
 }
 
-uncertainty::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
-                                          const std::vector<double>& alphas, int window,
-                                          const std::string& model_id) {
-  uncertainty::Calibration c;
+uq::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
+                                 const std::vector<double>& alphas, int window,
+                                 const std::string& model_id, uq::FusionRule rule) {
+  uq::Calibration c;
   c.model_id = model_id;
+  c.fusion = rule;
   // Every (method, K, sigma) the run scored on the same rollouts: a deployment may run
   // any K <= K_max or a swept sigma, and each needs its own threshold. The executed
   // chunk does not depend on them, so the successes are the same episodes for all.
-  std::map<std::tuple<int, int, float>, std::vector<double>> scores;  // (method, K, sigma)
-  for (const auto& e : nominal) {
+  // Each list is keyed by the episode's index in `nominal`: Fisher's threshold needs a
+  // split by seed, and the members' scores of the same episode.
+  using Key = std::tuple<std::string, int, float>;
+  using Scores = std::map<std::size_t, double>;
+  std::map<Key, Scores> scores;
+  for (std::size_t i = 0; i < nominal.size(); ++i) {
+    const auto& e = nominal[i];
     if (!e.success) continue;
     for (const auto& s : e.scores) {
-      // The service's loader refuses any method but these two (and K < 1), so a
-      // consistency entry would make the whole file unloadable.
-      if (s.method != "perturbation" && s.method != "sampling") continue;
-      if (!std::isfinite(s.full)) continue;
-      const int method = s.method == "perturbation" ? 0 : 1;
-      scores[{method, s.K, method == 0 ? s.sigma : 0.f}].push_back(s.full);
+      if (s.method == "fused" || !std::isfinite(s.full)) continue;
+      const float sigma = s.method == "perturbation" ? s.sigma : 0.f;
+      scores[{s.method, s.K, sigma}][i] = s.full;
     }
   }
+  auto values = [&](const Scores& list, int parity) {
+    std::vector<double> v;
+    for (const auto& [i, score] : list)
+      if (parity < 0 || int(nominal[i].spec.seed % 2) == parity) v.push_back(score);
+    return v;
+  };
   for (const auto& [key, list] : scores) {
     const auto& [method, K, sigma] = key;
+    const auto all = values(list, -1);
     for (double alpha : alphas) {
-      const auto t = uq::conformal_threshold(list, alpha);
-      c.thresholds.push_back({method == 0 ? "perturbation" : "sampling", K, double(sigma), window,
-                              alpha, t.delta, t.n});
+      const auto t = uq::conformal_threshold(all, alpha);
+      c.thresholds.push_back({method, K, double(sigma), window, alpha, t.delta, t.n});
+    }
+    std::vector<double> sorted = all;
+    std::sort(sorted.begin(), sorted.end());
+    c.references.push_back({method, K, double(sigma), window, sorted});
+  }
+  // The fused detector at each perturbation setting, with the members the run has there:
+  // sampling at the same K, consistency. Bonferroni needs nothing more; Fisher takes its
+  // references from the even seeds and its threshold from the odd ones.
+  for (const auto& [key, list] : scores) {
+    const auto& [method, K, sigma] = key;
+    if (method != "perturbation") continue;
+    std::vector<const Scores*> lists{&list};
+    std::vector<std::string> names{"perturbation"};
+    for (const Key other : {Key{"sampling", K, 0.f}, Key{"consistency", 0, 0.f}}) {
+      if (auto it = scores.find(other); it != scores.end()) {
+        lists.push_back(&it->second);
+        names.push_back(std::get<0>(other));
+      }
+    }
+    const bool fisher = rule == uq::FusionRule::fisher;
+    std::vector<uq::FusionMember> members;
+    for (std::size_t m = 0; m < lists.size(); ++m)
+      members.push_back({names[m], values(*lists[m], fisher ? 0 : -1)});
+    std::vector<std::vector<double>> held_back;
+    if (fisher) {
+      for (const auto& [i, score] : list) {
+        if (nominal[i].spec.seed % 2 != 1) continue;
+        std::vector<double> row;
+        for (const auto* l : lists) {
+          const auto it = l->find(i);
+          row.push_back(it == l->end() ? -std::numeric_limits<double>::infinity() : it->second);
+        }
+        held_back.push_back(row);
+      }
+    }
+    try {
+      const uq::Fusion fusion(members, rule);
+      for (double alpha : alphas) {
+        const auto t = uq::fusion_threshold(fusion, alpha, held_back);
+        c.thresholds.push_back({"fused", K, double(sigma), window, alpha, t.delta, t.n});
+      }
+    } catch (const std::invalid_argument&) {
+      // A member without successes on its half: no fused threshold at this setting.
     }
   }
   return c;
@@ -306,8 +537,11 @@ nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const R
                   {"sampling", method(r.sampling)},
                   {"perturbation", method(r.perturbation)},
                   {"consistency", method(r.consistency)},
+                  {"fused", method(r.fused)},
                   {"paired", paired(r.paired_full, r.paired_early)},
-                  {"paired_consistency", paired(r.consistency_full, r.consistency_early)}});
+                  {"paired_consistency", paired(r.consistency_full, r.consistency_early)},
+                  {"paired_fused", paired(r.fused_full, r.fused_early)},
+                  {"fused_versus", r.fused_versus}});
   }
   // Table II and the sigma sweep over all episodes of the run, per suite.
   std::set<std::string> suites;
@@ -336,7 +570,7 @@ nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const R
                        {"auc_early", num(method_auc(mine, "perturbation", c.K, s, true))}});
     }
     nlohmann::json curves = nlohmann::json::object();
-    for (const std::string method : {"perturbation", "sampling", "consistency"}) {
+    for (const std::string method : {"perturbation", "sampling", "consistency", "fused"}) {
       std::vector<double> scores;
       std::vector<std::uint8_t> failure;
       collect(mine, method, c.K, c.sigma, false, scores, failure);
@@ -372,8 +606,9 @@ nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const R
                     {"pooled", metrics(r.pooled)},
                     {"by_suite", suites_json}});
   }
-  return {{"K", c.K},   {"sigma", c.sigma}, {"table1", t1}, {"table2", t2}, {"sigma_sweep", sweep},
-          {"roc", roc}, {"conformal", conf}};
+  return {{"K", c.K},     {"sigma", c.sigma}, {"fusion", uq::to_string(c.fusion)},
+          {"table1", t1}, {"table2", t2},     {"sigma_sweep", sweep},
+          {"roc", roc},   {"conformal", conf}};
 }
 
 }  // namespace qualm::eval

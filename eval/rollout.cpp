@@ -153,11 +153,16 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
     out.scores.push_back(s);
     if (trace.K == config.K && trace.method == "perturbation" && trace.sigma == config.sigma) {
       out.window_perturbation = windowed;
+      out.chunk_perturbation = trace.u;
     }
-    if (trace.K == config.K && trace.method == "sampling") out.window_sampling = windowed;
+    if (trace.K == config.K && trace.method == "sampling") {
+      out.window_sampling = windowed;
+      out.chunk_sampling = trace.u;
+    }
   }
   if (consistency) {
     out.window_consistency = uq::windowed_scores(u_consistency, config.window);
+    out.chunk_consistency = u_consistency;
     out.scores.push_back({"consistency", 0, 0.f, uq::episode_score(out.window_consistency),
                           uq::early_episode_score(out.window_consistency, out.query_steps,
                                                   out.max_steps, config.early_fraction)});
@@ -192,6 +197,9 @@ nlohmann::json to_json(const EpisodeOutcome& o) {
           {"window_perturbation", o.window_perturbation},
           {"window_sampling", o.window_sampling},
           {"window_consistency", o.window_consistency},
+          {"chunk_perturbation", o.chunk_perturbation},
+          {"chunk_sampling", o.chunk_sampling},
+          {"chunk_consistency", o.chunk_consistency},
           {"scores", scores},
           {"seconds", o.seconds}};
 }
@@ -213,6 +221,11 @@ EpisodeOutcome outcome_from_json(const nlohmann::json& j) {
   // Absent in runs made before the consistency detector.
   if (j.contains("window_consistency"))
     o.window_consistency = j.at("window_consistency").get<std::vector<double>>();
+  for (auto [key, trace] : {std::pair{"chunk_perturbation", &o.chunk_perturbation},
+                            std::pair{"chunk_sampling", &o.chunk_sampling},
+                            std::pair{"chunk_consistency", &o.chunk_consistency}}) {
+    if (j.contains(key)) *trace = j.at(key).get<std::vector<double>>();
+  }
   for (const auto& s : j.at("scores")) {
     o.scores.push_back(
         {s.at("method"), s.at("K"), s.at("sigma"), num(s.at("full")), num(s.at("early"))});

@@ -62,8 +62,8 @@ struct RolloutConfig {
 
 /// Scores of one (method, K, sigma) on one episode.
 struct MethodEpisodeScore {
-  std::string method;  // "perturbation" | "sampling" | "consistency"
-  int K = 0;           // 0 for consistency: it draws no chunks
+  std::string method;  // "perturbation" | "sampling" | "consistency" | "fused"
+  int K = 0;           // 0 for consistency: it draws no chunks; fused: K_max
   float sigma = 0;     // 0 for sampling and consistency
   double full = 0;     // Eq. 7 over the episode
   double early = 0;    // Eq. 7 within the early cut
@@ -81,6 +81,12 @@ struct EpisodeOutcome {
   std::vector<double> window_sampling;      // U_t at K_max (empty for L1)
   std::vector<double> window_consistency;   // U_t of consistency, 0 at the first query
                                             // (empty for open_loop = H, or an old run)
+  // The per-query u_t (Eq. 5) behind the three windows above, so another window or
+  // episode score can be computed offline from a run (empty in runs made before them).
+  std::vector<double> chunk_perturbation, chunk_sampling, chunk_consistency;
+  // The fused detector's f(t) (uq/fusion.hpp), when eval::add_fused gave the outcome one:
+  // it depends on the calibration successes, so it is computed by the report, not stored.
+  std::vector<double> window_fused;
   std::vector<MethodEpisodeScore> scores;
   double seconds = 0;  // wall time of the rollout
 };
@@ -92,7 +98,8 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
                            const EpisodeSpec& spec, const RolloutConfig& config);
 
 /// JSON round trip of an outcome (one line of a run's episodes.jsonl). A line written
-/// before the consistency detector has no "window_consistency": it loads as empty.
+/// before the consistency detector has no "window_consistency", and one written before
+/// the per-query traces no "chunk_*": they load as empty.
 nlohmann::json to_json(const EpisodeOutcome& outcome);
 EpisodeOutcome outcome_from_json(const nlohmann::json& j);
 

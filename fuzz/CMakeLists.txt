@@ -10,7 +10,7 @@ endif()
 # Any UB report stops the run (as a crash the fuzzer saves), instead of printing and going on.
 set(QUALM_FUZZ_SANITIZE -fsanitize=address,undefined -fno-sanitize-recover=undefined
                         -fno-omit-frame-pointer -g)
-foreach(lib install topics dds uq sim storage calibration uncertainty_service dashboard)
+foreach(lib install topics dds uq sim storage uncertainty_service dashboard)
   target_compile_options(qualm_${lib} PRIVATE ${QUALM_FUZZ_SANITIZE} -fsanitize=fuzzer-no-link)
 endforeach()
 # Of qualm::model only the loader (weights file, config, vocabulary) is under test; the
@@ -39,7 +39,7 @@ endfunction()
 
 qualm_fuzz_target(fuzz_weights DEPS qualm::model)
 qualm_fuzz_target(fuzz_scenes DEPS qualm::sim)
-qualm_fuzz_target(fuzz_calibration DEPS qualm::calibration)
+qualm_fuzz_target(fuzz_calibration DEPS qualm::uq)
 qualm_fuzz_target(fuzz_robot_config DEPS qualm::dds)
 qualm_fuzz_target(fuzz_topics DEPS qualm::uncertainty_service qualm::storage qualm::dashboard)
 qualm_fuzz_target(fuzz_dashboard_api DEPS qualm::dashboard)

@@ -1,9 +1,9 @@
 // Fuzz target: the calibration file parser of the uncertainty service
-// (services/uncertainty/calibration.hpp, load_calibration). The input is the file. A
+// (uq/calibration.hpp, load_calibration). The input is the file. A
 // file that loads is looked up, then written back and read again: save_calibration's
 // output must load to the same thresholds.
 #include "fuzz/fuzz_support.hpp"
-#include "services/uncertainty/calibration.hpp"
+#include "uq/calibration.hpp"
 
 #include <cmath>
 #include <stdexcept>

@@ -789,7 +789,10 @@ struct InferenceState::Impl {
   int step = 0;
   bool direct = false;
   bool unbatched = false;
-  Rng rng;
+  // Three independent streams, so what the robot executes (the nominal chunk) depends on
+  // the episode seed alone: not on K, sigma, the perturbed layers, or whether sampling is
+  // on. With one shared stream, the eps drawn at reset shifted every later start noise.
+  Rng eps_rng, start_rng, sampled_rng;
   Net<float> net;
   V<float> eps, w2eps;        // [K, l1-l0, T, F], [K, l1-l0, T, D]
   V<float> patches, proprio;  // [1, CP, pd], [1, 8]
@@ -843,10 +846,12 @@ struct InferenceState::Impl {
     (void)threads();
     seed = s;
     step = 0;
-    rng.reseed(s);
+    eps_rng.reseed(Rng::mix(s, 1));
+    start_rng.reseed(Rng::mix(s, 2));
+    sampled_rng.reseed(Rng::mix(s, 3));
     const ModelConfig& c = weights->config;
     const int Tn = c.tokens(), F = c.mlp, D = c.width, nl = l1 - l0;
-    for (auto& e : eps) e = float(q.sigma * rng.normal());
+    for (auto& e : eps) e = float(q.sigma * eps_rng.normal());
     for (int k = 0; k < q.K; ++k)
       for (int l = 0; l < nl; ++l) {
         const std::size_t i = std::size_t(k) * nl + l;
@@ -1009,16 +1014,16 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   };
 
   if (s.q.head == Head::flow) {
-    // Start noise: one x0 for the nominal and the K perturbed chunks, then K more for the
-    // sampled chunks, drawn from the episode's stream in that order.
-    // Scaled after the draw, so the stream (and every later draw) does not depend on the
-    // scales.
-    for (auto& v : s.start) v = s.q.start_noise_scale * float(s.rng.normal());
+    // Start noise: one x0 for the nominal and the K perturbed chunks from the start stream,
+    // K more for the sampled chunks from the sampled stream. Scaled after the draw, so no
+    // stream depends on the scales.
+    for (auto& v : s.start) v = s.q.start_noise_scale * float(s.start_rng.normal());
     for (int j = 0; j <= K; ++j)
       std::memcpy(s.x.data() + std::size_t(j) * Hd, s.start.data(), sizeof(float) * Hd);
     for (int j = K + 1; j < s.Bh; ++j)
       for (int i = 0; i < Hd; ++i)
-        s.x[std::size_t(j) * Hd + i] = s.q.sampled_start_noise_scale * float(s.rng.normal());
+        s.x[std::size_t(j) * Hd + i] =
+            s.q.sampled_start_noise_scale * float(s.sampled_rng.normal());
     const int steps = c.flow_steps;
     const float dt = 1.0f / float(steps);
     for (int st = 0; st < steps; ++st) {

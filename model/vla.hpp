@@ -91,13 +91,15 @@ struct QueryResult {
 
 /// One episode's state. Not thread-safe; use one per robot.
 ///
-/// Randomness, all from one stream seeded by the episode seed:
-///  - at reset: eps[k, l] ~ N(0, sigma²), F32 [T, F] for k < K and perturbed layers l,
-///    drawn once and reused every step; W2·eps [T, D] precomputed from it;
-///  - per query (flow head): one start noise x0 [H, d] shared by the nominal and all K
-///    perturbed chunks, then K start noises for the sampled chunks, in that order. All are
-///    drawn from N(0, I); the shared x0 is then multiplied by start_noise_scale and the
-///    sampled ones by sampled_start_noise_scale, so the stream does not depend on either.
+/// Randomness, from three streams derived from the episode seed, so the executed nominal
+/// chunk depends on the seed alone (not on K, sigma, the perturbed layers or sampling):
+///  - at reset, the eps stream: eps[k, l] ~ N(0, sigma²), F32 [T, F] for k < K and
+///    perturbed layers l, drawn once and reused every step; W2·eps [T, D] precomputed;
+///  - per query (flow head), the start stream: one start noise x0 [H, d] shared by the
+///    nominal and all K perturbed chunks; the sampled stream: K start noises for the
+///    sampled chunks. All are drawn from N(0, I), then x0 is multiplied by
+///    start_noise_scale and the sampled ones by sampled_start_noise_scale, so no stream
+///    depends on either.
 /// The same seed and the same sequence of queries give the same outputs, bit for bit
 /// (for a fixed OpenMP thread count).
 class InferenceState {

@@ -89,7 +89,7 @@ std::array<AlertThreshold, 2> choose_thresholds(const ThresholdChoice& choice,
     return recorded.model_id == model_id && recorded.K == K &&
            (m == kSampling || std::abs(recorded.sigma - sigma) < 1e-6);
   };
-  auto entry_of = [&](const uncertainty::Calibration& c, int m) {
+  auto entry_of = [&](const uq::Calibration& c, int m) {
     // sigma travels as a float (PolicyOutput.sigma), as the tracker compares it.
     return c.find(names[m], K, double(float(sigma)), choice.alpha, model_id, choice.window);
   };

@@ -37,10 +37,10 @@ namespace qualm::replay {
 /// settings.
 struct ThresholdChoice {
   std::array<std::optional<double>, 2> flag;  // per method
-  const uncertainty::Calibration* calibration = nullptr;
+  const uq::Calibration* calibration = nullptr;
   std::string calibration_file;
   bool recorded = true;
-  const uncertainty::Calibration* model_calibration = nullptr;
+  const uq::Calibration* model_calibration = nullptr;
   std::string model_calibration_file;
   double alpha = 0.1;
   int window = 5;  // T_w, which a calibration entry must match
@@ -62,7 +62,7 @@ struct OfflineConfig {
   /// settings (so "alerts gained / lost" compares like with like).
   bool recorded_thresholds = true;
   /// The candidate model's own calibration (used after the recorded thresholds).
-  const uncertainty::Calibration* model_calibration = nullptr;
+  const uq::Calibration* model_calibration = nullptr;
   std::string model_calibration_file, calibration_file;
   int start_offset = 0;  // skip the first N query steps
 };

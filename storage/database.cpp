@@ -153,6 +153,27 @@ ALTER TABLE episodes ADD COLUMN build_isa TEXT;
 ALTER TABLE episodes ADD COLUMN cpu_model TEXT;
 ALTER TABLE episodes ADD COLUMN model_threads INTEGER;
 )sql",
+    // 3 -> 4: the consistency and fused detectors (uq/uncertainty.hpp, uq/fusion.hpp),
+    // per query and per episode, beside perturbation and sampling. Older rows keep NULL
+    // (not scored) and valid 0.
+    R"sql(
+ALTER TABLE steps ADD COLUMN consistency_valid INTEGER NOT NULL DEFAULT 0;
+ALTER TABLE steps ADD COLUMN u_consistency REAL;
+ALTER TABLE steps ADD COLUMN window_consistency REAL;
+ALTER TABLE steps ADD COLUMN max_consistency REAL;
+ALTER TABLE steps ADD COLUMN threshold_consistency REAL;
+ALTER TABLE steps ADD COLUMN alert_consistency INTEGER;
+ALTER TABLE steps ADD COLUMN fused_valid INTEGER NOT NULL DEFAULT 0;
+ALTER TABLE steps ADD COLUMN u_fused REAL;
+ALTER TABLE steps ADD COLUMN window_fused REAL;
+ALTER TABLE steps ADD COLUMN max_fused REAL;
+ALTER TABLE steps ADD COLUMN threshold_fused REAL;
+ALTER TABLE steps ADD COLUMN alert_fused INTEGER;
+ALTER TABLE episodes ADD COLUMN score_consistency REAL;
+ALTER TABLE episodes ADD COLUMN early_consistency REAL;
+ALTER TABLE episodes ADD COLUMN score_fused REAL;
+ALTER TABLE episodes ADD COLUMN early_fused REAL;
+)sql",
 };
 static_assert(std::size(kMigrations) == kSchemaVersion);
 

@@ -22,7 +22,7 @@ struct sqlite3_stmt;
 
 namespace qualm::storage {
 
-inline constexpr int kSchemaVersion = 3;
+inline constexpr int kSchemaVersion = 4;
 
 /// The episode database every Qualm program uses unless told otherwise: $QUALM_DB, else
 /// data/qualm.db (relative to the working directory). One definition, so `qualm demo`,

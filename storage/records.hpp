@@ -41,6 +41,9 @@ struct StepRecord {
   int step = 0, query = 0;
   std::uint64_t stamp_ns = 0;
   MethodScores perturbation, sampling;
+  // valid = false where the uncertainty service did not score them (older services;
+  // consistency at a query with no overlap; fused without a calibration reference).
+  MethodScores consistency{.valid = false}, fused{.valid = false};
 };
 
 struct ChunkRecord {

@@ -37,8 +37,14 @@ struct EpisodeWriter::Statements {
                        "WHERE episode_id = ?1 AND (ended_ns IS NOT ?2 OR outcome IS NOT ?3 OR "
                        "length IS NOT ?4 OR reason IS NOT ?5)")),
         step(db.prepare(
-            "INSERT OR IGNORE INTO steps VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, "
-            "?12, ?13, ?14, ?15)")),
+            "INSERT OR IGNORE INTO steps (episode_id, step, query, stamp_ns, u_perturbation, "
+            "window_perturbation, max_perturbation, threshold_perturbation, alert_perturbation, "
+            "sampling_valid, u_sampling, window_sampling, max_sampling, threshold_sampling, "
+            "alert_sampling, consistency_valid, u_consistency, window_consistency, "
+            "max_consistency, threshold_consistency, alert_consistency, fused_valid, u_fused, "
+            "window_fused, max_fused, threshold_fused, alert_fused) VALUES (?1, ?2, ?3, ?4, ?5, "
+            "?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16, ?17, ?18, ?19, ?20, ?21, ?22, "
+            "?23, ?24, ?25, ?26, ?27)")),
         chunk(db.prepare(
             "INSERT OR IGNORE INTO chunks (episode_id, step, model_id, head, horizon, action_dim, "
             "samples, sigma, inference_ms, nominal, perturbed, sampled, build_isa, cpu_model, "
@@ -64,6 +70,14 @@ struct EpisodeWriter::Statements {
             "  WHERE episode_id = ?1 AND step < ?2), "
             "early_sampling = (SELECT max(window_sampling) FROM steps "
             "  WHERE episode_id = ?1 AND sampling_valid AND step < ?2), "
+            "score_consistency = (SELECT max(window_consistency) FROM steps "
+            "  WHERE episode_id = ?1 AND consistency_valid), "
+            "early_consistency = (SELECT max(window_consistency) FROM steps "
+            "  WHERE episode_id = ?1 AND consistency_valid AND step < ?2), "
+            "score_fused = (SELECT max(window_fused) FROM steps "
+            "  WHERE episode_id = ?1 AND fused_valid), "
+            "early_fused = (SELECT max(window_fused) FROM steps "
+            "  WHERE episode_id = ?1 AND fused_valid AND step < ?2), "
             "alerted = EXISTS (SELECT 1 FROM alerts WHERE episode_id = ?1), "
             "first_alert_step = (SELECT min(step) FROM alerts WHERE episode_id = ?1), "
             "missing_chunks = (SELECT count(*) FROM steps s WHERE s.episode_id = ?1 "
@@ -178,7 +192,13 @@ void bind_floats(Statement& st, int index, const std::vector<float>& v) {
   st.bind_blob(index, bytes.data(), bytes.size());
 }
 
-void bind_scores(Statement& st, int first, const MethodScores& m) {
+// `null_when_invalid`: the newer methods store NULL where they were not scored (a query
+// without overlap, no fused reference); sampling keeps its zeros and sampling_valid.
+void bind_scores(Statement& st, int first, const MethodScores& m, bool null_when_invalid = false) {
+  if (null_when_invalid && !m.valid) {
+    for (int i = 0; i < 5; ++i) st.bind_null(first + i);
+    return;
+  }
   st.bind(first, m.chunk).bind(first + 1, m.window).bind(first + 2, m.running_max);
   // +inf (uncalibrated) is stored as NULL: SQLite has no portable infinity in JSON/CSV.
   if (std::isfinite(m.threshold)) {
@@ -264,6 +284,10 @@ void EpisodeWriter::write_batch(std::deque<Record>& batch) {
       bind_scores(s.step, 5, r->perturbation);
       s.step.bind(10, int(r->sampling.valid));
       bind_scores(s.step, 11, r->sampling);
+      s.step.bind(16, int(r->consistency.valid));
+      bind_scores(s.step, 17, r->consistency, true);
+      s.step.bind(22, int(r->fused.valid));
+      bind_scores(s.step, 23, r->fused, true);
       fresh = changed(s.step);
       if (fresh) touched.insert(r->episode_id);
     } else if (const auto* r = std::get_if<ChunkRecord>(&record)) {

@@ -2,7 +2,7 @@
 # library exists in this tree.
 qualm_test(uq_test SOURCES uq_test.cpp DEPS qualm::uq)
 qualm_test(base_test SOURCES base_test.cpp DEPS qualm::base)
-qualm_test(uncertainty_test SOURCES uncertainty_test.cpp DEPS qualm::uncertainty_service qualm::calibration)
+qualm_test(uncertainty_test SOURCES uncertainty_test.cpp DEPS qualm::uncertainty_service)
 qualm_test(storage_test SOURCES storage_test.cpp DEPS qualm::storage)
 qualm_test(dds_test SOURCES dds_test.cpp DEPS qualm::dds qualm::uncertainty_service qualm::uq)
 # DDS Security with scripts/make-certs' certificates (domains 122, 123).
@@ -128,6 +128,6 @@ endif()
 # What the fuzz targets found (fuzz/, docs/fuzzing.md), each a test of its fix.
 if(TARGET qualm::dashboard AND TARGET qualm::model AND TARGET qualm::sim)
   qualm_test(fuzz_regression_test SOURCES fuzz_regression_test.cpp
-             DEPS qualm::dashboard qualm::model qualm::sim qualm::calibration qualm::dds
+             DEPS qualm::dashboard qualm::model qualm::sim qualm::dds
                   CLI11::CLI11)
 endif()

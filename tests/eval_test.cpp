@@ -9,9 +9,9 @@
 // against float rounding.
 #include "eval/report.hpp"
 #include "eval/runner.hpp"
-#include "services/uncertainty/calibration.hpp"
 #include "services/uncertainty/tracker.hpp"
 #include "tests/tiny_model.hpp"
+#include "uq/calibration.hpp"
 #include "uq/metrics.hpp"
 
 #include <gtest/gtest.h>
@@ -300,10 +300,16 @@ TEST_F(EvalTest, ReportCarriesConsistencyBesideTheOtherMethods) {
   auto nominal = with_consistency(synthetic_outcomes(200, 5), 50);
   for (auto& e : nominal) e.success = true;
   const auto conformal_rows = conformal(nominal, episodes, {0.1});
-  ASSERT_EQ(conformal_rows.size(), 3u);
+  ASSERT_EQ(conformal_rows.size(), 4u);
   EXPECT_EQ(conformal_rows[2].method, "consistency");
   EXPECT_EQ(conformal_rows[2].threshold.n, 100);  // even seeds calibrate
   EXPECT_EQ(conformal_rows[2].heldout_n, 100);
+  // Fused last, from the same even seeds (Bonferroni: threshold -ln alpha), held out on
+  // the odd ones.
+  EXPECT_EQ(conformal_rows[3].method, "fused");
+  EXPECT_DOUBLE_EQ(conformal_rows[3].threshold.delta, -std::log(0.1));
+  EXPECT_EQ(conformal_rows[3].threshold.n, 100);
+  EXPECT_EQ(conformal_rows[3].heldout_n, 100);
 }
 
 TEST_F(EvalTest, CsvAucsMatchAnIndependentPairCount) {
@@ -386,7 +392,9 @@ TEST_F(EvalTest, ConformalRowsUseCalibrationSeedsAndReportHeldOutFalseAlarms) {
   for (auto& e : nominal) e.success = true;
   const auto shifted = synthetic_outcomes(90, 6);
   const auto rows = conformal(nominal, shifted, {0.1});
-  ASSERT_EQ(rows.size(), 2u);
+  ASSERT_EQ(rows.size(), 3u);  // perturbation, sampling, fused (of those two)
+  EXPECT_EQ(rows[2].method, "fused");
+  EXPECT_LE(rows[2].heldout_false_alarm, 0.1 + 3 * std::sqrt(0.1 * 0.9 / 100));
   const auto& p = rows[0];
   EXPECT_EQ(p.method, "perturbation");
   // Counts are exact. The held-out false-alarm rate is a fixed-seed sampling outcome on 100
@@ -402,13 +410,22 @@ TEST_F(EvalTest, ConformalRowsUseCalibrationSeedsAndReportHeldOutFalseAlarms) {
 TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   auto nominal = with_consistency(synthetic_outcomes(60, 7), 70);
   const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny");
-  // Every (method, K <= K_max) the run scored, at each alpha: 2 x 2 x 2 (exact count).
-  // Not consistency: the service's loader refuses methods it does not know.
-  ASSERT_EQ(c.thresholds.size(), 8u);
-  for (const auto& t : c.thresholds) EXPECT_NE(t.method, "consistency");
+  // Every (method, K <= K_max) the run scored, at each alpha: perturbation and sampling
+  // at K = 1, 2, consistency once, fused at each perturbation K: 7 x 2 (exact count);
+  // one reference per (method, K): 5.
+  ASSERT_EQ(c.thresholds.size(), 14u);
+  ASSERT_EQ(c.references.size(), 5u);
+  int fused = 0, consistency = 0;
+  for (const auto& t : c.thresholds) {
+    fused += t.method == "fused";
+    consistency += t.method == "consistency";
+    if (t.method == "fused") EXPECT_DOUBLE_EQ(t.delta, -std::log(t.alpha));
+  }
+  EXPECT_EQ(fused, 4);
+  EXPECT_EQ(consistency, 2);
   const std::string path = (dir_ / "calibration.json").string();
-  uncertainty::save_calibration(c, path);
-  const auto loaded = uncertainty::load_calibration(path);
+  uq::save_calibration(c, path);
+  const auto loaded = uq::load_calibration(path);
   const auto entry = loaded.find("perturbation", 2, 0.25, 0.1, "tiny");
   ASSERT_TRUE(entry);
   // The K = 2 threshold is the conformal quantile of the K = 2 scores of the successes
@@ -422,6 +439,26 @@ TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   EXPECT_DOUBLE_EQ(entry->delta, uq::conformal_threshold(k2, 0.1).delta);
   EXPECT_TRUE(loaded.find("perturbation", 1, 0.25, 0.1, "tiny"));
   EXPECT_TRUE(loaded.find("sampling", 1, 0.0, 0.2, "tiny"));
+  EXPECT_TRUE(loaded.find("consistency", 2, 0.25, 0.1, "tiny"));  // K, sigma not compared
+  // The loaded references rebuild the fused detector the report uses: same statistic.
+  const auto fusion = loaded.fusion_for({"perturbation", "sampling", "consistency"}, 2, 0.25, 5);
+  ASSERT_TRUE(fusion);
+  EXPECT_EQ(fusion->members().size(), 3u);
+  std::vector<uq::FusionMember> expected{
+      {"perturbation", {}}, {"sampling", {}}, {"consistency", {}}};
+  for (const auto& e : nominal) {
+    for (const auto& s : e.scores) {
+      if (!e.success) continue;
+      if (s.method == "perturbation" && s.K == 2) expected[0].reference.push_back(s.full);
+      if (s.method == "sampling" && s.K == 2) expected[1].reference.push_back(s.full);
+      if (s.method == "consistency") expected[2].reference.push_back(s.full);
+    }
+  }
+  const uq::Fusion direct(expected);
+  for (const std::vector<double>& probe :
+       {std::vector<double>{0.2, 0.3, 0.01}, std::vector<double>{5.0, 0.1, 9.0}}) {
+    EXPECT_DOUBLE_EQ(fusion->statistic(probe), direct.statistic(probe));
+  }
 
   uncertainty::TrackerConfig config;
   config.calibration = loaded;

@@ -5,10 +5,10 @@
 #include "services/common/validate.hpp"
 #include "services/dashboard/dds_bridge.hpp"
 #include "services/dashboard/live.hpp"
-#include "services/uncertainty/calibration.hpp"
 #include "sim/scene.hpp"
 #include "tests/topic_samples.hpp"
 #include "tools/qualm/episode_filter.hpp"
+#include "uq/calibration.hpp"
 
 #include <gtest/gtest.h>
 
@@ -105,7 +105,7 @@ TEST(FuzzRegression, CalibrationRefusesANonIntegerK) {
     const auto path = dir.write("c.json", std::string(R"({"format": "qualm-calibration",
         "version": 1, "thresholds": [{"method": "perturbation", "K": )") +
                                               k + R"(, "alpha": 0.1, "delta": 0.01}]})");
-    EXPECT_THROW(qualm::uncertainty::load_calibration(path.string()), std::runtime_error) << k;
+    EXPECT_THROW(qualm::uq::load_calibration(path.string()), std::runtime_error) << k;
   }
 }
 

@@ -753,6 +753,44 @@ TEST(Query, SampledStartNoiseScaleMovesOnlyTheSampledChunks) {
   EXPECT_THROW(qm::InferenceState(f.w, qh, 9), std::invalid_argument);
 }
 
+// What the robot executes depends on the episode seed alone: K, sigma, the perturbed
+// layers and sampling each draw from streams of their own, so an evaluation that scores
+// more detectors (or other layers) runs the same rollout. Over three queries, so a later
+// query's start noise is covered too. The nominal sits in row 0 of a batch whose size
+// changes with K and sampling: equal to float rounding (the 1e-5 of the tests above).
+TEST(Query, ExecutedChunkDependsOnTheSeedAloneNotOnTheDetectors) {
+  QueryFixture f;
+  auto nominals = [&](const qm::QueryConfig& q) {
+    qm::InferenceState state(f.w, q, 13);
+    std::vector<std::vector<float>> out;
+    qm::QueryResult r;
+    for (int i = 0; i < 3; ++i) {
+      qm::query(f.w, state, f.obs, r);
+      out.push_back(r.nominal);
+    }
+    return out;
+  };
+  qm::QueryConfig base;
+  base.K = 2;
+  base.sigma = 0.25f;
+  const auto reference = nominals(base);
+  std::vector<qm::QueryConfig> others(4, base);
+  others[0].K = 5;
+  others[1].sigma = 1.0f;
+  others[2].site_begin = 1;  // the tiny model's later layers only
+  others[3].sampling = false;
+  for (std::size_t c = 0; c < others.size(); ++c) {
+    const auto got = nominals(others[c]);
+    for (int i = 0; i < 3; ++i)
+      EXPECT_LE(max_abs_diff(got[i], reference[i]), 1e-5f) << "config " << c << " query " << i;
+  }
+  // The seed still matters.
+  qm::InferenceState other_seed(f.w, base, 14);
+  qm::QueryResult r;
+  qm::query(f.w, other_seed, f.obs, r);
+  EXPECT_GT(max_abs_diff(r.nominal, reference[0]), 1e-4f);
+}
+
 TEST(Query, NoiseReusedWithinEpisodeAndRedrawnAcrossEpisodes) {
   QueryFixture f;
   qm::QueryConfig q;

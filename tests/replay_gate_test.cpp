@@ -257,8 +257,8 @@ replay::RecordedEpisode recorded_at_k5() {
   return rec;
 }
 
-uncertainty::Calibration calibration_at(int K, double sigma) {
-  uncertainty::Calibration c;
+uq::Calibration calibration_at(int K, double sigma) {
+  uq::Calibration c;
   c.model_id = "m";
   c.thresholds.push_back({"perturbation", K, sigma, 5, 0.1, 0.008, 100});
   return c;

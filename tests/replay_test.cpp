@@ -335,9 +335,10 @@ TEST_F(ReplayTest, ReportHasTheDocumentedShapeAndIsStoredInTheDatabase) {
   EXPECT_EQ(e["candidate"]["alerted"], false);
   EXPECT_EQ(e["candidate"]["score"].get<double>(), comparisons[0].candidate.score[0]);
   EXPECT_EQ(e["alert_change"], "lost");
-  // Fewer sampled chunks draw less of the episode's random stream, so the flow head's
-  // later start noises, and with them the nominal chunks, change too.
-  EXPECT_GT(e["action_deviation"]["max"].get<double>(), 0.0);
+  // The executed (nominal) chunk depends on the episode seed alone, not on K: its start
+  // noise has a stream of its own (model/vla.hpp). What may remain is float rounding of a
+  // batch of another size (another GEMM blocking), far below an action's scale of 1.
+  EXPECT_LE(e["action_deviation"]["max"].get<double>(), 1e-3);
   EXPECT_EQ(e["action_deviation"]["steps"], int(eps[0].queries.size()));
   EXPECT_NE(replay::report_table(report).find("AUC"), std::string::npos);
 
@@ -366,7 +367,6 @@ TEST_F(ReplayTest, StartOffsetSkipsQueriesOnBothSides) {
   for (std::size_t i = 10; i < rec.queries.size(); ++i)
     u.push_back(rec.queries[i].scores.u_perturbation);
   EXPECT_EQ(b.score[0], uq::episode_score(uq::windowed_scores(u, 5)));
-  EXPECT_NE(b.score[0], rec.row.score_perturbation);
   EXPECT_EQ(replay::baseline_scores(rec, 0).score[0], rec.row.score_perturbation);
 }
 

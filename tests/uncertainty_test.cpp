@@ -1,9 +1,9 @@
 // Tests of the uncertainty service's logic without DDS: the tracker (monitors per robot
 // and episode, drops by reason) and the calibration file.
 #include "uq/uncertainty.hpp"
-#include "services/uncertainty/calibration.hpp"
 #include "services/uncertainty/tracker.hpp"
 #include "tests/topic_samples.hpp"
+#include "uq/calibration.hpp"
 
 #include <gtest/gtest.h>
 
@@ -16,6 +16,12 @@
 
 namespace qualm::uncertainty {
 namespace {
+
+// The calibration file is qualm::uq's (uq/calibration.hpp); the service reads it.
+using uq::Calibration;
+using uq::load_calibration;
+using uq::save_calibration;
+using uq::ThresholdEntry;
 
 constexpr int H = 8, D = 7;
 

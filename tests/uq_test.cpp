@@ -8,6 +8,7 @@
 // at x86-64-v2, v3, v4 and native. Tolerances are exact for counts, ranks, copies and
 // halves; a few ulps of double where values are sums or quotients; and, for the
 // statistical tests, a margin in standard errors around a fixed-seed outcome.
+#include "uq/fusion.hpp"
 #include "uq/metrics.hpp"
 #include "uq/uncertainty.hpp"
 
@@ -366,6 +367,94 @@ TEST(DetectionMetrics, CountsAndDetectionTime) {
   EXPECT_DOUBLE_EQ(m.balanced_accuracy, 2.0 / 3.0);
   EXPECT_DOUBLE_EQ(m.median_detection_time, 0.3);
   EXPECT_DOUBLE_EQ(m.mean_detection_time, 0.3);
+}
+
+// ---- Fusion (uq/fusion.hpp) ----
+
+TEST(ConformalPValue, CountsReferencesAtOrAbove) {
+  const std::vector<double> ref{1, 2, 3, 4};  // n = 4
+  EXPECT_DOUBLE_EQ(conformal_p_value(ref, 0.5), 5.0 / 5.0);
+  EXPECT_DOUBLE_EQ(conformal_p_value(ref, 2.0), 4.0 / 5.0);  // 2, 3, 4 are >= 2
+  EXPECT_DOUBLE_EQ(conformal_p_value(ref, 4.5), 1.0 / 5.0);
+  EXPECT_DOUBLE_EQ(conformal_p_value(ref, -std::numeric_limits<double>::infinity()), 1.0);
+  EXPECT_DOUBLE_EQ(conformal_p_value({}, 3.0), 1.0);
+}
+
+TEST(Fusion, BonferroniAndFisherStatistics) {
+  const Fusion bonferroni({{"a", {4, 1, 3, 2}}, {"b", {10, 20, 30, 40}}});
+  // p_a(3.5) = 2/5, p_b(45) = 1/5: min 1/5, times M = 2 -> 2/5.
+  const std::vector<double> running{3.5, 45};
+  EXPECT_NEAR(bonferroni.statistic(running), -std::log(2.0 / 5.0), 1e-12);
+  const Fusion fisher({{"a", {1, 2, 3, 4}}, {"b", {10, 20, 30, 40}}}, FusionRule::fisher);
+  EXPECT_NEAR(fisher.statistic(running), -2 * (std::log(0.4) + std::log(0.2)), 1e-12);
+  // Nothing observed yet: every p-value is 1, f = 0 (Bonferroni caps M * p at 1).
+  const std::vector<double> none(2, -std::numeric_limits<double>::infinity());
+  EXPECT_DOUBLE_EQ(bonferroni.statistic(none), 0.0);
+  EXPECT_DOUBLE_EQ(fisher.statistic(none), 0.0);
+  EXPECT_THROW(bonferroni.statistic(std::vector<double>{1.0}), std::invalid_argument);
+}
+
+TEST(Fusion, TraceUsesRunningMaxSoItNeverFalls) {
+  const Fusion fusion({{"a", {1, 2, 3, 4}}, {"b", {1, 2, 3, 4}}});
+  const std::vector<double> a{0.5, 3.5, 0.1, 0.2}, b{0.5, 0.5, 4.5, 0.0};
+  const auto f = fusion.trace({a, b});
+  ASSERT_EQ(f.size(), 4u);
+  for (std::size_t t = 1; t < f.size(); ++t) EXPECT_GE(f[t], f[t - 1]);
+  EXPECT_NEAR(f[3], -std::log(2 * 0.2), 1e-12);  // b's running max 4.5 -> p 1/5
+}
+
+TEST(Fusion, RefusesMembersWithoutUsableReferences) {
+  using Members = std::vector<FusionMember>;
+  EXPECT_THROW(Fusion(Members{}), std::invalid_argument);
+  EXPECT_THROW(Fusion(Members{{"a", {}}}), std::invalid_argument);
+  EXPECT_THROW(Fusion(Members{{"a", {1.0, std::nan("")}}}), std::invalid_argument);
+  EXPECT_THROW(parse_fusion_rule("mean"), std::invalid_argument);
+  EXPECT_EQ(parse_fusion_rule("fisher"), FusionRule::fisher);
+}
+
+// The guarantee the Bonferroni rule is chosen for: with successes exchangeable with the
+// references, the alert rate at -ln(alpha) is at most alpha, even when the members are
+// strongly dependent. 4000 simulated successes with two correlated members; the bound is
+// alpha plus three binomial standard deviations (sqrt(0.1 * 0.9 / 4000) = 0.0047).
+TEST(Fusion, BonferroniFalseAlarmRateStaysBelowAlphaUnderDependence) {
+  std::mt19937_64 rng(7);
+  std::normal_distribution<double> normal;
+  auto draw = [&] {
+    const double shared = normal(rng);
+    return std::pair{shared + 0.3 * normal(rng), std::exp(shared + 0.3 * normal(rng))};
+  };
+  std::vector<double> ref_a, ref_b;
+  for (int i = 0; i < 300; ++i) {
+    const auto [a, b] = draw();
+    ref_a.push_back(a);
+    ref_b.push_back(b);
+  }
+  const Fusion fusion({{"a", ref_a}, {"b", ref_b}});
+  const double alpha = 0.1;
+  const auto threshold = fusion_threshold(fusion, alpha);
+  ASSERT_TRUE(threshold.finite);
+  EXPECT_NEAR(threshold.delta, -std::log(alpha), 1e-12);
+  int alarms = 0;
+  const int trials = 4000;
+  for (int i = 0; i < trials; ++i) {
+    const auto [a, b] = draw();
+    alarms += fusion.statistic(std::vector<double>{a, b}) > threshold.delta;
+  }
+  EXPECT_LE(double(alarms) / trials, alpha + 3 * std::sqrt(alpha * (1 - alpha) / trials));
+  // And it is not vacuous: two dependent members alert more than one at alpha / 2 alone.
+  EXPECT_GT(double(alarms) / trials, alpha / 2 - 3 * std::sqrt(alpha * (1 - alpha) / trials));
+}
+
+TEST(Fusion, ThresholdNeedsEnoughReferencesAndFisherAHeldBackSet) {
+  const Fusion small({{"a", {1, 2, 3}}, {"b", {1, 2, 3}}});  // n + 1 = 4 <= M / alpha = 20
+  EXPECT_FALSE(fusion_threshold(small, 0.1).finite);
+  const Fusion fisher({{"a", {1, 2, 3}}}, FusionRule::fisher);
+  EXPECT_FALSE(fusion_threshold(fisher, 0.1).finite);
+  std::vector<std::vector<double>> held_back;
+  for (int i = 0; i < 30; ++i) held_back.push_back({0.1 * i});
+  const auto t = fusion_threshold(fisher, 0.1, held_back);
+  EXPECT_TRUE(t.finite);
+  EXPECT_EQ(t.n, 30);
 }
 
 }  // namespace

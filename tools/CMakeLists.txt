@@ -5,7 +5,7 @@ add_executable(qualm ${QUALM_VERB_SOURCES})
 target_compile_options(qualm PRIVATE ${QUALM_WARNINGS})
 target_include_directories(qualm PRIVATE ${PROJECT_SOURCE_DIR})
 target_link_libraries(qualm PRIVATE CLI11::CLI11 spdlog::spdlog nlohmann_json::nlohmann_json
-                                    qualm::install qualm::base qualm::uq qualm::demos qualm::dds qualm::uncertainty_service qualm::storage qualm::calibration)
+                                    qualm::install qualm::base qualm::uq qualm::demos qualm::dds qualm::uncertainty_service qualm::storage)
 foreach(lib model sim storage eval replay)
   if(TARGET qualm::${lib})
     target_link_libraries(qualm PRIVATE qualm::${lib})

@@ -72,7 +72,7 @@ int main(int argc, char** argv) {
     const qualm::dds::ParticipantOptions options =
         flags.apply(config.service_id, "uncertainty", qualm::dds::robot_set(robots));
     if (!calibration_file.empty()) {
-      config.tracker.calibration = qualm::uncertainty::load_calibration(calibration_file);
+      config.tracker.calibration = qualm::uq::load_calibration(calibration_file);
     }
     config.status_period = std::chrono::milliseconds(int64_t(status_seconds * 1000));
     config.robots = qualm::dds::robot_set(robots);

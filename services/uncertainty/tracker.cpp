@@ -290,7 +290,7 @@ std::vector<std::string> check_deployment(const TrackerConfig& config,
                                           const std::set<std::string>& served_robots) {
   std::vector<std::string> unchecked;
   if (!config.calibration) return unchecked;
-  const Calibration& c = *config.calibration;
+  const uq::Calibration& c = *config.calibration;
   if (!served_model.empty() && !c.model_id.empty() && c.model_id != served_model) {
     throw std::runtime_error("the calibration is for model '" + c.model_id +
                              "', but this service is told to serve '" + served_model +

@@ -18,7 +18,7 @@
 #include "services/common/robot_config.hpp"
 #include "services/common/topics.hpp"
 #include "services/common/validate.hpp"
-#include "services/uncertainty/calibration.hpp"
+#include "uq/calibration.hpp"
 #include "uq/uncertainty.hpp"
 
 #include <algorithm>
@@ -47,7 +47,7 @@ struct TrackerConfig {
   std::map<std::string, int> window_per_robot;  // overrides of T_w (robot config file)
   double early_fraction = 0.7;                  // early cut of the episode score
   double alpha = 0.1;                           // which calibrated threshold to use
-  std::optional<Calibration> calibration;
+  std::optional<uq::Calibration> calibration;
   // Explicit thresholds (from flags) win over the calibration file.
   std::optional<double> perturbation_threshold;
   std::optional<double> sampling_threshold;

@@ -10,9 +10,9 @@
 #include "install/paths.hpp"
 #include "model/build_info.hpp"
 #include "model/layers.hpp"
-#include "services/uncertainty/calibration.hpp"
 #include "storage/database.hpp"
 #include "tools/qualm/verbs.hpp"
+#include "uq/calibration.hpp"
 
 #include <algorithm>
 #include <chrono>
@@ -58,6 +58,34 @@ std::string fmt(double v, const char* f = "%.3f") {
   return buf;
 }
 
+std::string members_text(const std::vector<eval::EpisodeOutcome>& episodes) {
+  std::string text;
+  for (const auto& m : eval::fusion_members(episodes)) text += (text.empty() ? "" : ", ") + m;
+  return text;
+}
+
+// The paper's statistic: the mean over the suites (not the pooled row) of each method's
+// per-suite AUC.
+void print_suite_means(const std::vector<eval::SuiteRow>& rows) {
+  double sum[4][2] = {}, count = 0;
+  for (const auto& r : rows) {
+    if (r.suite == "pooled") continue;
+    const eval::MethodSummary* m[4] = {&r.perturbation, &r.sampling, &r.consistency, &r.fused};
+    for (int i = 0; i < 4; ++i) {
+      sum[i][0] += m[i]->full.auc;
+      sum[i][1] += m[i]->early.auc;
+    }
+    ++count;
+  }
+  if (count < 2) return;
+  std::printf("%-30s", "mean over suites, full/early:");
+  const char* names[4] = {"perturbation", "sampling", "consistency", "fused"};
+  for (int i = 0; i < 4; ++i)
+    std::printf("  %s %s/%s", names[i], fmt(sum[i][0] / count).c_str(),
+                fmt(sum[i][1] / count).c_str());
+  std::printf("\n");
+}
+
 void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval::ReportConfig& rc,
                   const std::vector<eval::ConformalRow>& conformal) {
   std::printf("\nTable I (K=%d, sigma=%g): failure-detection AUC, 95%% bootstrap CI\n", rc.K,
@@ -96,6 +124,23 @@ void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval:
                   cell(r.consistency.early).c_str(), difference(r.consistency_full).c_str(),
                   difference(r.consistency_early).c_str());
     }
+  }
+  const bool fused = std::any_of(rows.begin(), rows.end(), [](const eval::SuiteRow& r) {
+    return !std::isnan(r.fused.full.auc);
+  });
+  if (fused) {
+    std::printf("\nFused (%s over %s; references: the calibration run's successes)\n",
+                uq::to_string(rc.fusion).c_str(), members_text(episodes).c_str());
+    std::printf("%-16s %5s %7s | %-22s %-22s | %-13s %-22s %s\n", "suite", "n", "succ%",
+                "fused full", "fused early", "versus", "fused-best full [CI]",
+                "fused-best early [CI]");
+    for (const auto& r : rows) {
+      std::printf("%-16s %5d %6.1f%% | %-22s %-22s | %-13s %-22s %s\n", r.suite.c_str(), r.episodes,
+                  100 * r.success_rate, cell(r.fused.full).c_str(), cell(r.fused.early).c_str(),
+                  r.fused_versus.c_str(), difference(r.fused_full).c_str(),
+                  difference(r.fused_early).c_str());
+    }
+    print_suite_means(rows);
   }
   const auto ks = eval::ks_of(episodes);
   if (ks.size() > 1) {
@@ -358,6 +403,8 @@ struct ReportOptions {
   std::string run_id;  // default: the output directory's basename
   bool replace = false;
   int bootstrap = 2000;
+  std::string fusion = "bonferroni";
+  int window = 0;  // 0: the runs' own T_w
 };
 
 std::vector<eval::EpisodeOutcome> load_run(const std::string& dir) {
@@ -377,10 +424,32 @@ void report(const ReportOptions& o) {
   rc.K = episodes.front().K;
   rc.sigma = episodes.front().sigma;
   rc.bootstrap = o.bootstrap;
+  rc.fusion = uq::parse_fusion_rule(o.fusion);
+  std::vector<eval::EpisodeOutcome> calibration;
+  if (!o.calibration_run.empty()) calibration = load_run(o.calibration_run);
+  try {
+    if (o.window > 0) {
+      eval::rewindow(episodes, o.window);
+      eval::rewindow(calibration, o.window);
+    }
+  } catch (const std::invalid_argument& e) {
+    throw UsageError(std::string("--window: ") + e.what());
+  }
   std::vector<eval::ConformalRow> conformal;
   std::map<std::string, double> thresholds;
-  if (!o.calibration_run.empty()) {
-    conformal = eval::conformal(load_run(o.calibration_run), episodes, o.alphas);
+  if (!calibration.empty()) {
+    // The fused detector's references are the calibration run's successes, all of them,
+    // as `qualm eval calibrate` writes them for the service; the conformal table splits
+    // them to keep a held-out half.
+    std::vector<eval::EpisodeOutcome> both = calibration;
+    both.insert(both.end(), episodes.begin(), episodes.end());
+    try {
+      eval::add_fused(episodes,
+                      eval::make_fusion(calibration, eval::fusion_members(both), rc.fusion));
+    } catch (const std::invalid_argument& e) {
+      std::fprintf(stderr, "qualm eval: warning: no fused detector: %s\n", e.what());
+    }
+    conformal = eval::conformal(calibration, episodes, o.alphas, rc.fusion);
     for (const auto& r : conformal) {
       if (std::abs(r.alpha - 0.1) < 1e-9) thresholds[r.method] = r.threshold.delta;
     }
@@ -394,8 +463,11 @@ void report(const ReportOptions& o) {
   std::fprintf(stderr, "qualm eval: wrote %s/results.json and %s/episodes.csv\n", out.c_str(),
                out.c_str());
   if (!o.db.empty()) {
-    nlohmann::json config = {
-        {"runs", o.runs}, {"calibration_run", o.calibration_run}, {"alphas", o.alphas}};
+    nlohmann::json config = {{"runs", o.runs},
+                             {"calibration_run", o.calibration_run},
+                             {"alphas", o.alphas},
+                             {"fusion", o.fusion}};
+    if (o.window > 0) config["window"] = o.window;
     store_in_db(o.db, o.run_id.empty() ? fs::path(out).filename().string() : o.run_id, config,
                 results, episodes, o.replace);
   }
@@ -406,6 +478,7 @@ struct CalibrateOptions {
   std::vector<double> alphas{0.05, 0.1, 0.2};
   std::string out = "calibration.json";
   std::string model_id;
+  std::string fusion = "bonferroni";
 };
 
 void calibrate(const CalibrateOptions& o) {
@@ -421,14 +494,15 @@ void calibrate(const CalibrateOptions& o) {
   const std::vector<double>& alphas = o.alphas;
   const std::string model_id =
       o.model_id.empty() ? fs::path(config.value("model", "")).stem().string() : o.model_id;
-  const auto c = eval::make_calibration(episodes, alphas, config.value("window", 5), model_id);
+  const auto c = eval::make_calibration(episodes, alphas, config.value("window", 5), model_id,
+                                        uq::parse_fusion_rule(o.fusion));
   if (c.thresholds.empty()) throw UsageError(o.run + ": no successful episodes to calibrate on");
   for (const auto& t : c.thresholds) {
     std::printf("%-13s K=%d sigma=%g alpha %.2f  delta %.6g  (N = %d successes)%s\n",
                 t.method.c_str(), t.samples, t.sigma, t.alpha, t.delta, t.n,
                 std::isfinite(t.delta) ? "" : "  +inf: too few successes for this alpha");
   }
-  uncertainty::save_calibration(c, o.out);
+  uq::save_calibration(c, o.out);
   std::fprintf(stderr, "qualm eval: wrote %s (model %s)\n", o.out.c_str(), c.model_id.c_str());
 }
 
@@ -514,6 +588,15 @@ void add_eval(CLI::App& verb) {
   p->add_flag("--replace", po->replace,
               "replace a stored run of the same id made with other settings (default: refuse)");
   p->add_option("--bootstrap", po->bootstrap, "bootstrap resamples")->capture_default_str();
+  p->add_option("--fusion", po->fusion,
+                "how the fused detector combines the members' conformal p-values (needs "
+                "--calibration-run): bonferroni (alert guarantee, no extra split) or fisher")
+      ->check(CLI::IsMember({"bonferroni", "fisher"}))
+      ->capture_default_str();
+  p->add_option("--window", po->window,
+                "re-window every stored detector with this T_w from the per-query traces "
+                "(default: the runs' own); drops the other K and sigma scores")
+      ->check(CLI::Range(1, 1000));
   p->callback([po, report_db] {
     if (report_db->count() > 0 && po->db.empty()) po->db = storage::default_database_path();
     report(*po);
@@ -533,6 +616,11 @@ void add_eval(CLI::App& verb) {
       ->capture_default_str();
   c->add_option("--model-id", co->model_id,
                 "model id the thresholds apply to (default: the run's model file stem)");
+  c->add_option("--fusion", co->fusion,
+                "the fused detector's rule: bonferroni (its threshold is -ln alpha) or fisher "
+                "(threshold calibrated on the odd seeds)")
+      ->check(CLI::IsMember({"bonferroni", "fisher"}))
+      ->capture_default_str();
   c->callback([co] { calibrate(*co); });
 }
 

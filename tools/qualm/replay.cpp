@@ -17,10 +17,10 @@
 #include "replay/recording.hpp"
 #include "replay/rescore.hpp"
 #include "services/common/dispatcher.hpp"
-#include "services/uncertainty/calibration.hpp"
 #include "storage/database.hpp"
 #include "tools/qualm/episode_filter.hpp"
 #include "tools/qualm/verbs.hpp"
+#include "uq/calibration.hpp"
 
 #include <spdlog/spdlog.h>
 
@@ -121,7 +121,7 @@ uncertainty::TrackerConfig tracker_config(const ReplayOptions& o) {
   t.sampling_threshold = o.threshold_sampling;
   if (!o.calibration.empty()) {
     try {
-      t.calibration = uncertainty::load_calibration(o.calibration);
+      t.calibration = uq::load_calibration(o.calibration);
     } catch (const std::exception& e) {
       throw UsageError(e.what());
     }
@@ -132,14 +132,13 @@ uncertainty::TrackerConfig tracker_config(const ReplayOptions& o) {
 // The candidate model's own thresholds, beside its weights as qualm demo expects them
 // (models/flow-kp3.qvla -> models/flow-kp3.calibration.json): used when the recorded
 // thresholds were made for other settings (replay/rescore.hpp, ThresholdChoice).
-std::optional<uncertainty::Calibration> model_calibration(const ReplayOptions& o,
-                                                          std::string& file) {
+std::optional<uq::Calibration> model_calibration(const ReplayOptions& o, std::string& file) {
   if (o.model_path.empty() || !o.calibration.empty() || o.threshold_perturbation) return {};
   file = (fs::path(o.model_path).parent_path() / fs::path(o.model_path).stem()).string() +
          ".calibration.json";
   if (!fs::exists(file)) return {};
   try {
-    return uncertainty::load_calibration(file);
+    return uq::load_calibration(file);
   } catch (const std::exception& e) {
     std::fprintf(stderr, "qualm replay: ignoring %s: %s\n", file.c_str(), e.what());
     return {};
