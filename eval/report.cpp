@@ -246,6 +246,11 @@ std::vector<double> fused_trace(const EpisodeOutcome& e, const uq::Fusion& fusio
 
 }  // namespace
 
+std::function<bool(const EpisodeOutcome&)> deployed_references(uq::FusionRule rule) {
+  if (rule == uq::FusionRule::bonferroni) return {};
+  return [](const EpisodeOutcome& e) { return e.spec.seed % 2 == 0; };
+}
+
 void add_fused(std::vector<EpisodeOutcome>& episodes, const uq::Fusion& fusion,
                double early_fraction) {
   for (auto& e : episodes) {
@@ -257,7 +262,8 @@ void add_fused(std::vector<EpisodeOutcome>& episodes, const uq::Fusion& fusion,
   }
 }
 
-void rewindow(std::vector<EpisodeOutcome>& episodes, int window, double early_fraction) {
+void rewindow(std::vector<EpisodeOutcome>& episodes, int window, int consistency_window,
+              double early_fraction) {
   for (auto& e : episodes) {
     if (e.chunk_perturbation.empty()) {
       throw std::invalid_argument("episode " + e.spec.key() +
@@ -270,7 +276,11 @@ void rewindow(std::vector<EpisodeOutcome>& episodes, int window, double early_fr
           std::tuple{"sampling", &e.chunk_sampling, &e.window_sampling},
           std::tuple{"consistency", &e.chunk_consistency, &e.window_consistency}}) {
       if (chunks->empty()) continue;
-      *windows = uq::windowed_scores(*chunks, window);
+      const bool consistency = std::string(method) == "consistency";
+      const int w = consistency && consistency_window > 0 ? consistency_window : window;
+      if (consistency && consistency_window > 0) e.consistency_window = w;
+      if (!consistency) e.window = w;
+      *windows = uq::windowed_scores(*chunks, w);
       if (MethodEpisodeScore* s = find_mutable(e, method)) {
         s->full = uq::episode_score(*windows);
         s->early = uq::early_episode_score(*windows, e.query_steps, e.max_steps, early_fraction);
@@ -460,16 +470,21 @@ uq::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
       if (parity < 0 || int(nominal[i].spec.seed % 2) == parity) v.push_back(score);
     return v;
   };
+  // Consistency has a T_w of its own (eval::RolloutConfig::consistency_window).
+  const int consistency_window = nominal.empty() ? window : nominal.front().consistency_window;
+  const bool fisher = rule == uq::FusionRule::fisher;
   for (const auto& [key, list] : scores) {
     const auto& [method, K, sigma] = key;
+    const int w = method == "consistency" ? consistency_window : window;
     const auto all = values(list, -1);
     for (double alpha : alphas) {
       const auto t = uq::conformal_threshold(all, alpha);
-      c.thresholds.push_back({method, K, double(sigma), window, alpha, t.delta, t.n});
+      c.thresholds.push_back({method, K, double(sigma), w, alpha, t.delta, t.n});
     }
-    std::vector<double> sorted = all;
+    // The fused detector's references: the successes its threshold is not calibrated on.
+    std::vector<double> sorted = values(list, fisher ? 0 : -1);
     std::sort(sorted.begin(), sorted.end());
-    c.references.push_back({method, K, double(sigma), window, sorted});
+    if (!sorted.empty()) c.references.push_back({method, K, double(sigma), w, sorted});
   }
   // The fused detector at each perturbation setting, with the members the run has there:
   // sampling at the same K, consistency. Bonferroni needs nothing more; Fisher takes its
@@ -485,7 +500,6 @@ uq::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
         names.push_back(std::get<0>(other));
       }
     }
-    const bool fisher = rule == uq::FusionRule::fisher;
     std::vector<uq::FusionMember> members;
     for (std::size_t m = 0; m < lists.size(); ++m)
       members.push_back({names[m], values(*lists[m], fisher ? 0 : -1)});

@@ -51,7 +51,7 @@ struct ReportConfig {
   float sigma = 0.25f;
   int bootstrap = 2000;
   std::uint64_t seed = 1;
-  uq::FusionRule fusion = uq::FusionRule::bonferroni;
+  uq::FusionRule fusion = uq::FusionRule::fisher;
 };
 
 /// The fused detector's members in `episodes`: perturbation, then sampling and consistency
@@ -66,17 +66,24 @@ uq::Fusion make_fusion(const std::vector<EpisodeOutcome>& calibration,
                        const std::vector<std::string>& members, uq::FusionRule rule,
                        const std::function<bool(const EpisodeOutcome&)>& take = {});
 
+/// Which calibration successes the deployed fused detector takes as references (what
+/// make_calibration writes): all for Bonferroni, the even seeds for Fisher (the odd ones
+/// calibrate its threshold).
+std::function<bool(const EpisodeOutcome&)> deployed_references(uq::FusionRule rule);
+
 /// Gives every episode the fused detector of `fusion`: window_fused = f(t) from the
 /// members' stored windows, and a "fused" score (K_max, main sigma; full = f at the end,
 /// early = f at the last query inside the early cut).
 void add_fused(std::vector<EpisodeOutcome>& episodes, const uq::Fusion& fusion,
                double early_fraction = 0.7);
 
-/// Recomputes every stored window (perturbation and sampling at K_max and the main sigma,
-/// consistency) with T_w = `window` from the per-query traces, with their scores; the
-/// other (K, sigma) scores have no trace and are dropped. Throws std::invalid_argument
-/// when an episode has no traces (a run made before they were kept).
-void rewindow(std::vector<EpisodeOutcome>& episodes, int window, double early_fraction = 0.7);
+/// Recomputes the stored windows from the per-query traces: perturbation and sampling (at
+/// K_max and the main sigma) with T_w = `window`, consistency with `consistency_window`
+/// (0: leave that one as it is), with their scores; the other (K, sigma) scores have no
+/// trace and are dropped. Throws std::invalid_argument when an episode has no traces (a
+/// run made before they were kept).
+void rewindow(std::vector<EpisodeOutcome>& episodes, int window, int consistency_window,
+              double early_fraction = 0.7);
 
 /// One row per suite present in `episodes`, in order of first appearance, then (with
 /// more than one suite) a "pooled" row over all of them.
@@ -110,7 +117,7 @@ struct ConformalRow {
 std::vector<ConformalRow> conformal(const std::vector<EpisodeOutcome>& nominal,
                                     const std::vector<EpisodeOutcome>& shifted,
                                     const std::vector<double>& alphas,
-                                    uq::FusionRule rule = uq::FusionRule::bonferroni);
+                                    uq::FusionRule rule = uq::FusionRule::fisher);
 
 /// First query step whose window exceeds delta, or -1.
 int first_alert_step(const std::vector<double>& windows, const std::vector<int>& steps,
@@ -132,7 +139,7 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
 uq::Calibration make_calibration(const std::vector<EpisodeOutcome>& nominal,
                                  const std::vector<double>& alphas, int window,
                                  const std::string& model_id,
-                                 uq::FusionRule rule = uq::FusionRule::bonferroni);
+                                 uq::FusionRule rule = uq::FusionRule::fisher);
 
 /// The results JSON of a run (table1, table2, sigma_sweep, roc, conformal) as documented
 /// in docs/api.md.

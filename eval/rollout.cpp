@@ -100,6 +100,8 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
   out.max_steps = episode.max_steps();
   out.K = config.K;
   out.sigma = config.sigma;
+  out.window = config.window;
+  out.consistency_window = config.consistency_window;
   model::QueryResult result;
   std::vector<model::QueryResult> extra_results(extras.size());
   std::vector<float> scratch;
@@ -161,7 +163,7 @@ EpisodeOutcome run_rollout(const model::Weights& weights, const sim::SceneLibrar
     }
   }
   if (consistency) {
-    out.window_consistency = uq::windowed_scores(u_consistency, config.window);
+    out.window_consistency = uq::windowed_scores(u_consistency, config.consistency_window);
     out.chunk_consistency = u_consistency;
     out.scores.push_back({"consistency", 0, 0.f, uq::episode_score(out.window_consistency),
                           uq::early_episode_score(out.window_consistency, out.query_steps,
@@ -193,6 +195,8 @@ nlohmann::json to_json(const EpisodeOutcome& o) {
           {"max_steps", o.max_steps},
           {"K", o.K},
           {"sigma", o.sigma},
+          {"window", o.window},
+          {"consistency_window", o.consistency_window},
           {"query_steps", o.query_steps},
           {"window_perturbation", o.window_perturbation},
           {"window_sampling", o.window_sampling},
@@ -215,6 +219,9 @@ EpisodeOutcome outcome_from_json(const nlohmann::json& j) {
   o.max_steps = j.at("max_steps");
   o.K = j.at("K");
   o.sigma = j.at("sigma");
+  // Absent in runs made before per-method windows: both were the paper's 5 then.
+  o.window = j.value("window", 5);
+  o.consistency_window = j.value("consistency_window", 5);
   o.query_steps = j.at("query_steps").get<std::vector<int>>();
   o.window_perturbation = j.at("window_perturbation").get<std::vector<double>>();
   o.window_sampling = j.at("window_sampling").get<std::vector<double>>();

@@ -55,7 +55,10 @@ struct RolloutConfig {
   int open_loop = 4;                       // actions executed per query (of H)
   float start_noise_scale = 1.0f;          // flow head: see model::QueryConfig
   float sampled_start_noise_scale = 1.0f;  // the same; does not change the rollout
-  int window = 5;                          // T_w
+  int window = 5;                          // T_w of perturbation and sampling (the paper's)
+  // T_w of consistency. 1, chosen on calibration seeds (docs/results.md): a plan change
+  // is a one-query event, and a longer window averages it away.
+  int consistency_window = 1;
   double early_fraction = 0.7;
   int image_size = 64;
 };
@@ -76,6 +79,7 @@ struct EpisodeOutcome {
   int max_steps = 0;
   int K = 0;                                // K_max of the rollout
   float sigma = 0;                          // its main sigma
+  int window = 5, consistency_window = 5;   // the T_w of the windows below
   std::vector<int> query_steps;             // control step of each query
   std::vector<double> window_perturbation;  // U_t at K_max, main sigma
   std::vector<double> window_sampling;      // U_t at K_max (empty for L1)

@@ -299,7 +299,7 @@ TEST_F(EvalTest, ReportCarriesConsistencyBesideTheOtherMethods) {
   // Conformal rows for all three methods, consistency from its stored windows.
   auto nominal = with_consistency(synthetic_outcomes(200, 5), 50);
   for (auto& e : nominal) e.success = true;
-  const auto conformal_rows = conformal(nominal, episodes, {0.1});
+  const auto conformal_rows = conformal(nominal, episodes, {0.1}, uq::FusionRule::bonferroni);
   ASSERT_EQ(conformal_rows.size(), 4u);
   EXPECT_EQ(conformal_rows[2].method, "consistency");
   EXPECT_EQ(conformal_rows[2].threshold.n, 100);  // even seeds calibrate
@@ -310,6 +310,14 @@ TEST_F(EvalTest, ReportCarriesConsistencyBesideTheOtherMethods) {
   EXPECT_DOUBLE_EQ(conformal_rows[3].threshold.delta, -std::log(0.1));
   EXPECT_EQ(conformal_rows[3].threshold.n, 100);
   EXPECT_EQ(conformal_rows[3].heldout_n, 100);
+  // Fisher: references from seeds = 0 mod 4, its threshold split-conformal over the 50
+  // successes with seeds = 2 mod 4; the same odd seeds held out.
+  const auto fisher = conformal(nominal, episodes, {0.1}, uq::FusionRule::fisher);
+  ASSERT_EQ(fisher.size(), 4u);
+  EXPECT_EQ(fisher[3].threshold.n, 50);
+  EXPECT_TRUE(fisher[3].threshold.finite);
+  EXPECT_EQ(fisher[3].heldout_n, 100);
+  EXPECT_LE(fisher[3].heldout_false_alarm, 0.1 + 3 * std::sqrt(0.1 * 0.9 / 100));
 }
 
 TEST_F(EvalTest, CsvAucsMatchAnIndependentPairCount) {
@@ -407,9 +415,28 @@ TEST_F(EvalTest, ConformalRowsUseCalibrationSeedsAndReportHeldOutFalseAlarms) {
             p.pooled.false_positives / double(p.pooled.false_positives + p.pooled.true_negatives));
 }
 
+// Fisher's fused detector needs two sets of calibration successes: the file's references
+// are the even seeds' (what the fused statistic compares with), and the fused threshold is
+// split-conformal over the odd seeds' statistics, so the threshold is exchangeable with a
+// new success. 60 synthetic episodes: 20 successes with even seeds, 20 with odd.
+TEST_F(EvalTest, FisherCalibrationSplitsReferencesFromItsThreshold) {
+  const auto nominal = with_consistency(synthetic_outcomes(60, 7), 70);
+  const auto c = make_calibration(nominal, {0.1}, 5, "tiny", uq::FusionRule::fisher);
+  EXPECT_EQ(c.fusion, uq::FusionRule::fisher);
+  const auto* reference = c.find_reference("perturbation", 2, 0.25, 5);
+  ASSERT_NE(reference, nullptr);
+  EXPECT_EQ(reference->scores.size(), 20u);
+  const auto fused = c.find("fused", 2, 0.25, 0.1, "tiny", 5);
+  ASSERT_TRUE(fused);
+  EXPECT_EQ(fused->n, 20);
+  EXPECT_TRUE(std::isfinite(fused->delta));
+  // The per-method thresholds still use every success.
+  EXPECT_EQ(c.find("perturbation", 2, 0.25, 0.1, "tiny", 5)->n, 40);
+}
+
 TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   auto nominal = with_consistency(synthetic_outcomes(60, 7), 70);
-  const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny");
+  const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny", uq::FusionRule::bonferroni);
   // Every (method, K <= K_max) the run scored, at each alpha: perturbation and sampling
   // at K = 1, 2, consistency once, fused at each perturbation K: 7 x 2 (exact count);
   // one reference per (method, K): 5.

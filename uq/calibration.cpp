@@ -58,14 +58,23 @@ const ReferenceEntry* Calibration::find_reference(const std::string& method, int
 
 std::optional<Fusion> Calibration::fusion_for(const std::vector<std::string>& available,
                                               int samples, double sigma, int window,
-                                              const std::string& for_model) const {
+                                              const std::string& for_model,
+                                              std::optional<int> consistency_window) const {
   if (!model_id.empty() && !for_model.empty() && model_id != for_model) return std::nullopt;
   if (!find_reference("perturbation", samples, sigma, window)) return std::nullopt;
   std::vector<FusionMember> members;
   for (const char* method : kMethods) {
     if (std::find(available.begin(), available.end(), method) == available.end()) continue;
-    if (const ReferenceEntry* r = find_reference(method, samples, sigma, window))
-      members.push_back({method, r->scores});
+    const ReferenceEntry* r = nullptr;
+    if (std::string(method) != "consistency") {
+      r = find_reference(method, samples, sigma, window);
+    } else if (consistency_window) {
+      r = find_reference(method, 0, 0.0, *consistency_window);
+    } else {
+      for (const auto& entry : references)
+        if (entry.method == "consistency" && !r) r = &entry;
+    }
+    if (r) members.push_back({method, r->scores});
   }
   return Fusion(std::move(members), fusion);
 }

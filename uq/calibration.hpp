@@ -4,7 +4,7 @@
 // compares with (uq/fusion.hpp). File format (JSON):
 //
 //   { "format": "qualm-calibration", "version": 2, "model_id": "flow-kp3",
-//     "fusion": "bonferroni",
+//     "fusion": "fisher",
 //     "thresholds": [ { "method": "perturbation", "K": 5, "sigma": 0.25, "window": 5,
 //                       "alpha": 0.1, "delta": 0.0123, "N": 120 }, ... ],
 //     "references": [ { "method": "perturbation", "K": 5, "sigma": 0.25, "window": 5,
@@ -51,7 +51,7 @@ struct ReferenceEntry {
 
 struct Calibration {
   std::string model_id;  // empty: applies to any model
-  FusionRule fusion = FusionRule::bonferroni;
+  FusionRule fusion = FusionRule::fisher;
   std::vector<ThresholdEntry> thresholds;
   std::vector<ReferenceEntry> references;
 
@@ -67,10 +67,12 @@ struct Calibration {
                                        int window) const;
   /// The fused detector at these settings: a member for each method of `available` (in
   /// kMethods order) that has a reference here. Empty when perturbation has none (the
-  /// fused detector is defined around it) or the model differs.
+  /// fused detector is defined around it) or the model differs. Consistency has a T_w of
+  /// its own: its reference is the one at `consistency_window`, or without one the
+  /// file's (it holds one consistency reference).
   std::optional<Fusion> fusion_for(const std::vector<std::string>& available, int samples,
-                                   double sigma, int window,
-                                   const std::string& model_id = "") const;
+                                   double sigma, int window, const std::string& model_id = "",
+                                   std::optional<int> consistency_window = std::nullopt) const;
   /// Whether any threshold is for `method`.
   bool has_method(const std::string& method) const;
 };

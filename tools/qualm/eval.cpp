@@ -39,6 +39,7 @@ struct RunOptions {
   std::string head;  // default: flow if the model has it
   int site_begin = 0, site_end = -1;
   int open_loop = 4;
+  int consistency_window = 1;
   float start_noise = model::kDeployedStartNoise;
   float sampled_start_noise = 1.0f;
   int threads = 2;
@@ -270,6 +271,7 @@ void run(RunOptions o) {
   rc.site_begin = o.site_begin;
   rc.site_end = o.site_end;
   rc.open_loop = o.open_loop;
+  rc.consistency_window = o.consistency_window;
   rc.start_noise_scale = o.start_noise;
   rc.sampled_start_noise_scale = o.sampled_start_noise;
   rc.image_size = weights.config.image_size;
@@ -294,6 +296,7 @@ void run(RunOptions o) {
                            {"open_loop", o.open_loop},
                            {"seeds", o.seeds},
                            {"window", rc.window},
+                           {"consistency_window", rc.consistency_window},
                            {"site_begin", o.site_begin},
                            {"site_end", o.site_end}};
   // Absent means 1 (run directories made before the option).
@@ -403,8 +406,9 @@ struct ReportOptions {
   std::string run_id;  // default: the output directory's basename
   bool replace = false;
   int bootstrap = 2000;
-  std::string fusion = "bonferroni";
-  int window = 0;  // 0: the runs' own T_w
+  std::string fusion = "fisher";
+  int window = 0;              // 0: the runs' own T_w
+  int consistency_window = 0;  // likewise
 };
 
 std::vector<eval::EpisodeOutcome> load_run(const std::string& dir) {
@@ -428,9 +432,10 @@ void report(const ReportOptions& o) {
   std::vector<eval::EpisodeOutcome> calibration;
   if (!o.calibration_run.empty()) calibration = load_run(o.calibration_run);
   try {
-    if (o.window > 0) {
-      eval::rewindow(episodes, o.window);
-      eval::rewindow(calibration, o.window);
+    if (o.window > 0 || o.consistency_window > 0) {
+      const int window = o.window > 0 ? o.window : episodes.front().window;
+      eval::rewindow(episodes, window, o.consistency_window);
+      eval::rewindow(calibration, window, o.consistency_window);
     }
   } catch (const std::invalid_argument& e) {
     throw UsageError(std::string("--window: ") + e.what());
@@ -438,14 +443,14 @@ void report(const ReportOptions& o) {
   std::vector<eval::ConformalRow> conformal;
   std::map<std::string, double> thresholds;
   if (!calibration.empty()) {
-    // The fused detector's references are the calibration run's successes, all of them,
-    // as `qualm eval calibrate` writes them for the service; the conformal table splits
-    // them to keep a held-out half.
+    // The fused detector's references are the calibration run's successes that `qualm
+    // eval calibrate` writes for the service (Fisher: the even seeds); the conformal
+    // table splits them further to keep a held-out half.
     std::vector<eval::EpisodeOutcome> both = calibration;
     both.insert(both.end(), episodes.begin(), episodes.end());
     try {
-      eval::add_fused(episodes,
-                      eval::make_fusion(calibration, eval::fusion_members(both), rc.fusion));
+      eval::add_fused(episodes, eval::make_fusion(calibration, eval::fusion_members(both),
+                                                  rc.fusion, eval::deployed_references(rc.fusion)));
     } catch (const std::invalid_argument& e) {
       std::fprintf(stderr, "qualm eval: warning: no fused detector: %s\n", e.what());
     }
@@ -468,6 +473,7 @@ void report(const ReportOptions& o) {
                              {"alphas", o.alphas},
                              {"fusion", o.fusion}};
     if (o.window > 0) config["window"] = o.window;
+    if (o.consistency_window > 0) config["consistency_window"] = o.consistency_window;
     store_in_db(o.db, o.run_id.empty() ? fs::path(out).filename().string() : o.run_id, config,
                 results, episodes, o.replace);
   }
@@ -478,7 +484,7 @@ struct CalibrateOptions {
   std::vector<double> alphas{0.05, 0.1, 0.2};
   std::string out = "calibration.json";
   std::string model_id;
-  std::string fusion = "bonferroni";
+  std::string fusion = "fisher";
 };
 
 void calibrate(const CalibrateOptions& o) {
@@ -534,6 +540,10 @@ void add_eval(CLI::App& verb) {
   r->add_option("--site-end", ro->site_end, "one past the last perturbed layer (-1: all)")
       ->capture_default_str();
   r->add_option("--open-loop", ro->open_loop, "actions executed per query")->capture_default_str();
+  r->add_option("--consistency-window", ro->consistency_window,
+                "T_w of the consistency detector (perturbation and sampling keep the paper's 5)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 1000));
   r->add_option("--start-noise", ro->start_noise,
                 "flow head: std of the executed chunk's start noise (1: as trained, 0: "
                 "deterministic)")
@@ -590,12 +600,17 @@ void add_eval(CLI::App& verb) {
   p->add_option("--bootstrap", po->bootstrap, "bootstrap resamples")->capture_default_str();
   p->add_option("--fusion", po->fusion,
                 "how the fused detector combines the members' conformal p-values (needs "
-                "--calibration-run): bonferroni (alert guarantee, no extra split) or fisher")
+                "--calibration-run): fisher (threshold split-conformal) or bonferroni "
+                "(threshold -ln alpha, conservative)")
       ->check(CLI::IsMember({"bonferroni", "fisher"}))
       ->capture_default_str();
   p->add_option("--window", po->window,
-                "re-window every stored detector with this T_w from the per-query traces "
+                "re-window perturbation and sampling with this T_w from the per-query traces "
                 "(default: the runs' own); drops the other K and sigma scores")
+      ->check(CLI::Range(1, 1000));
+  p->add_option("--consistency-window", po->consistency_window,
+                "re-window consistency with this T_w from its per-query trace (default: the "
+                "runs' own)")
       ->check(CLI::Range(1, 1000));
   p->callback([po, report_db] {
     if (report_db->count() > 0 && po->db.empty()) po->db = storage::default_database_path();
@@ -617,8 +632,8 @@ void add_eval(CLI::App& verb) {
   c->add_option("--model-id", co->model_id,
                 "model id the thresholds apply to (default: the run's model file stem)");
   c->add_option("--fusion", co->fusion,
-                "the fused detector's rule: bonferroni (its threshold is -ln alpha) or fisher "
-                "(threshold calibrated on the odd seeds)")
+                "the fused detector's rule: fisher (references from the even seeds, threshold "
+                "split-conformal on the odd ones) or bonferroni (threshold -ln alpha)")
       ->check(CLI::IsMember({"bonferroni", "fisher"}))
       ->capture_default_str();
   c->callback([co] { calibrate(*co); });
