@@ -15,6 +15,10 @@ endif()
 if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/model.cpp)
   qualm_bench(bench_model SOURCES model.cpp DEPS qualm::model benchmark::benchmark)
 endif()
+if(TARGET qualm::model)
+  qualm_bench(bench_detector_cost SOURCES detector_cost.cpp
+              DEPS qualm::model qualm::uq qualm::base CLI11::CLI11 nlohmann_json::nlohmann_json)
+endif()
 # The LibTorch peer of the model: built only when LibTorch is found (Debian:
 # apt-get install libtorch-dev); CI without it just skips the target.
 if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/torch_peer.cpp)

@@ -866,7 +866,9 @@ InferenceState::InferenceState(const Weights& weights, const QueryConfig& config
                                std::uint64_t episode_seed) {
   const ModelConfig& c = weights.config;
   const int end = config.site_end < 0 ? c.layers : config.site_end;
-  if (config.K < 1 || config.K > 64) throw std::invalid_argument("K must be 1..64");
+  // K = 0 is the nominal chunk alone: what the policy costs without a chunk-drawing
+  // detector (the consistency detector needs nothing more; bench_detector_cost).
+  if (config.K < 0 || config.K > 64) throw std::invalid_argument("K must be 0..64");
   if (!(config.sigma >= 0)) throw std::invalid_argument("sigma must be >= 0");
   if (!(config.start_noise_scale >= 0))
     throw std::invalid_argument("start_noise_scale must be >= 0");

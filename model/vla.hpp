@@ -53,7 +53,7 @@ struct Observation {
 /// What one query computes.
 struct QueryConfig {
   Head head = Head::flow;
-  int K = 5;             // perturbed chunks (and sampled chunks)
+  int K = 5;             // perturbed chunks (and sampled chunks); 0: the nominal alone
   float sigma = 0.25f;   // std of the activation noise
   int site_begin = 0;    // perturbed layers: [site_begin, site_end) of the backbone
   int site_end = -1;     // -1: through the last layer

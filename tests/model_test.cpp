@@ -774,7 +774,8 @@ TEST(Query, ExecutedChunkDependsOnTheSeedAloneNotOnTheDetectors) {
   base.K = 2;
   base.sigma = 0.25f;
   const auto reference = nominals(base);
-  std::vector<qm::QueryConfig> others(4, base);
+  std::vector<qm::QueryConfig> others(5, base);
+  others[4].K = 0;  // the nominal alone: no perturbed or sampled chunk at all
   others[0].K = 5;
   others[1].sigma = 1.0f;
   others[2].site_begin = 1;  // the tiny model's later layers only
@@ -929,7 +930,9 @@ TEST(Query, RejectsBadConfigAndInput) {
   q.site_end = 5;
   EXPECT_THROW(qm::InferenceState(f.w, q, 1), std::invalid_argument);
   q = {};
-  q.K = 0;
+  q.K = -1;
+  EXPECT_THROW(qm::InferenceState(f.w, q, 1), std::invalid_argument);
+  q.K = 65;
   EXPECT_THROW(qm::InferenceState(f.w, q, 1), std::invalid_argument);
   q = {};
   qm::InferenceState st(f.w, q, 1);
