@@ -164,7 +164,8 @@ void consume(const topics::Observation& o) {
 void consume(const topics::Uncertainty& u) {
   store(u.robot_id(), u.episode_id(),
         storage::StepRecord{u.episode_id(), u.robot_id(), int(u.step()), int(u.query()),
-                            u.stamp_ns(), scores_of(u.perturbation()), scores_of(u.sampling())});
+                            u.stamp_ns(), scores_of(u.perturbation()), scores_of(u.sampling()),
+                            scores_of(u.consistency()), scores_of(u.fused())});
   show("uncertainty", qualm::dashboard::to_json(u), &qualm::dashboard::FleetState::on_uncertainty);
 }
 

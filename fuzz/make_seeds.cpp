@@ -7,6 +7,7 @@
 #include "tests/tiny_model.hpp"
 #include "tests/topic_samples.hpp"
 
+#include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
@@ -92,6 +93,8 @@ int main(int argc, char** argv) {
   u.query(1);
   u.perturbation(score(0.02, 0.012));
   u.sampling(score(0, 0, false));
+  u.consistency(score(0.004, INFINITY));
+  u.fused(score(1.2, 2.302585));  // -ln(0.1): the Bonferroni threshold at alpha 0.1
   topic_seed(dir, "uncertainty", 2, u);
 
   topics::FailureAlert a;

@@ -79,6 +79,12 @@ topics::Uncertainty good_uncertainty(const std::string& robot, const std::string
   u.perturbation().running_max(0.01);
   u.perturbation().threshold(std::numeric_limits<double>::infinity());  // uncalibrated
   u.sampling().valid(false);
+  u.consistency() = u.perturbation();
+  u.fused().valid(true);
+  u.fused().chunk(0.7);  // f(t) = -ln(M * min p)
+  u.fused().window(0.7);
+  u.fused().running_max(0.7);
+  u.fused().threshold(-std::log(0.1));
   return u;
 }
 
@@ -214,9 +220,29 @@ TEST(Validate, VersionIdsRangesEnumsAndFinitenessOfEveryTopic) {
   threshold.sampling().threshold(std::nan(""));
   EXPECT_EQ(reason_of(dds::validate(threshold)), DropReason::kNonFinite);
 
+  // The new detectors' scores are checked like the others, and named in the refusal.
+  auto consistency = good_uncertainty("r", "e", 0, 0);
+  consistency.consistency().chunk(kNaN);
+  const auto bad_consistency = dds::validate(consistency);
+  EXPECT_EQ(reason_of(bad_consistency), DropReason::kNonFinite);
+  EXPECT_NE(bad_consistency->detail.find("consistency.chunk"), std::string::npos);
+  auto fused = good_uncertainty("r", "e", 0, 0);
+  fused.fused().running_max(kNaN);
+  const auto bad_fused = dds::validate(fused);
+  EXPECT_EQ(reason_of(bad_fused), DropReason::kNonFinite);
+  EXPECT_NE(bad_fused->detail.find("fused.running_max"), std::string::npos);
+  auto fused_threshold = good_uncertainty("r", "e", 0, 0);
+  fused_threshold.fused().threshold(-std::numeric_limits<double>::infinity());
+  EXPECT_EQ(reason_of(dds::validate(fused_threshold)), DropReason::kNonFinite);
+
   auto method = good_alert("r", "e");
   method.method("vibes");
   EXPECT_EQ(reason_of(dds::validate(method)), DropReason::kBadEnum);
+  for (const char* name : {"perturbation", "sampling", "consistency", "fused"}) {
+    auto known = good_alert("r", "e");
+    known.method(name);
+    EXPECT_FALSE(dds::validate(known)) << name;
+  }
   auto alert_score = good_alert("r", "e");
   alert_score.score(std::nan(""));
   EXPECT_EQ(reason_of(dds::validate(alert_score)), DropReason::kNonFinite);
@@ -485,6 +511,12 @@ TEST_F(TempDb, StorageServiceDropsMalformedSamplesCountsThemAndStoresTheHealthyR
   auto nan_score = good_uncertainty("bad", "bad-ep", 32, 0);
   nan_score.perturbation().chunk(std::nan(""));
   ASSERT_TRUE(scores.write(nan_score));
+  auto nan_consistency = good_uncertainty("bad", "bad-ep", 36, 1);
+  nan_consistency.consistency().window(std::nan(""));
+  ASSERT_TRUE(scores.write(nan_consistency));
+  auto nan_fused = good_uncertainty("bad", "bad-ep", 40, 2);
+  nan_fused.fused().chunk(std::nan(""));
+  ASSERT_TRUE(scores.write(nan_fused));
   send_good();
 
   topics::ServiceStatus last;
@@ -494,7 +526,7 @@ TEST_F(TempDb, StorageServiceDropsMalformedSamplesCountsThemAndStoresTheHealthyR
       &last);
   EXPECT_EQ(drops.count("unknown_episode") ? drops.at("unknown_episode") : 0, 2u);
   EXPECT_EQ(drops.count("out_of_range") ? drops.at("out_of_range") : 0, 4u);
-  EXPECT_EQ(drops.count("non_finite") ? drops.at("non_finite") : 0, 3u);
+  EXPECT_EQ(drops.count("non_finite") ? drops.at("non_finite") : 0, 5u);
   EXPECT_EQ(drops.count("size_mismatch") ? drops.at("size_mismatch") : 0, 2u);
   EXPECT_EQ(drops.count("empty_id") ? drops.at("empty_id") : 0, 1u);
   EXPECT_EQ(last.state(), "ok");
@@ -509,6 +541,10 @@ TEST_F(TempDb, StorageServiceDropsMalformedSamplesCountsThemAndStoresTheHealthyR
   EXPECT_EQ(count("SELECT count(*) FROM observations WHERE episode_id = 'good-ep'"), good);
   EXPECT_EQ(count("SELECT count(*) FROM frames WHERE episode_id = 'good-ep'"), good);
   EXPECT_EQ(count("SELECT queries FROM episodes WHERE episode_id = 'good-ep'"), good);
+  // The new detectors' scores arrive in their columns.
+  EXPECT_EQ(count("SELECT count(*) FROM steps WHERE episode_id = 'good-ep' AND fused_valid "
+                  "AND max_fused = 0.7 AND consistency_valid AND u_consistency = 0.01"),
+            good);
   EXPECT_EQ(count("SELECT count(*) FROM episodes"), 2);  // good-ep and bad-ep
   EXPECT_EQ(count("SELECT count(*) FROM chunks WHERE episode_id <> 'good-ep'"), 0);
   EXPECT_EQ(count("SELECT count(*) FROM observations WHERE episode_id <> 'good-ep'"), 0);

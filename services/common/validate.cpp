@@ -189,6 +189,8 @@ std::optional<Invalid> validate(const topics::Uncertainty& u) {
   QUALM_CHECK(check_step("query", u.query()));
   QUALM_CHECK(check_score("perturbation", u.perturbation()));
   QUALM_CHECK(check_score("sampling", u.sampling()));
+  QUALM_CHECK(check_score("consistency", u.consistency()));
+  QUALM_CHECK(check_score("fused", u.fused()));
   return std::nullopt;
 }
 
@@ -197,9 +199,11 @@ std::optional<Invalid> validate(const topics::FailureAlert& a) {
   QUALM_CHECK(check_id("robot_id", a.robot_id()));
   QUALM_CHECK(check_id("episode_id", a.episode_id()));
   QUALM_CHECK(check_step("step", a.step()));
-  if (a.method() != "perturbation" && a.method() != "sampling") {
-    return fail(DropReason::kBadEnum,
-                "method '" + a.method().substr(0, 32) + "' is not perturbation or sampling");
+  // The detector names of uq::kMethods (this library does not depend on uq/).
+  const std::string& m = a.method();
+  if (m != "perturbation" && m != "sampling" && m != "consistency" && m != "fused") {
+    return fail(DropReason::kBadEnum, "method '" + a.method().substr(0, 32) +
+                                          "' is not perturbation, sampling, consistency or fused");
   }
   QUALM_CHECK(check_finite("score", a.score()));
   QUALM_CHECK(check_finite("threshold", a.threshold()));  // an alert needs a threshold

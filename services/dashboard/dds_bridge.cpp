@@ -34,7 +34,9 @@ nlohmann::json to_json(const topics::Uncertainty& u) {
           {"query", u.query()},
           {"stamp_ns", u.stamp_ns()},
           {"perturbation", to_json(u.perturbation())},
-          {"sampling", u.sampling().valid() ? to_json(u.sampling()) : nlohmann::json()}};
+          {"sampling", u.sampling().valid() ? to_json(u.sampling()) : nlohmann::json()},
+          {"consistency", u.consistency().valid() ? to_json(u.consistency()) : nlohmann::json()},
+          {"fused", u.fused().valid() ? to_json(u.fused()) : nlohmann::json()}};
 }
 
 nlohmann::json to_json(const topics::FailureAlert& a) {

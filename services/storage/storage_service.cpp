@@ -224,10 +224,15 @@ void StorageService::on_output(const topics::PolicyOutput& o) {
 void StorageService::on_uncertainty(const topics::Uncertainty& u) {
   if (refused(dds::validate(u), u.robot_id())) return;
   ++counters_.uncertainty;
-  storage::Record record =
-      storage::StepRecord{u.episode_id(),         u.robot_id(), int(u.step()),
-                          int(u.query()),         u.stamp_ns(), scores_of(u.perturbation()),
-                          scores_of(u.sampling())};
+  storage::Record record = storage::StepRecord{u.episode_id(),
+                                               u.robot_id(),
+                                               int(u.step()),
+                                               int(u.query()),
+                                               u.stamp_ns(),
+                                               scores_of(u.perturbation()),
+                                               scores_of(u.sampling()),
+                                               scores_of(u.consistency()),
+                                               scores_of(u.fused())};
   if (known_or_held(u.robot_id(), u.episode_id(), record)) put(std::move(record));
 }
 
