@@ -255,6 +255,8 @@ TEST(Deployment, ShippedUnitsConfigAndCalibrationAgree) {
 TEST(Health, ErrorWhileOutputsArriveThatNoThresholdCoversThenOkAgain) {
   TrackerConfig config;
   config.calibration = one_setting_calibration();
+  // Alerting on perturbation as asked (no fused fallback to report).
+  config.alert_methods = {"perturbation"};
   UncertaintyTracker tracker(config);
   EXPECT_EQ(tracker.take_health().state, "ok");
   std::mt19937_64 rng(3);
@@ -305,6 +307,215 @@ TEST(Health, DegradedWithoutAnyThresholdAndPerRobotWindow) {
     if (q == 2) {
       EXPECT_DOUBLE_EQ(out.uncertainty->perturbation().window(), (u[1] + u[2]) / 2);
     }
+  }
+}
+
+// A policy output whose nominal chunk is N(0, 1) noise, so consecutive chunks disagree.
+topics::PolicyOutput random_nominal(const std::string& robot, const std::string& episode,
+                                    std::uint32_t step, std::mt19937_64& rng,
+                                    const std::string& model = "flow-v1") {
+  auto o = output(robot, episode, step, 5, 0.1f, true, rng);
+  std::normal_distribution<float> noise(0.f, 1.f);
+  for (auto& x : o.nominal()) x = noise(rng);
+  o.model_id(model);
+  return o;
+}
+
+// One_setting_calibration as a version 2 file: references for every member at K = 5,
+// sigma = 0.25, T_w = 5 and the Bonferroni fused threshold -ln(0.1) at alpha 0.1.
+Calibration fused_calibration() {
+  Calibration c = one_setting_calibration();
+  c.fusion = uq::FusionRule::bonferroni;
+  c.thresholds.push_back({"consistency", 0, 0.0, 5, 0.1, 0.5, 100});
+  c.thresholds.push_back({"fused", 5, 0.25, 5, 0.1, -std::log(0.1), 100});
+  std::vector<double> ramp(100);
+  for (int i = 0; i < 100; ++i) ramp[i] = 0.0002 * i;
+  c.references = {{"perturbation", 5, 0.25, 5, ramp},
+                  {"sampling", 5, 0.0, 5, ramp},
+                  {"consistency", 0, 0.0, 5, std::vector<double>(100, 0.3)}};
+  return c;
+}
+
+TEST(Consistency, EqualsTheOverlapDisagreementOfConsecutiveNominalChunksAsOffline) {
+  UncertaintyTracker tracker({});
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
+  std::mt19937_64 rng(11);
+  // Queries 4 steps apart (the robot's open loop), one 2 apart: shift = step difference.
+  const std::vector<std::uint32_t> steps = {0, 4, 8, 10, 14, 18, 22};
+  std::vector<topics::PolicyOutput> outputs;
+  std::vector<double> u_offline;  // as eval/rollout.cpp computes it for these chunks
+  for (std::size_t q = 0; q < steps.size(); ++q) {
+    outputs.push_back(random_nominal("r", "e", steps[q], rng));
+    u_offline.push_back(q == 0 ? 0.0
+                               : uq::overlap_disagreement(outputs[q - 1].nominal(),
+                                                          outputs[q].nominal(),
+                                                          int(steps[q] - steps[q - 1]), H, D));
+  }
+  const auto window_offline = uq::windowed_scores(u_offline, 5);
+  double running = -INFINITY;
+  for (std::size_t q = 0; q < steps.size(); ++q) {
+    const auto out = tracker.on_policy_output(outputs[q]);
+    ASSERT_TRUE(out.uncertainty);
+    const auto& c = out.uncertainty->consistency();
+    ASSERT_TRUE(c.valid()) << q;
+    // Exact: the same uq functions on the same floats, the window summed afresh both ways.
+    EXPECT_EQ(c.chunk(), u_offline[q]) << q;
+    EXPECT_EQ(c.window(), window_offline[q]) << q;
+    running = std::max(running, window_offline[q]);
+    EXPECT_EQ(c.running_max(), running) << q;
+    if (q > 0) EXPECT_GT(c.chunk(), 0.0);  // random chunks disagree
+  }
+}
+
+TEST(Consistency, AGapOfHStepsOrMoreIsInvalidAndNotPushed) {
+  UncertaintyTracker tracker({});
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
+  std::mt19937_64 rng(12);
+  auto a = random_nominal("r", "e", 0, rng);
+  auto b = random_nominal("r", "e", 4, rng);
+  auto gap = random_nominal("r", "e", 4 + H, rng);  // shift H: nothing overlaps
+  auto c = random_nominal("r", "e", 8 + H, rng);
+  tracker.on_policy_output(a);
+  const auto ub = tracker.on_policy_output(b).uncertainty->consistency();
+  const auto ugap = tracker.on_policy_output(gap).uncertainty->consistency();
+  EXPECT_FALSE(ugap.valid());
+  EXPECT_EQ(ugap.chunk(), 0.0);
+  // The next query compares with the gap's chunk, and the window holds 0, u_b, u_c only.
+  const auto uc = tracker.on_policy_output(c).uncertainty->consistency();
+  ASSERT_TRUE(uc.valid());
+  const double expected = uq::overlap_disagreement(gap.nominal(), c.nominal(), 4, H, D);
+  EXPECT_EQ(uc.chunk(), expected);
+  EXPECT_EQ(uc.window(), uq::windowed_scores(std::vector<double>{0.0, ub.chunk(), expected}, 5)[2]);
+}
+
+TEST(Fused, EqualsTheFusionStatisticOfTheRunningMaximaAndAlertsOnlyForTheAlertMethod) {
+  TrackerConfig config;
+  config.calibration = fused_calibration();  // alert_methods: fused (the default)
+  UncertaintyTracker tracker(config);
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
+  const uq::Fusion fusion = *config.calibration->fusion_for(
+      {"perturbation", "sampling", "consistency"}, 5, 0.25, 5, "flow-v1");
+  ASSERT_EQ(fusion.members().size(), 3u);
+  std::mt19937_64 rng(13);
+  std::vector<std::string> alerted;
+  bool perturbation_flag = false;
+  double previous = -INFINITY;
+  for (int q = 0; q < 12; ++q) {
+    // Spread grows: perturbation crosses 0.02 and the fused p-values fall.
+    auto o = random_nominal("r", "e", std::uint32_t(4 * q), rng);
+    std::normal_distribution<float> noise(0.f, 1.f);
+    for (auto& x : o.perturbed()) x = 0.03f * float(q) * noise(rng);
+    const auto out = tracker.on_policy_output(o);
+    ASSERT_TRUE(out.uncertainty);
+    const auto& u = *out.uncertainty;
+    const auto& f = u.fused();
+    ASSERT_TRUE(f.valid());
+    // Exact: the same Fusion::statistic on the very running maxima the message carries.
+    const double expected = fusion.statistic(std::vector<double>{
+        u.perturbation().running_max(), u.sampling().running_max(), u.consistency().running_max()});
+    EXPECT_EQ(f.chunk(), expected) << q;
+    EXPECT_EQ(f.window(), expected);
+    EXPECT_EQ(f.running_max(), expected);
+    EXPECT_GE(f.running_max(), previous);  // never falls
+    previous = f.running_max();
+    EXPECT_DOUBLE_EQ(f.threshold(), -std::log(0.1));
+    EXPECT_EQ(f.alert(), expected > -std::log(0.1));
+    for (const auto& a : out.alerts) alerted.push_back(a.method());
+    perturbation_flag = u.perturbation().alert();
+  }
+  // Perturbation crossed its threshold too (its flag is set) but only fused alerts.
+  EXPECT_TRUE(perturbation_flag);
+  EXPECT_EQ(alerted, std::vector<std::string>{"fused"});
+  EXPECT_EQ(tracker.take_health().state, "ok");
+}
+
+TEST(Fused, TheAlertMethodsSelectWhichFailureAlertsArePublished) {
+  TrackerConfig config;
+  config.calibration = fused_calibration();
+  config.alert_methods = {"perturbation", "sampling"};
+  UncertaintyTracker tracker(config);
+  tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
+  std::mt19937_64 rng(14);
+  std::set<std::string> alerted, flagged;
+  for (int q = 0; q < 6; ++q) {
+    // Perturbed spread 3, sampled 0.3: U far above both deltas (0.02, 0.01).
+    auto o = output("r", "e", std::uint32_t(4 * q), 5, 3.0f, true, rng);
+    o.model_id("flow-v1");
+    const auto out = tracker.on_policy_output(o);
+    for (const auto& a : out.alerts) alerted.insert(a.method());
+    if (out.uncertainty->fused().alert()) flagged.insert("fused");
+    if (out.uncertainty->perturbation().alert()) flagged.insert("perturbation");
+  }
+  EXPECT_EQ(alerted, (std::set<std::string>{"perturbation", "sampling"}));
+  EXPECT_EQ(flagged, (std::set<std::string>{"fused", "perturbation"}));  // shown, not published
+}
+
+TEST(Fused, AVersion1CalibrationFallsBackToPerturbationAndReportsDegraded) {
+  // A version 1 file: thresholds, no references.
+  const std::string path = temp_path("v1.calibration.json");
+  std::ofstream(path) << R"({"format": "qualm-calibration", "version": 1, "model_id": "flow-v1",
+    "thresholds": [{"method": "perturbation", "K": 5, "sigma": 0.25, "window": 5,
+                    "alpha": 0.1, "delta": 0.02, "N": 100}]})";
+  TrackerConfig config;
+  config.calibration = load_calibration(path);
+  std::filesystem::remove(path);
+  UncertaintyTracker tracker(config);
+  EXPECT_EQ(tracker.take_health().state, "ok");
+  tracker.on_episode_event(test::episode_event("robot-1", "e", topics::EPISODE_START));
+  std::mt19937_64 rng(15);
+  std::vector<std::string> alerted;
+  for (int q = 0; q < 3; ++q) {
+    auto o = output("robot-1", "e", std::uint32_t(4 * q), 5, 1.0f, true, rng);
+    o.model_id("flow-v1");
+    const auto out = tracker.on_policy_output(o);
+    EXPECT_FALSE(out.uncertainty->fused().valid());
+    EXPECT_TRUE(std::isinf(out.uncertainty->fused().threshold()));
+    for (const auto& a : out.alerts) alerted.push_back(a.method());
+  }
+  EXPECT_EQ(alerted, std::vector<std::string>{"perturbation"});
+  const Health h = tracker.take_health();
+  EXPECT_EQ(h.state, "degraded");
+  EXPECT_NE(h.detail.find("robot-1 K=5 sigma=0.25 T_w=5 model=flow-v1"), std::string::npos)
+      << h.detail;
+  EXPECT_NE(h.detail.find("version 1"), std::string::npos) << h.detail;
+  EXPECT_NE(h.detail.find("alert on perturbation instead"), std::string::npos) << h.detail;
+  EXPECT_EQ(h.robots, std::set<std::string>{"robot-1"});
+  EXPECT_EQ(tracker.take_health().state, "ok");  // said while such outputs arrive
+  // A fused threshold missing at these settings falls back the same way, naming it.
+  TrackerConfig no_fused;
+  no_fused.calibration = fused_calibration();
+  std::erase_if(no_fused.calibration->thresholds,
+                [](const ThresholdEntry& t) { return t.method == "fused"; });
+  UncertaintyTracker other(no_fused);
+  other.on_episode_event(test::episode_event("robot-2", "e2", topics::EPISODE_START));
+  other.on_policy_output(random_nominal("robot-2", "e2", 0, rng));
+  const Health h2 = other.take_health();
+  EXPECT_EQ(h2.state, "degraded");
+  EXPECT_NE(h2.detail.find("no fused threshold"), std::string::npos) << h2.detail;
+}
+
+TEST(Deployment, AFusedDetectorCoversSettingsWithoutAPerturbationThreshold) {
+  TrackerConfig config;
+  config.calibration = fused_calibration();
+  std::erase_if(config.calibration->thresholds,
+                [](const ThresholdEntry& t) { return t.method == "perturbation"; });
+  const std::string path = temp_path("robots-fused.json");
+  std::ofstream(path)
+      << R"({"defaults": {"K": 5, "sigma": 0.25}, "robots": {"robot-1": {"K": 2}}})";
+  const auto robots = dds::read_robot_config(path);
+  std::filesystem::remove(path);
+  EXPECT_NO_THROW(check_deployment(config, "flow-v1", &robots, {"robot-9"}));
+  // Alerting on perturbation only: the same settings are not covered.
+  TrackerConfig perturbation = config;
+  perturbation.alert_methods = {"perturbation"};
+  EXPECT_THROW(check_deployment(perturbation, "flow-v1", &robots, {"robot-9"}), std::runtime_error);
+  // K = 2 has neither a fused detector nor a perturbation threshold.
+  try {
+    check_deployment(config, "flow-v1", &robots, {"robot-1"});
+    ADD_FAILURE() << "accepted K = 2";
+  } catch (const std::runtime_error& e) {
+    EXPECT_NE(std::string(e.what()).find("neither a fused detector nor"), std::string::npos)
+        << e.what();
   }
 }
 

@@ -16,9 +16,11 @@ int main(int argc, char** argv) {
   qualm::dds::StopOnSignals signals;
 
   CLI::App app{
-      "qualm-uncertainty: scores every PolicyOutput with perturbation- and sampling-based\n"
-      "uncertainty (chunk disagreement, windowed, running max) and alerts at the first\n"
-      "threshold crossing of an episode."};
+      "qualm-uncertainty: scores every PolicyOutput with four detectors (perturbation,\n"
+      "sampling, consistency, fused; chunk disagreement, windowed, running max) and alerts\n"
+      "at the first threshold crossing of an episode. The fused detector combines the\n"
+      "others' running scores through their conformal p-values against the calibration's\n"
+      "successful episodes (Bonferroni: false-alarm rate <= alpha)."};
   app.set_version_flag("--version", qualm::install::version_line("qualm-uncertainty"));
   qualm::dds::ServiceFlags flags;
   std::string calibration_file;
@@ -26,7 +28,8 @@ int main(int argc, char** argv) {
   double status_seconds = 10.0;
   app.add_option("--calibration", calibration_file,
                  "calibration JSON from `qualm eval calibrate` (thresholds per method, K, sigma, "
-                 "alpha); without it or a --threshold-*, scores only and no alerts")
+                 "alpha; the fused detector's references); without it or a --threshold-*, "
+                 "scores only and no alerts")
       ->check(CLI::ExistingFile);
   app.add_option("--alpha", config.tracker.alpha,
                  "target false-alarm rate: which calibrated threshold to use")
@@ -36,6 +39,14 @@ int main(int argc, char** argv) {
                  "alert threshold delta for perturbation U_t (overrides the calibration)");
   app.add_option("--threshold-sampling", config.tracker.sampling_threshold,
                  "alert threshold delta for sampling U_t (overrides the calibration)");
+  app.add_option("--alert-method", config.tracker.alert_methods,
+                 "comma-separated detectors whose first crossing is published as a "
+                 "FailureAlert (every method's alert flag is still computed); fused falls "
+                 "back to perturbation, with state degraded, where the calibration has no "
+                 "fused detector for an output's settings (e.g. a version 1 file)")
+      ->delimiter(',')
+      ->capture_default_str()
+      ->check(CLI::IsMember({"perturbation", "sampling", "consistency", "fused"}));
   app.add_option("--window", config.tracker.window, "sliding window T_w in queries (Eq. 6)")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);

@@ -65,9 +65,11 @@ void UncertaintyService::publish_status() {
   if (!status_.write(s)) ++write_failures_;
   if (health.state == "error") {
     spdlog::error("uncertainty: state error: {}", health.detail);
-  } else if (health.state == "degraded" && !said_degraded_) {
+  } else if (health.state == "degraded" && health.detail != said_degraded_) {
     spdlog::warn("uncertainty: state degraded: {}", health.detail);
-    said_degraded_ = true;  // a chosen mode (no calibration given), not news every period
+    // A chosen mode (no calibration given, a calibration without fused references), not
+    // news every period; a new reason is.
+    said_degraded_ = health.detail;
   }
   spdlog::info(
       "uncertainty: received={} published={} dropped={} open_episodes={} "

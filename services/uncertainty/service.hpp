@@ -1,7 +1,9 @@
 // qualm-uncertainty as a class: subscribes PolicyOutput and EpisodeEvent, publishes
-// Uncertainty for every policy query, a FailureAlert at the first threshold crossing
-// of an episode (per method), and a periodic ServiceStatus with its drop counters and its
-// health: "error" while outputs arrive that no threshold covers (see UncertaintyTracker).
+// Uncertainty for every policy query (four detectors), a FailureAlert at the first
+// threshold crossing of an episode (per alert method, fused by default), and a periodic
+// ServiceStatus with its drop counters and its health: "error" while outputs arrive whose
+// alert method has no threshold, "degraded" while the fused detector falls back to
+// perturbation (see UncertaintyTracker).
 // Owns no participant: the caller's Participant must outlive it.
 // Thread-safety: run() on one thread; stop() from any thread.
 #pragma once
@@ -43,7 +45,7 @@ class UncertaintyService {
   dds::Writer<topics::ServiceStatus> status_;
   dds::Dispatcher dispatcher_;
   std::uint64_t write_failures_ = 0;
-  bool said_degraded_ = false;
+  std::string said_degraded_;  // the last degraded detail logged
 };
 
 }  // namespace qualm::uncertainty

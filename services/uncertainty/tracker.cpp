@@ -11,7 +11,27 @@ namespace qualm::uncertainty {
 namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
-constexpr const char* kMethodNames[2] = {"perturbation", "sampling"};
+// uq::kMethods, by index.
+constexpr int kPerturbation = 0, kSampling = 1, kConsistency = 2, kFused = 3;
+constexpr const char* const* kMethodNames = uq::kMethods;
+
+topics::MethodScore& score_of(topics::Uncertainty& u, int method) {
+  switch (method) {
+    case kPerturbation:
+      return u.perturbation();
+    case kSampling:
+      return u.sampling();
+    case kConsistency:
+      return u.consistency();
+    default:
+      return u.fused();
+  }
+}
+
+std::string settings_of(const topics::PolicyOutput& o, int window) {
+  return "K=" + std::to_string(o.samples()) + " sigma=" + fmt::format("{:g}", o.sigma()) +
+         " T_w=" + std::to_string(window) + " model=" + o.model_id();
+}
 
 topics::MethodScore to_message(const uq::MonitorUpdate& u, bool valid, double threshold) {
   topics::MethodScore m;
@@ -124,15 +144,19 @@ int UncertaintyTracker::window_for(const std::string& robot) const {
   return it == config_.window_per_robot.end() ? config_.window : it->second;
 }
 
-bool UncertaintyTracker::expects_threshold(const std::string& method) const {
-  if (!has_thresholds()) return false;
-  if (method == "perturbation") return true;
-  return config_.sampling_threshold ||
-         (config_.calibration && config_.calibration->has_method("sampling"));
+bool UncertaintyTracker::wants_alerts(const std::string& method) const {
+  const auto& asked = config_.alert_methods;
+  return std::find(asked.begin(), asked.end(), method) != asked.end();
 }
 
 Health UncertaintyTracker::take_health() {
   Health h;
+  std::string fallback;
+  if (!fallback_.empty()) {
+    fallback = "the fused detector is unavailable for:";
+    for (const auto& key : fallback_) fallback += " [" + key + "]";
+    fallback += "; those episodes alert on perturbation instead";
+  }
   if (!uncovered_.empty()) {
     h.state = "error";
     h.detail = "no alert threshold at alpha " + fmt::format("{:g}", config_.alpha) + " for:";
@@ -140,29 +164,39 @@ Health UncertaintyTracker::take_health() {
     h.detail +=
         "; these episodes are scored but cannot alert (calibrate these settings, or "
         "serve calibrated ones)";
+    if (!fallback.empty()) h.detail += "; " + fallback;
     h.robots = uncovered_robots_;
+    h.robots.insert(fallback_robots_.begin(), fallback_robots_.end());
+  } else if (!fallback.empty()) {
+    h.state = "degraded";
+    h.detail = fallback;
+    h.robots = fallback_robots_;
   } else if (!has_thresholds()) {
     h.state = "degraded";
     h.detail = "no calibration file or threshold: scores only, no alerts";
   }
   uncovered_.clear();
   uncovered_robots_.clear();
+  fallback_.clear();
+  fallback_robots_.clear();
   return h;
 }
 
 std::optional<double> UncertaintyTracker::threshold_for(const std::string& method,
-                                                        const topics::PolicyOutput& o, int window) {
-  const auto& flag =
-      method == "perturbation" ? config_.perturbation_threshold : config_.sampling_threshold;
-  if (flag) return flag;
+                                                        const topics::PolicyOutput& o, int window,
+                                                        bool warn) {
+  if (method == "perturbation" && config_.perturbation_threshold)
+    return config_.perturbation_threshold;
+  if (method == "sampling" && config_.sampling_threshold) return config_.sampling_threshold;
   if (!config_.calibration) return std::nullopt;
   if (auto entry = config_.calibration->find(method, o.samples(), o.sigma(), config_.alpha,
                                              o.model_id(), window)) {
     return entry->delta;
   }
-  const std::string key = method + " K=" + std::to_string(o.samples()) +
-                          " sigma=" + fmt::format("{:g}", o.sigma()) +
-                          " T_w=" + std::to_string(window) + " model=" + o.model_id();
+  // Only an alert method's missing threshold costs alerts; the others just show no
+  // crossing.
+  if (!warn) return std::nullopt;
+  const std::string key = method + " " + settings_of(o, window);
   // The key's parts come from the sender; a bounded set keeps a peer sending ever new
   // sigmas or model ids from growing it (past it a new combination is not logged; its
   // outputs still get no alert).
@@ -221,47 +255,165 @@ TrackerOutput UncertaintyTracker::on_policy_output(const topics::PolicyOutput& o
   return score(o, *episode);
 }
 
-TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& ep) {
-  TrackerOutput out;
-  Episode* episode = &ep;
-  if (!episode->methods) {
-    uq::MonitorConfig base;
-    base.window = window_for(o.robot_id());
-    base.max_steps = episode->max_steps;
-    base.early_fraction = config_.early_fraction;
-    std::array<Method, 2> methods;
-    for (int m = 0; m < 2; ++m) {
-      uq::MonitorConfig mc = base;
-      mc.threshold = threshold_for(kMethodNames[m], o, base.window);
-      methods[m] = Method{uq::EpisodeMonitor(mc), false, mc.threshold.value_or(kInf)};
+void UncertaintyTracker::start_methods(const topics::PolicyOutput& o, Episode& episode) {
+  uq::MonitorConfig base;
+  base.window = window_for(o.robot_id());
+  base.max_steps = episode.max_steps;
+  base.early_fraction = config_.early_fraction;
+  episode.settings = settings_of(o, base.window);
+  const bool sampled = !o.sampled().empty();
+
+  // The fused detector at these settings, or why not.
+  Fused& fused = episode.fused;
+  std::optional<double> fused_threshold;
+  std::string missing;
+  const uq::Calibration* c = config_.calibration ? &*config_.calibration : nullptr;
+  if (!c) {
+    missing = "no calibration file";
+  } else if (!c->model_id.empty() && c->model_id != o.model_id()) {
+    missing = "the calibration is for model '" + c->model_id + "'";
+  } else if (c->references.empty()) {
+    missing =
+        "the calibration has no references (a version 1 file: regenerate it with `qualm eval "
+        "calibrate`)";
+  } else {
+    std::vector<std::string> available{"perturbation", "consistency"};
+    if (sampled) available.push_back("sampling");
+    const auto entry =
+        c->find("fused", o.samples(), o.sigma(), config_.alpha, o.model_id(), base.window);
+    try {
+      fused.fusion = c->fusion_for(available, o.samples(), o.sigma(), base.window, o.model_id());
+    } catch (const std::invalid_argument& e) {
+      fused.fusion.reset();
+      missing = std::string("its references are unusable (") + e.what() + ")";
     }
-    episode->methods = methods;
+    if (!missing.empty()) {
+      // said above
+    } else if (!fused.fusion) {
+      missing = "the calibration has no perturbation reference at these settings";
+    } else if (!entry) {
+      missing = "the calibration has no fused threshold at alpha " +
+                fmt::format("{:g}", config_.alpha) + " for these settings";
+    } else if (!std::isfinite(entry->delta)) {
+      missing = "its fused threshold at alpha " + fmt::format("{:g}", config_.alpha) +
+                " is +inf (too few calibration successes)";
+    } else {
+      fused_threshold = entry->delta;
+    }
+  }
+  if (!fused_threshold) fused.fusion.reset();
+  if (fused.fusion) {
+    for (const auto& member : fused.fusion->members()) {
+      for (int m = 0; m < kFused; ++m) {
+        if (member.method == kMethodNames[m]) fused.members.push_back(m);
+      }
+    }
   }
 
-  const uq::ChunkShape shape{int(o.samples()), int(o.horizon()), int(o.action_dim())};
-  const std::vector<float>* chunks[2] = {&o.perturbed(), &o.sampled()};
+  // Which methods publish alerts for this episode: fused falls back to perturbation.
+  std::array<bool, kMethodCount> alerts{};
+  for (int m = 0; m < kMethodCount; ++m) alerts[m] = wants_alerts(kMethodNames[m]);
+  if (alerts[kFused] && !fused.fusion) {
+    alerts[kFused] = false;
+    alerts[kPerturbation] = true;
+    episode.fallback = missing;
+    const std::string key = o.robot_id() + " " + episode.settings;
+    constexpr std::size_t kMaxWarned = 256;  // as warned_uncalibrated_: the key is the sender's
+    if (has_thresholds() && warned_fallback_.size() < kMaxWarned &&
+        warned_fallback_.insert(key).second) {
+      spdlog::warn(
+          "uncertainty: no fused detector for {} ({}): its episodes alert on perturbation "
+          "instead (ServiceStatus reports state degraded while such outputs arrive)",
+          key, missing);
+    }
+  }
+
+  std::array<Method, kMethodCount> methods;
+  for (int m = 0; m < kMethodCount; ++m) {
+    uq::MonitorConfig mc = base;
+    mc.threshold =
+        m == kFused ? fused_threshold : threshold_for(kMethodNames[m], o, base.window, alerts[m]);
+    methods[m] = Method{uq::EpisodeMonitor(mc), false, mc.threshold.value_or(kInf), alerts[m]};
+  }
+  episode.methods = methods;
+}
+
+TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& episode) {
+  TrackerOutput out;
+  if (!episode.methods) start_methods(o, episode);
+  auto& methods = *episode.methods;
+
   topics::Uncertainty u;
   u.robot_id(o.robot_id());
   u.version(topics::TOPIC_VERSION);
   u.episode_id(o.episode_id());
   u.step(o.step());
   u.stamp_ns(dds::now_ns());
-  u.query(episode->queries);
-  for (int m = 0; m < 2; ++m) {
-    Method& method = (*episode->methods)[m];
-    uq::MonitorUpdate update;
-    method.valid = !chunks[m]->empty();
-    if (method.valid) update = method.monitor.push(int(o.step()), *chunks[m], shape);
+  u.query(episode.queries);
+  std::array<uq::MonitorUpdate, kMethodCount> updates{};
+
+  // Eq. 5 over the K perturbed / sampled chunks.
+  const uq::ChunkShape shape{int(o.samples()), int(o.horizon()), int(o.action_dim())};
+  const std::vector<float>* chunks[2] = {&o.perturbed(), &o.sampled()};
+  for (int m : {kPerturbation, kSampling}) {
+    methods[m].valid = !chunks[m]->empty();
+    if (methods[m].valid) updates[m] = methods[m].monitor.push(int(o.step()), *chunks[m], shape);
+  }
+
+  // Consistency: this nominal chunk against the previous query's on the steps both plan.
+  // The episode's first query scores 0, as eval/rollout.cpp does; a shift outside 1..H-1
+  // (a gap in the queries, or a horizon that changed) has no overlap to compare.
+  {
+    Method& c = methods[kConsistency];
+    const int H = int(o.horizon()), d = int(o.action_dim());
+    const int shift = int(o.step()) - episode.previous_step;
+    if (episode.previous_nominal.empty()) {
+      c.valid = true;
+      updates[kConsistency] = c.monitor.push(int(o.step()), 0.0);
+    } else if (shift >= 1 && shift < H && H == episode.previous_horizon &&
+               d == episode.previous_action_dim) {
+      c.valid = true;
+      updates[kConsistency] = c.monitor.push(
+          int(o.step()),
+          uq::overlap_disagreement(episode.previous_nominal, o.nominal(), shift, H, d));
+    } else {
+      c.valid = false;
+    }
+    episode.previous_nominal = o.nominal();
+    episode.previous_step = int(o.step());
+    episode.previous_horizon = H;
+    episode.previous_action_dim = d;
+  }
+
+  // Fused: the members' running maxima, after their monitors took this query (a member
+  // not scored at this query keeps its running max so far).
+  {
+    Method& f = methods[kFused];
+    f.valid = episode.fused.fusion.has_value();
+    if (f.valid) {
+      std::vector<double> running;
+      running.reserve(episode.fused.members.size());
+      for (int m : episode.fused.members) running.push_back(methods[m].monitor.last().running_max);
+      const double statistic = episode.fused.fusion->statistic(running);
+      uq::MonitorUpdate& update = updates[kFused];
+      update.chunk = update.window = update.running_max = statistic;
+      update.first_alert = !episode.fused.alerted && statistic > f.threshold;
+      episode.fused.alerted = episode.fused.alerted || update.first_alert;
+      update.alert = episode.fused.alerted;
+    }
+  }
+
+  for (int m = 0; m < kMethodCount; ++m) {
+    Method& method = methods[m];
+    const uq::MonitorUpdate& update = updates[m];
     // Bounded: a peer sending ever new robot ids or settings must not grow the report.
-    if (method.valid && !std::isfinite(method.threshold) && expects_threshold(kMethodNames[m]) &&
+    if (method.valid && method.alerts && !std::isfinite(method.threshold) && has_thresholds() &&
         uncovered_.size() < 16) {
-      uncovered_.insert(o.robot_id() + " " + kMethodNames[m] + " K=" + std::to_string(o.samples()) +
-                        " sigma=" + fmt::format("{:g}", o.sigma()) + " T_w=" +
-                        std::to_string(window_for(o.robot_id())) + " model=" + o.model_id());
+      uncovered_.insert(o.robot_id() + " " + kMethodNames[m] + " " + episode.settings);
       uncovered_robots_.insert(o.robot_id());
     }
-    (m == 0 ? u.perturbation() : u.sampling()) = to_message(update, method.valid, method.threshold);
-    if (update.first_alert) {
+    score_of(u, m) = to_message(update, method.valid, method.threshold);
+    if (update.first_alert && method.alerts) {
       topics::FailureAlert a;
       a.robot_id(o.robot_id());
       a.version(topics::TOPIC_VERSION);
@@ -272,13 +424,17 @@ TrackerOutput UncertaintyTracker::score(const topics::PolicyOutput& o, Episode& 
       a.score(update.window);
       a.threshold(method.threshold);
       a.alpha(config_.alpha);
-      a.max_steps(std::uint32_t(episode->max_steps));
+      a.max_steps(std::uint32_t(episode.max_steps));
       out.alerts.push_back(std::move(a));
     }
   }
+  if (!episode.fallback.empty() && has_thresholds() && fallback_.size() < 16) {
+    fallback_.insert(o.robot_id() + " " + episode.settings + ": " + episode.fallback);
+    fallback_robots_.insert(o.robot_id());
+  }
   u.dropped(dropped_total());
-  episode->last_step = int(o.step());
-  ++episode->queries;
+  episode.last_step = int(o.step());
+  ++episode.queries;
   published_ += 1 + out.alerts.size();
   out.uncertainty = std::move(u);
   return out;
@@ -305,6 +461,8 @@ std::vector<std::string> check_deployment(const TrackerConfig& config,
   } else {
     for (const auto& robot : served_robots) check.emplace_back(robot, robots->settings_for(robot));
   }
+  const bool fused = std::find(config.alert_methods.begin(), config.alert_methods.end(), "fused") !=
+                     config.alert_methods.end();
   std::string missing;
   for (const auto& [robot, s] : check) {
     if (!s.samples || !s.sigma) {
@@ -314,16 +472,30 @@ std::vector<std::string> check_deployment(const TrackerConfig& config,
       continue;
     }
     const int window = s.window.value_or(config.window);
+    if (fused) {
+      // Covered by the fused detector: a perturbation reference (fusion_for's condition)
+      // and a finite fused threshold. Else the episodes fall back to perturbation.
+      const auto entry = c.find("fused", *s.samples, *s.sigma, config.alpha, served_model, window);
+      bool has_fusion = false;
+      try {
+        has_fusion = c.fusion_for({"perturbation", "sampling", "consistency"}, *s.samples, *s.sigma,
+                                  window, served_model)
+                         .has_value();
+      } catch (const std::invalid_argument&) {
+      }
+      if (has_fusion && entry && std::isfinite(entry->delta)) continue;
+    }
     if (!c.find("perturbation", *s.samples, *s.sigma, config.alpha, served_model, window)) {
       missing += fmt::format("{}{} (K={} sigma={:g} T_w={})", missing.empty() ? "" : ", ", robot,
                              *s.samples, *s.sigma, window);
     }
   }
   if (!missing.empty()) {
-    throw std::runtime_error("the calibration has no perturbation threshold at alpha " +
-                             fmt::format("{:g}", config.alpha) + " for " + missing +
-                             ": those robots could never alert (calibrate these settings with "
-                             "`qualm eval calibrate`, or configure calibrated ones)");
+    throw std::runtime_error(
+        std::string("the calibration has ") + (fused ? "neither a fused detector nor a " : "no ") +
+        "perturbation threshold at alpha " + fmt::format("{:g}", config.alpha) + " for " + missing +
+        ": those robots could never alert (calibrate these settings with "
+        "`qualm eval calibrate`, or configure calibrated ones)");
   }
   return unchecked;
 }

@@ -1,6 +1,18 @@
 // The uncertainty service's logic, free of DDS entities so it can be tested directly:
 // one EpisodeMonitor per (robot, episode, method), fed by PolicyOutput samples and
-// bracketed by EpisodeEvent start/end.
+// bracketed by EpisodeEvent start/end. Four detectors (uq::kMethods):
+//  - perturbation, sampling: Eq. 5 over the output's K perturbed / sampled chunks;
+//  - consistency: uq::overlap_disagreement of this query's nominal chunk with the previous
+//    query's, shifted by the steps executed between them (0 at an episode's first query,
+//    as eval/rollout.cpp scores it; invalid and not pushed when the shift leaves no
+//    overlap, e.g. a gap of H steps or more);
+//  - fused: uq::Fusion of the other detectors' running maxima (Eq. 7 so far), with the
+//    calibration's references at the output's K, sigma, T_w and model; it never falls, and
+//    its chunk, window and running max are all f(t).
+// Every method with a threshold gets its alert flag; FailureAlerts are published only for
+// TrackerConfig::alert_methods. An episode whose settings have no fused detector (no
+// calibration, a version 1 file, no references or fused threshold for them) alerts on
+// perturbation instead, and the health says so ("degraded").
 //
 // Outputs may overtake their episode's start event (different writers, and a reader that
 // matched late receives the start only at the writer's next heartbeat): an output of an
@@ -54,11 +66,17 @@ struct TrackerConfig {
   std::chrono::milliseconds hold_unknown{2000};  // how long an early output waits for its start
   std::size_t max_held = 64;                     // per robot
   std::chrono::milliseconds keep_ended{5000};    // late outputs of an ended episode still count
+  // The methods whose first crossing is published as a FailureAlert (uq::kMethods names).
+  // "fused" falls back to "perturbation" for an episode whose settings have no fused
+  // detector.
+  std::vector<std::string> alert_methods{"fused"};
 };
 
 /// A service's health for ServiceStatus: "ok", "degraded" (scores only: nothing to
-/// alert with) or "error" (outputs arrived that no threshold covers, so alerts that the
-/// deployment expects cannot fire), with a sentence for the operator.
+/// alert with; or alerting on perturbation because the fused detector is unavailable for
+/// some outputs' settings) or "error" (outputs arrived whose alert method has no
+/// threshold, so alerts that the deployment expects cannot fire), with a sentence for the
+/// operator.
 struct Health {
   std::string state = "ok";
   std::string detail;
@@ -68,7 +86,7 @@ struct Health {
 /// What one PolicyOutput produced.
 struct TrackerOutput {
   std::optional<topics::Uncertainty> uncertainty;  // empty when dropped or held
-  std::vector<topics::FailureAlert> alerts;        // at most one per method per episode
+  std::vector<topics::FailureAlert> alerts;        // at most one per alert method per episode
   std::optional<DropReason> dropped;
   bool held = false;  // waiting for its episode's start event
 };
@@ -101,19 +119,27 @@ class UncertaintyTracker {
   /// Whether any threshold can ever fire (false: scores only, no alerts).
   bool has_thresholds() const;
   /// The health since the last call, and starts a new period: "error" if an output since
-  /// then had a method without a threshold (perturbation always; sampling when anything
-  /// calibrates sampling), naming the robot and settings; else "degraded" without any
-  /// threshold; else "ok". The service calls it once per status period, so an error is
-  /// reported every period while such outputs keep arriving.
+  /// then had an alert method (after the fused fallback) without a threshold, naming the
+  /// robot and settings; else "degraded" if an output's episode fell back from fused to
+  /// perturbation (naming the settings and what the calibration lacks for them), or
+  /// without any threshold; else "ok". The service calls it once per status period, so
+  /// an error is reported every period while such outputs keep arriving.
   Health take_health();
   /// T_w for `robot`.
   int window_for(const std::string& robot) const;
 
  private:
+  static constexpr int kMethodCount = 4;  // uq::kMethods order
   struct Method {
-    uq::EpisodeMonitor monitor;
+    uq::EpisodeMonitor monitor;  // unused for fused (f(t) is not windowed)
     bool valid = false;
     double threshold = std::numeric_limits<double>::infinity();
+    bool alerts = false;  // its first crossing is published as a FailureAlert
+  };
+  struct Fused {
+    std::optional<uq::Fusion> fusion;  // none: unavailable at this episode's settings
+    std::vector<int> members;          // method indices, in fusion->members() order
+    bool alerted = false;
   };
   struct Episode {
     std::string robot_id;
@@ -122,12 +148,20 @@ class UncertaintyTracker {
     int max_steps = 0;
     int last_step = -1;
     std::uint32_t queries = 0;
-    std::optional<std::array<Method, 2>> methods;  // created at the first output
+    std::optional<std::array<Method, kMethodCount>> methods;  // created at the first output
+    Fused fused;
+    std::string fallback;  // why fused is unavailable, when it was asked for ("": it is not)
+    std::string settings;  // "K=5 sigma=0.25 T_w=5 model=flow-kp3", for messages
+    // The previous scored query's nominal chunk [H, d] and step (consistency).
+    std::vector<float> previous_nominal;
+    int previous_step = -1;
+    int previous_horizon = 0, previous_action_dim = 0;
   };
 
   std::optional<double> threshold_for(const std::string& method, const topics::PolicyOutput& o,
-                                      int window);
-  bool expects_threshold(const std::string& method) const;
+                                      int window, bool warn);
+  void start_methods(const topics::PolicyOutput& o, Episode& episode);
+  bool wants_alerts(const std::string& method) const;
   std::optional<dds::Invalid> validate(const topics::PolicyOutput& o, const Episode* episode) const;
   void count_drop(const std::string& robot, DropReason reason, const std::string& detail);
 
@@ -143,8 +177,11 @@ class UncertaintyTracker {
   std::map<std::string, std::deque<std::string>> ended_;  // recently ended, by robot
   dds::DropCounts drops_{"uncertainty"};
   std::set<std::string> warned_uncalibrated_;  // "method K sigma" already warned
+  std::set<std::string> warned_fallback_;      // "robot settings" already warned
   std::set<std::string> uncovered_;            // since the last take_health()
   std::set<std::string> uncovered_robots_;
+  std::set<std::string> fallback_;  // "robot settings: why", since the last take_health()
+  std::set<std::string> fallback_robots_;
   std::uint64_t received_ = 0;
   std::uint64_t published_ = 0;
 };
@@ -152,10 +189,12 @@ class UncertaintyTracker {
 /// Refuses, at start-up, a deployment that could never alert as configured. Throws
 /// std::runtime_error when the calibration names another model than `served_model`
 /// (when both are non-empty), or when a served robot's settings in `robots` (K, sigma,
-/// window; every robot of the file and its defaults when `served_robots` is empty) have
-/// no perturbation threshold at config.alpha. Returns what it could not check (a robot
-/// whose K or sigma the file leaves unset). Without a calibration there is nothing to
-/// check; an explicit perturbation threshold covers every setting.
+/// window; every robot of the file and its defaults when `served_robots` is empty) are
+/// covered neither by the fused detector (when config.alert_methods has "fused": a
+/// perturbation reference and a finite fused threshold at config.alpha) nor by a
+/// perturbation threshold at config.alpha (the fallback). Returns what it could not check
+/// (a robot whose K or sigma the file leaves unset). Without a calibration there is
+/// nothing to check; an explicit perturbation threshold covers every setting.
 std::vector<std::string> check_deployment(const TrackerConfig& config,
                                           const std::string& served_model,
                                           const dds::RobotConfigFile* robots,
