@@ -15,7 +15,8 @@ constexpr const char* kEpisodeColumns =
     "episode_id, robot_id, suite, shift, task, seed, instruction, max_steps, model_id, "
     "started_ns, ended_ns, outcome, length, reason, queries, missing_queries, "
     "score_perturbation, score_sampling, early_perturbation, early_sampling, alerted, "
-    "first_alert_step, missing_chunks, missing_observations";
+    "first_alert_step, missing_chunks, missing_observations, score_consistency, "
+    "early_consistency, score_fused, early_fused";
 
 EpisodeRow read_episode(const Statement& st) {
   EpisodeRow r;
@@ -43,6 +44,10 @@ EpisodeRow read_episode(const Statement& st) {
   r.first_alert_step = st.is_null(21) ? -1 : int(st.int64(21));
   r.missing_chunks = int(st.int64(22));
   r.missing_observations = int(st.int64(23));
+  r.score_consistency = st.real(24);
+  r.early_consistency = st.real(25);
+  r.score_fused = st.real(26);
+  r.early_fused = st.real(27);
   return r;
 }
 
@@ -93,9 +98,12 @@ Result<Where> where_of(const EpisodeFilter& f) {
     w.add("task = ?" + std::to_string(w.values.size() + 1));
     w.values.emplace_back(std::int64_t(*f.task));
   }
-  if (f.score_method != "perturbation" && f.score_method != "sampling") {
-    return Status::Error("score method must be perturbation or sampling, not '" + f.score_method +
-                         "'");
+  // The detector names of uq::kMethods (storage does not depend on uq/); the column name
+  // is made from them only.
+  const std::string& m = f.score_method;
+  if (m != "perturbation" && m != "sampling" && m != "consistency" && m != "fused") {
+    return Status::Error(
+        "score method must be perturbation, sampling, consistency or fused, not '" + m + "'");
   }
   const std::string score = "score_" + f.score_method;
   if (f.min_score) {
@@ -137,6 +145,10 @@ const std::vector<std::string>& sortable_columns() {
                                                    "score_sampling",
                                                    "early_perturbation",
                                                    "early_sampling",
+                                                   "score_consistency",
+                                                   "early_consistency",
+                                                   "score_fused",
+                                                   "early_fused",
                                                    "episode_id",
                                                    "first_alert_step"};
   return columns;
@@ -203,7 +215,10 @@ Result<EpisodeDetail> EpisodeReader::episode(const std::string& id) {
           "SELECT s.step, s.query, s.stamp_ns, s.u_perturbation, s.window_perturbation, "
           "s.max_perturbation, s.threshold_perturbation, s.alert_perturbation, s.sampling_valid, "
           "s.u_sampling, s.window_sampling, s.max_sampling, s.threshold_sampling, "
-          "s.alert_sampling, c.nominal, c.horizon, c.action_dim, c.inference_ms "
+          "s.alert_sampling, c.nominal, c.horizon, c.action_dim, c.inference_ms, "
+          "s.consistency_valid, s.u_consistency, s.window_consistency, s.max_consistency, "
+          "s.threshold_consistency, s.alert_consistency, s.fused_valid, s.u_fused, "
+          "s.window_fused, s.max_fused, s.threshold_fused, s.alert_fused "
           "FROM steps s LEFT JOIN chunks c ON c.episode_id = s.episode_id AND c.step = s.step "
           "WHERE s.episode_id = ?1 ORDER BY s.step");
       st.bind(1, id);
@@ -227,6 +242,18 @@ Result<EpisodeDetail> EpisodeReader::episode(const std::string& id) {
         s.horizon = int(st.int64(15));
         s.action_dim = int(st.int64(16));
         s.inference_ms = st.real(17);
+        s.consistency_valid = st.int64(18) != 0;
+        s.u_consistency = st.real(19);
+        s.window_consistency = st.real(20);
+        s.max_consistency = st.real(21);
+        s.threshold_consistency = st.real(22);
+        s.alert_consistency = st.int64(23) != 0;
+        s.fused_valid = st.int64(24) != 0;
+        s.u_fused = st.real(25);
+        s.window_fused = st.real(26);
+        s.max_fused = st.real(27);
+        s.threshold_fused = st.real(28);
+        s.alert_fused = st.int64(29) != 0;
         d.steps.push_back(std::move(s));
       }
     }
@@ -402,6 +429,10 @@ nlohmann::json to_json(const EpisodeRow& r) {
           {"score_sampling", number_or_null(r.score_sampling)},
           {"early_perturbation", number_or_null(r.early_perturbation)},
           {"early_sampling", number_or_null(r.early_sampling)},
+          {"score_consistency", number_or_null(r.score_consistency)},
+          {"early_consistency", number_or_null(r.early_consistency)},
+          {"score_fused", number_or_null(r.score_fused)},
+          {"early_fused", number_or_null(r.early_fused)},
           {"alerted", r.alerted},
           {"first_alert_step",
            r.first_alert_step >= 0 ? nlohmann::json(r.first_alert_step) : nlohmann::json()}};
@@ -438,6 +469,20 @@ nlohmann::json to_json(const EpisodeDetail& d) {
                                            {"threshold", number_or_null(s.threshold_sampling)},
                                            {"alert", s.alert_sampling}}
                           : nlohmann::json()},
+         {"consistency",
+          s.consistency_valid
+              ? nlohmann::json{{"u", number_or_null(s.u_consistency)},
+                               {"U", number_or_null(s.window_consistency)},
+                               {"max", number_or_null(s.max_consistency)},
+                               {"threshold", number_or_null(s.threshold_consistency)},
+                               {"alert", s.alert_consistency}}
+              : nlohmann::json()},
+         {"fused", s.fused_valid ? nlohmann::json{{"u", number_or_null(s.u_fused)},
+                                                  {"U", number_or_null(s.window_fused)},
+                                                  {"max", number_or_null(s.max_fused)},
+                                                  {"threshold", number_or_null(s.threshold_fused)},
+                                                  {"alert", s.alert_fused}}
+                                 : nlohmann::json()},
          {"nominal", s.nominal},
          {"horizon", s.horizon},
          {"action_dim", s.action_dim},

@@ -22,7 +22,7 @@ namespace qualm::storage {
 struct EpisodeFilter {
   std::optional<std::string> robot, suite, shift, model, outcome;
   std::optional<int> task;
-  std::string score_method = "perturbation";  // which score min/max_score apply to
+  std::string score_method = "perturbation";  // which score min/max_score apply to (uq::kMethods)
   std::optional<double> min_score, max_score;
   std::optional<bool> alerted;
   std::optional<std::uint64_t> since_ns, until_ns;  // on started_ns
@@ -41,6 +41,9 @@ struct EpisodeRow {
   int missing_chunks = 0, missing_observations = 0;  // steps without their stream samples
   std::uint64_t seed = 0, started_ns = 0, ended_ns = 0;
   double score_perturbation = 0, score_sampling = 0, early_perturbation = 0, early_sampling = 0;
+  // NaN where the episode has no valid score of that detector (NULL: e.g. recorded before
+  // it existed, or fused without a calibration reference).
+  double score_consistency = 0, early_consistency = 0, score_fused = 0, early_fused = 0;
   bool alerted = false;
   int first_alert_step = -1;
 };
@@ -53,6 +56,14 @@ struct StepRow {
   bool alert_perturbation = false, sampling_valid = false;
   double u_sampling = 0, window_sampling = 0, max_sampling = 0, threshold_sampling = 0;
   bool alert_sampling = false;
+  // Consistency and fused: valid false where the service did not score them (a gap in
+  // steps, no fused reference, a row recorded before schema 4); their values are NaN then.
+  bool consistency_valid = false;
+  double u_consistency = 0, window_consistency = 0, max_consistency = 0;
+  double threshold_consistency = 0;
+  bool alert_consistency = false, fused_valid = false;
+  double u_fused = 0, window_fused = 0, max_fused = 0, threshold_fused = 0;
+  bool alert_fused = false;
   std::vector<float> nominal;  // the executed chunk [H,d], if stored
   int horizon = 0, action_dim = 0;
   double inference_ms = 0;

@@ -114,6 +114,10 @@ TEST_F(Cli, TablesPrintIsoTimesAndCsvParsesBack) {
   std::getline(lines, header);
   EXPECT_EQ(header.rfind("step,time,u_pert,U_pert,delta_pert,alert_pert,u_samp,U_samp,", 0), 0u)
       << header;
+  EXPECT_NE(header.find(",u_cons,U_cons,delta_cons,alert_cons,u_fused,U_fused,delta_fused,"
+                        "alert_fused,"),
+            std::string::npos)
+      << header;
   // Every action dimension is a column of its own, every row as wide as the header.
   const auto columns = std::count(header.begin(), header.end(), ',');
   EXPECT_NE(header.find(",a0,"), std::string::npos);
@@ -129,6 +133,13 @@ TEST_F(Cli, TimeFiltersTakeDurationsAndIso) {
   const Outcome future = qualm("query episodes " + db() + " --since 2200-01-01 --format json");
   ASSERT_EQ(future.code, 0) << future.err;
   EXPECT_TRUE(nlohmann::json::parse(future.out).empty());
+  for (const char* method : {"perturbation", "sampling", "consistency", "fused"}) {
+    const Outcome by_method =
+        qualm("query alerts " + db() + " --method " + method + " --format json");
+    ASSERT_EQ(by_method.code, 0) << by_method.err;
+    for (const auto& a : nlohmann::json::parse(by_method.out)) EXPECT_EQ(a["method"], method);
+  }
+  EXPECT_EQ(qualm("query alerts " + db() + " --method dropout").code, 2);
   const Outcome alerts =
       qualm("query alerts " + db() + " --robot robot-1 --since 7d --format json");
   ASSERT_EQ(alerts.code, 0) << alerts.err;

@@ -195,6 +195,143 @@ TEST_F(StorageTest, SummaryEqualsUqOnStoredSteps) {
   EXPECT_FALSE(reader.value()->episode("nope").ok());
 }
 
+TEST_F(StorageTest, ConsistencyAndFusedScoresAreStoredReadAndSummarised) {
+  std::mt19937_64 rng(5);
+  auto records = episode_records("r1", "e1", 12, "failure", 1000, rng);
+  // Consistency is not scored at query 5 (a gap), fused at every query.
+  std::vector<double> consistency, fused;
+  std::vector<int> consistency_steps, fused_steps;
+  for (auto& r : records) {
+    auto* s = std::get_if<StepRecord>(&r);
+    if (!s) continue;
+    s->consistency = {.valid = s->query != 5,
+                      .chunk = 0.01 * s->query,
+                      .window = 0.02 * s->query,
+                      .running_max = 0.02 * s->query,
+                      .threshold = 0.2,
+                      .alert = s->query > 10};
+    s->fused = {.valid = true,
+                .chunk = 0.3 * s->query,
+                .window = 0.3 * s->query,
+                .running_max = 0.3 * s->query,
+                .threshold = -std::log(0.1),
+                .alert = 0.3 * s->query > -std::log(0.1)};
+    if (s->consistency.valid) {
+      consistency.push_back(s->consistency.window);
+      consistency_steps.push_back(s->step);
+    }
+    fused.push_back(s->fused.window);
+    fused_steps.push_back(s->step);
+  }
+  {
+    auto w = EpisodeWriter::open(path_);
+    ASSERT_TRUE(w.ok());
+    for (const auto& r : records) w.value()->put(r);
+    ASSERT_TRUE(w.value()->flush().ok());
+  }
+  auto reader = EpisodeReader::open(path_);
+  ASSERT_TRUE(reader.ok());
+  auto d = reader.value()->episode("e1");
+  ASSERT_TRUE(d.ok()) << d.status().message();
+  // The same max over the same stored doubles: exact.
+  EXPECT_EQ(d->episode.score_consistency, uq::episode_score(consistency));
+  EXPECT_EQ(d->episode.early_consistency,
+            uq::early_episode_score(consistency, consistency_steps, 300));
+  EXPECT_EQ(d->episode.score_fused, uq::episode_score(fused));
+  EXPECT_EQ(d->episode.early_fused, uq::early_episode_score(fused, fused_steps, 300));
+  ASSERT_EQ(d->steps.size(), 12u);
+  const StepRow& gap = d->steps[5];
+  EXPECT_FALSE(gap.consistency_valid);
+  EXPECT_TRUE(std::isnan(gap.u_consistency));  // NULL
+  EXPECT_TRUE(gap.fused_valid);
+  const StepRow& last = d->steps[11];
+  EXPECT_TRUE(last.consistency_valid);
+  EXPECT_EQ(last.u_consistency, 0.11);
+  EXPECT_EQ(last.threshold_consistency, 0.2);
+  EXPECT_TRUE(last.alert_consistency);
+  EXPECT_EQ(last.max_fused, 0.3 * 11);
+  EXPECT_EQ(last.threshold_fused, -std::log(0.1));
+  EXPECT_TRUE(last.alert_fused);
+  // JSON: null for a method not scored at a step.
+  const auto j = to_json(d.value());
+  EXPECT_TRUE(j["steps"][5]["consistency"].is_null());
+  EXPECT_EQ(j["steps"][11]["fused"]["max"], 0.3 * 11);
+  EXPECT_EQ(j["episode"]["score_fused"], uq::episode_score(fused));
+  // Filters and sorting take the new scores.
+  EpisodeFilter f;
+  f.score_method = "fused";
+  f.min_score = 3.0;
+  f.sort = "score_fused";
+  auto rows = reader.value()->episodes(f);
+  ASSERT_TRUE(rows.ok()) << rows.status().message();
+  EXPECT_EQ(rows->size(), 1u);
+  f.score_method = "dropout";
+  EXPECT_FALSE(reader.value()->episodes(f).ok());
+}
+
+TEST_F(StorageTest, MigrationFrom3To4KeepsTheRowsWithNullForTheNewColumns) {
+  // A version 3 database: this build's schema without the columns migration 3 -> 4 adds
+  // (it only adds columns), holding an episode.
+  std::mt19937_64 rng(6);
+  {
+    auto w = EpisodeWriter::open(path_);
+    ASSERT_TRUE(w.ok());
+    auto records = episode_records("r1", "e1", 6, "success", 1000, rng, true);
+    for (auto& r : records) {
+      if (auto* s = std::get_if<StepRecord>(&r)) s->fused = {.valid = true, .window = 9.0};
+      w.value()->put(r);
+    }
+    ASSERT_TRUE(w.value()->flush().ok());
+  }
+  {
+    sqlite3* db = nullptr;
+    ASSERT_EQ(sqlite3_open(path_.c_str(), &db), SQLITE_OK);
+    std::string sql;
+    for (const char* m : {"consistency", "fused"}) {
+      sql += std::string("ALTER TABLE steps DROP COLUMN ") + m + "_valid;";
+      for (const char* c : {"u_", "window_", "max_", "threshold_", "alert_"})
+        sql += std::string("ALTER TABLE steps DROP COLUMN ") + c + m + ";";
+      for (const char* c : {"score_", "early_"})
+        sql += std::string("ALTER TABLE episodes DROP COLUMN ") + c + m + ";";
+    }
+    sql += "PRAGMA user_version = 3;";
+    char* error = nullptr;
+    ASSERT_EQ(sqlite3_exec(db, sql.c_str(), nullptr, nullptr, &error), SQLITE_OK) << error;
+    sqlite3_close(db);
+  }
+  // Read-only, a version 3 file is refused until opened read-write once.
+  auto old = EpisodeReader::open(path_);
+  ASSERT_FALSE(old.ok());
+  EXPECT_NE(old.status().message().find("older"), std::string::npos) << old.status().message();
+  {
+    auto w = EpisodeWriter::open(path_);  // migrates
+    ASSERT_TRUE(w.ok()) << w.status().message();
+  }
+  auto reader = EpisodeReader::open(path_);
+  ASSERT_TRUE(reader.ok()) << reader.status().message();
+  EXPECT_EQ(reader.value()->database().schema_version(), kSchemaVersion);
+  auto d = reader.value()->episode("e1");
+  ASSERT_TRUE(d.ok()) << d.status().message();
+  EXPECT_EQ(d->episode.outcome, "success");
+  EXPECT_EQ(d->episode.queries, 6);
+  EXPECT_TRUE(d->episode.alerted);
+  EXPECT_TRUE(std::isfinite(d->episode.score_perturbation));
+  EXPECT_TRUE(std::isnan(d->episode.score_fused));  // NULL: not scored then
+  EXPECT_TRUE(std::isnan(d->episode.score_consistency));
+  ASSERT_EQ(d->steps.size(), 6u);
+  for (const auto& s : d->steps) {
+    EXPECT_TRUE(std::isfinite(s.u_perturbation));
+    EXPECT_FALSE(s.fused_valid);
+    EXPECT_TRUE(std::isnan(s.window_fused));
+    EXPECT_FALSE(s.consistency_valid);
+    EXPECT_TRUE(std::isnan(s.u_consistency));
+  }
+  auto nulls = reader.value()->sql(
+      "SELECT count(*) FROM steps WHERE u_fused IS NULL AND max_consistency IS NULL");
+  ASSERT_TRUE(nulls.ok());
+  EXPECT_EQ(nulls->rows[0][0], 6);
+}
+
 TEST_F(StorageTest, MissingQueriesAreCounted) {
   std::mt19937_64 rng(3);
   auto records = episode_records("r1", "e1", 10, "success", 1000, rng);

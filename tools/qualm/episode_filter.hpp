@@ -94,9 +94,9 @@ inline void add_episode_filter_flags(CLI::App& app, EpisodeFilterFlags& flags,
       ->check(CLI::IsMember({"running", "success", "failure", "aborted"}));
   app.add_option(model_flag, f.model, "model id (as recorded)");
   app.add_option("--score-method", f.score_method,
-                 "perturbation | sampling: what --min/--max-score use")
+                 "perturbation | sampling | consistency | fused: what --min/--max-score use")
       ->capture_default_str()
-      ->check(CLI::IsMember({"perturbation", "sampling"}));
+      ->check(CLI::IsMember({"perturbation", "sampling", "consistency", "fused"}));
   app.add_option("--min-score", f.min_score, "episode score (Eq. 7) at least");
   app.add_option("--max-score", f.max_score, "episode score at most");
   app.add_option("--alerted", flags.alerted, "yes | no")->check(CLI::IsMember({"yes", "no"}));

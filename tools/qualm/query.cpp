@@ -80,11 +80,11 @@ void episodes(QueryOptions& o) {
     j["ended"] = o.time(r.ended_ns);
     objects.push_back(std::move(j));
   }
-  base::write_objects(
-      std::cout,
-      {"episode_id", "started", "robot_id", "suite", "task", "seed", "outcome", "length",
-       "score_perturbation", "score_sampling", "alerted", "first_alert_step", "model_id"},
-      objects, o.output());
+  base::write_objects(std::cout,
+                      {"episode_id", "started", "robot_id", "suite", "task", "seed", "outcome",
+                       "length", "score_perturbation", "score_fused", "score_sampling",
+                       "score_consistency", "alerted", "first_alert_step", "model_id"},
+                      objects, o.output());
   std::cout.flush();
   std::fprintf(stderr, "qualm: %zu of %lld matching episodes%s\n", rows.size(), (long long)total,
                std::int64_t(rows.size()) < total ? " (--limit / --offset to page)" : "");
@@ -134,27 +134,27 @@ void episode(QueryOptions& o) {
   // The text table packs the executed chunk's first action into one cell for the eye;
   // CSV gives each of its dimensions a column.
   const int dims = d.steps.empty() ? 0 : std::min(d.steps.front().action_dim, 16);
-  std::vector<std::string> columns = {"step",       "time",   "u_pert", "U_pert",     "delta_pert",
-                                      "alert_pert", "u_samp", "U_samp", "delta_samp", "alert_samp"};
+  // u, U, delta and alert of each detector; a method not scored at a step (sampling of
+  // an L1 head, consistency at a gap, fused without a reference) is empty there.
+  const std::pair<const char*, const char*> methods[] = {
+      {"perturbation", "pert"}, {"sampling", "samp"}, {"consistency", "cons"}, {"fused", "fused"}};
+  std::vector<std::string> columns = {"step", "time"};
+  for (const auto& [method, tag] : methods) {
+    for (const char* what : {"u_", "U_", "delta_", "alert_"})
+      columns.push_back(what + std::string(tag));
+  }
   if (table)
     columns.push_back("action[0]");
   else
     for (int i = 0; i < dims; ++i) columns.push_back("a" + std::to_string(i));
   nlohmann::json rows = nlohmann::json::array();
   for (const auto& s : j["steps"]) {
-    const auto& p = s["perturbation"];
-    const auto& q = s["sampling"];
-    auto samp = [&](const char* key) { return q.is_null() ? nlohmann::json() : q[key]; };
-    nlohmann::json row = {s["step"],
-                          o.time(s["stamp_ns"].get<std::uint64_t>()),
-                          p["u"],
-                          p["U"],
-                          p["threshold"],
-                          p["alert"],
-                          samp("u"),
-                          samp("U"),
-                          samp("threshold"),
-                          samp("alert")};
+    nlohmann::json row = {s["step"], o.time(s["stamp_ns"].get<std::uint64_t>())};
+    for (const auto& [method, tag] : methods) {
+      const auto& m = s[method];
+      for (const char* key : {"u", "U", "threshold", "alert"})
+        row.push_back(m.is_null() ? nlohmann::json() : m[key]);
+    }
     const auto& nominal = s["nominal"];
     if (table) {
       std::string action;
@@ -271,7 +271,8 @@ void add_query(CLI::App& verb) {
   ep->callback([o] { episodes(*o); });
 
   auto* one = verb.add_subcommand(
-      "episode", "One episode: summary, per-step u_t, U_t and alert of both methods, actions");
+      "episode",
+      "One episode: summary, per-step u_t, U_t, delta and alert of the four detectors, actions");
   add_common(*one, *o);
   one->add_option("id", o->episode_id, "episode id")->required();
   one->add_flag("--local", o->filter.local, "times in local time (default UTC)");
@@ -280,8 +281,8 @@ void add_query(CLI::App& verb) {
   auto* al = verb.add_subcommand("alerts", "Failure alerts, newest first");
   add_common(*al, *o);
   al->add_option("--robot", o->robot, "robot id");
-  al->add_option("--method", o->method, "perturbation | sampling")
-      ->check(CLI::IsMember({"perturbation", "sampling"}));
+  al->add_option("--method", o->method, "perturbation | sampling | consistency | fused")
+      ->check(CLI::IsMember({"perturbation", "sampling", "consistency", "fused"}));
   al->add_option("--since", o->since, "raised at or after: 30m, 2h, 7d or ISO 8601")
       ->check(time_validator());
   al->add_option("--until", o->until, "raised at or before (same forms)")->check(time_validator());
