@@ -245,23 +245,26 @@ struct TorchQuery {
   }
 };
 
-// Qualm's per-query flow start noise: the episode stream after the perturbation noise
-// (model/vla.hpp): x0 for the nominal and perturbed chunks, then K for the sampled ones.
-// Returns [1 + 2K, H, d] for query number `step` (0-based) of the episode.
+// Qualm's random streams (model/vla.hpp): the perturbation noise from the eps stream,
+// and per query the flow start noise: x0 for the nominal and perturbed chunks from the
+// start stream, K more for the sampled ones from the sampled stream. Returns
+// [1 + 2K, H, d] for query number `step` (0-based) of the episode.
 Tensor qualm_start_noise(const qm::ModelConfig& c, const qm::QueryConfig& q, std::uint64_t seed,
                          int step, std::vector<float>* eps_out = nullptr) {
-  qm::Rng rng(seed);
+  qm::Rng eps_rng(qm::Rng::mix(seed, 1)), start_rng(qm::Rng::mix(seed, 2)),
+      sampled_rng(qm::Rng::mix(seed, 3));
   const std::size_t n_eps = std::size_t(q.K) * c.layers * c.tokens() * c.mlp;
   for (std::size_t i = 0; i < n_eps; ++i) {
-    const float e = float(q.sigma * rng.normal());
+    const float e = float(q.sigma * eps_rng.normal());
     if (eps_out) eps_out->push_back(e);
   }
   const int Hd = c.horizon * c.action_dim;
   std::vector<float> x(std::size_t(1 + 2 * q.K) * Hd);
   for (int s = 0; s <= step; ++s) {
-    for (int i = 0; i < Hd; ++i) x[i] = float(rng.normal());
+    for (int i = 0; i < Hd; ++i) x[i] = float(start_rng.normal());
     for (int j = 1; j <= q.K; ++j) std::copy(x.begin(), x.begin() + Hd, x.begin() + j * Hd);
-    for (std::size_t i = std::size_t(1 + q.K) * Hd; i < x.size(); ++i) x[i] = float(rng.normal());
+    for (std::size_t i = std::size_t(1 + q.K) * Hd; i < x.size(); ++i)
+      x[i] = float(sampled_rng.normal());
   }
   return torch::tensor(x).view({1 + 2 * q.K, c.horizon, c.action_dim});
 }
