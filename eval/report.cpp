@@ -21,10 +21,10 @@ constexpr double kNaN = std::numeric_limits<double>::quiet_NaN();
 const MethodEpisodeScore* find_score(const EpisodeOutcome& e, const std::string& method, int K,
                                      float sigma) {
   for (const auto& s : e.scores) {
-    // Only perturbation has a sigma; consistency (K = 0) and fused (K_max) are found
-    // whatever K is asked: each has one score per episode.
-    if (s.method == method && (method == "consistency" || method == "fused" || s.K == K) &&
-        (method != "perturbation" || std::abs(s.sigma - sigma) < 1e-6f)) {
+    // Perturbation and fused have a sigma; consistency (K = 0) is found whatever K is
+    // asked: it has one score per episode.
+    if (s.method == method && (method == "consistency" || s.K == K) &&
+        ((method != "perturbation" && method != "fused") || std::abs(s.sigma - sigma) < 1e-6f)) {
       return &s;
     }
   }
@@ -144,8 +144,8 @@ std::vector<SuiteRow> table1(const std::vector<EpisodeOutcome>& unordered, const
     }
     std::vector<double> sf, sf_early;
     std::vector<std::uint8_t> ff;
-    collect(mine, "fused", 0, 0, false, sf, ff);
-    collect(mine, "fused", 0, 0, true, sf_early, ff);
+    collect(mine, "fused", c.K, c.sigma, false, sf, ff);
+    collect(mine, "fused", c.K, c.sigma, true, sf_early, ff);
     if (!sf.empty() && sf.size() == sp.size()) {
       row.fused = {summarise(sf, ff, c), summarise(sf_early, ff, c)};
       // Sampling is the baseline only when it is strictly ahead (and paired: it exists).
@@ -255,10 +255,57 @@ void add_fused(std::vector<EpisodeOutcome>& episodes, const uq::Fusion& fusion,
                double early_fraction) {
   for (auto& e : episodes) {
     e.window_fused = fused_trace(e, fusion);
-    std::erase_if(e.scores, [](const auto& s) { return s.method == "fused"; });
+    std::erase_if(e.scores, [&](const auto& s) {
+      return s.method == "fused" && s.K == e.K && std::abs(s.sigma - e.sigma) < 1e-6f;
+    });
     e.scores.push_back(
         {"fused", e.K, e.sigma, uq::episode_score(e.window_fused),
          uq::early_episode_score(e.window_fused, e.query_steps, e.max_steps, early_fraction)});
+  }
+}
+
+void add_fused_at_other_settings(std::vector<EpisodeOutcome>& episodes,
+                                 const std::vector<EpisodeOutcome>& calibration,
+                                 const std::vector<std::string>& members, uq::FusionRule rule,
+                                 const std::function<bool(const EpisodeOutcome&)>& take) {
+  // (K, sigma) of every perturbation score but the main one (add_fused has that).
+  std::set<std::pair<int, float>> settings;
+  for (const auto& e : episodes)
+    for (const auto& s : e.scores)
+      if (s.method == "perturbation" && !(s.K == e.K && std::abs(s.sigma - e.sigma) < 1e-6f))
+        settings.insert({s.K, s.sigma});
+  auto member_score = [](const EpisodeOutcome& e, const std::string& method, int K, float sigma,
+                         bool early) -> std::optional<double> {
+    const MethodEpisodeScore* s = find_score(e, method, K, sigma);
+    if (!s) return std::nullopt;
+    return early ? s->early : s->full;
+  };
+  for (const auto& [K, sigma] : settings) {
+    std::vector<uq::FusionMember> list;
+    for (const auto& method : members) {
+      uq::FusionMember m{method, {}};
+      for (const auto& e : calibration) {
+        if (!e.success || (take && !take(e))) continue;
+        if (auto v = member_score(e, method, K, sigma, false); v && std::isfinite(*v))
+          m.reference.push_back(*v);
+      }
+      if (m.reference.empty()) break;
+      list.push_back(std::move(m));
+    }
+    if (list.size() != members.size()) continue;  // the calibration run lacks this setting
+    const uq::Fusion fusion(std::move(list), rule);
+    for (auto& e : episodes) {
+      std::vector<double> full, early;
+      for (const auto& method : members) {
+        const auto f = member_score(e, method, K, sigma, false);
+        const auto x = member_score(e, method, K, sigma, true);
+        if (!f || !x) break;
+        full.push_back(*f);
+        early.push_back(*x);
+      }
+      if (full.size() != members.size()) continue;
+      e.scores.push_back({"fused", K, sigma, fusion.statistic(full), fusion.statistic(early)});
+    }
   }
 }
 
@@ -425,7 +472,7 @@ void write_csv(const std::string& path, const std::vector<EpisodeOutcome>& episo
       // The stored windows are those of K_max at the main sigma (and consistency's, which
       // has neither): alerts only for those.
       std::string alert;
-      const bool stored = s.method == "consistency" || s.method == "fused" ||
+      const bool stored = s.method == "consistency" ||
                           (s.K == e.K && (s.method == "sampling" || s.sigma == e.sigma));
       if (auto t = thresholds.find(s.method); t != thresholds.end() && stored) {
         alert =
@@ -574,14 +621,17 @@ nlohmann::json results_json(const std::vector<EpisodeOutcome>& episodes, const R
            {"perturbation_auc", num(method_auc(mine, "perturbation", k, c.sigma))},
            {"sampling_auc", num(method_auc(mine, "sampling", k, 0))},
            {"perturbation_auc_early", num(method_auc(mine, "perturbation", k, c.sigma, true))},
-           {"sampling_auc_early", num(method_auc(mine, "sampling", k, 0, true))}});
+           {"sampling_auc_early", num(method_auc(mine, "sampling", k, 0, true))},
+           {"fused_auc", num(method_auc(mine, "fused", k, c.sigma))},
+           {"fused_auc_early", num(method_auc(mine, "fused", k, c.sigma, true))}});
     }
     for (float s : sigmas_of(mine)) {
       sweep.push_back({{"suite", suite},
                        {"sigma", s},
                        {"K", c.K},
                        {"auc", num(method_auc(mine, "perturbation", c.K, s))},
-                       {"auc_early", num(method_auc(mine, "perturbation", c.K, s, true))}});
+                       {"auc_early", num(method_auc(mine, "perturbation", c.K, s, true))},
+                       {"fused_auc", num(method_auc(mine, "fused", c.K, s))}});
     }
     nlohmann::json curves = nlohmann::json::object();
     for (const std::string method : {"perturbation", "sampling", "consistency", "fused"}) {

@@ -77,6 +77,17 @@ std::function<bool(const EpisodeOutcome&)> deployed_references(uq::FusionRule ru
 void add_fused(std::vector<EpisodeOutcome>& episodes, const uq::Fusion& fusion,
                double early_fraction = 0.7);
 
+/// Fused scores at every other (K, sigma) the episodes' perturbation scores have (Table II,
+/// the sigma sweep): f depends on the members' running maxima only, so its episode score
+/// is f of the members' episode scores (full; early of the early ones). Members at K:
+/// perturbation at (K, sigma), sampling at K, consistency; references from the successes
+/// of `calibration` accepted by `take`. Settings the calibration run did not score are
+/// skipped.
+void add_fused_at_other_settings(std::vector<EpisodeOutcome>& episodes,
+                                 const std::vector<EpisodeOutcome>& calibration,
+                                 const std::vector<std::string>& members, uq::FusionRule rule,
+                                 const std::function<bool(const EpisodeOutcome&)>& take = {});
+
 /// Recomputes the stored windows from the per-query traces: perturbation and sampling (at
 /// K_max and the main sigma) with T_w = `window`, consistency with `consistency_window`
 /// (0: leave that one as it is), with their scores; the other (K, sigma) scores have no

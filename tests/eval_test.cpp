@@ -434,6 +434,34 @@ TEST_F(EvalTest, FisherCalibrationSplitsReferencesFromItsThreshold) {
   EXPECT_EQ(c.find("perturbation", 2, 0.25, 0.1, "tiny", 5)->n, 40);
 }
 
+// Table II's fused column: at K < K_max the fused episode score is f of the members'
+// episode scores at that K (f depends on running maxima only), with references at that K.
+TEST_F(EvalTest, FusedScoresAtOtherKUseTheMembersScoresAtThatK) {
+  auto calibration = with_consistency(synthetic_outcomes(80, 11), 12);
+  auto episodes = with_consistency(synthetic_outcomes(40, 13), 14);
+  const std::vector<std::string> members{"perturbation", "sampling", "consistency"};
+  add_fused_at_other_settings(episodes, calibration, members, uq::FusionRule::fisher);
+  auto score = [](const EpisodeOutcome& e, const std::string& method, int K) {
+    for (const auto& s : e.scores)
+      if (s.method == method && (method == "consistency" || s.K == K)) return s.full;
+    return std::nan("");
+  };
+  std::vector<uq::FusionMember> refs{{"perturbation", {}}, {"sampling", {}}, {"consistency", {}}};
+  for (const auto& e : calibration) {
+    if (!e.success) continue;
+    for (std::size_t m = 0; m < 3; ++m) refs[m].reference.push_back(score(e, members[m], 1));
+  }
+  const uq::Fusion fusion(refs, uq::FusionRule::fisher);
+  for (const auto& e : episodes) {
+    const std::vector<double> at_1{score(e, "perturbation", 1), score(e, "sampling", 1),
+                                   score(e, "consistency", 1)};
+    EXPECT_DOUBLE_EQ(score(e, "fused", 1), fusion.statistic(at_1));
+    // K_max (the main setting) is add_fused's, from the windows: not added here.
+    EXPECT_TRUE(std::isnan(score(e, "fused", 2)));
+  }
+  EXPECT_FALSE(std::isnan(method_auc(episodes, "fused", 1, 0.25f)));
+}
+
 TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   auto nominal = with_consistency(synthetic_outcomes(60, 7), 70);
   const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny", uq::FusionRule::bonferroni);

@@ -146,15 +146,17 @@ void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval:
   const auto ks = eval::ks_of(episodes);
   if (ks.size() > 1) {
     std::printf("\nTable II: full AUC against K (all episodes of each suite)\n%-16s", "suite / K");
-    for (int k : ks) std::printf("   pert K=%d samp K=%d", k, k);
+    for (int k : ks) std::printf("   pert K=%d samp K=%d fuse K=%d", k, k, k);
     std::printf("\n");
     std::map<std::string, std::vector<eval::EpisodeOutcome>> by_suite;
     for (const auto& e : episodes) by_suite[e.spec.suite].push_back(e);
     for (const auto& [suite, list] : by_suite) {
       std::printf("%-16s", suite.c_str());
       for (int k : ks) {
-        std::printf("   %8s %8s", fmt(eval::method_auc(list, "perturbation", k, rc.sigma)).c_str(),
-                    fmt(eval::method_auc(list, "sampling", k, 0)).c_str());
+        std::printf("   %8s %8s %8s",
+                    fmt(eval::method_auc(list, "perturbation", k, rc.sigma)).c_str(),
+                    fmt(eval::method_auc(list, "sampling", k, 0)).c_str(),
+                    fmt(eval::method_auc(list, "fused", k, rc.sigma)).c_str());
       }
       std::printf("\n");
     }
@@ -171,6 +173,11 @@ void print_report(const std::vector<eval::EpisodeOutcome>& episodes, const eval:
       std::printf("%-16s", suite.c_str());
       for (float s : sigmas)
         std::printf(" %7s", fmt(eval::method_auc(list, "perturbation", rc.K, s)).c_str());
+      std::printf("\n");
+      if (std::isnan(eval::method_auc(list, "fused", rc.K, rc.sigma))) continue;
+      std::printf("%-16s", "  fused");
+      for (float s : sigmas)
+        std::printf(" %7s", fmt(eval::method_auc(list, "fused", rc.K, s)).c_str());
       std::printf("\n");
     }
   }
@@ -449,8 +456,10 @@ void report(const ReportOptions& o) {
     std::vector<eval::EpisodeOutcome> both = calibration;
     both.insert(both.end(), episodes.begin(), episodes.end());
     try {
-      eval::add_fused(episodes, eval::make_fusion(calibration, eval::fusion_members(both),
-                                                  rc.fusion, eval::deployed_references(rc.fusion)));
+      const auto members = eval::fusion_members(both);
+      const auto take = eval::deployed_references(rc.fusion);
+      eval::add_fused(episodes, eval::make_fusion(calibration, members, rc.fusion, take));
+      eval::add_fused_at_other_settings(episodes, calibration, members, rc.fusion, take);
     } catch (const std::invalid_argument& e) {
       std::fprintf(stderr, "qualm eval: warning: no fused detector: %s\n", e.what());
     }
