@@ -154,6 +154,17 @@ TEST_F(DashboardTest, EpisodeFiltersSelectMatchingEpisodes) {
     EXPECT_GE(e["score_perturbation"].get<double>(), 0.01);
     EXPECT_LE(e["score_perturbation"].get<double>(), 0.03);
   }
+  // The score range applies to any of the four methods' episode score.
+  const json fused = get_json("/api/episodes?score_method=fused&min_score=2.31&limit=500");
+  EXPECT_GT(fused["total"].get<int>(), 0);
+  for (const auto& e : fused["episodes"]) EXPECT_GE(e["score_fused"].get<double>(), 2.31);
+  expect_error("/api/episodes?score_method=magic", 400,
+               "perturbation, sampling, consistency or fused");
+  const json by_fused = get_json("/api/episodes?sort=score_fused&order=desc&limit=500");
+  for (std::size_t i = 1; i < by_fused["episodes"].size(); ++i) {
+    EXPECT_GE(by_fused["episodes"][i - 1]["score_fused"].get<double>(),
+              by_fused["episodes"][i]["score_fused"].get<double>());
+  }
   const json all = get_json("/api/episodes?limit=500");
   const std::string suite = all["episodes"][0]["suite"];
   const json by_suite = get_json("/api/episodes?limit=500&suite=" + suite);
@@ -226,6 +237,126 @@ TEST_F(DashboardTest, EpisodeDetailHasStepsOfBothMethodsAndFrameUrls) {
   EXPECT_NE(png->get_header_value("Cache-Control").find("max-age"), std::string::npos);
 }
 
+// The consistency and fused detectors beside the paper's two (storage schema 4): per step
+// in the shape of the others, null where a method did not score the step; per episode
+// their full and early scores.
+TEST_F(DashboardTest, EpisodeDetailHasTheConsistencyAndFusedScores) {
+  const json list = get_json("/api/episodes?outcome=failure&alerted=true&limit=1");
+  ASSERT_EQ(list["episodes"].size(), 1u);
+  const json& row = list["episodes"][0];
+  for (const char* key : {"score_consistency", "early_consistency", "score_fused", "early_fused"})
+    EXPECT_TRUE(row[key].is_number()) << key;
+  const json d = get_json("/api/episodes/" + row["episode_id"].get<std::string>());
+  EXPECT_EQ(d["episode"]["score_fused"], row["score_fused"]);
+  const json& steps = d["steps"];
+  ASSERT_GT(steps.size(), 2u);
+  // Consistency needs the previous chunk: none at the first query, which keeps its keys.
+  EXPECT_TRUE(steps[0].contains("consistency"));
+  EXPECT_TRUE(steps[0]["consistency"].is_null());
+  EXPECT_TRUE(steps[0]["perturbation"].is_object());
+  double max_fused = 0, max_consistency = 0;
+  for (std::size_t i = 1; i < steps.size(); ++i) {
+    for (const char* m : {"consistency", "fused"}) {
+      ASSERT_TRUE(steps[i][m].is_object()) << m << " at " << steps[i]["step"];
+      for (const char* k : {"u", "U", "max", "threshold"})
+        EXPECT_TRUE(steps[i][m][k].is_number()) << m << k;
+      EXPECT_TRUE(steps[i][m]["alert"].is_boolean());
+    }
+    EXPECT_DOUBLE_EQ(steps[i]["consistency"]["threshold"].get<double>(), 0.015);
+    // Fused is a -ln p: it alerts above -ln(alpha), and its u, U and max are the same f.
+    EXPECT_NEAR(steps[i]["fused"]["threshold"].get<double>(), 2.302585, 1e-6);
+    EXPECT_EQ(steps[i]["fused"]["U"], steps[i]["fused"]["u"]);
+    max_fused = std::max(max_fused, steps[i]["fused"]["U"].get<double>());
+    max_consistency = std::max(max_consistency, steps[i]["consistency"]["U"].get<double>());
+  }
+  EXPECT_DOUBLE_EQ(d["episode"]["score_fused"].get<double>(), max_fused);
+  EXPECT_DOUBLE_EQ(d["episode"]["score_consistency"].get<double>(), max_consistency);
+  // This failure's fused score crossed its threshold, and the alert names the method.
+  EXPECT_TRUE(steps.back()["fused"]["alert"].get<bool>());
+  bool fused_alert = false;
+  for (const auto& a : d["alerts"]) fused_alert = fused_alert || a["method"] == "fused";
+  EXPECT_TRUE(fused_alert);
+}
+
+// Rows written without the newer methods (valid 0 and NULL scores, as a database migrated
+// from schema 3 holds them) read as null, not as zeros or an error.
+TEST_F(DashboardTest, StepsNotScoredByTheNewerMethodsReadAsNull) {
+  const std::string db = (DashboardEnv::dir / "older.db").string();
+  {
+    auto w = storage::EpisodeWriter::open(db, {});
+    ASSERT_TRUE(w.ok()) << w.status().message();
+    w.value()->put(storage::EpisodeStartRecord{"old-1", "robot-o", "goal", "", 0, 7, "open it", 300,
+                                               "m", 1'797'212'150'000'000'000ull});
+    for (int q = 0; q < 3; ++q) {
+      storage::StepRecord s;
+      s.episode_id = "old-1";
+      s.robot_id = "robot-o";
+      s.step = 4 * q;
+      s.query = q;
+      s.stamp_ns = 1'797'212'150'000'000'000ull + std::uint64_t(q);
+      s.perturbation = {.chunk = 0.004, .window = 0.004, .running_max = 0.004, .threshold = 0.01};
+      s.sampling = {.chunk = 0.006, .window = 0.006, .running_max = 0.006, .threshold = 0.02};
+      w.value()->put(s);  // consistency and fused: valid = false
+    }
+    w.value()->put(storage::EpisodeEndRecord{"old-1", "robot-o", "success", 12, "",
+                                             1'797'212'151'000'000'000ull});
+    ASSERT_TRUE(w.value()->flush().ok());
+  }
+  DashboardConfig c;
+  c.db_path = db;
+  start(c);
+  const json d = get_json("/api/episodes/old-1");
+  ASSERT_EQ(d["steps"].size(), 3u);
+  for (const auto& s : d["steps"]) {
+    EXPECT_TRUE(s["perturbation"].is_object());
+    EXPECT_TRUE(s["consistency"].is_null());
+    EXPECT_TRUE(s["fused"].is_null());
+  }
+  for (const char* key : {"score_consistency", "early_consistency", "score_fused", "early_fused"})
+    EXPECT_TRUE(d["episode"][key].is_null()) << key;
+  const json list = get_json("/api/episodes");
+  ASSERT_EQ(list["episodes"].size(), 1u);
+  EXPECT_TRUE(list["episodes"][0]["score_fused"].is_null());
+  const json robots = get_json("/api/robots");
+  ASSERT_EQ(robots["robots"].size(), 1u);
+  const json& point = robots["robots"][0]["latest_history"][0];
+  ASSERT_EQ(point.size(), 9u);
+  for (int i = 5; i < 9; ++i) EXPECT_TRUE(point[i].is_null()) << i;
+  // A method scored at no step of the recent episodes has no threshold row.
+  for (const auto& t : get_json("/api/thresholds")["recorded"])
+    EXPECT_TRUE(t["method"] == "perturbation" || t["method"] == "sampling") << t["method"];
+}
+
+TEST_F(DashboardTest, EvalRunsPassTheNewerDetectorsThrough) {
+  const json run = get_json("/api/eval-runs/fixture-eval-1");
+  const json& r = run["results"];
+  EXPECT_EQ(r["fusion"], "bonferroni");
+  ASSERT_FALSE(r["table1"].empty());
+  for (const auto& row : r["table1"]) {
+    for (const char* m : {"consistency", "fused"}) {
+      for (const char* k : {"auc_full", "auc_early"}) EXPECT_TRUE(row[m][k].is_number()) << m;
+      EXPECT_EQ(row[m]["ci_full"].size(), 2u) << m;
+    }
+    for (const char* k : {"diff_full", "p_full", "diff_early", "p_early"})
+      EXPECT_TRUE(row["paired_fused"][k].is_number()) << k;
+    EXPECT_TRUE(row["fused_versus"] == "perturbation" || row["fused_versus"] == "sampling");
+  }
+  std::set<std::string> conformal;
+  for (const auto& c : r["conformal"]) conformal.insert(c["method"]);
+  EXPECT_EQ(conformal, (std::set<std::string>{"perturbation", "sampling", "consistency", "fused"}));
+  for (const auto& [suite, curves] : r["roc"].items()) {
+    EXPECT_EQ(curves.size(), 4u) << suite;
+    EXPECT_TRUE(curves["fused"].is_array()) << suite;
+  }
+  // The older run predates them: none of their keys, as a real older run.
+  const json old = get_json("/api/eval-runs/fixture-eval-0")["results"];
+  EXPECT_FALSE(old.contains("fusion"));
+  for (const auto& row : old["table1"]) {
+    for (const char* k : {"consistency", "fused", "paired_fused", "fused_versus"})
+      EXPECT_FALSE(row.contains(k)) << k;
+  }
+}
+
 TEST_F(DashboardTest, AlertsRobotsFacetsEvalAndReplay) {
   const json alerts = get_json("/api/alerts?limit=5");
   EXPECT_GT(alerts["total"].get<int>(), 0);
@@ -238,7 +369,13 @@ TEST_F(DashboardTest, AlertsRobotsFacetsEvalAndReplay) {
   ASSERT_EQ(robots["robots"].size(), std::size_t(kRobots));
   EXPECT_EQ(robots["robots"][0]["counts"]["episodes"], kEpisodes / kRobots);
   EXPECT_EQ(robots["robots"][0]["recent"][0]["outcome"], "running");
-  EXPECT_FALSE(robots["robots"][0]["latest_history"].empty());
+  EXPECT_TRUE(robots["robots"][0]["recent"][0].contains("score_fused"));
+  EXPECT_TRUE(robots["robots"][0]["recent"][1]["score_fused"].is_number());
+  ASSERT_FALSE(robots["robots"][0]["latest_history"].empty());
+  const json& point = robots["robots"][0]["latest_history"].back();
+  ASSERT_EQ(point.size(), 9u);  // step, U and delta of perturbation and sampling, then the newer
+  EXPECT_NEAR(point[8].get<double>(), 2.302585, 1e-6);
+  EXPECT_GE(point[6].get<double>(), 0.0);
   const json f = get_json("/api/facets");
   EXPECT_EQ(f["robots"].size(), std::size_t(kRobots));
   const json runs = get_json("/api/eval-runs");
@@ -840,7 +977,20 @@ TEST(FleetState, FollowsEpisodesScoresAndAlerts) {
   auto s = fleet.snapshot().at("r");
   EXPECT_TRUE(s["running"].get<bool>());
   ASSERT_EQ(s["history"].size(), 1u);
-  EXPECT_EQ(s["history"][0], json({4, 0.01, nullptr, 0.02, nullptr}));
+  // [step, U_pert, U_samp, delta_pert, delta_samp, U_cons, U_fused, delta_cons, delta_fused]
+  EXPECT_EQ(s["history"][0],
+            json({4, 0.01, nullptr, 0.02, nullptr, nullptr, nullptr, nullptr, nullptr}));
+  fleet.on_uncertainty({{"robot_id", "r"},
+                        {"episode_id", "e1"},
+                        {"step", 8},
+                        {"perturbation", {{"U", 0.011}, {"threshold", 0.02}}},
+                        {"sampling", nullptr},
+                        {"consistency", {{"U", 0.004}, {"threshold", nullptr}}},
+                        {"fused", {{"U", 1.5}, {"threshold", 2.302585}}}});
+  s = fleet.snapshot().at("r");
+  ASSERT_EQ(s["history"].size(), 2u);
+  EXPECT_EQ(s["history"][1],
+            json({8, 0.011, nullptr, 0.02, nullptr, 0.004, 1.5, nullptr, 2.302585}));
   EXPECT_EQ(s["alert"]["step"], 4);
   fleet.on_episode(
       {{"robot_id", "r"}, {"episode_id", "e1"}, {"phase", "end"}, {"outcome", "failure"}});
@@ -891,15 +1041,20 @@ TEST_F(DashboardTest, AlertsAreOneRowPerEpisodeWithEachMethod) {
     ASSERT_FALSE(a["methods"].empty());
     EXPECT_EQ(a["method"], a["methods"][0]["method"]);  // the first alert on top
     EXPECT_EQ(a["stamp_ns"], a["methods"][0]["stamp_ns"]);
-    both = both || a["methods"].size() == 2;
+    both = both || a["methods"].size() >= 2;
   }
   EXPECT_EQ(j["total"].get<std::size_t>(), episodes.size());
-  EXPECT_TRUE(both) << "the fixture has no episode where both methods alerted";
-  // With a method filter, only that method's alerts.
-  for (const auto& a : get_json("/api/alerts?method=sampling&limit=500")["alerts"]) {
-    ASSERT_EQ(a["methods"].size(), 1u);
-    EXPECT_EQ(a["methods"][0]["method"], "sampling");
+  EXPECT_TRUE(both) << "the fixture has no episode where two methods alerted";
+  // With a method filter, only that method's alerts; each of the four methods has some.
+  for (const char* method : {"perturbation", "sampling", "consistency", "fused"}) {
+    const json only = get_json(std::string("/api/alerts?limit=500&method=") + method);
+    EXPECT_GT(only["total"].get<int>(), 0) << method;
+    for (const auto& a : only["alerts"]) {
+      ASSERT_EQ(a["methods"].size(), 1u);
+      EXPECT_EQ(a["methods"][0]["method"], method);
+    }
   }
+  expect_error("/api/alerts?method=magic", 400, "perturbation, sampling, consistency or fused");
 }
 
 TEST_F(DashboardTest, EpisodeRowsNameTheirTaskAndAlertingMethods) {
@@ -909,7 +1064,9 @@ TEST_F(DashboardTest, EpisodeRowsNameTheirTaskAndAlertingMethods) {
     EXPECT_FALSE(e["task_name"].get<std::string>().empty()) << e["suite"] << " task " << e["task"];
     ASSERT_FALSE(e["alerts"].empty()) << e["episode_id"];
     for (const auto& a : e["alerts"]) {
-      EXPECT_TRUE(a["method"] == "perturbation" || a["method"] == "sampling");
+      EXPECT_TRUE(a["method"] == "perturbation" || a["method"] == "sampling" ||
+                  a["method"] == "consistency" || a["method"] == "fused")
+          << a["method"];
     }
   }
   EXPECT_TRUE(get_json("/api/facets")["task_names"].contains("goal"));
@@ -917,13 +1074,21 @@ TEST_F(DashboardTest, EpisodeRowsNameTheirTaskAndAlertingMethods) {
 
 TEST_F(DashboardTest, ThresholdsAreThoseTheStepsRecorded) {
   const json j = get_json("/api/thresholds");
-  ASSERT_EQ(j["recorded"].size(), 2u);  // one model, both methods
+  ASSERT_EQ(j["recorded"].size(), 4u);  // one model, four methods, in the pages' order
+  const std::map<std::string, double> delta = {{"perturbation", 0.012},
+                                               {"sampling", 0.02},
+                                               {"consistency", 0.015},
+                                               {"fused", -std::log(0.1)}};
+  std::vector<std::string> methods;
   for (const auto& t : j["recorded"]) {
+    methods.push_back(t["method"]);
     EXPECT_EQ(t["model_id"], "qualm-vla-s");
-    EXPECT_DOUBLE_EQ(t["delta"].get<double>(), t["method"] == "perturbation" ? 0.012 : 0.02);
+    EXPECT_DOUBLE_EQ(t["delta"].get<double>(), delta.at(t["method"])) << t["method"];
     EXPECT_DOUBLE_EQ(t["alpha"].get<double>(), 0.1);
     EXPECT_EQ(t["model"]["K"], 5);
   }
+  EXPECT_EQ(methods,
+            (std::vector<std::string>{"perturbation", "sampling", "consistency", "fused"}));
   expect_error("/api/thresholds?model=x", 400, "unknown parameter 'model'");
 }
 
@@ -950,6 +1115,10 @@ TEST_F(DashboardTest, EpisodesExportAsCsvWithTheListsFilters) {
   EXPECT_NE(res->get_header_value("Content-Disposition").find("episodes.csv"), std::string::npos);
   const std::string& csv = res->body;
   ASSERT_TRUE(csv.starts_with("episode_id,robot_id,started_utc,"));
+  // The newer methods' scores after the older columns, whose places do not move.
+  EXPECT_NE(csv.find(",alert_methods,score_consistency,score_fused,early_consistency,"
+                     "early_fused\r\n"),
+            std::string::npos);
   const json list = get_json("/api/episodes?outcome=failure&sort=episode_id&order=asc&limit=500");
   std::size_t lines = 0;
   for (std::size_t at = 0; (at = csv.find("\r\n", at)) != std::string::npos; at += 2) ++lines;

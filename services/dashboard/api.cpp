@@ -20,6 +20,20 @@ using storage::EpisodeReader;
 
 json number_or_null(double v) { return std::isfinite(v) ? json(v) : json(); }
 
+// The four detectors, in the order the pages list them.
+const std::vector<std::string>& methods() {
+  static const std::vector<std::string> list = {"perturbation", "sampling", "consistency", "fused"};
+  return list;
+}
+
+void check_method(const std::string& name, const std::string& value) {
+  if (std::find(methods().begin(), methods().end(), value) == methods().end()) {
+    throw ApiError(400, "parameter '" + name +
+                            "' must be perturbation, sampling, consistency or fused, not '" +
+                            value + "'");
+  }
+}
+
 // A parameter's value; nullopt when absent or empty (a form's blank field means "any").
 std::optional<std::string> get(const Params& params, const std::string& name) {
   const auto n = params.count(name);
@@ -129,10 +143,7 @@ storage::EpisodeFilter episode_filter(const Params& params) {
   }
   if (auto v = get(params, "task")) f.task = parse_int<int>("task", *v, 0, 1'000'000);
   if (auto v = get(params, "score_method")) {
-    if (*v != "perturbation" && *v != "sampling") {
-      throw ApiError(400,
-                     "parameter 'score_method' must be perturbation or sampling, not '" + *v + "'");
-    }
+    check_method("score_method", *v);
     f.score_method = *v;
   }
   if (auto v = get(params, "min_score")) f.min_score = parse_double("min_score", *v);
@@ -342,10 +353,7 @@ json list_alerts(EpisodeReader& db, const Params& params) {
   check_params(params, {"robot", "method", "since", "until", "limit", "offset"});
   const auto robot = get(params, "robot");
   const auto method = get(params, "method");
-  if (method && *method != "perturbation" && *method != "sampling") {
-    throw ApiError(400,
-                   "parameter 'method' must be perturbation or sampling, not '" + *method + "'");
-  }
+  if (method) check_method("method", *method);
   // Not a structured binding: clang before 16 cannot capture one in the lambdas below.
   std::optional<std::uint64_t> since, until;
   std::tie(since, until) = time_range(params);
@@ -421,11 +429,17 @@ json list_robots(EpisodeReader* db, const std::map<std::string, json>& live, con
     }
     auto recent = d.prepare(
         "SELECT episode_id, suite, shift, task, outcome, score_perturbation, alerted, started_ns, "
-        "length, max_steps, instruction, model_id FROM episodes WHERE robot_id = ?1 "
-        "ORDER BY started_ns DESC, episode_id DESC LIMIT 12");
+        "length, max_steps, instruction, model_id, score_consistency, score_fused FROM episodes "
+        "WHERE robot_id = ?1 ORDER BY started_ns DESC, episode_id DESC LIMIT 12");
+    // [step, U_pert, U_samp, delta_pert, delta_samp, U_cons, U_fused, delta_cons,
+    // delta_fused]: the first five as before schema 4, the newer methods after them.
     auto curve = d.prepare(
         "SELECT step, window_perturbation, window_sampling, threshold_perturbation, "
-        "threshold_sampling FROM steps WHERE episode_id = ?1 ORDER BY step");
+        "threshold_sampling, CASE WHEN consistency_valid THEN window_consistency END, "
+        "CASE WHEN fused_valid THEN window_fused END, "
+        "CASE WHEN consistency_valid THEN threshold_consistency END, "
+        "CASE WHEN fused_valid THEN threshold_fused END FROM steps WHERE episode_id = ?1 "
+        "ORDER BY step");
     for (auto& [id, r] : robots) {
       recent.reset();
       recent.bind(1, id);
@@ -442,7 +456,9 @@ json list_robots(EpisodeReader* db, const std::map<std::string, json>& live, con
                         {"length", recent.int64(8)},
                         {"max_steps", recent.int64(9)},
                         {"instruction", recent.text(10)},
-                        {"model_id", recent.text(11)}});
+                        {"model_id", recent.text(11)},
+                        {"score_consistency", number_or_null(recent.real(12))},
+                        {"score_fused", number_or_null(recent.real(13))}});
       }
       r["recent"] = list;
       if (!list.empty()) {
@@ -450,9 +466,9 @@ json list_robots(EpisodeReader* db, const std::map<std::string, json>& live, con
         curve.bind(1, list[0]["episode_id"].get<std::string>());
         json history = json::array();
         while (curve.step()) {
-          history.push_back({curve.int64(0), number_or_null(curve.real(1)),
-                             number_or_null(curve.real(2)), number_or_null(curve.real(3)),
-                             number_or_null(curve.real(4))});
+          json point = json::array({curve.int64(0)});
+          for (int c = 1; c <= 8; ++c) point.push_back(number_or_null(curve.real(c)));
+          history.push_back(std::move(point));
         }
         r["latest_history"] = std::move(history);
       }
@@ -598,7 +614,8 @@ std::string episodes_csv(EpisodeReader& db, const Params& params) {
       "episode_id,robot_id,started_utc,ended_utc,suite,shift,task,task_name,instruction,model_id,"
       "outcome,"
       "reason,length,max_steps,score_perturbation,score_sampling,early_perturbation,"
-      "early_sampling,alerted,first_alert_step,alert_methods\r\n";
+      "early_sampling,alerted,first_alert_step,alert_methods,score_consistency,score_fused,"
+      "early_consistency,early_fused\r\n";
   f.limit = 1000;
   for (f.offset = 0;; f.offset += f.limit) {
     auto rows = db.episodes(f);
@@ -610,7 +627,7 @@ std::string episodes_csv(EpisodeReader& db, const Params& params) {
           methods += (methods.empty() ? "" : " ") + a["method"].get<std::string>();
         }
       }
-      const std::vector<std::string> fields = {
+      std::vector<std::string> fields = {
           r.episode_id,
           r.robot_id,
           base::format_time(std::int64_t(r.started_ns)),
@@ -632,6 +649,8 @@ std::string episodes_csv(EpisodeReader& db, const Params& params) {
           r.alerted ? "true" : "false",
           r.first_alert_step >= 0 ? std::to_string(r.first_alert_step) : "",
           methods};
+      for (double v : {r.score_consistency, r.score_fused, r.early_consistency, r.early_fused})
+        fields.push_back(number(v));
       for (std::size_t i = 0; i < fields.size(); ++i) {
         out += (i ? "," : "") + base::csv_field(fields[i]);
       }
@@ -644,34 +663,41 @@ std::string episodes_csv(EpisodeReader& db, const Params& params) {
 
 json thresholds(EpisodeReader& db) {
   // The thresholds the uncertainty services scored the latest episodes with, as the steps
-  // recorded them, per model; alpha from the alerts they raised.
-  auto st = db.database().prepare(
-      "WITH recent AS (SELECT episode_id, model_id, started_ns FROM episodes "
-      "ORDER BY started_ns DESC LIMIT 200) "
-      "SELECT r.model_id, s.threshold_perturbation, s.threshold_sampling, "
-      "count(DISTINCT r.episode_id), max(r.started_ns) FROM steps s JOIN recent r "
-      "ON r.episode_id = s.episode_id GROUP BY 1, 2, 3 ORDER BY 5 DESC");
+  // recorded them, per model and method; alpha from the alerts they raised. Perturbation
+  // is scored at every step; the other methods only where their `valid` column says so
+  // (sampling_valid is 0 for a deterministic head, the newer methods' is 0 in older rows).
   auto alpha = db.database().prepare(
       "SELECT a.alpha, count(*) FROM alerts a JOIN episodes e ON e.episode_id = a.episode_id "
       "WHERE e.model_id = ?1 AND a.method = ?2 AND abs(a.threshold - ?3) <= 1e-12 + 1e-9 * "
       "abs(?3) GROUP BY 1 ORDER BY 2 DESC LIMIT 1");
   auto model = db.database().prepare("SELECT head, samples, sigma FROM models WHERE model_id = ?1");
   json rows = json::array();
-  while (st.step()) {
-    const std::string model_id = st.text(0);
-    json m = json::object();
-    model.reset();
-    model.bind(1, model_id);
-    if (model.step()) {
-      m = {
-          {"head", model.text(0)}, {"K", model.int64(1)}, {"sigma", number_or_null(model.real(2))}};
-    }
-    for (const auto& [method, column] : {std::pair{"perturbation", 1}, std::pair{"sampling", 2}}) {
-      const double delta = st.real(column);
+  for (const std::string& method : methods()) {
+    // Column names from the fixed list above, never from a request.
+    const std::string valid = method == "perturbation" ? "1" : "s." + method + "_valid";
+    auto st = db.database().prepare(
+        "WITH recent AS (SELECT episode_id, model_id, started_ns FROM episodes "
+        "ORDER BY started_ns DESC LIMIT 200) "
+        "SELECT r.model_id, s.threshold_" +
+        method +
+        ", count(DISTINCT r.episode_id), max(r.started_ns) FROM steps s JOIN recent r "
+        "ON r.episode_id = s.episode_id WHERE " +
+        valid + " GROUP BY 1, 2 ORDER BY 4 DESC");
+    while (st.step()) {
+      const std::string model_id = st.text(0);
+      json m = json::object();
+      model.reset();
+      model.bind(1, model_id);
+      if (model.step()) {
+        m = {{"head", model.text(0)},
+             {"K", model.int64(1)},
+             {"sigma", number_or_null(model.real(2))}};
+      }
+      const double delta = st.real(1);
       json a;
       if (std::isfinite(delta)) {
         alpha.reset();
-        alpha.bind(1, model_id).bind(2, std::string(method)).bind(3, delta);
+        alpha.bind(1, model_id).bind(2, method).bind(3, delta);
         if (alpha.step()) a = number_or_null(alpha.real(0));
       }
       rows.push_back({{"model_id", model_id},
@@ -679,10 +705,14 @@ json thresholds(EpisodeReader& db) {
                       {"delta", number_or_null(delta)},
                       {"alpha", a},
                       {"model", m},
-                      {"episodes", st.int64(3)},
-                      {"last_started_ns", st.int64(4)}});
+                      {"episodes", st.int64(2)},
+                      {"last_started_ns", st.int64(3)}});
     }
   }
+  // Newest use first; a model's methods in the order above when used as recently.
+  std::stable_sort(rows.begin(), rows.end(), [](const json& x, const json& y) {
+    return x["last_started_ns"].get<std::int64_t>() > y["last_started_ns"].get<std::int64_t>();
+  });
   return {{"recorded", std::move(rows)}, {"recent_episodes", 200}};
 }
 

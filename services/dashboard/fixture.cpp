@@ -109,9 +109,28 @@ json roc_points(double auc) {
 
 double r3(double v) { return std::round(v * 1000) / 1000; }
 
+// The fused detector's reference (uq/fusion.hpp): each member's episode scores on
+// calibration successes, here 100 draws of a log-normal whose 99th percentile is about
+// the member's threshold, so a member's running score at its delta has p = 1/101.
+struct Reference {
+  std::vector<double> scores;  // sorted
+  Reference(double delta, std::mt19937_64& rng) {
+    std::normal_distribution<double> n01(0, 1);
+    for (int i = 0; i < 100; ++i) scores.push_back(0.45 * delta * std::exp(0.3 * n01(rng)));
+    std::sort(scores.begin(), scores.end());
+  }
+  // The conformal p-value of an episode score: (1 + #{reference >= s}) / (n + 1).
+  double p(double s) const {
+    const auto above = scores.end() - std::lower_bound(scores.begin(), scores.end(), s);
+    return double(1 + above) / double(scores.size() + 1);
+  }
+};
+
 // eval_runs.results in the shape `qualm eval` writes (eval/report.cpp, docs/api.md).
-json eval_results(std::mt19937_64& rng) {
-  std::normal_distribution<double> n01(0, 1);
+// Without `detectors`, as a run made before the consistency and fused detectors: no
+// such keys. Their values draw from `extra`, so the other values do not depend on them.
+json eval_results(std::mt19937_64& rng, bool detectors, std::mt19937_64 extra) {
+  std::normal_distribution<double> n01(0, 1), e01(0, 1);
   auto ci = [](double v, double w) { return json{r3(v - w), r3(std::min(1.0, v + w))}; };
   json table1 = json::array(), table2 = json::array(), sweep = json::array(), roc = json::object();
   for (const char* suite : kSuites) {
@@ -132,20 +151,40 @@ json eval_results(std::mt19937_64& rng) {
                     {"auc_early", r3(early)},
                     {"ci_early", ci(early, 0.055)}};
       };
-      table1.push_back(
-          {{"suite", name},
-           {"n", n},
-           {"successes", successes},
-           {"success_rate", r3(successes / double(n))},
-           {"sampling", method(sf, se)},
-           {"perturbation", method(pf, pe)},
-           {"paired",
-            {{"diff_full", r3(pf - sf)},
-             {"ci_full", {r3(pf - sf - 0.04), r3(pf - sf + 0.04)}},
-             {"p_full", r3(std::clamp(0.02 * std::exp(-10 * (pf - sf)), 0.0001, 1.0))},
-             {"diff_early", r3(pe - se)},
-             {"ci_early", {r3(pe - se - 0.045), r3(pe - se + 0.045)}},
-             {"p_early", r3(std::clamp(0.03 * std::exp(-10 * (pe - se)), 0.0001, 1.0))}}}});
+      // a minus b on the same episodes, full and early, with a one-sided p that a is not
+      // better.
+      auto paired = [](double af, double bf, double ae, double be) {
+        return json{{"diff_full", r3(af - bf)},
+                    {"ci_full", {r3(af - bf - 0.04), r3(af - bf + 0.04)}},
+                    {"p_full", r3(std::clamp(0.02 * std::exp(-10 * (af - bf)), 0.0001, 1.0))},
+                    {"diff_early", r3(ae - be)},
+                    {"ci_early", {r3(ae - be - 0.045), r3(ae - be + 0.045)}},
+                    {"p_early", r3(std::clamp(0.03 * std::exp(-10 * (ae - be)), 0.0001, 1.0))}};
+      };
+      table1.push_back({{"suite", name},
+                        {"n", n},
+                        {"successes", successes},
+                        {"success_rate", r3(successes / double(n))},
+                        {"sampling", method(sf, se)},
+                        {"perturbation", method(pf, pe)},
+                        {"paired", paired(pf, sf, pe, se)}});
+      if (detectors) {
+        const double cf = std::clamp(pf - 0.02 + 0.04 * e01(extra), 0.55, 0.97);
+        const double ce = std::clamp(cf - 0.03 + 0.03 * e01(extra), 0.5, 0.95);
+        // Fused against the better of the paper's two methods on this row.
+        const bool versus_p = pf >= sf;
+        const double bf = versus_p ? pf : sf, be = versus_p ? pe : se;
+        const double ff = std::clamp(bf + 0.02 + 0.02 * e01(extra), 0.6, 0.99);
+        const double fe = std::clamp(be + 0.03 + 0.02 * e01(extra), 0.55, 0.98);
+        json& row = table1.back();
+        row["consistency"] = method(cf, ce);
+        row["fused"] = method(ff, fe);
+        row["paired_consistency"] = paired(cf, pf, ce, pe);
+        row["paired_fused"] = paired(ff, bf, fe, be);
+        row["fused_versus"] = versus_p ? "perturbation" : "sampling";
+        roc[name]["consistency"] = roc_points(cf);
+        roc[name]["fused"] = roc_points(ff);
+      }
       for (int k : {2, 3, 5, 8}) {
         table2.push_back({{"suite", name},
                           {"K", k},
@@ -162,7 +201,8 @@ json eval_results(std::mt19937_64& rng) {
                          {"auc", r3(pf - drop + 0.01 * n01(rng))},
                          {"auc_early", r3(pe - drop + 0.01 * n01(rng))}});
       }
-      roc[name] = {{"perturbation", roc_points(pf)}, {"sampling", roc_points(sf)}};
+      roc[name]["perturbation"] = roc_points(pf);
+      roc[name]["sampling"] = roc_points(sf);
     }
   }
   // `qualm eval` closes Table I with every episode pooled (eval/report.cpp); not a suite.
@@ -171,13 +211,22 @@ json eval_results(std::mt19937_64& rng) {
   pooled["n"] = 100 * int(table1.size());
   table1.push_back(pooled);
   json conformal = json::array();
-  for (const char* m : {"perturbation", "sampling"}) {
+  struct Conformal {
+    const char* method;
+    double tpr, delta, detection_time;  // delta at alpha = 0.2 (the fused one is -ln alpha)
+  };
+  for (const Conformal m :
+       {Conformal{"perturbation", 0.62, 0.014, 0.41}, Conformal{"sampling", 0.48, 0.022, 0.55},
+        Conformal{"consistency", 0.58, 0.017, 0.44}, Conformal{"fused", 0.66, 0, 0.37}}) {
+    const std::string method = m.method;
+    if (!detectors && (method == "consistency" || method == "fused")) continue;
     for (double alpha : {0.05, 0.1, 0.2}) {
-      const bool p = std::string(m) == "perturbation";
-      const double tpr = (p ? 0.62 : 0.48) + 0.8 * alpha, tnr = 1 - alpha * 0.9;
-      conformal.push_back({{"method", m},
+      const double tpr = m.tpr + 0.8 * alpha, tnr = 1 - alpha * 0.9;
+      const double delta = method == "fused" ? std::round(-std::log(alpha) * 1e4) / 1e4
+                                             : r3(m.delta * (1.2 - alpha));
+      conformal.push_back({{"method", method},
                            {"alpha", alpha},
-                           {"delta", r3((p ? 0.014 : 0.022) * (1.2 - alpha))},
+                           {"delta", delta},
                            {"n_calibration", 50},
                            {"note", ""},
                            {"heldout_false_alarm", r3(alpha * 0.9)},
@@ -186,17 +235,19 @@ json eval_results(std::mt19937_64& rng) {
                             {{"tpr", r3(tpr)},
                              {"tnr", r3(tnr)},
                              {"balanced_accuracy", r3((tpr + tnr) / 2)},
-                             {"median_detection_time", r3(p ? 0.41 : 0.55)}}},
+                             {"median_detection_time", m.detection_time}}},
                            {"by_suite", json::object()}});
     }
   }
-  return {{"K", 5},
-          {"sigma", 0.25},
-          {"table1", table1},
-          {"table2", table2},
-          {"sigma_sweep", sweep},
-          {"roc", roc},
-          {"conformal", conformal}};
+  json results = {{"K", 5},
+                  {"sigma", 0.25},
+                  {"table1", table1},
+                  {"table2", table2},
+                  {"sigma_sweep", sweep},
+                  {"roc", roc},
+                  {"conformal", conformal}};
+  if (detectors) results["fusion"] = "bonferroni";
+  return results;
 }
 
 }  // namespace
@@ -229,6 +280,10 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
                                               .count());
   const std::uint64_t t0 = o.t0_ns ? o.t0_ns : now - std::uint64_t(o.episodes) * spacing;
   const int max_steps = 4 * o.max_queries;
+  std::mt19937_64 reference_rng(o.seed + 17);
+  const std::array<Reference, 3> refs = {Reference(o.threshold_perturbation, reference_rng),
+                                         Reference(o.threshold_sampling, reference_rng),
+                                         Reference(o.threshold_consistency, reference_rng)};
 
   for (int i = 0; i < o.episodes; ++i) {
     const int r = i % o.robots;
@@ -265,9 +320,13 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
     const double onset = 0.25 + 0.35 * u01(rng);  // fraction of the episode
     const double base = 0.003 + 0.002 * u01(rng);
 
-    std::deque<double> wp, ws;
-    double mp = 0, ms = 0;
-    bool ap = false, as = false;
+    std::deque<double> wp, ws, wc;
+    double mp = 0, ms = 0, mc = 0;
+    bool ap = false, as = false, ac = false, af = false;
+    // The consistency and fused scores draw from their own stream, so the fixture's other
+    // values (and the tests that know them) do not depend on them.
+    std::mt19937_64 extra(o.seed * 1'000'003 + std::uint64_t(i));
+    std::normal_distribution<double> e01(0, 1);
     for (int q = 0; q < queries; ++q) {
       const double t = double(q) / std::max(1, o.max_queries - 1);
       const double over = failing && t > onset ? (t - onset) * o.max_queries : 0.0;
@@ -302,6 +361,31 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
       as = as || first_s;
       s.perturbation.alert = ap;
       s.sampling.alert = as;
+      // Consistency: the overlap of two consecutive chunks, so none at the first query.
+      bool first_c = false;
+      if (q > 0) {
+        const double uc = 1.3 * base * (1 + 0.12 * over) * std::exp(0.4 * e01(extra));
+        s.consistency = {.valid = true, .chunk = uc, .window = window(wc, uc)};
+        mc = std::max(mc, s.consistency.window);
+        s.consistency.running_max = mc;
+        s.consistency.threshold = o.threshold_consistency;
+        first_c = !ac && s.consistency.window > o.threshold_consistency;
+        ac = ac || first_c;
+        s.consistency.alert = ac;
+      }
+      // Fused (Bonferroni over its three members; one not scored yet has p = 1):
+      // f = -ln(min(1, M * min p)), never falling as the members' running scores only rise.
+      const double min_p = std::min({refs[0].p(mp), refs[1].p(ms), q > 0 ? refs[2].p(mc) : 1.0});
+      const double f = -std::log(std::min(1.0, 3 * min_p));
+      const double threshold_f = -std::log(o.alpha_fused);
+      const bool first_f = !af && f > threshold_f;
+      af = af || first_f;
+      s.fused = {.valid = true,
+                 .chunk = f,
+                 .window = f,
+                 .running_max = f,
+                 .threshold = threshold_f,
+                 .alert = af};
       writer.put(s);
       if (first_p)
         writer.put(AlertRecord{episode, robot, "perturbation", s.step, s.perturbation.window,
@@ -309,6 +393,12 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
       if (first_s)
         writer.put(AlertRecord{episode, robot, "sampling", s.step, s.sampling.window,
                                o.threshold_sampling, 0.1, s.stamp_ns});
+      if (first_c)
+        writer.put(AlertRecord{episode, robot, "consistency", s.step, s.consistency.window,
+                               o.threshold_consistency, 0.1, s.stamp_ns});
+      if (first_f)
+        writer.put(AlertRecord{episode, robot, "fused", s.step, f, threshold_f, o.alpha_fused,
+                               s.stamp_ns});
 
       ChunkRecord c;
       c.episode_id = episode;
@@ -385,9 +475,10 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
           .bind(2, std::int64_t(now - 3600'000'000'000ull))
           .bind(3, "qualm eval --model models/qualm-vla-s.qwts --suites shifted --episodes 100")
           .bind(4, config.dump())
-          .bind(5, eval_results(rng).dump());
+          .bind(5, eval_results(rng, true, std::mt19937_64(o.seed + 29)).dump());
       run.run();
-      // An earlier run of the same suites, for the page's comparison of two runs.
+      // An earlier run of the same suites, for the page's comparison of two runs, made
+      // before the consistency and fused detectors (its results lack their keys).
       json earlier = config;
       earlier["K"] = 3;
       run.reset();
@@ -396,7 +487,7 @@ Status write_fixture(const std::string& path, const FixtureOptions& o) {
           .bind(3,
                 "qualm eval --model models/qualm-vla-s.qwts --suites shifted --episodes 100 --K 3")
           .bind(4, earlier.dump())
-          .bind(5, eval_results(rng).dump());
+          .bind(5, eval_results(rng, false, std::mt19937_64(o.seed + 31)).dump());
       run.run();
       json episodes = json::array();
       int agree = 0, n = 0;

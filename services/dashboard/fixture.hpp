@@ -1,10 +1,12 @@
 // Synthetic episode databases for the dashboard's tests, benchmark and demos, written
 // through the storage library (EpisodeWriter): robots running episodes of the four
-// suites and their shifts, per-query scores of both methods with the paper's Fig. 2
-// pattern (perturbation rises before a failure, sampling barely), nominal chunks,
-// stored frames of both cameras (rendered by the simulator, sim::Episode driven by the
-// scripted expert, encoded with cv::imencode), alerts, one eval run and one replay report in the
-// JSON shapes docs/api.md defines. Not a simulation: a fixture.
+// suites and their shifts, per-query scores of the four detectors (perturbation and
+// consistency rise after a failure's onset, sampling barely; fused is the Bonferroni
+// -ln p of the other three's running scores against a synthetic calibration), nominal
+// chunks, stored frames of both cameras (rendered by the simulator, sim::Episode driven
+// by the scripted expert, encoded with cv::imencode), alerts, two eval runs (the older
+// one without the consistency and fused keys) and one replay report in the JSON shapes
+// docs/api.md defines. Not a simulation: a fixture.
 #pragma once
 
 #include "storage/status.hpp"
@@ -28,6 +30,8 @@ struct FixtureOptions {
   std::uint64_t t0_ns = 0;                // first episode's start; 0: so the last starts about now
   double threshold_perturbation = 0.012;  // the calibrated delta the fixture alerts at
   double threshold_sampling = 0.02;
+  double threshold_consistency = 0.015;
+  double alpha_fused = 0.1;  // the fused detector alerts at -ln(alpha_fused) (about 2.303)
 };
 
 /// Writes a new database at `path` (which must not exist yet).

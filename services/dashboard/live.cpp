@@ -93,10 +93,14 @@ void FleetState::on_uncertainty(const nlohmann::json& u) {
   auto value = [](const nlohmann::json& m, const char* key) {
     return m.is_object() && m.contains(key) && m[key].is_number() ? m[key].get<double>() : NAN;
   };
-  const auto& p = u.contains("perturbation") ? u["perturbation"] : nlohmann::json();
-  const auto& s = u.contains("sampling") ? u["sampling"] : nlohmann::json();
-  r.history.push_back(
-      {double(r.step), value(p, "U"), value(s, "U"), value(p, "threshold"), value(s, "threshold")});
+  auto method = [&](const char* name) {
+    return u.contains(name) ? u[name] : nlohmann::json();  // null: not scored at this query
+  };
+  const auto p = method("perturbation"), s = method("sampling"), c = method("consistency"),
+             f = method("fused");
+  r.history.push_back({double(r.step), value(p, "U"), value(s, "U"), value(p, "threshold"),
+                       value(s, "threshold"), value(c, "U"), value(f, "U"), value(c, "threshold"),
+                       value(f, "threshold")});
   while (r.history.size() > kHistory) r.history.pop_front();
 }
 

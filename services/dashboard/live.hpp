@@ -78,9 +78,10 @@ class FleetState {
     bool running = false;
     std::string outcome;  // of the last ended episode
     int step = 0;
-    nlohmann::json last;                        // last Uncertainty sample
-    std::deque<std::array<double, 5>> history;  // step, U_pert, U_samp, delta_pert, delta_samp
-    nlohmann::json alert;                       // this episode's first alert, or null
+    nlohmann::json last;  // last Uncertainty sample
+    // step, U_pert, U_samp, delta_pert, delta_samp, U_cons, U_fused, delta_cons, delta_fused
+    std::deque<std::array<double, 9>> history;
+    nlohmann::json alert;  // this episode's first alert, or null
     std::chrono::steady_clock::time_point heard;
   };
   struct Service {
