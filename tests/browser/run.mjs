@@ -70,7 +70,7 @@ async function pixelsNear(page, selector, rgb, tol = 40) {
     return n;
   }, [selector, rgb, tol]);
 }
-const ORANGE = [255, 159, 67], BLUE = [79, 195, 247];
+const ORANGE = [255, 159, 67], BLUE = [79, 195, 247], LAVENDER = [177, 151, 252], YELLOW = [255, 212, 59];
 
 const tests = [];
 const test = (name, fn) => tests.push({ name, fn });
@@ -206,13 +206,15 @@ test('the evaluation page shows Table I, ROC curves and the replay report', asyn
   // The mean is over the suites, not the pooled row.
   const mean = await page.evaluate(() => {
     const rows = [...document.querySelectorAll('#table1 tbody tr')];
+    const cell = (r) => r.querySelector('td[data-method="perturbation"][data-cut="auc_full"]');
     const suites = rows.filter((r) => !r.dataset.role && r.cells[0].textContent !== 'pooled');
-    const v = suites.map((r) => parseFloat(r.cells[4].textContent));
-    const shown = parseFloat(rows.find((r) => r.dataset.role === 'mean').cells[4].textContent);
+    const v = suites.map((r) => parseFloat(cell(r).textContent));
+    const shown = parseFloat(cell(rows.find((r) => r.dataset.role === 'mean')).textContent);
     return { shown, computed: v.reduce((a, b) => a + b, 0) / v.length, pooled: rows.some((r) => r.cells[0].textContent === 'pooled') };
   });
   assert(mean.pooled && Math.abs(mean.shown - mean.computed) < 0.0015, `the mean row is not the mean of the suites: ${JSON.stringify(mean)}`);
-  assert((await page.locator('#table1 thead').innerText()).toLowerCase().includes('one-sided'), 'p is not said to be one-sided');
+  assert((await page.locator('#table1-paired thead').innerText()).includes('PERTURBATION − SAMPLING'), 'no paired differences of the paper\'s methods');
+  assert((await page.locator('#paired-note').innerText()).includes('one-sided'), 'p is not said to be one-sided');
   const summary = await page.locator('#run-summary').innerText();
   assert(summary.includes('model qualm-vla-s.qwts') && summary.includes('suites'), 'the run header names no model or suites: ' + summary);
   // Table II's last column is visible, not under the σ panel.
@@ -240,6 +242,80 @@ test('the evaluation page shows Table I, ROC curves and the replay report', asyn
   await page.screenshot({ path: path.join(shots, 'eval.png'), fullPage: true });
   await page.close();
 });
+test('an episode page draws the four methods against their own δ, with a legend, alert markers and a step table', async () => {
+  const res = await fetch(base + '/api/episodes?alerted=true&outcome=failure&limit=50');
+  // A failure where every method alerted, so each has its marker.
+  const list = (await res.json()).episodes;
+  const e = list.find((x) => new Set(x.alerts.map((a) => a.method)).size === 4) || list[0];
+  const page = await context.newPage();
+  await page.goto(base + '/episode.html?id=' + encodeURIComponent(e.episode_id));
+  await page.locator('body[data-ready="1"]').waitFor();
+  const chart = await page.locator('#chart-u').evaluate((el) => ({ scale: el.dataset.scale, methods: el.dataset.methods }));
+  assert(chart.scale === 'ratio' && chart.methods === 'perturbation,sampling,consistency,fused',
+    `the chart does not draw four methods over their δ: ${JSON.stringify(chart)}`);
+  for (const [name, rgb] of [['perturbation', ORANGE], ['sampling', BLUE], ['consistency', LAVENDER], ['fused', YELLOW]]) {
+    assert((await pixelsNear(page, '#chart-u canvas', rgb, 30)) > 150, `no ${name} curve on the chart`);
+  }
+  const legend = await page.locator('#chart-u .u-legend').innerText();
+  for (const m of ['perturbation', 'sampling', 'consistency', 'fused', 'δ (alert)']) assert(legend.includes(m), `the legend does not name ${m}: ${legend}`);
+  const pills = await page.locator('#title .badge.alert[data-method]').evaluateAll((b) => b.map((x) => x.dataset.method));
+  assert(pills.includes('fused') && pills.includes('consistency'), 'the title names no fused or consistency alert: ' + pills);
+  // The step table: u, U, δ, U/δ and alert per method; a fused alert at its step.
+  const fusedAlert = e.alerts.find((a) => a.method === 'fused');
+  await page.goto(base + '/episode.html?id=' + encodeURIComponent(e.episode_id) + '&step=' + fusedAlert.step);
+  await page.locator('body[data-ready="1"]').waitFor();
+  const rows = await page.locator('#step-table tbody tr').evaluateAll((trs) => trs.map((t) => [t.dataset.method, ...[...t.cells].map((c) => c.textContent.trim())]));
+  assert(rows.length === 4 && rows.map((r) => r[0]).join(',') === 'perturbation,sampling,consistency,fused', 'the step table does not list four methods: ' + JSON.stringify(rows));
+  const f = rows[3];
+  assert(Math.abs(parseFloat(f[4]) - 2.3) < 0.01 && parseFloat(f[5]) > 1 && f[6].includes('alert'), 'the fused row at its alert: ' + f);
+  assert((await page.locator('#step-table caption').innerText()).startsWith(`step ${fusedAlert.step}`), 'the step table is not at the playhead');
+  // Hovering the chart moves the table to the cursor's step.
+  const box = await page.locator('#chart-u .u-over').boundingBox();
+  await page.mouse.move(box.x + 5, box.y + box.height / 2);
+  await until('the table at the cursor', async () => (await page.locator('#step-table caption').innerText()).startsWith('step 0'));
+  const first = await page.locator('#step-table tbody tr[data-method="consistency"]').innerText();
+  assert(first.includes('not scored'), 'consistency at step 0 (no previous chunk) is not said to be unscored: ' + first);
+  await page.close();
+});
+
+test('the evaluation page shows the consistency and fused columns, their ROC curves, and older runs with dashes', async () => {
+  const page = await context.newPage();
+  await page.goto(base + '/eval.html?run=fixture-eval-1');
+  await page.locator('body[data-ready="1"]').waitFor();
+  const head = await page.locator('#table1 thead').innerText();
+  assert(head.includes('CONSISTENCY') && head.includes('FUSED'), 'Table I has no consistency or fused column: ' + head);
+  const fused = await page.locator('#table1 tbody tr:not([data-role]) td[data-method="fused"][data-cut="auc_full"]').allInnerTexts();
+  assert(fused.length > 4 && fused.every((v) => /^0\.\d{3}\s*\[/.test(v.trim())), 'fused AUCs without intervals: ' + fused.slice(0, 3));
+  assert((await page.locator('#table1 tbody td[data-method="consistency"][data-cut="auc_early"]').first().innerText()).match(/^0\.\d{3}/), 'no consistency early AUC');
+  const versus = await page.locator('#table1-paired td[data-role="versus"]').allInnerTexts();
+  assert(versus.length > 4 && versus.every((v) => v === 'perturbation' || v === 'sampling'), 'the fused difference names no method it is against: ' + versus.slice(0, 3));
+  assert(/[+-]0\.\d{3}/.test(await page.locator('#table1-paired td[data-role="paired_fused"]').first().innerText()), 'no fused paired difference');
+  const rocs = await page.locator('#rocs .panel').evaluateAll((ps) => ps.map((p) => p.dataset.methods));
+  assert(rocs.length > 4 && rocs.every((m) => m === 'perturbation,sampling,consistency,fused'), 'ROC charts without four curves: ' + rocs[0]);
+  assert((await pixelsNear(page, '#rocs canvas', YELLOW, 30)) > 200, 'no fused ROC curve drawn');
+  assert((await page.locator('#roc-legend').innerText()).includes('fused'), 'the ROC legend does not name fused');
+  const conformal = await page.locator('#conformal tbody tr').evaluateAll((trs) => [...new Set(trs.map((t) => t.dataset.method))]);
+  assert(conformal.join(',') === 'perturbation,sampling,consistency,fused', 'the conformal table lists ' + conformal);
+  const deployment = await page.locator('#deployment tbody tr').evaluateAll((trs) => trs.map((t) => t.dataset.method));
+  assert(deployment.includes('fused') && deployment.includes('consistency'), 'deployment thresholds without the newer methods: ' + deployment);
+  assert((await page.locator('#run-summary').innerText()).includes('fusion bonferroni'), 'the run header does not say how it fuses');
+  // Compared with a run from before the newer detectors: their rows, with dashes for it.
+  await page.selectOption('#compare', 'fixture-eval-0');
+  await page.locator('#compare-table').waitFor();
+  const cmp = await page.locator('#compare-table tbody tr[data-method="fused"]').first().evaluate((t) => [...t.querySelectorAll('td.num')].map((c) => c.textContent.trim()));
+  assert(/^0\.\d{3}$/.test(cmp[0]) && cmp[1] === '—' && cmp[2] === '—', 'the fused comparison with an older run: ' + cmp);
+  await page.screenshot({ path: path.join(shots, 'eval-compare.png'), fullPage: true });
+  // The older run alone still renders, with dashes where it has no such scores.
+  await page.goto(base + '/eval.html?run=fixture-eval-0');
+  await page.locator('body[data-ready="1"]').waitFor();
+  const old = await page.locator('#table1 tbody td[data-method="fused"]').allInnerTexts();
+  assert(old.length > 4 && old.every((v) => v.trim() === '—'), 'an older run shows fused values: ' + old.slice(0, 3));
+  assert((await page.locator('#table1 tbody td[data-method="perturbation"]').first().innerText()).match(/^0\.\d{3}/), 'an older run lost its perturbation AUC');
+  const oldRocs = await page.locator('#rocs .panel').evaluateAll((ps) => ps.map((p) => p.dataset.methods));
+  assert(oldRocs.every((m) => m === 'perturbation,sampling'), 'an older run\'s ROC curves: ' + oldRocs[0]);
+  await page.close();
+});
+
 test('episode rows: relative times with UTC on hover, task names, which method alerted, one score format', async () => {
   const page = await context.newPage();
   await page.goto(base + '/episodes.html?alerted=true');
@@ -250,9 +326,22 @@ test('episode rows: relative times with UTC on hover, task names, which method a
   const task = await page.locator('#episodes-table tbody tr td[data-role="task"]').first().innerText();
   assert(/[a-z]{3,}.*#\d/.test(task), 'the task is not named: ' + task);
   const pills = await page.locator('#episodes-table tbody .badge.alert[data-method]').allInnerTexts();
-  assert(pills.length > 0 && pills.every((p) => /^(pert|samp)\. @ \d+$/.test(p.trim())), 'alert pills do not name the method: ' + pills.slice(0, 3));
+  assert(pills.length > 0 && pills.every((p) => /^(pert\.|samp\.|cons\.|fused) @ \d+$/.test(p.trim())), 'alert pills do not name the method: ' + pills.slice(0, 3));
+  // The fixture's episodes alert with all four methods: each is named.
+  for (const short of ['pert.', 'samp.', 'cons.', 'fused']) assert(pills.some((p) => p.startsWith(short + ' @')), `no ${short} alert pill: ${pills.slice(0, 8)}`);
+  const heads = await page.locator('#episodes-table thead th').allInnerTexts();
+  assert(heads[7] === 'SCORE PERT.' && heads[8] === 'SCORE FUSED', 'the fused score is not beside perturbation\'s: ' + heads.join(' | '));
+  const fused = await page.locator('#episodes-table tbody td[data-role="score-fused"]').allInnerTexts();
+  assert(fused.some((v) => parseFloat(v) > 2.3), 'no fused episode score above its threshold: ' + fused.slice(0, 5));
+  // Sortable by the fused score.
+  await page.click('th[data-sort=score_fused]');
+  await until('sorted by the fused score', async () => {
+    const v = (await page.locator('#episodes-table tbody td[data-role="score-fused"]').allInnerTexts()).map(Number);
+    return page.url().includes('sort=score_fused') && v.length > 1 && v.every((x, i) => i === 0 || x <= v[i - 1]);
+  });
   const scores = (await page.locator('#episodes-table tbody tr td:nth-child(8)').allInnerTexts()).concat(
-    await page.locator('#episodes-table tbody tr td:nth-child(9)').allInnerTexts());
+    await page.locator('#episodes-table tbody tr td:nth-child(9)').allInnerTexts(),
+    await page.locator('#episodes-table tbody tr td:nth-child(10)').allInnerTexts());
   assert(scores.every((v) => /^(0|0\.\d+|\d+\.\d+|—)$/.test(v.trim())), 'mixed score formats: ' + scores.filter((v) => /e/.test(v)).slice(0, 3));
   await page.close();
 });
@@ -395,7 +484,10 @@ async function main() {
   const dash = start('qualm-dashboard', bin.dashboard, ['--db', db, '--port', '0', '--domain', domain]);
   const port = await until('the dashboard to listen', () => (dash.output().match(/http:\/\/127\.0\.0\.1:(\d+)\//) || [])[1], 15000);
   base = `http://127.0.0.1:${port}`;
-  const scorer = start('qualm-uncertainty', bin.uncertainty, ['--domain', domain, '--threshold-perturbation', '0.002', '--threshold-sampling', '0.002']);
+  // Hand thresholds and no calibration file: it alerts on the two methods it has a δ for
+  // (the default, fused, would fall back to perturbation with a degraded status on every card).
+  const scorer = start('qualm-uncertainty', bin.uncertainty, ['--domain', domain, '--threshold-perturbation', '0.002', '--threshold-sampling', '0.002',
+    '--alert-method', 'perturbation,sampling']);
   await until('qualm-uncertainty to serve', () => scorer.output().includes('serving'), 15000);
   const browser = await launch();
   context = browser.context;

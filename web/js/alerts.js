@@ -1,4 +1,4 @@
-import { header, api, live, esc, fmtScore, timeHtml, suiteTags, episodeLink, outcomeBadge, rangePresets, sinceFor } from './common.js';
+import { header, api, live, esc, fmtScore, timeHtml, suiteTags, episodeLink, outcomeBadge, rangePresets, sinceFor, methodInfo } from './common.js';
 
 header('alerts.html');
 const body = document.querySelector('#alerts-table tbody');
@@ -10,7 +10,7 @@ const rows = new Map();  // episode_id -> { tr, alert }: one row per alerted epi
 const q = new URLSearchParams(location.search);
 let range = q.get('range') || 'all';
 
-const methodClass = (m) => (m === 'sampling' ? 'samp' : 'pert');
+const methodClass = (m) => methodInfo(m).cls;
 
 function methodsHtml(list) {
   return list.map((m) => `<span class="tag nocase" data-method="${esc(m.method)}" style="color:var(--${methodClass(m.method)})"
@@ -24,7 +24,7 @@ function fill(tr, a) {
     <td>${esc(a.robot_id)}</td>
     <td>${episodeLink(a.episode_id)}</td>
     <td class="num"><a href="episode.html?id=${encodeURIComponent(a.episode_id)}&step=${first.step}">${first.step}${a.max_steps ? ' <span class="muted">/ ' + a.max_steps + '</span>' : ''}</a></td>
-    <td>${methodsHtml(list)}</td>
+    <td class="methods">${methodsHtml(list)}</td>
     <td class="num">${fmtScore(first.score)}</td><td class="num">${fmtScore(first.threshold)}</td><td class="num">${first.alpha ?? '—'}</td>
     <td>${a.suite !== undefined ? suiteTags(a.suite, a.shift) : '<span class="muted">live</span>'}</td>
     <td>${a.outcome !== undefined ? outcomeBadge(a.outcome) : outcomeBadge('running')}</td>`;

@@ -42,10 +42,12 @@ export function markerPlugin(getMarkers) {
           ctx.stroke();
           if (m.label) {
             ctx.fillStyle = m.color;
-            ctx.textAlign = 'left';  // uPlot leaves the axes' alignment on the context
-            ctx.textBaseline = 'alphabetic';
+            ctx.textBaseline = 'alphabetic';  // uPlot leaves the axes' alignment on the context
             ctx.font = `${11 * devicePixelRatio}px system-ui, sans-serif`;
-            ctx.fillText(m.label, x + 4 * devicePixelRatio, u.bbox.top + 12 * (1 + (m.row || 0)) * devicePixelRatio);
+            // Right of the line, or left of it where the label would leave the plot.
+            const right = x + 4 * devicePixelRatio + ctx.measureText(m.label).width <= u.bbox.left + u.bbox.width;
+            ctx.textAlign = right ? 'left' : 'right';
+            ctx.fillText(m.label, x + (right ? 4 : -4) * devicePixelRatio, u.bbox.top + 12 * (1 + (m.row || 0)) * devicePixelRatio);
           }
           ctx.restore();
         }
@@ -55,11 +57,14 @@ export function markerPlugin(getMarkers) {
 }
 
 /**
- * Draws a sparkline of [[step, U_pert, U_samp, delta_pert, delta_samp], ...] into `canvas`.
- * Each method is drawn against its own threshold, as U / delta, so one dashed line at 1
- * is both methods' alert level (their scores differ in scale: sampling's runs several
- * times perturbation's). A method without a threshold is left out and named; when neither
- * has one, both are drawn as U on one scale without a line.
+ * Draws a sparkline of [[step, U_pert, U_samp, delta_pert, delta_samp, U_cons, U_fused,
+ * delta_cons, delta_fused], ...] into `canvas` (points of five are from before the newer
+ * methods). Perturbation, sampling and fused are drawn, each against its own threshold, as
+ * U / delta, so one dashed line at 1 is every method's alert level (their scores differ in
+ * scale: sampling's runs several times perturbation's, fused is a -ln p). A method
+ * without a threshold is left out and named; when none has one, they are drawn as U on
+ * one scale without a line. Consistency is left to the episode page (four lines do not
+ * read in 70 pixels).
  */
 export function sparkline(canvas, history, alertStep = null) {
   const dpr = window.devicePixelRatio || 1;
@@ -80,6 +85,7 @@ export function sparkline(canvas, history, alertStep = null) {
   const methods = [
     { name: 'perturbation', u: 1, d: 3, stroke: color('pert'), width: 1.8, fill: 'rgba(255,159,67,0.12)' },
     { name: 'sampling', u: 2, d: 4, stroke: color('samp'), width: 1.4, fill: null },
+    { name: 'fused', u: 6, d: 8, stroke: color('fused'), width: 1.4, fill: null },
   ];
   const ratio = methods.some((m) => lastDelta(m.d) !== null);
   // y of a point for a method: U / delta (its own, per point, else its last known), or U.

@@ -66,6 +66,24 @@ export function live(handlers, topics = null) {
   return source;
 }
 
+/**
+ * The four failure detectors, in the order the pages list them: the paper's two
+ * (perturbation, sampling), the temporal consistency of consecutive chunks, and the
+ * fused score (a Bonferroni -ln p of the others' running scores, on its own scale).
+ * `cls` names the CSS colour variable (--pert, ...) and the badge class.
+ */
+export const METHODS = [
+  { name: 'perturbation', short: 'pert.', cls: 'pert' },
+  { name: 'sampling', short: 'samp.', cls: 'samp' },
+  { name: 'consistency', short: 'cons.', cls: 'cons' },
+  { name: 'fused', short: 'fused', cls: 'fused' },
+];
+
+/** A method's entry in METHODS; an unknown name keeps its name and a neutral colour. */
+export function methodInfo(name) {
+  return METHODS.find((m) => m.name === name) || { name: String(name ?? '?'), short: String(name ?? '?'), cls: 'other' };
+}
+
 export function esc(s) {
   return String(s ?? '').replace(/[&<>"']/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;', "'": '&#39;' }[c]));
 }

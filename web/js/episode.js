@@ -1,4 +1,4 @@
-import { header, api, live, esc, fmtScore, timeHtml, suiteTags, outcomeBadge, color, showError, ApiError } from './common.js';
+import { header, api, live, esc, fmtScore, timeHtml, suiteTags, outcomeBadge, color, showError, ApiError, METHODS, methodInfo } from './common.js';
 import { uPlot, baseOptions, markerPlugin } from './charts.js';
 
 header('episodes.html');
@@ -17,19 +17,39 @@ function facts(d) {
     ['Task', e.task_name ? `${esc(e.task_name.replaceAll('_', ' '))} <span class="muted">#${e.task}</span>` : esc(e.task)], ['Outcome', outcomeBadge(e.outcome) + (e.reason ? ` <span class="muted">${esc(e.reason)}</span>` : '')],
     ['Length', `${e.length || '—'} / ${e.max_steps} steps · ${e.queries} queries${e.missing_queries ? ` · <span class="error">${e.missing_queries} missing</span>` : ''}`],
     ['Model', `${esc(e.model_id)}${m.head ? ` <span class="muted">${esc(m.head)} head · K=${m.samples} · σ=${m.sigma}</span>` : ''}`],
-    ['Score (Eq. 7)', `<span style="color:var(--pert)">pert. ${fmtScore(e.score_perturbation)}</span> · <span style="color:var(--samp)">samp. ${fmtScore(e.score_sampling)}</span>`],
-    ['Early score', `<span style="color:var(--pert)">pert. ${fmtScore(e.early_perturbation)}</span> · <span style="color:var(--samp)">samp. ${fmtScore(e.early_sampling)}</span>`],
-    ['Alerts', d.alerts.length ? d.alerts.map((a) => `${esc(a.method)} at step ${a.step} (U ${fmtScore(a.score)} &gt; δ ${fmtScore(a.threshold)})`).join('<br>') : '<span class="muted">none</span>'],
+    ['Scores', scoresTable(d)],
+    ['Alerts', d.alerts.length ? d.alerts.map((a) => `<span class="m-${methodInfo(a.method).cls}">${esc(a.method)}</span> at step ${a.step} (U ${fmtScore(a.score)} &gt; δ ${fmtScore(a.threshold)})`).join('<br>') : '<span class="muted">none</span>'],
     ['Started', timeHtml(e.started_ns)], ['Ended', timeHtml(e.ended_ns)], ['Seed', e.seed ?? '—'],
   ];
   document.getElementById('facts').innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd>${v}</dd>`).join('');
+}
+
+// Each method's episode score (Eq. 7: the max of U_t), its early score and the δ it
+// was scored against; fused is a -ln p, on its own scale.
+function scoresTable(d) {
+  const e = d.episode;
+  const rows = METHODS.map((m) => {
+    const delta = lastDelta(m.name);
+    return `<tr data-method="${m.name}"><td class="m-${m.cls}">${m.name}</td><td class="num">${fmtScore(e['score_' + m.name])}</td>
+      <td class="num">${fmtScore(e['early_' + m.name])}</td><td class="num">${fmtScore(delta)}</td></tr>`;
+  }).join('');
+  return `<table class="mini" id="scores"><thead><tr><th></th><th class="num">score</th><th class="num">early</th><th class="num nocase">δ</th></tr></thead><tbody>${rows}</tbody></table>`;
+}
+
+// A method's threshold δ at the latest step that has one (null: uncalibrated or unscored).
+function lastDelta(method) {
+  for (let i = steps.length - 1; i >= 0; i--) {
+    const m = steps[i][method];
+    if (m && Number.isFinite(m.threshold) && m.threshold > 0) return m.threshold;
+  }
+  return null;
 }
 
 // One pill per method that alerted: "perturbation alert at step 172".
 function alertPills(d) {
   const seen = new Set();
   return d.alerts.filter((a) => !seen.has(a.method) && seen.add(a.method)).map((a) =>
-    `<span class="badge alert ${a.method === 'sampling' ? 'samp' : 'pert'}" data-method="${esc(a.method)}">${esc(a.method)} alert at step ${a.step}</span>`).join(' ');
+    `<span class="badge alert ${methodInfo(a.method).cls}" data-method="${esc(a.method)}">${esc(a.method)} alert at step ${a.step}</span>`).join(' ');
 }
 
 function title(d) {
@@ -46,7 +66,8 @@ function chartWidth(el) { return Math.max(320, el.clientWidth || el.parentElemen
 function markers() {
   const out = [];
   // Each alert's label on its own line, so two alerts a few steps apart stay readable.
-  detail.alerts.forEach((a, i) => out.push({ x: a.step, color: a.method === 'sampling' ? color('samp') : color('thr'), width: 1.5, label: `alert (${a.method})`, row: i }));
+  // Each in its method's colour, named ("fused alert").
+  detail.alerts.forEach((a, i) => out.push({ x: a.step, color: color(methodInfo(a.method).cls), width: 1.5, label: `${a.method} alert`, row: i }));
   if (playhead !== null) out.push({ x: playhead, color: 'rgba(255,255,255,0.85)', width: 1 });
   return out;
 }
@@ -59,34 +80,85 @@ function clickToSeek(u) {
   });
 }
 
-function uncertaintyData() {
-  const xs = steps.map((s) => s.step);
-  const get = (m, k) => steps.map((s) => (s[m] && s[m][k] !== undefined ? s[m][k] : null));
-  return [xs, get('perturbation', 'U'), get('sampling', 'U'), get('perturbation', 'threshold'),
-    get('sampling', 'threshold'), get('perturbation', 'u'), get('sampling', 'u')];
+// The chart's scale: each method's U_t over its own threshold δ (per step, else its
+// last known), so 1 is every method's alert level whatever its scale (fused is a -ln p);
+// a method without any δ is left out and named. When no method has a δ, U itself.
+function chartScale() {
+  const scored = METHODS.filter((m) => steps.some((s) => s[m.name] && Number.isFinite(s[m.name].U)));
+  const withDelta = scored.filter((m) => lastDelta(m.name) !== null);
+  const ratio = withDelta.length > 0;
+  return { ratio, drawn: ratio ? withDelta : scored, undrawn: ratio ? scored.filter((m) => !withDelta.includes(m)) : [] };
 }
+
+function uncertaintyData(scale = chartScale()) {
+  const xs = steps.map((s) => s.step);
+  const y = (m, key) => {
+    const last = lastDelta(m.name);
+    return steps.map((s) => {
+      const v = s[m.name] ? s[m.name][key] : null;
+      if (v === null || v === undefined || !Number.isFinite(v)) return null;
+      if (!scale.ratio) return v;
+      const d = Number.isFinite(s[m.name].threshold) && s[m.name].threshold > 0 ? s[m.name].threshold : last;
+      return v / d;
+    });
+  };
+  // U of each drawn method, then its u (hidden until switched on in the legend), then the alert line.
+  return [xs, ...scale.drawn.map((m) => y(m, 'U')), ...scale.drawn.map((m) => y(m, 'u')), xs.map(() => (scale.ratio ? 1 : null))];
+}
+
+const rgba = (hex, a) => { const n = parseInt(hex.replace('#', ''), 16); return `rgba(${n >> 16},${(n >> 8) & 255},${n & 255},${a})`; };
 
 function uncertaintyChart() {
   const el = document.getElementById('chart-u');
-  const data = uncertaintyData();
+  const scale = chartScale();
+  const data = uncertaintyData(scale);
+  const over = scale.ratio ? ' / δ' : '';
+  const fmt = (u, v) => (v === null || v === undefined ? '—' : scale.ratio ? v.toFixed(2) : fmtScore(v));
   const opts = baseOptions(chartWidth(el), 300, {
     cursor: { sync: { key: 'episode' }, drag: { x: true, y: false } },
-    scales: { x: { time: false } },
+    scales: { x: { time: false }, y: { range: (u, min, max) => [0, Math.max(scale.ratio ? 1.25 : 0, (max ?? 0) * 1.08, 1e-9)] } },
     series: [
       { label: 'step' },
-      { label: 'U perturbation', stroke: color('pert'), width: 2, fill: 'rgba(255,159,67,0.08)', value: (u, v) => fmtScore(v) },
-      { label: 'U sampling', stroke: color('samp'), width: 2, value: (u, v) => fmtScore(v) },
-      { label: 'δ perturbation', stroke: color('pert'), dash: [6, 4], width: 1, points: { show: false }, value: (u, v) => fmtScore(v) },
-      { label: 'δ sampling', stroke: color('samp'), dash: [6, 4], width: 1, points: { show: false }, value: (u, v) => fmtScore(v) },
-      { label: 'u perturbation', stroke: 'rgba(255,159,67,0.45)', width: 1, show: false, value: (u, v) => fmtScore(v) },
-      { label: 'u sampling', stroke: 'rgba(79,195,247,0.45)', width: 1, show: false, value: (u, v) => fmtScore(v) },
+      ...scale.drawn.map((m) => ({ label: `${m.name}`, stroke: color(m.cls), width: m.name === 'fused' ? 2.2 : 1.8,
+        fill: m.name === 'perturbation' ? 'rgba(255,159,67,0.06)' : undefined, value: fmt })),
+      ...scale.drawn.map((m) => ({ label: `u ${m.name}`, stroke: rgba(color(m.cls), 0.45), width: 1, show: false, value: fmt })),
+      { label: scale.ratio ? 'δ (alert)' : 'no δ', stroke: color('thr'), dash: [6, 4], width: 1, points: { show: false }, show: scale.ratio, value: () => '1' },
     ],
-    axes: [{ ...baseOptions(0, 0).axes[0], label: 'step' }, { ...baseOptions(0, 0).axes[1], size: 60 }],
+    axes: [{ ...baseOptions(0, 0).axes[0], label: 'step' },
+      { ...baseOptions(0, 0).axes[1], size: 50, label: scale.ratio ? 'U / δ' : 'U', labelSize: 18 }],
+    hooks: { setCursor: [(u) => stepTable(u.cursor.idx ?? null)] },
     plugins: [markerPlugin(markers)],
   });
   const u = new uPlot(opts, data, el);
+  el.dataset.scale = scale.ratio ? 'ratio' : 'raw';
+  el.dataset.methods = scale.drawn.map((m) => m.name).join(',');
+  const note = document.getElementById('chart-note');
+  note.textContent = scale.undrawn.length ? scale.undrawn.map((m) => `${m.name}: no δ, not drawn (see the table)`).join(' · ') : '';
   clickToSeek(u);
   return u;
+}
+
+// The scores of every method at one step (the cursor's, else the playhead's): u, U, δ,
+// U/δ and whether it has alerted.
+function stepTable(idx) {
+  const el = document.getElementById('step-table');
+  if (!el) return;
+  let s = idx !== null && idx !== undefined ? steps[idx] : null;
+  if (!s && playhead !== null) s = steps.reduce((best, x) => (x.step <= playhead ? x : best), steps[0]);
+  if (!s) s = steps[steps.length - 1];  // a live episode without a playhead: its latest step
+  if (!s) { el.innerHTML = ''; return; }
+  const first = (name) => (detail.alerts.find((a) => a.method === name) || {}).step;
+  const rows = METHODS.map((m) => {
+    const v = s[m.name];
+    if (!v) return `<tr data-method="${m.name}"><td class="m-${m.cls}">${m.name}</td><td colspan="5" class="muted">not scored at this step</td></tr>`;
+    const r = Number.isFinite(v.U) && Number.isFinite(v.threshold) && v.threshold > 0 ? v.U / v.threshold : null;
+    const at = first(m.name);
+    return `<tr data-method="${m.name}"><td class="m-${m.cls}">${m.name}</td><td class="num">${fmtScore(v.u)}</td><td class="num">${fmtScore(v.U)}</td>
+      <td class="num">${fmtScore(v.threshold)}</td><td class="num${r !== null && r > 1 ? ' error' : ''}">${r === null ? '—' : r.toFixed(2)}</td>
+      <td>${v.alert ? `<span class="badge alert ${m.cls}">alert${at !== undefined ? ' since ' + at : ''}</span>` : '<span class="muted">no</span>'}</td></tr>`;
+  }).join('');
+  el.innerHTML = `<caption>step ${s.step} <span class="muted">(query ${s.query ?? '—'})</span></caption>
+    <thead><tr><th>Method</th><th class="num nocase">u<sub>t</sub></th><th class="num nocase">U<sub>t</sub></th><th class="num nocase">δ</th><th class="num nocase">U / δ</th><th>Alert</th></tr></thead><tbody>${rows}</tbody>`;
 }
 
 function actionsChart() {
@@ -161,8 +233,8 @@ function seek(step, moveSlider = true) {
   if (moveSlider) document.getElementById('scrub').value = i;
   const fs = frameSteps.length ? positions[i] : null;
   for (const img of document.querySelectorAll('#frames img')) img.src = frameUrl(fs, img.dataset.camera);
-  const s = steps.reduce((best, x) => (x.step <= step ? x : best), steps[0]);
-  document.getElementById('step-label').textContent = `step ${step}` + (s && s.perturbation ? ` · U ${fmtScore(s.perturbation.U, 3)}` : '');
+  document.getElementById('step-label').textContent = `step ${step}`;
+  stepTable(null);
   for (const c of charts) if (c) c.redraw(false, false);
 }
 
@@ -229,7 +301,16 @@ function follow(stored) {
     queued = true;
     requestAnimationFrame(() => {
       queued = false;
-      charts[0].setData(uncertaintyData());
+      // A method that gains its first score or δ changes the series: draw the chart anew.
+      const scale = chartScale(), el = document.getElementById('chart-u');
+      if (el.dataset.methods !== scale.drawn.map((m) => m.name).join(',') || el.dataset.scale !== (scale.ratio ? 'ratio' : 'raw')) {
+        charts[0].destroy();
+        charts[0] = uncertaintyChart();
+      } else {
+        charts[0].setData(uncertaintyData(scale));
+      }
+      facts(detail);
+      stepTable(null);
       if (!frameSteps.length && steps.length) {
         const scrub = document.getElementById('scrub');
         scrub.max = steps.length - 1;
@@ -240,7 +321,8 @@ function follow(stored) {
     uncertainty: (u) => {
       if (u.episode_id !== id) return;
       if (steps.length && u.step <= steps[steps.length - 1].step) return;  // already stored
-      steps.push({ step: u.step, query: u.query, perturbation: u.perturbation, sampling: u.sampling, nominal: [], action_dim: 0 });
+      steps.push({ step: u.step, query: u.query, perturbation: u.perturbation, sampling: u.sampling,
+        consistency: u.consistency ?? null, fused: u.fused ?? null, nominal: [], action_dim: 0 });
       if (!stored && !detail.episode.robot_id) { detail.episode.robot_id = u.robot_id; facts(detail); }
       redraw();
     },

@@ -1,4 +1,4 @@
-import { header, api, esc, fmtScore, timeHtml, suiteTags, episodeLink, outcomeBadge, rangePresets, sinceFor } from './common.js';
+import { header, api, esc, fmtScore, timeHtml, suiteTags, episodeLink, outcomeBadge, rangePresets, sinceFor, methodInfo } from './common.js';
 
 header('episodes.html');
 const form = document.getElementById('filters');
@@ -57,7 +57,7 @@ async function load() {
     if (mine !== seq) return;  // a newer request is on its way
     errorEl.textContent = '';
     body.innerHTML = data.episodes.length ? data.episodes.map(rowHtml).join('') :
-      '<tr><td colspan="11" class="empty">No episode matches these filters.</td></tr>';
+      '<tr><td colspan="12" class="empty">No episode matches these filters.</td></tr>';
     document.getElementById('count').textContent = `${data.total.toLocaleString()} matching`;
     const pages = Math.max(1, Math.ceil(data.total / data.limit));
     const page = Math.floor(data.offset / data.limit) + 1;
@@ -77,8 +77,8 @@ async function load() {
 function alertPills(e) {
   if (!e.alerted) return '<span class="muted">—</span>';
   const list = e.alerts && e.alerts.length ? e.alerts : [{ method: 'perturbation', step: e.first_alert_step }];
-  return list.map((a) => `<span class="badge alert ${a.method === 'sampling' ? 'samp' : 'pert'}" data-method="${esc(a.method)}"
-    title="${esc(a.method)} alerted at step ${a.step}">${a.method === 'sampling' ? 'samp.' : 'pert.'} @ ${a.step ?? '?'}</span>`).join(' ');
+  return `<div class="pills">${list.map((a) => { const m = methodInfo(a.method); return `<span class="badge alert ${m.cls}" data-method="${esc(a.method)}"
+    title="${esc(a.method)} alerted at step ${a.step}">${esc(m.short)} @ ${a.step ?? '?'}</span>`; }).join(' ')}</div>`;
 }
 
 function rowHtml(e) {
@@ -92,9 +92,10 @@ function rowHtml(e) {
     <td>${outcomeBadge(e.outcome)}</td>
     <td class="num">${e.length || '—'}<span class="muted"> / ${e.max_steps}</span></td>
     <td class="num">${fmtScore(e.score_perturbation)}</td>
+    <td class="num" data-role="score-fused">${fmtScore(e.score_fused)}</td>
     <td class="num">${fmtScore(e.score_sampling)}</td>
     <td class="num">${fmtScore(e.early_perturbation)}</td>
-    <td class="num">${alertPills(e)}</td></tr>`;
+    <td class="alerts">${alertPills(e)}</td></tr>`;
 }
 
 async function facets() {
@@ -108,6 +109,8 @@ async function facets() {
     fill('suite', f.suites.filter((s) => s !== ''));
     fill('shift', f.shifts, (s) => (s === '' ? '(nominal)' : s));
     taskNames = f.task_names || {};
+    // A column is sortable where the API says so (the fused score, once storage sorts by it).
+    for (const th of document.querySelectorAll('th[data-sort]')) th.classList.toggle('sortable', (f.sortable || []).includes(th.dataset.sort));
     // A task index means a different task in each suite: name them when one suite is chosen.
     fill('task', f.tasks);
     fill('model', f.models);
@@ -143,8 +146,9 @@ document.getElementById('clear').onclick = () => { HTMLFormElement.prototype.res
 document.getElementById('prev').onclick = () => { state.offset = Math.max(0, state.offset - state.limit); load(); };
 document.getElementById('next').onclick = () => { state.offset += state.limit; load(); };
 limitSel.onchange = () => { state.limit = Number(limitSel.value); state.offset = 0; load(); };
-for (const th of document.querySelectorAll('th.sortable')) {
+for (const th of document.querySelectorAll('th[data-sort]')) {
   th.onclick = () => {
+    if (!th.classList.contains('sortable')) return;
     if (state.sort === th.dataset.sort) state.order = state.order === 'desc' ? 'asc' : 'desc';
     else { state.sort = th.dataset.sort; state.order = 'desc'; }
     state.offset = 0;

@@ -1,4 +1,4 @@
-import { header, api, esc, fmtScore, fmtTime, timeHtml, episodeLink, outcomeBadge, color, showError } from './common.js';
+import { header, api, esc, fmtScore, fmtTime, timeHtml, episodeLink, outcomeBadge, color, showError, METHODS, methodInfo } from './common.js';
 import { uPlot, baseOptions } from './charts.js';
 
 header('eval.html');
@@ -18,47 +18,90 @@ const signed = (v) => (v === null || v === undefined ? '—' : (v >= 0 ? '+' : '
 const pval = (p) => (p === null || p === undefined ? '—' : Number(p).toPrecision(2));
 const mean = (xs) => { const v = xs.filter((x) => Number.isFinite(x)); return v.length ? v.reduce((a, b) => a + b, 0) / v.length : null; };
 
+// A method's name in its colour, for headers and legends.
+const mname = (m, label = m) => `<span class="m-${methodInfo(m).cls}">${esc(label)}</span>`;
+
+// Table I: each method's AUC per suite, full and early, with its 95 % interval; the best
+// of each row and cut in bold. Methods a run has no values for (runs before consistency
+// and fused) show a dash.
 function table1(rows) {
   if (!rows || !rows.length) return '<div class="empty">This run has no Table I.</div>';
   const suites = rows.filter(isSuite);
-  const best = (a, b) => (a !== null && b !== null && a > b ? ' style="color:var(--text);font-weight:600"' : '');
-  const body = rows.map((r) => {
-    const s = r.sampling || {}, p = r.perturbation || {}, d = r.paired || {};
-    return `<tr><td>${esc(r.suite)}</td><td class="num">${r.episodes ?? r.n ?? '—'}</td><td class="num">${f3(r.success_rate)}</td>
-      <td class="num">${f3(s.auc_full)} ${ci(s.ci_full)}</td><td class="num"${best(p.auc_full, s.auc_full)}>${f3(p.auc_full)} ${ci(p.ci_full)}</td>
-      <td class="num">${f3(s.auc_early)} ${ci(s.ci_early)}</td><td class="num"${best(p.auc_early, s.auc_early)}>${f3(p.auc_early)} ${ci(p.ci_early)}</td>
-      <td class="num">${signed(d.diff_full ?? d.diff)} ${ci(d.ci_full ?? d.ci)}</td><td class="num">${pval(d.p_full ?? d.p)}</td>
-      <td class="num">${signed(d.diff_early)} ${ci(d.ci_early)}</td><td class="num">${pval(d.p_early)}</td></tr>`;
+  const cuts = [['auc_full', 'ci_full'], ['auc_early', 'ci_early']];
+  const cells = (r) => cuts.map(([k, c]) => {
+    const vals = METHODS.map((m) => (r[m.name] || {})[k]).filter(Number.isFinite);
+    const top = vals.length > 1 ? Math.max(...vals) : null;
+    return METHODS.map((m) => {
+      const x = r[m.name] || {};
+      const bold = top !== null && x[k] === top ? ' style="color:var(--text);font-weight:600"' : '';
+      return `<td class="num" data-method="${m.name}" data-cut="${k}"${bold}>${f3(x[k])} ${ci(x[c])}</td>`;
+    }).join('');
   }).join('');
+  const body = rows.map((r) => `<tr><td>${esc(r.suite)}</td><td class="num">${r.episodes ?? r.n ?? '—'}</td><td class="num">${f3(r.success_rate)}</td>${cells(r)}</tr>`).join('');
   const m = (k, j) => f3(mean(suites.map((r) => (r[k] || {})[j])));
-  return `<div class="panel" style="padding:0"><table class="grid" id="table1">
-    <thead><tr><th>Suite</th><th class="num">Episodes</th><th class="num">Success</th>
-      <th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th><th class="num">Sampling early</th><th class="num">Perturbation early</th>
-      <th class="num">Δ full (paired)</th><th class="num"><span class="nocase">p</span> (one-sided)</th><th class="num">Δ early</th><th class="num"><span class="nocase">p</span> (one-sided)</th></tr></thead>
-    <tbody>${body}<tr style="font-weight:600" data-role="mean"><td title="the mean of the suites' AUCs (those with a value); the pooled row is not a suite">mean over suites</td><td></td><td></td><td class="num">${m('sampling', 'auc_full')}</td><td class="num">${m('perturbation', 'auc_full')}</td>
-      <td class="num">${m('sampling', 'auc_early')}</td><td class="num">${m('perturbation', 'auc_early')}</td><td></td><td></td><td></td><td></td></tr></tbody></table></div>
-    <p class="legend-note">Δ: perturbation minus sampling AUC on the same episodes, with its 95 % interval. <span class="nocase">p</span> is one-sided:
-      the chance of a Δ this large if perturbation were no better than sampling, so a negative Δ gives <span class="nocase">p</span> near 1.
-      “pooled” is every episode of the run together; the mean is over the suites only.</p>`;
+  const meanCells = cuts.map(([k]) => METHODS.map((x) => `<td class="num" data-method="${x.name}" data-cut="${k}">${m(x.name, k)}</td>`).join('')).join('');
+  const heads = cuts.map(() => METHODS.map((x) => `<th class="num">${mname(x.name, x.name[0].toUpperCase() + x.name.slice(1))}</th>`).join('')).join('');
+  return `<div class="panel scroll-x" style="padding:0"><table class="grid" id="table1">
+    <thead><tr><th rowspan="2">Suite</th><th class="num" rowspan="2">Episodes</th><th class="num" rowspan="2">Success</th>
+      <th class="num group" colspan="${METHODS.length}">AUC, full episode</th><th class="num group" colspan="${METHODS.length}">AUC, early</th></tr>
+      <tr>${heads}</tr></thead>
+    <tbody>${body}<tr style="font-weight:600" data-role="mean"><td title="the mean of the suites' AUCs (those with a value); the pooled row is not a suite">mean over suites</td><td></td><td></td>${meanCells}</tr></tbody></table></div>
+    <p class="legend-note">AUC of each method's episode score against failure, with its 95 % interval; the best of each row and cut in bold.
+      “pooled” is every episode of the run together; the mean is over the suites only. A dash: the run has no such score (runs made before the consistency and fused detectors).</p>`;
 }
 
-// Table I of two runs side by side: each AUC of this run, the other's, and the change.
+// The paired differences on the same episodes: perturbation minus sampling (the paper's
+// Δ), fused minus the better paper method of the row (`fused_versus`), consistency minus
+// perturbation; each full and early with its interval and one-sided p.
+function pairedTable(rows) {
+  if (!rows || !rows.length) return '';
+  const groups = [
+    ['paired', 'Perturbation − sampling'],
+    ['paired_fused', 'Fused − better paper method'],
+    ['paired_consistency', 'Consistency − perturbation'],
+  ];
+  const cells = (r, key) => {
+    const d = r[key] || {};
+    const vs = key === 'paired_fused' ? `<td data-role="versus">${r.fused_versus ? mname(r.fused_versus) : '—'}</td>` : '';
+    return `${vs}<td class="num" data-role="${key}">${signed(d.diff_full ?? d.diff)} ${ci(d.ci_full ?? d.ci)}</td><td class="num">${pval(d.p_full ?? d.p)}</td>
+      <td class="num">${signed(d.diff_early)} ${ci(d.ci_early)}</td><td class="num">${pval(d.p_early)}</td>`;
+  };
+  const p = '<span class="nocase">p</span>';
+  const ph = `<th class="num nocase" title="one-sided p-value: that the first method is not better">p</th>`;
+  const sub = groups.map(([key]) => `${key === 'paired_fused' ? '<th>versus</th>' : ''}<th class="num">Δ full</th>${ph}<th class="num">Δ early</th>${ph}`).join('');
+  return `<div class="panel scroll-x" style="padding:0"><table class="grid" id="table1-paired">
+    <thead><tr><th rowspan="2">Suite</th>${groups.map(([key, label]) => `<th class="num group" colspan="${key === 'paired_fused' ? 5 : 4}">${esc(label)}</th>`).join('')}</tr>
+      <tr>${sub}</tr></thead>
+    <tbody>${rows.map((r) => `<tr><td>${esc(r.suite)}</td>${groups.map(([key]) => cells(r, key)).join('')}</tr>`).join('')}</tbody></table></div>
+    <p class="legend-note" id="paired-note">Δ: the first method's AUC minus the second's on the same episodes, with its 95 % interval. ${p} is one-sided:
+      the chance of a Δ this large if the first method were no better, so a negative Δ gives ${p} near 1.
+      The fused detector is compared with the better of perturbation and sampling on each row (versus).</p>`;
+}
+
+// Table I of two runs: per shared suite and method, each AUC of this run, the other's,
+// and the change. A method neither run scored on a suite is left out.
 function compareTable(a, b, nameA, nameB) {
   const rowsA = (a.table1 || []), rowsB = new Map((b.table1 || []).map((r) => [r.suite, r]));
   const suites = rowsA.filter((r) => rowsB.has(r.suite));
   if (!suites.length) return `<div class="empty" id="compare-table">The two runs share no suite.</div>`;
-  const cols = [['perturbation', 'auc_full', 'Perturbation AUC'], ['sampling', 'auc_full', 'Sampling AUC'],
-    ['perturbation', 'auc_early', 'Perturbation early'], ['sampling', 'auc_early', 'Sampling early']];
+  const has = (r, m) => Number.isFinite((r[m] || {}).auc_full) || Number.isFinite((r[m] || {}).auc_early);
   const cell = (x, y) => {
     const d = Number.isFinite(x) && Number.isFinite(y) ? x - y : null;
     const cls = d === null ? '' : d > 0 ? 'delta-up' : d < 0 ? 'delta-down' : '';
     return `<td class="num">${f3(x)}</td><td class="num muted">${f3(y)}</td><td class="num ${cls}" data-role="delta">${signed(d)}</td>`;
   };
+  const body = suites.map((r) => {
+    const o = rowsB.get(r.suite);
+    const ms = METHODS.filter((m) => has(r, m.name) || has(o, m.name));
+    return ms.map((m, i) => `<tr data-method="${m.name}">${i === 0 ? `<td rowspan="${ms.length}">${esc(r.suite)}</td>` : ''}<td>${mname(m.name)}</td>
+      ${cell((r[m.name] || {}).auc_full, (o[m.name] || {}).auc_full)}${cell((r[m.name] || {}).auc_early, (o[m.name] || {}).auc_early)}</tr>`).join('');
+  }).join('');
+  const names = `<th class="num nocase">${esc(nameA)}</th><th class="num nocase">${esc(nameB)}</th><th class="num">Δ</th>`;
   return `<div class="panel scroll-x" style="padding:0"><table class="grid" id="compare-table"><thead>
-    <tr><th rowspan="2">Suite</th>${cols.map(([, , l]) => `<th class="num" colspan="3">${l}</th>`).join('')}</tr>
-    <tr>${cols.map(() => `<th class="num nocase">${esc(nameA)}</th><th class="num nocase">${esc(nameB)}</th><th class="num">Δ</th>`).join('')}</tr></thead>
-    <tbody>${suites.map((r) => { const o = rowsB.get(r.suite); return `<tr><td>${esc(r.suite)}</td>${cols.map(([m, k]) => cell((r[m] || {})[k], (o[m] || {})[k])).join('')}</tr>`; }).join('')}</tbody></table></div>
-    <p class="legend-note">Δ = ${esc(nameA)} minus ${esc(nameB)}, per suite both runs evaluated.</p>`;
+    <tr><th rowspan="2">Suite</th><th rowspan="2">Method</th><th class="num group" colspan="3">AUC, full episode</th><th class="num group" colspan="3">AUC, early</th></tr>
+    <tr>${names}${names}</tr></thead>
+    <tbody>${body}</tbody></table></div>
+    <p class="legend-note">Δ = ${esc(nameA)} minus ${esc(nameB)}, per suite both runs evaluated and method either scored (a dash where one run has no such score).</p>`;
 }
 
 // Table II: AUC against K, the mean over suites when rows are per suite.
@@ -84,34 +127,40 @@ function table2(rows) {
 function conformalTable(rows) {
   if (!rows || !rows.length) return '';
   const m = (r, k) => (r[k] !== undefined ? r[k] : (r.pooled || {})[k]);
+  // The run's methods in the pages' order (any other name after them), then by α.
+  const order = (x) => { const i = METHODS.findIndex((q) => q.name === x.method); return i < 0 ? METHODS.length : i; };
+  rows = rows.slice().sort((x, y) => order(x) - order(y) || (x.alpha ?? 0) - (y.alpha ?? 0));
   return `<div class="panel" style="padding:0"><table class="grid" id="conformal"><thead><tr><th>Method</th><th class="num nocase">α</th><th class="num nocase">δ</th><th class="num">Calibration eps.</th>
     <th class="num">Held-out false alarms</th><th class="num">TPR</th><th class="num">TNR</th><th class="num">Balanced acc.</th><th class="num">Detection time</th></tr></thead>
-    <tbody>${rows.map((r) => `<tr><td>${esc(r.method)}</td><td class="num">${r.alpha}</td><td class="num">${fmtScore(r.delta ?? r.threshold)}</td>
+    <tbody>${rows.map((r) => `<tr data-method="${esc(r.method)}"><td>${mname(r.method)}</td><td class="num">${r.alpha}</td><td class="num">${fmtScore(r.delta ?? r.threshold)}</td>
       <td class="num">${r.n_calibration ?? r.calibration_episodes ?? '—'}</td>
       <td class="num">${r.heldout_false_alarm !== undefined ? f3(r.heldout_false_alarm) + (r.heldout_n ? ` <span class="muted">of ${r.heldout_n}</span>` : '') : '—'}</td>
       <td class="num">${f3(m(r, 'tpr'))}</td><td class="num">${f3(m(r, 'tnr'))}</td><td class="num">${f3(m(r, 'balanced_accuracy'))}</td>
       <td class="num">${f3(m(r, 'median_detection_time') ?? m(r, 'detection_time'))}</td></tr>`).join('')}</tbody></table></div>
-    <p class="legend-note">Detection time: the first alert's step over the episode length (median over detected failures). ${rows.some((r) => r.note) ? esc(rows.map((r) => r.note).filter(Boolean)[0]) : ''}</p>`;
+    <p class="legend-note">Detection time: the first alert's step over the episode length (median over detected failures).
+      Fused δ is on its −ln <span class="nocase">p</span> scale (−ln α under Bonferroni fusion); the others are conformal quantiles of calibration successes. ${rows.some((r) => r.note) ? esc(rows.map((r) => r.note).filter(Boolean)[0]) : ''}</p>`;
 }
 
+// One suite's ROC curves: every method the run has a curve for (up to four).
 function rocChart(el, name, curves) {
   const pts = (c) => (c || []).slice().sort((a, b) => a[0] - b[0] || a[1] - b[1]);
-  const s = pts(curves.sampling), p = pts(curves.perturbation);
-  // uPlot needs one x array: merge both curves' fpr values (mode 2 would too, but this is simpler).
-  const xs = [...new Set([...s.map((q) => q[0]), ...p.map((q) => q[0])])].sort((a, b) => a - b);
+  const present = METHODS.filter((m) => Array.isArray(curves[m.name]) && curves[m.name].length);
+  const lines = present.map((m) => pts(curves[m.name]));
+  // uPlot needs one x array: merge the curves' fpr values (mode 2 would too, but this is simpler).
+  const xs = [...new Set(lines.flatMap((c) => c.map((q) => q[0])))].sort((a, b) => a - b);
   const at = (c) => xs.map((x) => { const m = c.filter((q) => q[0] === x); return m.length ? Math.max(...m.map((q) => q[1])) : null; });
   const opts = baseOptions(el.clientWidth || 260, 230, {
     title: name,
     scales: { x: { time: false, range: [0, 1] }, y: { range: [0, 1] } },
     legend: { show: false },
     series: [{ label: 'FPR' },
-      { label: 'sampling', stroke: color('samp'), width: 2, spanGaps: true },
-      { label: 'perturbation', stroke: color('pert'), width: 2, spanGaps: true },
+      ...present.map((m) => ({ label: m.name, stroke: color(m.cls), width: m.name === 'fused' ? 2 : 1.6, spanGaps: true })),
       { label: 'chance', stroke: 'rgba(255,255,255,0.2)', dash: [4, 4], width: 1 }],
     axes: [{ ...baseOptions(0, 0).axes[0], size: 30, label: 'false-positive rate', labelSize: 18 },
       { ...baseOptions(0, 0).axes[1], size: 36, label: 'true-positive rate', labelSize: 18 }],
   });
-  return new uPlot(opts, [xs, at(s), at(p), xs], el);
+  el.dataset.methods = present.map((m) => m.name).join(',');
+  return new uPlot(opts, [xs, ...lines.map(at), xs], el);
 }
 
 // σ sweep: AUC (full and early) against σ; one line per head if rows name one, else the
@@ -149,7 +198,7 @@ function deploymentHtml(th, r) {
   if (recorded.length) {
     out += `<div class="panel" style="padding:0"><table class="grid" id="deployment"><thead><tr><th>Model</th><th>Method</th>
       <th class="num nocase">δ</th><th class="num nocase">α</th><th class="num">K</th><th class="num nocase">σ</th><th class="num">Episodes</th><th>Last used</th></tr></thead>
-      <tbody>${recorded.map((x) => `<tr><td>${esc(x.model_id)}</td><td>${esc(x.method)}</td><td class="num">${fmtScore(x.delta)}</td>
+      <tbody>${recorded.map((x) => `<tr data-method="${esc(x.method)}"><td>${esc(x.model_id)}</td><td>${mname(x.method)}</td><td class="num">${fmtScore(x.delta)}</td>
         <td class="num">${x.alpha ?? '—'}</td><td class="num">${x.model.K ?? '—'}</td><td class="num">${x.model.sigma ?? '—'}</td>
         <td class="num">${x.episodes}</td><td>${timeHtml(x.last_started_ns)}</td></tr>`).join('')}</tbody></table></div>
       <p class="legend-note">As the uncertainty services recorded them with each step of the last ${th.recent_episodes} episodes in the database
@@ -167,7 +216,13 @@ function runSummary(run) {
   const suites = Array.isArray(c.suites) ? c.suites.join(', ') : c.suites || (r.table1 || []).filter(isSuite).map((x) => x.suite).join(', ');
   return [model && `model ${model}`, (c.head || r.head) && `${c.head || r.head} head`, suites && `suites ${suites}`,
     c.episodes && `${c.episodes} episodes per suite`, (r.K ?? c.K) && `K = ${r.K ?? c.K}`, (r.sigma ?? c.sigma) && `σ = ${r.sigma ?? c.sigma}`,
-    (r.window ?? c.window) && `T_w = ${r.window ?? c.window}`].filter(Boolean).join(' · ');
+    (r.window ?? c.window) && `T_w = ${r.window ?? c.window}`, r.fusion && `fusion ${r.fusion}`].filter(Boolean).join(' · ');
+}
+
+// The methods with a ROC curve in any suite of the run, in the pages' order.
+function rocMethods(roc) {
+  const curves = Object.values(roc || {});
+  return METHODS.map((m) => m.name).filter((m) => curves.some((c) => Array.isArray(c[m]) && c[m].length));
 }
 
 async function getRun(id) {
@@ -189,9 +244,10 @@ async function showRun(id) {
     }
     runBody.innerHTML = `<p style="margin:0" id="run-summary"><b>${esc(run.run_id)}</b> <span class="muted">${esc(runSummary(run))} · created ${timeHtml(run.created_ns)}</span></p>
       <h2>Table I — failure detection AUC per suite (full and early)</h2>${table1(r.table1)}
+      <h2>Table I — paired differences</h2>${pairedTable(r.table1)}
       ${compare}
       <h2>ROC curves</h2><div class="small-multiples" id="rocs"></div>
-      <p class="legend-note"><span style="color:var(--pert)">perturbation</span> · <span style="color:var(--samp)">sampling</span> · chance dashed</p>
+      <p class="legend-note" id="roc-legend">${rocMethods(r.roc).map((m) => mname(m)).join(' · ')} · chance dashed</p>
       <h2>Table II — AUC against K</h2><div class="scroll-x">${table2(r.table2)}</div>
       <div class="panel"><h2>σ sweep <span class="muted" style="font-weight:400">(perturbation AUC, mean over suites)</span></h2><div id="sweep"></div></div>
       ${deploymentHtml(th, r)}`;

@@ -44,6 +44,13 @@ function ratio(point, u, d) {
   return (point[u] / point[d]).toFixed(2);
 }
 
+// An episode's scores for a tooltip: " · score pert. 0.0387 · fused 3.52" (fused only where scored).
+function scoresTitle(o) {
+  let t = o.score_perturbation != null ? ` · score pert. ${fmtScore(o.score_perturbation)}` : '';
+  if (o.score_fused != null) t += ` · fused ${fmtScore(o.score_fused)}`;
+  return esc(t);
+}
+
 function card(r) {
   const v = view(r);
   const e = v.episode || {};
@@ -51,6 +58,8 @@ function card(r) {
   const step = v.step ?? (v.history.length ? v.history[v.history.length - 1][0] : 0);
   const pct = maxSteps ? Math.min(100, (100 * step) / maxSteps) : 0;
   const last = v.history.length ? v.history[v.history.length - 1] : null;
+  // The fused score only where this episode has one (older databases and services have none).
+  const fused = v.history.some((p) => Number.isFinite(p[6]));
   const recent = (r.recent || []).slice(0, 12).reverse();
   const counts = r.counts || {};
   return `
@@ -67,10 +76,11 @@ function card(r) {
     <canvas class="spark" data-robot="${esc(r.robot_id)}"></canvas>
     <div class="progress" title="step ${step} of ${maxSteps || '?'}"><div style="width:${pct}%"></div></div>
     <div class="foot">
-      <span title="each method's last windowed score U over its threshold δ (1 = alert level)">step ${step}${maxSteps ? ' / ' + maxSteps : ''} · U/δ
-        <span style="color:var(--pert)">${ratio(last, 1, 3)}</span> · <span style="color:var(--samp)">${ratio(last, 2, 4)}</span></span>
+      <span title="each method's last windowed score U over its threshold δ (1 = alert level): perturbation · sampling${fused ? ' · fused' : ''}">step ${step}${maxSteps ? ' / ' + maxSteps : ''} · U/δ
+        <span style="color:var(--pert)" data-method="perturbation">${ratio(last, 1, 3)}</span> · <span style="color:var(--samp)" data-method="sampling">${ratio(last, 2, 4)}</span>${fused
+          ? ` · <span style="color:var(--fused)" data-method="fused">${ratio(last, 6, 8)}</span>` : ''}</span>
       <span class="outcomes" title="last outcomes, oldest first">${recent.map((o) =>
-        `<a class="o-${esc(o.outcome)}" href="episode.html?id=${encodeURIComponent(o.episode_id)}" title="${esc(o.episode_id)}: ${esc(o.outcome)}"></a>`).join('')}</span>
+        `<a class="o-${esc(o.outcome)}" href="episode.html?id=${encodeURIComponent(o.episode_id)}" title="${esc(o.episode_id)}: ${esc(o.outcome)}${scoresTitle(o)}"></a>`).join('')}</span>
     </div>
     <div class="foot"><span>${windowLabel()}: ${counts.episodes ?? 0} episodes · ${counts.success ?? 0} ok · ${counts.failure ?? 0} failed · ${counts.alerted ?? 0} alerted</span></div>`;
 }
@@ -189,8 +199,10 @@ live({
       r.live.history = []; r.live.alert = null;
     }
     r.live.running = true; r.live.step = u.step;
-    const p = u.perturbation || {}, s = u.sampling || {};
-    r.live.history.push([u.step, p.U ?? null, s.U ?? null, p.threshold ?? null, s.threshold ?? null]);
+    const p = u.perturbation || {}, s = u.sampling || {}, c = u.consistency || {}, f = u.fused || {};
+    // The points of /api/robots' latest_history (docs/api.md).
+    r.live.history.push([u.step, p.U ?? null, s.U ?? null, p.threshold ?? null, s.threshold ?? null,
+      c.U ?? null, f.U ?? null, c.threshold ?? null, f.threshold ?? null]);
     if (r.live.history.length > 240) r.live.history.shift();
     redraw(u.robot_id);
   },
