@@ -337,7 +337,13 @@ Calibration fused_calibration() {
 }
 
 TEST(Consistency, EqualsTheOverlapDisagreementOfConsecutiveNominalChunksAsOffline) {
-  UncertaintyTracker tracker({});
+  EXPECT_EQ(consistency_window({}), 1);  // eval::RolloutConfig's, without a calibration
+  TrackerConfig calibrated;
+  calibrated.calibration = fused_calibration();
+  EXPECT_EQ(consistency_window(calibrated), 5);  // its consistency reference's
+  TrackerConfig config;
+  config.consistency_window = 3;  // so the window is not the identity
+  UncertaintyTracker tracker(config);
   tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
   std::mt19937_64 rng(11);
   // Queries 4 steps apart (the robot's open loop), one 2 apart: shift = step difference.
@@ -351,7 +357,7 @@ TEST(Consistency, EqualsTheOverlapDisagreementOfConsecutiveNominalChunksAsOfflin
                                                           outputs[q].nominal(),
                                                           int(steps[q] - steps[q - 1]), H, D));
   }
-  const auto window_offline = uq::windowed_scores(u_offline, 5);
+  const auto window_offline = uq::windowed_scores(u_offline, 3);
   double running = -INFINITY;
   for (std::size_t q = 0; q < steps.size(); ++q) {
     const auto out = tracker.on_policy_output(outputs[q]);
@@ -368,7 +374,9 @@ TEST(Consistency, EqualsTheOverlapDisagreementOfConsecutiveNominalChunksAsOfflin
 }
 
 TEST(Consistency, AGapOfHStepsOrMoreIsInvalidAndNotPushed) {
-  UncertaintyTracker tracker({});
+  TrackerConfig config;
+  config.consistency_window = 5;
+  UncertaintyTracker tracker(config);
   tracker.on_episode_event(test::episode_event("r", "e", topics::EPISODE_START));
   std::mt19937_64 rng(12);
   auto a = random_nominal("r", "e", 0, rng);

@@ -50,6 +50,9 @@ int main(int argc, char** argv) {
   app.add_option("--window", config.tracker.window, "sliding window T_w in queries (Eq. 6)")
       ->capture_default_str()
       ->check(CLI::PositiveNumber);
+  app.add_option("--consistency-window", config.tracker.consistency_window,
+                 "T_w of the consistency detector (default: the calibration's, else 1)")
+      ->check(CLI::PositiveNumber);
   app.add_option("--early-fraction", config.tracker.early_fraction,
                  "early cut as a fraction of the episode's max steps")
       ->capture_default_str()

@@ -46,7 +46,19 @@ topics::MethodScore to_message(const uq::MonitorUpdate& u, bool valid, double th
 
 }  // namespace
 
+int consistency_window(const TrackerConfig& config) {
+  if (config.consistency_window) return *config.consistency_window;
+  if (config.calibration) {
+    for (const auto& r : config.calibration->references)
+      if (r.method == "consistency") return r.window;
+    for (const auto& t : config.calibration->thresholds)
+      if (t.method == "consistency") return t.window;
+  }
+  return 1;
+}
+
 UncertaintyTracker::UncertaintyTracker(TrackerConfig config) : config_(std::move(config)) {
+  config_.consistency_window = consistency_window(config_);
   if (!has_thresholds()) {
     spdlog::info("uncertainty: no calibration file or threshold given: scores only, no alerts");
   }
@@ -282,7 +294,8 @@ void UncertaintyTracker::start_methods(const topics::PolicyOutput& o, Episode& e
     const auto entry =
         c->find("fused", o.samples(), o.sigma(), config_.alpha, o.model_id(), base.window);
     try {
-      fused.fusion = c->fusion_for(available, o.samples(), o.sigma(), base.window, o.model_id());
+      fused.fusion = c->fusion_for(available, o.samples(), o.sigma(), base.window, o.model_id(),
+                                   config_.consistency_window);
     } catch (const std::invalid_argument& e) {
       fused.fusion.reset();
       missing = std::string("its references are unusable (") + e.what() + ")";
@@ -331,8 +344,9 @@ void UncertaintyTracker::start_methods(const topics::PolicyOutput& o, Episode& e
   std::array<Method, kMethodCount> methods;
   for (int m = 0; m < kMethodCount; ++m) {
     uq::MonitorConfig mc = base;
+    if (m == kConsistency) mc.window = *config_.consistency_window;
     mc.threshold =
-        m == kFused ? fused_threshold : threshold_for(kMethodNames[m], o, base.window, alerts[m]);
+        m == kFused ? fused_threshold : threshold_for(kMethodNames[m], o, mc.window, alerts[m]);
     methods[m] = Method{uq::EpisodeMonitor(mc), false, mc.threshold.value_or(kInf), alerts[m]};
   }
   episode.methods = methods;
@@ -479,7 +493,7 @@ std::vector<std::string> check_deployment(const TrackerConfig& config,
       bool has_fusion = false;
       try {
         has_fusion = c.fusion_for({"perturbation", "sampling", "consistency"}, *s.samples, *s.sigma,
-                                  window, served_model)
+                                  window, served_model, consistency_window(config))
                          .has_value();
       } catch (const std::invalid_argument&) {
       }

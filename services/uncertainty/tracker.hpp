@@ -5,7 +5,8 @@
 //  - consistency: uq::overlap_disagreement of this query's nominal chunk with the previous
 //    query's, shifted by the steps executed between them (0 at an episode's first query,
 //    as eval/rollout.cpp scores it; invalid and not pushed when the shift leaves no
-//    overlap, e.g. a gap of H steps or more);
+//    overlap, e.g. a gap of H steps or more), windowed over its own T_w
+//    (consistency_window());
 //  - fused: uq::Fusion of the other detectors' running maxima (Eq. 7 so far), with the
 //    calibration's references at the output's K, sigma, T_w and model; it never falls, and
 //    its chunk, window and running max are all f(t).
@@ -55,7 +56,9 @@ inline constexpr int kDropReasonCount = dds::kDropReasonCount;
 using dds::drop_reason_name;
 
 struct TrackerConfig {
-  int window = 5;                               // T_w (Eq. 6)
+  int window = 5;  // T_w (Eq. 6) of perturbation and sampling
+  // T_w of consistency; unset: the calibration's (see consistency_window()).
+  std::optional<int> consistency_window;
   std::map<std::string, int> window_per_robot;  // overrides of T_w (robot config file)
   double early_fraction = 0.7;                  // early cut of the episode score
   double alpha = 0.1;                           // which calibrated threshold to use
@@ -185,6 +188,12 @@ class UncertaintyTracker {
   std::uint64_t received_ = 0;
   std::uint64_t published_ = 0;
 };
+
+/// T_w of the consistency detector: config.consistency_window, else the calibration's
+/// (the window of its consistency reference, else of its consistency threshold, so the
+/// scores are comparable with them), else 1 (eval::RolloutConfig's, chosen on calibration
+/// seeds: a plan change is a one-query event).
+int consistency_window(const TrackerConfig& config);
 
 /// Refuses, at start-up, a deployment that could never alert as configured. Throws
 /// std::runtime_error when the calibration names another model than `served_model`
