@@ -1,6 +1,7 @@
 #include "replay/compare.hpp"
 
 #include "storage/database.hpp"
+#include "uq/calibration.hpp"
 #include "uq/metrics.hpp"
 #include "uq/uncertainty.hpp"
 
@@ -10,6 +11,7 @@
 #include <cstdio>
 #include <filesystem>
 #include <set>
+#include <stdexcept>
 
 namespace qualm::replay {
 namespace {
@@ -63,14 +65,27 @@ std::string fmt(const nlohmann::json& v, const char* format = "%.5f") {
 
 }  // namespace
 
+const char* method_name(int method) { return uq::kMethods[method]; }
+
+int method_index(const std::string& name) {
+  for (int m = 0; m < kMethodCount; ++m) {
+    if (name == uq::kMethods[m]) return m;
+  }
+  return -1;
+}
+
 void CandidateEpisode::summarise(int max_steps, double early_fraction) {
-  for (int m = 0; m < 2; ++m) {
+  for (int m = 0; m < kMethodCount; ++m) {
     std::vector<double> windowed;
     std::vector<int> steps;
     for (const auto& q : queries) {
       if (!q.valid[m]) continue;
       windowed.push_back(q.window[m]);
       steps.push_back(q.step);
+      if (q.alert[m] && !alerted[m]) {
+        alerted[m] = true;
+        first_alert_step[m] = q.step;
+      }
     }
     score[m] = uq::episode_score(windowed);
     early[m] = uq::early_episode_score(windowed, steps, max_steps, early_fraction);
@@ -82,21 +97,26 @@ BaselineScores baseline_scores(const RecordedEpisode& recorded, int start_offset
   BaselineScores b;
   const auto& row = recorded.row;
   if (start_offset <= 0) {
-    b.score = {row.score_perturbation, row.score_sampling};
-    b.early = {row.early_perturbation, row.early_sampling};
-    for (int m = 0; m < 2; ++m) {
+    b.score = {row.score_perturbation, row.score_sampling, row.score_consistency, row.score_fused};
+    b.early = {row.early_perturbation, row.early_sampling, row.early_consistency, row.early_fused};
+    for (int m = 0; m < kMethodCount; ++m) {
       if (!std::isfinite(b.score[m])) b.score[m] = kNoScore;  // NULL: no (valid) steps
       if (!std::isfinite(b.early[m])) b.early[m] = kNoScore;
     }
     return b;
   }
-  for (int m = 0; m < 2; ++m) {
+  // f(t) is not a window of a per-query u: the fused baseline stays kNoScore.
+  for (int m : {kPerturbation, kSampling, kConsistency}) {
     std::vector<double> u;
     std::vector<int> steps;
     for (std::size_t i = std::size_t(start_offset); i < recorded.queries.size(); ++i) {
       const auto& q = recorded.queries[i];
-      if (!q.has_scores || (m == kSampling && !q.scores.sampling_valid)) continue;
-      u.push_back(m == kPerturbation ? q.scores.u_perturbation : q.scores.u_sampling);
+      if (!q.has_scores || (m == kSampling && !q.scores.sampling_valid) ||
+          (m == kConsistency && !q.scores.consistency_valid))
+        continue;
+      u.push_back(m == kPerturbation ? q.scores.u_perturbation
+                  : m == kSampling   ? q.scores.u_sampling
+                                     : q.scores.u_consistency);
       steps.push_back(q.step);
     }
     const auto windowed = uq::windowed_scores(u, window);
@@ -135,15 +155,28 @@ ActionDeviation action_deviation(const RecordedEpisode& recorded,
 }
 
 std::string alerts_not_comparable(const RecordedEpisode& recorded,
-                                  const CandidateEpisode& candidate) {
-  if (!std::isfinite(recorded.threshold[kPerturbation])) {
-    return "the recording has no perturbation threshold (recorded without a calibration)";
+                                  const CandidateEpisode& candidate, int method) {
+  const std::string name = method_name(method);
+  if (!std::isfinite(recorded.threshold[method])) {
+    return "the recording has no " + name + " threshold (recorded without " +
+           (method == kFused ? "a calibration with the fused detector's references)"
+                             : "a calibration)");
   }
-  const AlertThreshold& t = candidate.threshold[kPerturbation];
+  const AlertThreshold& t = candidate.threshold[method];
   if (t.source.empty() || std::isnan(t.delta)) {
-    return t.note.empty() ? "the candidate has no perturbation threshold" : t.note;
+    return t.note.empty() ? "the candidate has no " + name + " threshold" : t.note;
   }
   return "";
+}
+
+int compared_alert_method(const RecordedEpisode& recorded, const CandidateEpisode& candidate,
+                          const std::string& alert_method) {
+  const int m = method_index(alert_method);
+  if (m < 0) throw std::invalid_argument("alert method '" + alert_method + "' is not a detector");
+  if (m == kFused && !alerts_not_comparable(recorded, candidate, kFused).empty()) {
+    return kPerturbation;
+  }
+  return m;
 }
 
 std::string simd_of(const std::string& build_isa) {
@@ -169,7 +202,9 @@ nlohmann::json reproduction_json(const ReportHeader& header,
     recorded_threads.insert(e.recorded->model_threads);
     comparable = comparable && e.recorded->model_id == e.candidate.model_id &&
                  e.recorded->K == e.candidate.K;
-    for (int m : {kPerturbation, kSampling}) {
+    // The model's own numbers; the fused score also depends on which calibration's
+    // references each side used, so it does not judge the reproduction.
+    for (int m : {kPerturbation, kSampling, kConsistency}) {
       const double a = e.baseline.score[m], b = e.candidate.score[m];
       if (!std::isfinite(a) || !std::isfinite(b)) continue;
       const double diff = std::abs(a - b);
@@ -219,22 +254,33 @@ nlohmann::json reproduction_json(const ReportHeader& header,
 nlohmann::json report_json(const ReportHeader& header,
                            const std::vector<EpisodeComparison>& episodes) {
   nlohmann::json list = nlohmann::json::array();
-  std::vector<double> base_full, cand_full, base_early, cand_early, base_samp, cand_samp;
+  std::array<std::vector<double>, kMethodCount> base_full, cand_full;
+  std::vector<double> base_early, cand_early;
   std::vector<std::string> base_outcomes, cand_outcomes;
   int agree = 0, gained = 0, lost = 0, outcome_changed = 0, compared = 0, detections_lost = 0;
   int base_successes = 0, cand_successes = 0, with_verdict = 0;
+  nlohmann::json compared_on = nlohmann::json::object();
   nlohmann::json not_comparable_reasons = nlohmann::json::array();
   double dev_sum = 0, dev_max = 0;
   int dev_steps = 0;
+  // A side's scores and alert of one detector.
+  auto method_json = [](double score, double early, bool alerted, int first_alert_step) {
+    return nlohmann::json{{"score", number(score)},
+                          {"early", number(early)},
+                          {"alerted", alerted},
+                          {"first_alert_step", step_or_null(first_alert_step)}};
+  };
   for (const auto& e : episodes) {
     const auto& row = e.recorded->row;
     const auto& c = e.candidate;
-    const bool old_alert = e.recorded->alerted[kPerturbation];
-    const bool new_alert = c.alerted[kPerturbation];
-    const std::string why_not = alerts_not_comparable(*e.recorded, c);
+    const int am = compared_alert_method(*e.recorded, c, header.alert_method);
+    const bool old_alert = e.recorded->alerted[am];
+    const bool new_alert = c.alerted[am];
+    const std::string why_not = alerts_not_comparable(*e.recorded, c, am);
     const std::string cand_outcome = c.outcome.value_or(row.outcome);
     if (why_not.empty()) {
       ++compared;
+      compared_on[method_name(am)] = compared_on.value(method_name(am), 0) + 1;
       agree += old_alert == new_alert;
       gained += !old_alert && new_alert;
       lost += old_alert && !new_alert;
@@ -252,12 +298,12 @@ nlohmann::json report_json(const ReportHeader& header,
       base_successes += row.outcome == "success";
       cand_successes += cand_outcome == "success";
     }
-    base_full.push_back(e.baseline.score[kPerturbation]);
-    cand_full.push_back(c.score[kPerturbation]);
+    for (int m = 0; m < kMethodCount; ++m) {
+      base_full[m].push_back(e.baseline.score[m]);
+      cand_full[m].push_back(c.score[m]);
+    }
     base_early.push_back(e.baseline.early[kPerturbation]);
     cand_early.push_back(c.early[kPerturbation]);
-    base_samp.push_back(e.baseline.score[kSampling]);
-    cand_samp.push_back(c.score[kSampling]);
     base_outcomes.push_back(row.outcome);
     cand_outcomes.push_back(cand_outcome);
     if (e.deviation.steps) {
@@ -265,65 +311,76 @@ nlohmann::json report_json(const ReportHeader& header,
       dev_steps += e.deviation.steps;
       dev_max = std::max(dev_max, e.deviation.max);
     }
-    nlohmann::json candidate = {
-        {"score", number(c.score[kPerturbation])},
-        {"early", number(c.early[kPerturbation])},
-        {"alerted", new_alert},
-        {"first_alert_step", step_or_null(c.first_alert_step[kPerturbation])},
-        {"sampling",
-         {{"score", number(c.score[kSampling])}, {"early", number(c.early[kSampling])}}},
-        {"episode_id", c.episode_id},
-        {"queries", c.queries.size()},
-        {"threshold", threshold_json(c.threshold[kPerturbation])}};
+    nlohmann::json thresholds = nlohmann::json::object();
+    for (int m = 0; m < kMethodCount; ++m)
+      thresholds[method_name(m)] = threshold_json(c.threshold[m]);
+    // score and early are perturbation's (as the AUCs); alerted, first_alert_step and
+    // threshold are the compared alert method's.
+    nlohmann::json candidate = {{"score", number(c.score[kPerturbation])},
+                                {"early", number(c.early[kPerturbation])},
+                                {"alerted", new_alert},
+                                {"first_alert_step", step_or_null(c.first_alert_step[am])},
+                                {"episode_id", c.episode_id},
+                                {"queries", c.queries.size()},
+                                {"threshold", threshold_json(c.threshold[am])},
+                                {"thresholds", thresholds}};
+    nlohmann::json baseline = {{"score", number(e.baseline.score[kPerturbation])},
+                               {"early", number(e.baseline.early[kPerturbation])},
+                               {"first_alert_step", step_or_null(e.recorded->first_alert_step[am])},
+                               {"alerted", old_alert},
+                               {"length", row.length}};
+    for (int m = 0; m < kMethodCount; ++m) {
+      candidate[method_name(m)] =
+          method_json(c.score[m], c.early[m], c.alerted[m], c.first_alert_step[m]);
+      baseline[method_name(m)] =
+          method_json(e.baseline.score[m], e.baseline.early[m], e.recorded->alerted[m],
+                      e.recorded->first_alert_step[m]);
+    }
     if (c.outcome) {
       candidate["outcome"] = *c.outcome;
       candidate["length"] = c.length;
     }
     if (!c.notes.empty()) candidate["notes"] = c.notes;
-    list.push_back(
-        {{"episode_id", row.episode_id},
-         {"suite", row.suite},
-         {"task", row.task},
-         {"seed", row.seed},
-         {"outcome", row.outcome},
-         {"baseline",
-          {{"score", number(e.baseline.score[kPerturbation])},
-           {"early", number(e.baseline.early[kPerturbation])},
-           {"first_alert_step", step_or_null(e.recorded->first_alert_step[kPerturbation])},
-           {"alerted", old_alert},
-           {"sampling",
-            {{"score", number(e.baseline.score[kSampling])},
-             {"early", number(e.baseline.early[kSampling])}}},
-           {"length", row.length}}},
-         {"candidate", candidate},
-         {"action_deviation",
-          {{"mean", number(e.deviation.mean)},
-           {"max", number(e.deviation.max)},
-           {"steps", e.deviation.steps}}},
-         {"alert_change", !why_not.empty()         ? nlohmann::json()
-                          : old_alert == new_alert ? ""
-                          : new_alert              ? "gained"
-                                                   : "lost"}});
+    list.push_back({{"episode_id", row.episode_id},
+                    {"suite", row.suite},
+                    {"task", row.task},
+                    {"seed", row.seed},
+                    {"outcome", row.outcome},
+                    {"alert_method", method_name(am)},
+                    {"baseline", baseline},
+                    {"candidate", candidate},
+                    {"action_deviation",
+                     {{"mean", number(e.deviation.mean)},
+                      {"max", number(e.deviation.max)},
+                      {"steps", e.deviation.steps}}},
+                    {"alert_change", !why_not.empty()         ? nlohmann::json()
+                                     : old_alert == new_alert ? ""
+                                     : new_alert              ? "gained"
+                                                              : "lost"}});
     if (!why_not.empty()) list.back()["alert_not_comparable"] = why_not;
   }
   const int n = int(episodes.size());
+  auto auc_pair = [&](int m) {
+    return nlohmann::json{{"baseline", number(auc_of(base_full[m], base_outcomes))},
+                          {"candidate", number(auc_of(cand_full[m], cand_outcomes))}};
+  };
   nlohmann::json summary = {
       {"episodes", n},
-      {"auc",
-       {{"baseline", number(auc_of(base_full, base_outcomes))},
-        {"candidate", number(auc_of(cand_full, cand_outcomes))}}},
+      {"auc", auc_pair(kPerturbation)},
       {"auc_early",
        {{"baseline", number(auc_of(base_early, base_outcomes))},
         {"candidate", number(auc_of(cand_early, cand_outcomes))}}},
-      {"auc_sampling",
-       {{"baseline", number(auc_of(base_samp, base_outcomes))},
-        {"candidate", number(auc_of(cand_samp, cand_outcomes))}}},
+      {"auc_sampling", auc_pair(kSampling)},
+      {"auc_consistency", auc_pair(kConsistency)},
+      {"auc_fused", auc_pair(kFused)},
+      {"alert_method", header.alert_method},
       // Over the episodes whose alerts are comparable; null for none.
       {"alert_agreement", compared ? nlohmann::json(double(agree) / compared) : nlohmann::json()},
       {"alerts_gained", compared ? nlohmann::json(gained) : nlohmann::json()},
       {"alerts_lost", compared ? nlohmann::json(lost) : nlohmann::json()},
       {"detections_lost", compared ? nlohmann::json(detections_lost) : nlohmann::json()},
       {"alerts_compared", compared},
+      {"alerts_compared_on", compared_on},
       {"alerts_not_comparable", {{"episodes", n - compared}, {"reasons", not_comparable_reasons}}},
       {"success_rate",
        {{"baseline",
@@ -350,28 +407,34 @@ std::string report_table(const nlohmann::json& r) {
   const bool resim = r.value("mode", "") == "resim";
   std::string out;
   char line[512];
-  std::snprintf(line, sizeof line, "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %-7s",
+  std::snprintf(line, sizeof line, "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %9s %9s %-7s",
                 "episode", "suite", "outcome", "old", "new", "old_early", "new_early", "old_samp",
-                "new_samp", "dev_mean", "dev_max", "alert");
+                "new_samp", "old_fused", "new_fused", "dev_mean", "dev_max", "alert");
   out += line;
   if (resim) out += " new_outcome";
   out += "\n";
   for (const auto& e : r["episodes"]) {
     const auto& b = e["baseline"];
     const auto& c = e["candidate"];
+    // The compared alert method's (fused, or its perturbation fallback: marked "p").
     std::string alert = b["alerted"].get<bool>() ? "yes" : "no";
     alert += c["alerted"].get<bool>() ? "->yes" : "->no";
     if (e["alert_change"].is_null()) alert += '*';  // not comparable (summary below)
+    if (e.value("alert_method", "") != r["summary"].value("alert_method", "")) alert += " p";
     std::string id = e["episode_id"].get<std::string>();
     if (id.size() > 28) {  // keep the end, where ids differ
       id.erase(0, id.size() - 25);
       id.insert(0, 3, '.');
     }
-    std::snprintf(line, sizeof line, "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %-7s",
-                  id.c_str(), e["suite"].get<std::string>().c_str(),
-                  e["outcome"].get<std::string>().c_str(), fmt(b["score"]).c_str(),
-                  fmt(c["score"]).c_str(), fmt(b["early"]).c_str(), fmt(c["early"]).c_str(),
-                  fmt(b["sampling"]["score"]).c_str(), fmt(c["sampling"]["score"]).c_str(),
+    auto fused = [](const nlohmann::json& side) {
+      return side.contains("fused") ? side["fused"]["score"] : nlohmann::json();
+    };
+    std::snprintf(line, sizeof line,
+                  "%-28s %-14s %-8s %9s %9s %9s %9s %9s %9s %9s %9s %9s %9s %-7s", id.c_str(),
+                  e["suite"].get<std::string>().c_str(), e["outcome"].get<std::string>().c_str(),
+                  fmt(b["score"]).c_str(), fmt(c["score"]).c_str(), fmt(b["early"]).c_str(),
+                  fmt(c["early"]).c_str(), fmt(b["sampling"]["score"]).c_str(),
+                  fmt(c["sampling"]["score"]).c_str(), fmt(fused(b)).c_str(), fmt(fused(c)).c_str(),
                   fmt(e["action_deviation"]["mean"], "%.2e").c_str(),
                   fmt(e["action_deviation"]["max"], "%.2e").c_str(), alert.c_str());
     out += line;
@@ -399,14 +462,28 @@ std::string report_table(const nlohmann::json& r) {
       fmt(s["auc_sampling"]["baseline"], "%.3f").c_str(),
       fmt(s["auc_sampling"]["candidate"], "%.3f").c_str());
   out += line;
+  if (s.contains("auc_fused")) {
+    std::snprintf(line, sizeof line, "AUC consistency %s -> %s   fused %s -> %s\n",
+                  fmt(s["auc_consistency"]["baseline"], "%.3f").c_str(),
+                  fmt(s["auc_consistency"]["candidate"], "%.3f").c_str(),
+                  fmt(s["auc_fused"]["baseline"], "%.3f").c_str(),
+                  fmt(s["auc_fused"]["candidate"], "%.3f").c_str());
+    out += line;
+  }
   const auto& nc = s["alerts_not_comparable"];
   const int not_compared = nc["episodes"].get<int>();
   std::string alerts;
   if (s["alerts_compared"].get<int>() == 0) {
     alerts = "alerts: not comparable";
   } else {
+    std::string on;
+    if (s.contains("alerts_compared_on")) {
+      for (const auto& [method, count] : s["alerts_compared_on"].items())
+        on += (on.empty() ? "" : ", ") + method + " " + fmt(count);
+    }
     std::snprintf(line, sizeof line,
-                  "alerts: agreement %.0f %%, gained %s, lost %s (%s on failures)",
+                  "alerts%s: agreement %.0f %%, gained %s, lost %s (%s on failures)",
+                  on.empty() ? "" : (" (" + on + ")").c_str(),
                   100.0 * s["alert_agreement"].get<double>(), fmt(s["alerts_gained"]).c_str(),
                   fmt(s["alerts_lost"]).c_str(), fmt(s["detections_lost"]).c_str());
     alerts = line;

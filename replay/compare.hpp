@@ -18,15 +18,24 @@
 
 namespace qualm::replay {
 
-constexpr int kPerturbation = 0, kSampling = 1;
+// The detectors, in uq::kMethods order (the index of every per-method array below).
+constexpr int kPerturbation = 0, kSampling = 1, kConsistency = 2, kFused = 3;
+constexpr int kMethodCount = 4;
 constexpr double kNoScore = -std::numeric_limits<double>::infinity();  // Eq. 7 of no query
+
+/// uq::kMethods[method]; method_index is -1 for a name that is not a detector's.
+const char* method_name(int method);
+int method_index(const std::string& name);
 
 /// One replayed query: the scores the uncertainty code gave it and the new nominal chunk.
 struct CandidateQuery {
   int step = 0;
-  std::array<bool, 2> valid{};              // per method; sampling is invalid for the L1 head
-  std::array<double, 2> chunk{}, window{};  // u_t (Eq. 5), U_t (Eq. 6) per method
-  std::vector<float> nominal;               // [H, d]; empty if no PolicyOutput came
+  // Per method: sampling is invalid for the L1 head, consistency at a gap in steps, fused
+  // without the calibration's references for the candidate's settings.
+  std::array<bool, kMethodCount> valid{};
+  std::array<double, kMethodCount> chunk{}, window{};  // u_t, U_t (fused: f(t) for both)
+  std::array<bool, kMethodCount> alert{};              // U_t has crossed delta by this query
+  std::vector<float> nominal;                          // [H, d]; empty if no PolicyOutput came
 };
 
 /// The alert threshold delta a candidate ran with for one method, where it came from,
@@ -45,24 +54,28 @@ struct CandidateEpisode {
   int K = 0;
   double sigma = 0;
   std::vector<CandidateQuery> queries;
-  std::array<double, 2> score{kNoScore, kNoScore}, early{kNoScore, kNoScore};  // Eq. 7
-  std::array<bool, 2> alerted{};
-  std::array<int, 2> first_alert_step{-1, -1};
-  std::array<AlertThreshold, 2> threshold;  // per method
-  std::optional<std::string> outcome;       // closed-loop re-simulation only
-  int length = 0;                           // control steps (re-simulation)
-  std::vector<std::string> notes;           // what went wrong (timeouts, skipped steps)
+  std::array<double, kMethodCount> score{kNoScore, kNoScore, kNoScore, kNoScore};  // Eq. 7
+  std::array<double, kMethodCount> early{kNoScore, kNoScore, kNoScore, kNoScore};
+  std::array<bool, kMethodCount> alerted{};
+  std::array<int, kMethodCount> first_alert_step{-1, -1, -1, -1};
+  std::array<AlertThreshold, kMethodCount> threshold;  // per method
+  std::optional<std::string> outcome;                  // closed-loop re-simulation only
+  int length = 0;                                      // control steps (re-simulation)
+  std::vector<std::string> notes;                      // what went wrong (timeouts, skipped steps)
 
   /// Fills score/early of each method from the queries' U_t (uq::episode_score and
-  /// uq::early_episode_score, as the storage writer summarises an episode).
+  /// uq::early_episode_score, as the storage writer summarises an episode), and
+  /// alerted/first_alert_step of each method not yet set from the queries' alert flags.
   void summarise(int max_steps, double early_fraction = 0.7);
 };
 
 /// The baseline scores of a recording. With `start_offset` > 0 they are recomputed
 /// from the recorded u_t of the steps a replay covered (queries from index start_offset
-/// on, through uq::windowed_scores), so both sides score the same stretch.
+/// on, through uq::windowed_scores), so both sides score the same stretch; the fused
+/// score is not (it needs the calibration's references) and is kNoScore then.
 struct BaselineScores {
-  std::array<double, 2> score{kNoScore, kNoScore}, early{kNoScore, kNoScore};
+  std::array<double, kMethodCount> score{kNoScore, kNoScore, kNoScore, kNoScore};
+  std::array<double, kMethodCount> early{kNoScore, kNoScore, kNoScore, kNoScore};
 };
 BaselineScores baseline_scores(const RecordedEpisode& recorded, int start_offset, int window = 5,
                                double early_fraction = 0.7);
@@ -77,7 +90,7 @@ struct ActionDeviation {
 ActionDeviation action_deviation(const RecordedEpisode& recorded,
                                  const CandidateEpisode& candidate);
 
-/// Why the recorded and the candidate's perturbation alerts of one episode cannot be
+/// Why the recorded and the candidate's alerts of `method` in one episode cannot be
 /// compared, or "" when they can. They can when both sides had a threshold made for their
 /// own settings: the recording's (the service matched it to the recorded model, K and
 /// sigma) and the candidate's from a flag, a calibration entry for the candidate's
@@ -86,7 +99,14 @@ ActionDeviation action_deviation(const RecordedEpisode& recorded,
 /// sigma = 0.25 says nothing about U_t at K = 2, sigma = 0.1, so "gained" and "lost"
 /// against it would mean nothing.
 std::string alerts_not_comparable(const RecordedEpisode& recorded,
-                                  const CandidateEpisode& candidate);
+                                  const CandidateEpisode& candidate, int method = kPerturbation);
+
+/// The method whose alerts are compared for one episode, by the service's rule: the
+/// requested alert method; for "fused", perturbation instead when the fused alerts are
+/// not comparable (a side without a fused detector, e.g. recorded with a version 1
+/// calibration).
+int compared_alert_method(const RecordedEpisode& recorded, const CandidateEpisode& candidate,
+                          const std::string& alert_method);
 
 struct EpisodeComparison {
   const RecordedEpisode* recorded = nullptr;
@@ -116,6 +136,7 @@ struct ReportHeader {
   std::string mode;  // "open-loop" | "offline" | "resim"
   Side baseline, candidate;
   BuildInfo replay_build;  // offline and re-simulation: this process's; open loop: empty
+  std::string alert_method = "fused";  // whose alerts are compared (compared_alert_method)
 };
 
 /// Largest relative difference of an episode score (Eq. 7) that still counts as the
@@ -133,7 +154,8 @@ constexpr double kCrossIsaScoreTolerance = 1e-3;
 std::string simd_of(const std::string& build_isa);
 
 /// The report as replay_reports.report (docs/api.md) plus per-episode deviations,
-/// sampling scores, alert changes, (re-simulation) outcomes and, offline, a
+/// every detector's scores and alerts, alert changes (of the compared alert method),
+/// (re-simulation) outcomes and, offline, a
 /// "reproduction" object: the recorded and replaying builds, whether they are the same,
 /// the largest score difference and the verdict ("exact", "within tolerance",
 /// "beyond tolerance"; "not comparable" when model or settings differ).

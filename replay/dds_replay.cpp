@@ -107,11 +107,14 @@ void Replayer::drain(const std::string& robot, const std::string& episode, Candi
   for (const auto& u : uncertainty_.take()) {
     if (u.robot_id() != robot || u.episode_id() != episode || dds::validate(u)) continue;
     CandidateQuery& q = find(int(u.step()));
-    const topics::MethodScore* m[2] = {&u.perturbation(), &u.sampling()};
-    for (int i = 0; i < 2; ++i) {
+    const topics::MethodScore* m[kMethodCount] = {&u.perturbation(), &u.sampling(),
+                                                  &u.consistency(), &u.fused()};
+    for (int i = 0; i < kMethodCount; ++i) {
       q.valid[i] = m[i]->valid();
       q.chunk[i] = m[i]->chunk();
       q.window[i] = m[i]->window();
+      // The service flags every method's crossing, but alerts only for its alert methods.
+      q.alert[i] = m[i]->valid() && m[i]->alert();
       // The running service chose delta for the candidate's settings (+inf: it has none).
       if (!m[i]->valid()) continue;
       AlertThreshold& t = out.threshold[i];
@@ -121,15 +124,15 @@ void Replayer::drain(const std::string& robot, const std::string& episode, Candi
         t.note.clear();
       } else if (std::isnan(t.delta)) {
         t.source.clear();
-        t.note = std::string("the running qualm-uncertainty has no ") +
-                 (i == kPerturbation ? "perturbation" : "sampling") +
+        t.note = std::string("the running qualm-uncertainty has no ") + method_name(i) +
                  " threshold for the candidate's settings: alerts are not compared";
       }
     }
   }
   for (const auto& a : alerts_.take()) {
     if (a.robot_id() != robot || a.episode_id() != episode || dds::validate(a)) continue;
-    const int i = a.method() == "sampling" ? kSampling : kPerturbation;
+    const int i = method_index(a.method());  // validated: one of the four
+    if (i < 0 || out.alerted[i]) continue;
     out.alerted[i] = true;
     out.first_alert_step[i] = int(a.step());
   }

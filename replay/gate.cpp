@@ -75,6 +75,8 @@ const std::vector<GateMetric>& gate_metrics() {
        true},
       {"auc_early", "change in AUC of the early-cut perturbation score", true, true, true},
       {"auc_sampling", "change in AUC of the sampling-baseline episode score", true, true, true},
+      {"auc_consistency", "change in AUC of the consistency episode score", true, true, true},
+      {"auc_fused", "change in AUC of the fused episode score", true, true, true},
       {"alerts_lost", "episodes that alerted in the baseline but not in the candidate", true, true,
        true},
       {"detections_lost",
@@ -168,7 +170,8 @@ std::optional<double> gate_value(const nlohmann::json& report, const std::string
                                  std::string* why) {
   const auto& s = report.at("summary");
   if (metric == "success") return change(s, "success_rate", "the success rate", why);
-  if (metric == "auc" || metric == "auc_early" || metric == "auc_sampling") {
+  if (metric == "auc" || metric == "auc_early" || metric == "auc_sampling" ||
+      metric == "auc_consistency" || metric == "auc_fused") {
     return change(s, metric, metric, why);
   }
   auto count = [&](const std::string& key, const std::string& what) -> std::optional<double> {

@@ -1,5 +1,7 @@
 #include "replay/recording.hpp"
 
+#include "replay/compare.hpp"
+
 #include <opencv2/core.hpp>
 #include <opencv2/imgcodecs.hpp>
 #include <opencv2/imgproc.hpp>
@@ -131,19 +133,32 @@ Result<RecordedEpisode> load_episode(storage::EpisodeReader& reader, const stora
       ep.cpu_model = settings.text(5);
       ep.model_threads = int(settings.int64(6));
     }
+    auto crossed = [&](int m, int step) {
+      ep.alerted[m] = true;
+      ep.first_alert_step[m] =
+          ep.first_alert_step[m] < 0 ? step : std::min(ep.first_alert_step[m], step);
+    };
     std::map<int, storage::StepRow> scores;
     for (auto& s : detail.value().steps) {
-      // The recorded thresholds (the same at every step of an episode).
-      if (std::isfinite(s.threshold_perturbation)) ep.threshold[0] = s.threshold_perturbation;
-      if (std::isfinite(s.threshold_sampling)) ep.threshold[1] = s.threshold_sampling;
+      // The recorded thresholds (the same at every step of an episode) and crossings: the
+      // service publishes FailureAlerts for its alert methods only, but flags every one.
+      const double thresholds[4] = {s.threshold_perturbation, s.threshold_sampling,
+                                    s.consistency_valid ? s.threshold_consistency : NAN,
+                                    s.fused_valid ? s.threshold_fused : NAN};
+      const bool alerts[4] = {s.alert_perturbation, s.sampling_valid && s.alert_sampling,
+                              s.consistency_valid && s.alert_consistency,
+                              s.fused_valid && s.alert_fused};
+      for (int m = 0; m < 4; ++m) {
+        if (std::isfinite(thresholds[m])) ep.threshold[m] = thresholds[m];
+        if (alerts[m]) crossed(m, s.step);
+      }
       ep.sampling = ep.sampling || s.sampling_valid;
       scores[s.step] = std::move(s);
     }
     for (const auto& a : detail.value().alerts) {
-      const int m = a.method == "sampling" ? 1 : 0;
-      ep.alerted[m] = true;
-      ep.first_alert_step[m] =
-          ep.first_alert_step[m] < 0 ? a.step : std::min(ep.first_alert_step[m], a.step);
+      const int m = method_index(a.method);
+      if (m < 0) continue;
+      crossed(m, a.step);
       if (std::isfinite(a.threshold)) ep.threshold[m] = a.threshold;
     }
     auto obs =

@@ -56,10 +56,13 @@ struct RecordedEpisode {
   std::string build_isa, cpu_model;
   int model_threads = 0;
   std::vector<RecordedQuery> queries;  // in step order, one per stored observation
-  // Per method (0 perturbation, 1 sampling): the recorded alert and threshold.
-  std::array<bool, 2> alerted{};
-  std::array<int, 2> first_alert_step{-1, -1};
-  std::array<double, 2> threshold{kNoThreshold, kNoThreshold};  // NaN: uncalibrated
+  // Per method (uq::kMethods order: perturbation, sampling, consistency, fused): the
+  // recorded first crossing (an alert flag of a step, or a stored FailureAlert) and
+  // threshold.
+  std::array<bool, 4> alerted{};
+  std::array<int, 4> first_alert_step{-1, -1, -1, -1};
+  std::array<double, 4> threshold{kNoThreshold, kNoThreshold, kNoThreshold,
+                                  kNoThreshold};  // NaN: uncalibrated (or not scored)
 
   /// Steps without both camera frames (recorded with `qualm-storage --frame-every N > 1`).
   std::vector<int> steps_without_frames() const;

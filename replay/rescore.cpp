@@ -2,9 +2,11 @@
 
 #include "services/common/topics.hpp"
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <limits>
+#include <span>
 #include <stdexcept>
 
 namespace qualm::replay {
@@ -44,22 +46,37 @@ topics::EpisodeEvent start_event(const RecordedEpisode& recorded) {
   return e;
 }
 
+// The tracker publishes no FailureAlert here (no alert methods): every method's first
+// crossing is read from its alert flag (CandidateEpisode::summarise).
 void take(const uncertainty::TrackerOutput& t, CandidateEpisode& out) {
   if (!t.uncertainty) return;
   const auto& u = *t.uncertainty;
   CandidateQuery q;
   q.step = int(u.step());
-  const topics::MethodScore* m[2] = {&u.perturbation(), &u.sampling()};
-  for (int i = 0; i < 2; ++i) {
+  const topics::MethodScore* m[kMethodCount] = {&u.perturbation(), &u.sampling(), &u.consistency(),
+                                                &u.fused()};
+  for (int i = 0; i < kMethodCount; ++i) {
     q.valid[i] = m[i]->valid();
     q.chunk[i] = m[i]->chunk();
     q.window[i] = m[i]->window();
+    q.alert[i] = m[i]->valid() && m[i]->alert();
   }
   out.queries.push_back(std::move(q));
-  for (const auto& a : t.alerts) {
-    const int i = a.method() == "sampling" ? kSampling : kPerturbation;
-    out.alerted[i] = true;
-    out.first_alert_step[i] = int(a.step());
+}
+
+// The fused detector at the candidate's settings from `references`, or none.
+std::optional<uq::Fusion> fusion_at(const uq::Calibration* references, bool sampled, int K,
+                                    double sigma, int window, int consistency_window,
+                                    const std::string& model_id) {
+  if (!references) return std::nullopt;
+  std::vector<std::string> available{"perturbation", "consistency"};
+  if (sampled) available.push_back("sampling");
+  try {
+    // sigma travels as a float (PolicyOutput.sigma), as the tracker compares it.
+    return references->fusion_for(available, K, double(float(sigma)), window, model_id,
+                                  consistency_window);
+  } catch (const std::invalid_argument&) {
+    return std::nullopt;
   }
 }
 
@@ -77,23 +94,32 @@ std::string fmt_g(double v) {
 
 }  // namespace
 
-std::array<AlertThreshold, 2> choose_thresholds(const ThresholdChoice& choice,
-                                                const RecordedEpisode& recorded,
-                                                const std::string& model_id, int K, double sigma) {
-  std::array<AlertThreshold, 2> out;
-  const char* names[2] = {"perturbation", "sampling"};
+const uq::Calibration* fusion_references(const ThresholdChoice& choice) {
+  return choice.calibration ? choice.calibration : choice.model_calibration;
+}
+
+std::array<AlertThreshold, kMethodCount> choose_thresholds(const ThresholdChoice& choice,
+                                                           const RecordedEpisode& recorded,
+                                                           const std::string& model_id, int K,
+                                                           double sigma) {
+  std::array<AlertThreshold, kMethodCount> out;
+  const char* names[kMethodCount] = {method_name(0), method_name(1), method_name(2),
+                                     method_name(3)};
   const std::string candidate = settings(model_id, K, sigma);
   const std::string made_for = settings(recorded.model_id, recorded.K, recorded.sigma);
-  // The sampling baseline does not depend on sigma, and the tracker ignores it there.
+  // The sampling baseline does not depend on sigma, consistency on neither K nor sigma,
+  // and the tracker ignores them there.
   auto same_settings = [&](int m) {
-    return recorded.model_id == model_id && recorded.K == K &&
-           (m == kSampling || std::abs(recorded.sigma - sigma) < 1e-6);
+    return recorded.model_id == model_id &&
+           (m == kConsistency ||
+            (recorded.K == K && (m == kSampling || std::abs(recorded.sigma - sigma) < 1e-6)));
   };
   auto entry_of = [&](const uq::Calibration& c, int m) {
     // sigma travels as a float (PolicyOutput.sigma), as the tracker compares it.
-    return c.find(names[m], K, double(float(sigma)), choice.alpha, model_id, choice.window);
+    return c.find(names[m], K, double(float(sigma)), choice.alpha, model_id,
+                  m == kConsistency ? choice.consistency_window : choice.window);
   };
-  for (int m = 0; m < 2; ++m) {
+  for (int m = 0; m < kMethodCount; ++m) {
     AlertThreshold& t = out[m];
     if (choice.flag[m]) {
       t.source = "flag";
@@ -133,6 +159,19 @@ std::array<AlertThreshold, 2> choose_thresholds(const ThresholdChoice& choice,
     t.note = mismatch + ", and no calibration has one for " + candidate +
              " (--calibration FILE): alerts are not compared";
   }
+  // Without references there is no fused score to hold against any delta.
+  AlertThreshold& fused = out[kFused];
+  if (!fusion_at(fusion_references(choice), true, K, sigma, choice.window,
+                 choice.consistency_window, model_id)) {
+    const uq::Calibration* refs = fusion_references(choice);
+    const std::string file =
+        choice.calibration ? choice.calibration_file : choice.model_calibration_file;
+    fused = AlertThreshold{};
+    fused.note = refs ? file + " has no fused detector's references for the candidate's " +
+                            candidate + ": the candidate has no fused score"
+                      : "no calibration with the fused detector's references (--calibration "
+                        "FILE, or the model's own): the candidate has no fused score";
+  }
   return out;
 }
 
@@ -142,24 +181,48 @@ CandidateEpisode rescore_offline(const model::Weights& weights, const RecordedEp
   uncertainty::TrackerConfig tc = config.tracker;
   ThresholdChoice choice;
   choice.flag = {tc.perturbation_threshold, tc.sampling_threshold};
-  if (tc.calibration) choice.calibration = &*tc.calibration;
+  if (config.tracker.calibration) choice.calibration = &*config.tracker.calibration;
   choice.calibration_file = config.calibration_file;
   choice.recorded = config.recorded_thresholds;
   choice.model_calibration = config.model_calibration;
   choice.model_calibration_file = config.model_calibration_file;
   choice.alpha = tc.alpha;
   choice.window = tc.window;
+  // Decided before the calibration is replaced below: the recording's
+  // service took it from the same file (or the candidate model's own, when that is the one
+  // with the references).
+  uncertainty::TrackerConfig window_source = config.tracker;
+  if (!window_source.calibration && config.model_calibration)
+    window_source.calibration = *config.model_calibration;
+  tc.consistency_window = uncertainty::consistency_window(window_source);
+  choice.consistency_window = *tc.consistency_window;
   const auto thresholds =
       choose_thresholds(choice, recorded, config.model_id, config.query.K, config.query.sigma);
-  // The tracker alerts at exactly what was chosen (the calibration lookups are the same).
-  tc.calibration.reset();
-  tc.perturbation_threshold.reset();
-  tc.sampling_threshold.reset();
+  // The tracker alerts at exactly what was chosen (the calibration lookups are the same):
+  // perturbation and sampling through its flags, consistency and fused through a
+  // calibration holding just the chosen deltas and the fused detector's references.
+  const uq::Calibration* references = fusion_references(choice);
   // None is +inf (never alerts), which also keeps the tracker from logging "scores only"
   // once per episode.
   constexpr double kNever = std::numeric_limits<double>::infinity();
-  tc.perturbation_threshold = std::isnan(thresholds[0].delta) ? kNever : thresholds[0].delta;
-  tc.sampling_threshold = std::isnan(thresholds[1].delta) ? kNever : thresholds[1].delta;
+  auto delta = [&](int m) {
+    return std::isnan(thresholds[m].delta) ? kNever : thresholds[m].delta;
+  };
+  tc.perturbation_threshold = delta(kPerturbation);
+  tc.sampling_threshold = delta(kSampling);
+  uq::Calibration chosen;
+  if (references) {
+    chosen.fusion = references->fusion;
+    chosen.references = references->references;
+  }
+  const double sigma = double(float(config.query.sigma));
+  chosen.thresholds = {
+      {"consistency", 0, 0.0, *tc.consistency_window, tc.alpha, delta(kConsistency), 0},
+      {"fused", config.query.K, sigma, tc.window, tc.alpha, delta(kFused), 0}};
+  tc.calibration = std::move(chosen);
+  // Publishes no FailureAlert (and so never falls back or warns): every method's first
+  // crossing comes from its alert flag.
+  tc.alert_methods.clear();
   uncertainty::UncertaintyTracker tracker(tc);
   tracker.on_episode_event(start_event(recorded));
 
@@ -231,21 +294,42 @@ CandidateEpisode resimulate(const model::Weights& weights, const sim::SceneLibra
   out.length = rollout.length;
   ThresholdChoice choice = config.thresholds;
   choice.window = config.rollout.window;
+  choice.consistency_window = config.rollout.consistency_window;
   out.threshold = choose_thresholds(choice, recorded, config.model_id, out.K, out.sigma);
-  std::optional<double> threshold[2];
-  for (int m = 0; m < 2; ++m) {
+  std::optional<double> threshold[kMethodCount];
+  for (int m = 0; m < kMethodCount; ++m) {
     if (!std::isnan(out.threshold[m].delta)) threshold[m] = out.threshold[m].delta;
   }
-  const std::vector<double>* windows[2] = {&rollout.window_perturbation, &rollout.window_sampling};
+  // The fused trace: f(t) from the running maxima of the members' windows, as the tracker.
+  std::vector<double> fused;
+  if (const auto fusion =
+          fusion_at(fusion_references(choice), !rollout.window_sampling.empty(), out.K, out.sigma,
+                    config.rollout.window, config.rollout.consistency_window, config.model_id)) {
+    const std::vector<double>* member_windows[kFused] = {
+        &rollout.window_perturbation, &rollout.window_sampling, &rollout.window_consistency};
+    std::vector<std::span<const double>> members;
+    for (const auto& member : fusion->members()) {
+      members.emplace_back(*member_windows[method_index(member.method)]);
+    }
+    // Every member has a window per query (consistency: 0 at the first), else no trace.
+    if (std::all_of(members.begin(), members.end(), [&](std::span<const double> w) {
+          return w.size() == rollout.query_steps.size();
+        })) {
+      fused = fusion->trace(members);
+    }
+  }
+  const std::vector<double>* windows[kMethodCount] = {
+      &rollout.window_perturbation, &rollout.window_sampling, &rollout.window_consistency, &fused};
   for (std::size_t i = 0; i < rollout.query_steps.size(); ++i) {
     CandidateQuery q;
     q.step = rollout.query_steps[i];
-    for (int m = 0; m < 2; ++m) {
+    for (int m = 0; m < kMethodCount; ++m) {
       q.valid[m] = i < windows[m]->size();
       if (!q.valid[m]) continue;
       q.window[m] = (*windows[m])[i];
-      // The tracker's alert rule: the first U_t above delta (uq::EpisodeMonitor).
-      if (threshold[m] && !out.alerted[m] && q.window[m] > *threshold[m]) {
+      // The tracker's alert rule: the first U_t (fused: f) above delta.
+      q.alert[m] = threshold[m] && (out.alerted[m] || q.window[m] > *threshold[m]);
+      if (q.alert[m] && !out.alerted[m]) {
         out.alerted[m] = true;
         out.first_alert_step[m] = q.step;
       }

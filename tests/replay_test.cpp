@@ -20,6 +20,7 @@
 #include "storage/writer.hpp"
 #include "tests/child_process.hpp"
 #include "tests/tiny_model.hpp"
+#include "uq/calibration.hpp"
 #include "uq/uncertainty.hpp"
 
 #include <gtest/gtest.h>
@@ -50,6 +51,25 @@ storage::MethodScores scores_of(const topics::MethodScore& m) {
   return {m.valid(), m.chunk(), m.window(), m.running_max(), m.threshold(), m.alert()};
 }
 
+// The calibration the recording's uncertainty code runs with: the fused detector's
+// references at the recorded settings (log-spaced over many decades, so the tiny model's
+// scores fall inside whatever their scale), consistency and fused thresholds, and the
+// perturbation threshold the recording alerts at.
+uq::Calibration tiny_calibration() {
+  uq::Calibration c;
+  c.model_id = "tiny";
+  c.fusion = uq::FusionRule::bonferroni;
+  std::vector<double> reference;
+  for (int i = 0; i < 60; ++i) reference.push_back(std::pow(10.0, -9.0 + 0.15 * i));
+  c.references = {{"perturbation", kK, kSigma, 5, reference},
+                  {"sampling", kK, 0.0, 5, reference},
+                  {"consistency", 0, 0.0, 1, reference}};  // T_w 1, eval's
+  c.thresholds = {{"perturbation", kK, kSigma, 5, 0.1, kThreshold, 60},
+                  {"consistency", 0, 0.0, 1, 0.1, 1e-4, 60},
+                  {"fused", kK, kSigma, 5, 0.1, -std::log(0.1), 60}};
+  return c;
+}
+
 // One episode the way robot + policy + uncertainty + storage record it: observations at
 // every query step (frames as PNG), the policy's chunks from an InferenceState seeded by
 // the episode seed, the tracker's scores and alerts, the outcome.
@@ -62,6 +82,7 @@ void record_episode(storage::EpisodeWriter& writer, const model::Weights& weight
                                          ep.max_steps(), "tiny", 1});
   uncertainty::TrackerConfig tc;
   tc.perturbation_threshold = kThreshold;
+  tc.calibration = tiny_calibration();
   uncertainty::UncertaintyTracker tracker(tc);
   topics::EpisodeEvent start;
   start.robot_id(robot);
@@ -111,7 +132,8 @@ void record_episode(storage::EpisodeWriter& writer, const model::Weights& weight
     ASSERT_TRUE(t.uncertainty);
     const auto& u = *t.uncertainty;
     writer.put(storage::StepRecord{episode_id, robot, step, int(u.query()), 4,
-                                   scores_of(u.perturbation()), scores_of(u.sampling())});
+                                   scores_of(u.perturbation()), scores_of(u.sampling()),
+                                   scores_of(u.consistency()), scores_of(u.fused())});
     for (const auto& a : t.alerts) {
       writer.put(storage::AlertRecord{episode_id, robot, a.method(), int(a.step()), a.score(),
                                       a.threshold(), a.alpha(), 5});
@@ -148,6 +170,15 @@ replay::OfflineConfig recorded_settings() {
   return c;
 }
 
+// The recorded settings and the recording's calibration (--calibration): the candidate's
+// fused detector compares with the same references.
+replay::OfflineConfig recorded_calibration() {
+  replay::OfflineConfig c = recorded_settings();
+  c.tracker.calibration = tiny_calibration();
+  c.calibration_file = "tiny.calibration.json";
+  return c;
+}
+
 class ReplayTest : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
@@ -180,8 +211,11 @@ fs::path* ReplayTest::dir_ = nullptr;
 model::Weights* ReplayTest::weights_ = nullptr;
 sim::SceneLibrary* ReplayTest::library_ = nullptr;
 
-// Every recorded u_t and U_t, and the episode scores, equal the candidate's exactly.
-void expect_reproduced(const replay::RecordedEpisode& rec, const replay::CandidateEpisode& c) {
+// Every recorded u_t and U_t, and the episode scores, equal the candidate's exactly:
+// perturbation, sampling and consistency (the model's chunks and the tracker's arithmetic),
+// and fused when the candidate had the recording's calibration (`fused`).
+void expect_reproduced(const replay::RecordedEpisode& rec, const replay::CandidateEpisode& c,
+                       bool fused = false) {
   ASSERT_EQ(c.queries.size(), rec.queries.size()) << rec.row.episode_id;
   for (std::size_t i = 0; i < c.queries.size(); ++i) {
     const auto& old = rec.queries[i].scores;
@@ -191,7 +225,24 @@ void expect_reproduced(const replay::RecordedEpisode& rec, const replay::Candida
     EXPECT_EQ(c.queries[i].window[0], old.window_perturbation) << "step " << old.step;
     EXPECT_EQ(c.queries[i].chunk[1], old.u_sampling) << "step " << old.step;
     EXPECT_EQ(c.queries[i].window[1], old.window_sampling) << "step " << old.step;
+    ASSERT_TRUE(old.consistency_valid) << "step " << old.step;  // every 4 steps: overlap
+    EXPECT_TRUE(c.queries[i].valid[replay::kConsistency]);
+    EXPECT_EQ(c.queries[i].chunk[replay::kConsistency], old.u_consistency) << "step " << old.step;
+    EXPECT_EQ(c.queries[i].window[replay::kConsistency], old.window_consistency)
+        << "step " << old.step;
+    if (fused) {
+      ASSERT_TRUE(old.fused_valid);
+      EXPECT_TRUE(c.queries[i].valid[replay::kFused]);
+      EXPECT_EQ(c.queries[i].window[replay::kFused], old.window_fused) << "step " << old.step;
+    }
     EXPECT_EQ(c.queries[i].nominal, old.nominal) << "step " << old.step;
+  }
+  EXPECT_EQ(c.score[replay::kConsistency], rec.row.score_consistency);
+  EXPECT_EQ(c.early[replay::kConsistency], rec.row.early_consistency);
+  if (fused) {
+    EXPECT_EQ(c.score[replay::kFused], rec.row.score_fused);
+    EXPECT_EQ(c.alerted[replay::kFused], rec.alerted[replay::kFused]);
+    EXPECT_EQ(c.first_alert_step[replay::kFused], rec.first_alert_step[replay::kFused]);
   }
   EXPECT_EQ(c.score[0], rec.row.score_perturbation);
   EXPECT_EQ(c.early[0], rec.row.early_perturbation);
@@ -261,7 +312,50 @@ TEST_F(ReplayTest, OfflineWithTheRecordedModelAndSettingsReproducesStoredScoresE
     const auto dev = replay::action_deviation(rec, c);
     EXPECT_EQ(dev.steps, int(rec.queries.size()));
     EXPECT_EQ(dev.max, 0.0);
+    // Without a calibration's references the candidate has no fused score.
+    EXPECT_FALSE(c.queries[0].valid[replay::kFused]);
+    EXPECT_FALSE(c.threshold[replay::kFused].note.empty());
   }
+}
+
+TEST_F(ReplayTest, OfflineWithTheRecordingsCalibrationReproducesAllFourDetectorsAndComparesFused) {
+  const auto eps = load();
+  std::vector<replay::EpisodeComparison> comparisons;
+  for (const auto& rec : eps) {
+    ASSERT_TRUE(std::isfinite(rec.threshold[replay::kFused]));
+    replay::EpisodeComparison c;
+    c.recorded = &rec;
+    c.candidate = replay::rescore_offline(*weights_, rec, recorded_calibration());
+    expect_reproduced(rec, c.candidate, true);
+    EXPECT_EQ(c.candidate.threshold[replay::kFused].source, "calibration");
+    EXPECT_EQ(c.candidate.threshold[replay::kFused].delta, -std::log(0.1));
+    c.baseline = replay::baseline_scores(rec, 0);
+    comparisons.push_back(std::move(c));
+  }
+  replay::ReportHeader h;
+  h.mode = "offline";
+  h.baseline = {"recorded", "tiny", "flow", kK, kSigma};
+  h.candidate = {"same", "tiny", "flow", kK, kSigma};
+  const auto report = replay::report_json(h, comparisons);
+  const auto& s = report["summary"];
+  EXPECT_EQ(s["alert_method"], "fused");
+  EXPECT_EQ(s["alerts_compared"], 2);
+  EXPECT_EQ(s["alerts_compared_on"]["fused"], 2);
+  EXPECT_EQ(s["alert_agreement"], 1.0);
+  EXPECT_EQ(s["auc_fused"]["baseline"], s["auc_fused"]["candidate"]);
+  EXPECT_EQ(s["auc_consistency"]["baseline"], s["auc_consistency"]["candidate"]);
+  const auto& e = report["episodes"][0];
+  EXPECT_EQ(e["alert_method"], "fused");
+  EXPECT_EQ(e["baseline"]["fused"]["score"].get<double>(), eps[0].row.score_fused);
+  EXPECT_EQ(e["candidate"]["fused"]["alerted"], e["baseline"]["fused"]["alerted"]);
+  EXPECT_EQ(e["candidate"]["threshold"]["delta"].get<double>(), -std::log(0.1));
+  EXPECT_EQ(e["baseline"]["perturbation"]["alerted"], true);  // kThreshold 0: at once
+  EXPECT_EQ(report["reproduction"]["verdict"], "exact");
+  // Alerting on perturbation compares those instead.
+  h.alert_method = "perturbation";
+  const auto by_perturbation = replay::report_json(h, comparisons);
+  EXPECT_EQ(by_perturbation["summary"]["alerts_compared_on"]["perturbation"], 2);
+  EXPECT_EQ(by_perturbation["episodes"][0]["baseline"]["alerted"], true);
 }
 
 TEST_F(ReplayTest, ClosedLoopResimulationWithTheSameModelReproducesOutcomeAndScores) {
@@ -278,6 +372,20 @@ TEST_F(ReplayTest, ClosedLoopResimulationWithTheSameModelReproducesOutcomeAndSco
   EXPECT_EQ(c.early[0], rec.row.early_perturbation);
   EXPECT_EQ(c.score[1], rec.row.score_sampling);
   EXPECT_TRUE(c.alerted[0]);  // at the recorded threshold
+  // Consistency from the rollout's executed chunks, fused from its member windows: the
+  // same arithmetic as the recording's tracker on the same chunks.
+  EXPECT_EQ(c.score[replay::kConsistency], rec.row.score_consistency);
+  EXPECT_FALSE(c.queries[0].valid[replay::kFused]);  // no calibration given
+  const uq::Calibration calibration = tiny_calibration();
+  rc.thresholds.calibration = &calibration;
+  rc.thresholds.calibration_file = "tiny.calibration.json";
+  const auto fused = replay::resimulate(*weights_, *library_, rec, rc);
+  ASSERT_EQ(fused.queries.size(), rec.queries.size());
+  for (std::size_t i = 0; i < fused.queries.size(); ++i) {
+    EXPECT_EQ(fused.queries[i].window[replay::kFused], rec.queries[i].scores.window_fused) << i;
+  }
+  EXPECT_EQ(fused.score[replay::kFused], rec.row.score_fused);
+  EXPECT_EQ(fused.alerted[replay::kFused], rec.alerted[replay::kFused]);
 }
 
 TEST_F(ReplayTest, ADifferentSigmaChangesTheScoresButNotTheNominalActions) {
@@ -564,6 +672,7 @@ struct Services {
     pol = std::make_unique<policy::PolicyService>(p_policy, weights, pc);
     uncertainty::ServiceConfig uc;
     uc.tracker.perturbation_threshold = kThreshold;
+    uc.tracker.calibration = tiny_calibration();
     unc = std::make_unique<uncertainty::UncertaintyService>(p_unc, uc);
     threads.emplace_back([this] { pol->run(); });
     threads.emplace_back([this] { unc->run(); });
@@ -602,7 +711,7 @@ TEST_F(ReplayTest, OpenLoopOverDdsLockStepReproducesTheRecordedScores) {
     EXPECT_EQ(replayer.robot_id_for(rec), "replay-robot-1");
     EXPECT_EQ(c.model_id, "tiny");
     EXPECT_EQ(c.K, kK);
-    expect_reproduced(rec, c);
+    expect_reproduced(rec, c, true);  // the service has the recording's calibration
     EXPECT_EQ(c.first_alert_step[0], rec.first_alert_step[0]);
   }
 }
@@ -641,8 +750,8 @@ TEST(ReplayRealPath, RecordedByTheServicesOverDdsIsReproducedOffline) {
   const auto eps = load_all(db);
   ASSERT_EQ(eps.size(), 1u);
   ASSERT_EQ(eps[0].row.missing_queries, 0);
-  const auto c = replay::rescore_offline(weights, eps[0], recorded_settings());
-  expect_reproduced(eps[0], c);
+  const auto c = replay::rescore_offline(weights, eps[0], recorded_calibration());
+  expect_reproduced(eps[0], c, true);
   fs::remove_all(dir);
 }
 

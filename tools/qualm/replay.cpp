@@ -71,6 +71,7 @@ struct ReplayOptions {
   // scoring
   std::string calibration;
   std::optional<double> threshold_perturbation, threshold_sampling;
+  std::string alert_method = "fused";  // whose alerts the report compares
   double alpha = 0.1;
   int window = 5;
   double early_fraction = 0.7;
@@ -131,9 +132,10 @@ uncertainty::TrackerConfig tracker_config(const ReplayOptions& o) {
 
 // The candidate model's own thresholds, beside its weights as qualm demo expects them
 // (models/flow-kp3.qvla -> models/flow-kp3.calibration.json): used when the recorded
-// thresholds were made for other settings (replay/rescore.hpp, ThresholdChoice).
+// thresholds were made for other settings, and for the fused detector's references
+// (replay/rescore.hpp, ThresholdChoice).
 std::optional<uq::Calibration> model_calibration(const ReplayOptions& o, std::string& file) {
-  if (o.model_path.empty() || !o.calibration.empty() || o.threshold_perturbation) return {};
+  if (o.model_path.empty() || !o.calibration.empty()) return {};
   file = (fs::path(o.model_path).parent_path() / fs::path(o.model_path).stem()).string() +
          ".calibration.json";
   if (!fs::exists(file)) return {};
@@ -155,7 +157,8 @@ nlohmann::json config_json(const ReplayOptions& o) {
   nlohmann::json j = {{"mode", mode_of(o)},
                       {"start_offset", o.start_offset},
                       {"window", o.window},
-                      {"early_fraction", o.early_fraction}};
+                      {"early_fraction", o.early_fraction},
+                      {"alert_method", o.alert_method}};
   if (!o.model_path.empty()) j["model"] = o.model_path;
   if (o.K) j["K"] = *o.K;
   if (o.sigma) j["sigma"] = *o.sigma;
@@ -312,6 +315,12 @@ void run_replay(ReplayOptions& o) {
   choice.model_calibration_file = own_calibration_file;
   choice.alpha = o.alpha;
   choice.window = o.window;
+  {
+    // As the service: --calibration's, else the candidate model's own, else 1.
+    uncertainty::TrackerConfig window_source = tracker;
+    if (!window_source.calibration && own_calibration) window_source.calibration = *own_calibration;
+    choice.consistency_window = uncertainty::consistency_window(window_source);
+  }
   // One replay of one recorded episode, by mode.
   auto in_process = [&](const replay::RecordedEpisode& rec, int) {
     if (o.offline) {
@@ -336,23 +345,33 @@ void run_replay(ReplayOptions& o) {
     rc.rollout.open_loop = o.open_loop;
     rc.rollout.start_noise_scale = q.start_noise_scale;
     rc.rollout.window = o.window;
+    rc.rollout.consistency_window = choice.consistency_window;
     rc.rollout.early_fraction = o.early_fraction;
     rc.rollout.image_size = weights.config.image_size;
     rc.thresholds = choice;
     return replay::resimulate(weights, *library, rec, rc);
   };
   const auto stopped = [&] { return signals && signals->received() != 0; };
-  // What the candidate's perturbation threshold says about comparing alerts, once per
-  // distinct sentence (replay/rescore.hpp, ThresholdChoice).
+  // What the candidate's thresholds say about comparing alerts, once per distinct sentence
+  // (replay/rescore.hpp, ThresholdChoice): the compared alert method's, and why fused fell
+  // back to perturbation.
   std::set<std::string> said;
   auto warn_thresholds = [&](const replay::RecordedEpisode& rec,
                              const replay::CandidateEpisode& cand) {
-    std::string note = cand.threshold[replay::kPerturbation].note;
-    if (note.empty()) note = replay::alerts_not_comparable(rec, cand);
-    if (!note.empty() && said.insert(note).second) {
-      std::fprintf(stderr, "qualm replay: alerts: %s (first: episode '%s')\n", note.c_str(),
-                   rec.row.episode_id.c_str());
+    auto say = [&](const std::string& note) {
+      if (!note.empty() && said.insert(note).second) {
+        std::fprintf(stderr, "qualm replay: alerts: %s (first: episode '%s')\n", note.c_str(),
+                     rec.row.episode_id.c_str());
+      }
+    };
+    const int m = replay::compared_alert_method(rec, cand, o.alert_method);
+    if (o.alert_method == "fused" && m != replay::kFused) {
+      say("fused alerts compared as perturbation: " +
+          replay::alerts_not_comparable(rec, cand, replay::kFused));
     }
+    std::string note = cand.threshold[m].note;
+    if (note.empty()) note = replay::alerts_not_comparable(rec, cand, m);
+    say(note);
   };
   auto run_all = [&](const std::function<replay::CandidateEpisode(const replay::RecordedEpisode&,
                                                                   int)>& replay_one) {
@@ -443,6 +462,7 @@ void run_replay(ReplayOptions& o) {
   header.database = fs::path(o.db).filename().string();
   header.filter = replay::filter_json(selection);
   header.mode = mode_of(o);
+  header.alert_method = o.alert_method;
   const auto& first = comparisons.front();
   header.baseline = {"recorded", first.recorded->model_id, first.recorded->head, first.recorded->K,
                      first.recorded->sigma};
@@ -607,6 +627,11 @@ void add_replay(CLI::App& verb) {
                   "alert threshold delta on U_t (perturbation)");
   verb.add_option("--threshold-sampling", o->threshold_sampling,
                   "alert threshold delta on U_t (sampling)");
+  verb.add_option("--alert-method", o->alert_method,
+                  "whose alerts are compared, as qualm-uncertainty --alert-method: fused falls "
+                  "back to perturbation for an episode where a side has no fused detector")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"perturbation", "sampling", "consistency", "fused"}));
   verb.add_option("--alpha", o->alpha, "which calibrated threshold to use")->capture_default_str();
   verb.add_option("--window", o->window, "T_w (Eq. 6), as the uncertainty service")
       ->capture_default_str()
