@@ -341,6 +341,8 @@ TEST_F(DashboardTest, EvalRunsPassTheNewerDetectorsThrough) {
       EXPECT_TRUE(row["paired_fused"][k].is_number()) << k;
     EXPECT_TRUE(row["fused_versus"] == "perturbation" || row["fused_versus"] == "sampling");
   }
+  for (const auto& row : r["table2"]) EXPECT_TRUE(row["fused_auc"].is_number()) << row["K"];
+  for (const auto& row : r["sigma_sweep"]) EXPECT_TRUE(row["fused_auc"].is_number());
   std::set<std::string> conformal;
   for (const auto& c : r["conformal"]) conformal.insert(c["method"]);
   EXPECT_EQ(conformal, (std::set<std::string>{"perturbation", "sampling", "consistency", "fused"}));
@@ -355,6 +357,7 @@ TEST_F(DashboardTest, EvalRunsPassTheNewerDetectorsThrough) {
     for (const char* k : {"consistency", "fused", "paired_fused", "fused_versus"})
       EXPECT_FALSE(row.contains(k)) << k;
   }
+  for (const auto& row : old["table2"]) EXPECT_FALSE(row.contains("fused_auc"));
 }
 
 TEST_F(DashboardTest, AlertsRobotsFacetsEvalAndReplay) {

@@ -192,6 +192,11 @@ json eval_results(std::mt19937_64& rng, bool detectors, std::mt19937_64 extra) {
                           {"sampling_auc", r3(sf - 0.03 + 0.006 * k + 0.01 * n01(rng))},
                           {"perturbation_auc_early", r3(pe - 0.01 + 0.003 * k)},
                           {"sampling_auc_early", r3(se - 0.03 + 0.006 * k)}});
+        if (detectors) {  // fused at each K (its members at that K), as qualm eval scores it
+          table2.back()["fused_auc"] =
+              r3(std::min(0.99, pf + 0.02 + 0.003 * k + 0.01 * e01(extra)));
+          table2.back()["fused_auc_early"] = r3(std::min(0.98, pe + 0.03 + 0.003 * k));
+        }
       }
       for (double sigma : {0.05, 0.1, 0.25, 0.5, 1.0}) {
         const double drop = 0.12 * std::pow(std::log(sigma / 0.25), 2) / 2.0;
@@ -200,6 +205,10 @@ json eval_results(std::mt19937_64& rng, bool detectors, std::mt19937_64 extra) {
                          {"K", 5},
                          {"auc", r3(pf - drop + 0.01 * n01(rng))},
                          {"auc_early", r3(pe - drop + 0.01 * n01(rng))}});
+        if (detectors) {
+          sweep.back()["fused_auc"] =
+              r3(std::min(0.99, pf + 0.02 - 0.6 * drop + 0.01 * e01(extra)));
+        }
       }
       roc[name]["perturbation"] = roc_points(pf);
       roc[name]["sampling"] = roc_points(sf);

@@ -299,6 +299,11 @@ test('the evaluation page shows the consistency and fused columns, their ROC cur
   const deployment = await page.locator('#deployment tbody tr').evaluateAll((trs) => trs.map((t) => t.dataset.method));
   assert(deployment.includes('fused') && deployment.includes('consistency'), 'deployment thresholds without the newer methods: ' + deployment);
   assert((await page.locator('#run-summary').innerText()).includes('fusion bonferroni'), 'the run header does not say how it fuses');
+  // Table II and the σ sweep with the fused detector at each K and σ.
+  const t2 = await page.locator('#table2 td[data-key="fused_auc"]').allInnerTexts();
+  assert(t2.length === 4 && t2.every((v) => /^0\.\d{3}$/.test(v)), 'Table II has no fused column: ' + t2);
+  const sweepSeries = await page.evaluate(() => window.__qualmCharts.sweep.series.map((x) => x.label));
+  assert(sweepSeries.includes('fused full'), 'the σ sweep has no fused line: ' + sweepSeries);
   // Compared with a run from before the newer detectors: their rows, with dashes for it.
   await page.selectOption('#compare', 'fixture-eval-0');
   await page.locator('#compare-table').waitFor();
@@ -313,6 +318,7 @@ test('the evaluation page shows the consistency and fused columns, their ROC cur
   assert((await page.locator('#table1 tbody td[data-method="perturbation"]').first().innerText()).match(/^0\.\d{3}/), 'an older run lost its perturbation AUC');
   const oldRocs = await page.locator('#rocs .panel').evaluateAll((ps) => ps.map((p) => p.dataset.methods));
   assert(oldRocs.every((m) => m === 'perturbation,sampling'), 'an older run\'s ROC curves: ' + oldRocs[0]);
+  assert((await page.locator('#table2 [data-key^="fused"]').count()) === 0, 'an older run\'s Table II has a fused column');
   await page.close();
 });
 

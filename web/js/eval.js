@@ -104,11 +104,12 @@ function compareTable(a, b, nameA, nameB) {
     <p class="legend-note">Δ = ${esc(nameA)} minus ${esc(nameB)}, per suite both runs evaluated and method either scored (a dash where one run has no such score).</p>`;
 }
 
-// Table II: AUC against K, the mean over suites when rows are per suite.
+// Table II: AUC against K, the mean over suites when rows are per suite. Fused where the
+// run scored it at each K (runs before it have no fused_auc).
 function table2(rows) {
   if (!rows || !rows.length) return '';
   const ks = [...new Set(rows.map((r) => r.K))].sort((a, b) => a - b);
-  const keys = ['sampling_auc', 'perturbation_auc', 'sampling_auc_early', 'perturbation_auc_early'];
+  const keys = ['sampling_auc', 'perturbation_auc', 'fused_auc', 'sampling_auc_early', 'perturbation_auc_early', 'fused_auc_early'];
   const agg = ks.map((k) => {
     const mine = rows.filter((r) => r.K === k);
     const out = { K: k, suites: new Set(mine.map((r) => r.suite)).size };
@@ -116,11 +117,14 @@ function table2(rows) {
     return out;
   });
   const early = agg.some((r) => r.perturbation_auc_early !== null);
+  const fused = agg.some((r) => r.fused_auc !== null);
+  const cols = [['sampling_auc', 'Sampling AUC'], ['perturbation_auc', 'Perturbation AUC'], fused && ['fused_auc', 'Fused AUC'],
+    early && ['sampling_auc_early', 'Sampling early'], early && ['perturbation_auc_early', 'Perturbation early'],
+    early && fused && ['fused_auc_early', 'Fused early']].filter(Boolean);
   const perSuite = rows.some((r) => r.suite !== undefined);
   return `<div class="panel" style="padding:0"><table class="grid" id="table2"><thead><tr><th class="num">K</th>
-    <th class="num">Sampling AUC</th><th class="num">Perturbation AUC</th>${early ? '<th class="num">Sampling early</th><th class="num">Perturbation early</th>' : ''}</tr></thead>
-    <tbody>${agg.map((r) => `<tr><td class="num">${r.K}</td><td class="num">${f3(r.sampling_auc)}</td><td class="num">${f3(r.perturbation_auc)}</td>
-      ${early ? `<td class="num">${f3(r.sampling_auc_early)}</td><td class="num">${f3(r.perturbation_auc_early)}</td>` : ''}</tr>`).join('')}</tbody></table></div>
+    ${cols.map(([k, label]) => `<th class="num" data-key="${k}">${label}</th>`).join('')}</tr></thead>
+    <tbody>${agg.map((r) => `<tr><td class="num">${r.K}</td>${cols.map(([k]) => `<td class="num" data-key="${k}">${f3(r[k])}</td>`).join('')}</tr>`).join('')}</tbody></table></div>
     ${perSuite ? '<p class="legend-note">Mean over the suites of the run.</p>' : ''}`;
 }
 
@@ -178,6 +182,12 @@ function sweepChart(el, rows) {
       series.push({ label: `${g} ${label}`, stroke: palette[i % palette.length], width: 2, dash, points: { show: true, size: 6 }, value: (u, v) => f3(v) });
     }
   });
+  // The fused detector at each σ, where the run scored it (fused_auc).
+  const fusedYs = sigmas.map((s) => mean(rows.filter((r) => r.sigma === s).map((r) => r.fused_auc)));
+  if (fusedYs.some((y) => y !== null)) {
+    data.push(fusedYs);
+    series.push({ label: 'fused full', stroke: color('fused'), width: 2, points: { show: true, size: 6 }, value: (u, v) => f3(v) });
+  }
   // The axis spans the swept values (a factor 1.5 beyond each end), not uPlot's default
   // decades, so that two or three σ do not sit as dots on a 0.01..10 axis.
   const lo = sigmas[0] / 1.5, hi = sigmas[sigmas.length - 1] * 1.5;
@@ -249,7 +259,7 @@ async function showRun(id) {
       <h2>ROC curves</h2><div class="small-multiples" id="rocs"></div>
       <p class="legend-note" id="roc-legend">${rocMethods(r.roc).map((m) => mname(m)).join(' · ')} · chance dashed</p>
       <h2>Table II — AUC against K</h2><div class="scroll-x">${table2(r.table2)}</div>
-      <div class="panel"><h2>σ sweep <span class="muted" style="font-weight:400">(perturbation AUC, mean over suites)</span></h2><div id="sweep"></div></div>
+      <div class="panel"><h2>σ sweep <span class="muted" style="font-weight:400">(perturbation${(r.sigma_sweep || []).some((x) => Number.isFinite(x.fused_auc)) ? ' and fused' : ''} AUC, mean over suites)</span></h2><div id="sweep"></div></div>
       ${deploymentHtml(th, r)}`;
     const rocs = document.getElementById('rocs');
     // The charts, for the browser tests (uPlot draws axis labels on the canvas).
