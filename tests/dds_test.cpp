@@ -8,6 +8,7 @@
 #include "services/uncertainty/service.hpp"
 #include "tests/child_process.hpp"
 #include "tests/topic_samples.hpp"
+#include "uq/calibration.hpp"
 #include "uq/uncertainty.hpp"
 
 #include <gtest/gtest.h>
@@ -192,6 +193,86 @@ TEST(UncertaintyServiceDds, TwoRobotsScoresEqualBatchAndAlertAtRightStep) {
   EXPECT_EQ(alerts[0].step(), std::uint32_t(4 * first));
   EXPECT_NEAR(alerts[0].score(), w_a[first], 1e-9);
   EXPECT_DOUBLE_EQ(alerts[0].threshold(), kThreshold);
+}
+
+// A version 2 calibration for the test outputs' settings (model "test", K = 5, sigma =
+// 0.25, T_w = 5; consistency at T_w 1): references from 1e-9 to 1e-3.1, below the test's
+// scores once they rise, and the Bonferroni fused threshold.
+uq::Calibration fused_test_calibration(bool with_references) {
+  uq::Calibration c;
+  c.model_id = "test";
+  c.fusion = uq::FusionRule::bonferroni;
+  std::vector<double> reference;
+  for (int i = 0; i < 60; ++i) reference.push_back(std::pow(10.0, -9.0 + 0.1 * i));
+  c.thresholds = {{"perturbation", K, 0.25, 5, 0.1, 0.05, 60}};
+  if (with_references) {
+    c.thresholds.push_back({"fused", K, 0.25, 5, 0.1, -std::log(0.1), 60});
+    c.references = {{"perturbation", K, 0.25, 5, reference},
+                    {"sampling", K, 0.0, 5, reference},
+                    {"consistency", 0, 0.0, 1, reference}};
+  }
+  return c;
+}
+
+// The deployed default: alerts from the fused detector only, consistency from the sent
+// nominal chunks; a version 1 calibration falls back to perturbation, said in the status.
+TEST(UncertaintyServiceDds, FusedAlertsByDefaultAndAVersion1CalibrationFallsBack) {
+  for (const bool v2 : {true, false}) {
+    SCOPED_TRACE(v2 ? "version 2" : "version 1");
+    const int domain = v2 ? 211 : 212;
+    uncertainty::ServiceConfig config;
+    config.tracker.calibration = fused_test_calibration(v2);
+    config.status_period = 100ms;
+    ServiceFixture service(domain, config);
+    Peer peer(domain);
+    ASSERT_TRUE(peer.ready());
+    ASSERT_TRUE(
+        peer.events.write(test::episode_event("robot-a", "ep", topics::EPISODE_START, 300)));
+    std::mt19937_64 rng(7);
+    std::normal_distribution<float> noise(0.f, 0.1f);
+    std::vector<topics::PolicyOutput> sent;
+    std::vector<topics::Uncertainty> received;
+    constexpr int kQueries = 12;
+    for (int q = 0; q < kQueries; ++q) {
+      auto o = make_output("robot-a", "ep", std::uint32_t(4 * q), 0.03f * float(q + 1), rng);
+      for (auto& x : o.nominal()) x = noise(rng);  // consecutive plans disagree
+      ASSERT_TRUE(peer.outputs.write(o));
+      sent.push_back(o);
+      for (auto& u : collect<topics::Uncertainty>(peer.uncertainty, [&](const auto& got) {
+             return received.size() + got.size() >= std::size_t(q + 1);
+           })) {
+        received.push_back(std::move(u));
+      }
+    }
+    ASSERT_EQ(received.size(), std::size_t(kQueries));
+    bool perturbation_crossed = false;
+    for (int q = 0; q < kQueries; ++q) {
+      const auto& c = received[q].consistency();
+      ASSERT_TRUE(c.valid());
+      // The same uq function on the same floats (the topic carries them bit for bit).
+      EXPECT_EQ(c.chunk(), q == 0 ? 0.0
+                                  : uq::overlap_disagreement(sent[q - 1].nominal(),
+                                                             sent[q].nominal(), 4, H, D));
+      EXPECT_EQ(received[q].fused().valid(), v2);
+      perturbation_crossed = perturbation_crossed || received[q].perturbation().alert();
+    }
+    ASSERT_TRUE(perturbation_crossed) << "test data never crosses the perturbation threshold";
+    if (v2) ASSERT_TRUE(received.back().fused().alert()) << "nor the fused one";
+    auto alerts =
+        collect<topics::FailureAlert>(peer.alerts, [](const auto& a) { return !a.empty(); });
+    std::this_thread::sleep_for(100ms);
+    for (auto& a : peer.alerts.take()) alerts.push_back(a);
+    ASSERT_EQ(alerts.size(), 1u);
+    EXPECT_EQ(alerts[0].method(), v2 ? "fused" : "perturbation");
+    // The status says why a version 1 file alerts on perturbation.
+    topics::ServiceStatus last;
+    collect<topics::ServiceStatus>(peer.status, [&](const auto& got) {
+      for (const auto& s : got) last = s;
+      return !got.empty() && last.state() == (v2 ? "ok" : "degraded");
+    });
+    EXPECT_EQ(last.state(), v2 ? "ok" : "degraded") << last.detail();
+    if (!v2) EXPECT_NE(last.detail().find("version 1"), std::string::npos) << last.detail();
+  }
 }
 
 TEST(UncertaintyServiceDds, MalformedMessagesAreCountedAndDoNotDisturbTheOtherRobot) {
