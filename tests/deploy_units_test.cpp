@@ -14,6 +14,7 @@
 
 #include <gtest/gtest.h>
 #include <unistd.h>
+#include <nlohmann/json.hpp>
 
 #include <algorithm>
 #include <filesystem>
@@ -312,19 +313,27 @@ TEST(DeployUnits, PolicyAndUncertaintyUnitsAlertOnAFailingEpisode) {
                                << logs();
   EXPECT_FALSE(failed.empty()) << "no episode of " << kSuite << " failed" << logs();
   ASSERT_FALSE(received.empty()) << "no FailureAlert from the units" << logs();
-  bool perturbation = false;
+  // The unit passes no --alert-method: fused where the shipped calibration has the fused
+  // detector's references (a version 2 file), else its fallback, perturbation
+  // (docs/deploy.md, "Which detector alerts").
+  nlohmann::json calibration;
+  std::ifstream(std::string(QUALM_SOURCE_TREE) + "/models/flow-kp3.calibration.json") >>
+      calibration;
+  const bool fused = calibration.contains("references") && !calibration["references"].empty();
+  const std::string deployed = fused ? "fused" : "perturbation";
+  bool deployed_alerted = false;
   for (const auto& a : received) {
     EXPECT_EQ(a.robot_id(), kRobot);
-    EXPECT_TRUE(a.method() == "perturbation" || a.method() == "sampling") << a.method();
+    EXPECT_TRUE(a.method() == "fused" || a.method() == "perturbation") << a.method();
     EXPECT_GT(a.score(), a.threshold());
     EXPECT_DOUBLE_EQ(a.alpha(), 0.1);  // the unit's --alpha
-    perturbation = perturbation || a.method() == "perturbation";
+    deployed_alerted = deployed_alerted || a.method() == deployed;
     std::printf("alert: %s %s step %u: %s U=%.5f > %.5f\n", a.robot_id().c_str(),
                 a.episode_id().c_str(), a.step(), a.method().c_str(), a.score(), a.threshold());
   }
 
-  // The deployed detector, not only the sampling baseline the calibration also covers.
-  EXPECT_TRUE(perturbation) << "no perturbation alert";
+  // The deployed detector, not only a baseline the calibration also covers.
+  EXPECT_TRUE(deployed_alerted) << "no " << deployed << " alert";
 
   EXPECT_EQ(policy->stop(SIGINT, 15s), 0) << logs();
   EXPECT_EQ(uncertainty.stop(SIGINT, 15s), 0) << logs();

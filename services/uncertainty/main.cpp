@@ -20,7 +20,7 @@ int main(int argc, char** argv) {
       "sampling, consistency, fused; chunk disagreement, windowed, running max) and alerts\n"
       "at the first threshold crossing of an episode. The fused detector combines the\n"
       "others' running scores through their conformal p-values against the calibration's\n"
-      "successful episodes (Bonferroni: false-alarm rate <= alpha)."};
+      "successful episodes, by the calibration file's rule (Bonferroni or Fisher)."};
   app.set_version_flag("--version", qualm::install::version_line("qualm-uncertainty"));
   qualm::dds::ServiceFlags flags;
   std::string calibration_file;
