@@ -499,6 +499,9 @@ TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   const auto fusion = loaded.fusion_for({"perturbation", "sampling", "consistency"}, 2, 0.25, 5);
   ASSERT_TRUE(fusion);
   EXPECT_EQ(fusion->members().size(), 3u);
+  // Without sampling chunks (an L1 head, sampling off) f would be on another scale than
+  // the threshold calibrated with all three members: no fused detector then.
+  EXPECT_FALSE(loaded.fusion_for({"perturbation", "consistency"}, 2, 0.25, 5));
   std::vector<uq::FusionMember> expected{
       {"perturbation", {}}, {"sampling", {}}, {"consistency", {}}};
   for (const auto& e : nominal) {

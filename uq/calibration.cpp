@@ -64,7 +64,8 @@ std::optional<Fusion> Calibration::fusion_for(const std::vector<std::string>& av
   if (!find_reference("perturbation", samples, sigma, window)) return std::nullopt;
   std::vector<FusionMember> members;
   for (const char* method : kMethods) {
-    if (std::find(available.begin(), available.end(), method) == available.end()) continue;
+    if (std::string(method) == "fused") continue;
+    const bool have = std::find(available.begin(), available.end(), method) != available.end();
     const ReferenceEntry* r = nullptr;
     if (std::string(method) != "consistency") {
       r = find_reference(method, samples, sigma, window);
@@ -74,6 +75,10 @@ std::optional<Fusion> Calibration::fusion_for(const std::vector<std::string>& av
       for (const auto& entry : references)
         if (entry.method == "consistency" && !r) r = &entry;
     }
+    // The fused threshold was calibrated on every member the file has here: without one
+    // of them (sampling off, an L1 head) f is on another scale and the threshold would
+    // not hold, so there is no fused detector rather than a wrong one.
+    if (r && !have) return std::nullopt;
     if (r) members.push_back({method, r->scores});
   }
   return Fusion(std::move(members), fusion);

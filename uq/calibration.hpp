@@ -65,11 +65,12 @@ struct Calibration {
   /// The reference for (method, K, sigma, window) under the same matching rules.
   const ReferenceEntry* find_reference(const std::string& method, int samples, double sigma,
                                        int window) const;
-  /// The fused detector at these settings: a member for each method of `available` (in
-  /// kMethods order) that has a reference here. Empty when perturbation has none (the
-  /// fused detector is defined around it) or the model differs. Consistency has a T_w of
-  /// its own: its reference is the one at `consistency_window`, or without one the
-  /// file's (it holds one consistency reference).
+  /// The fused detector at these settings: a member for each method that has a reference
+  /// here (in kMethods order). Empty when perturbation has none (the fused detector is
+  /// defined around it), when the model differs, or when a method with a reference here
+  /// is not in `available` (its fused threshold was calibrated with that member). Consistency has a
+  /// T_w of its own: its reference is the one at `consistency_window`, or without one the file's
+  /// (it holds one consistency reference).
   std::optional<Fusion> fusion_for(const std::vector<std::string>& available, int samples,
                                    double sigma, int window, const std::string& model_id = "",
                                    std::optional<int> consistency_window = std::nullopt) const;

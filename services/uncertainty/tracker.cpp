@@ -303,7 +303,10 @@ void UncertaintyTracker::start_methods(const topics::PolicyOutput& o, Episode& e
     if (!missing.empty()) {
       // said above
     } else if (!fused.fusion) {
-      missing = "the calibration has no perturbation reference at these settings";
+      missing =
+          "the calibration has no fused detector for these settings and chunks (no "
+          "perturbation reference, or a member it was calibrated with, such as sampling, is "
+          "missing from the outputs)";
     } else if (!entry) {
       missing = "the calibration has no fused threshold at alpha " +
                 fmt::format("{:g}", config_.alpha) + " for these settings";
