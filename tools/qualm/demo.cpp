@@ -201,7 +201,7 @@ struct RobotView {
   };
   std::string episode, suite;
   std::uint32_t step = 0;
-  Method perturbation, sampling;
+  Method perturbation, fused;  // the paper's detector, and the one the service alerts on
   int episodes = 0, successes = 0, alerts = 0;
   std::string alerted_by;  // the methods that alerted in this episode, "" none
 };
@@ -418,7 +418,7 @@ void run_demo(const DemoOptions& o) {
         v.suite = e.suite() + " task " + std::to_string(e.task());
         v.alerted_by.clear();
         v.step = 0;
-        v.perturbation = v.sampling = {};
+        v.perturbation = v.fused = {};
       } else if (e.episode_id() == v.episode) {
         ++v.episodes;
         v.successes += e.outcome() == topics::OUTCOME_SUCCESS;
@@ -432,7 +432,7 @@ void run_demo(const DemoOptions& o) {
         return RobotView::Method{m.window(), m.running_max(), m.threshold(), m.valid()};
       };
       v.perturbation = take(u.perturbation());
-      v.sampling = take(u.sampling());
+      v.fused = take(u.fused());
     }
     for (const auto& a : alerts.take()) {
       auto& v = view[a.robot_id()];
@@ -447,7 +447,7 @@ void run_demo(const DemoOptions& o) {
       std::printf("[%5.0fs] %-8s %-20s step %3u  %s  %s%s  episodes %d (%d ok)  alerts %d\n", t,
                   robot.c_str(), v.suite.c_str(), v.step,
                   method_status("pert", v.perturbation).c_str(),
-                  method_status("samp", v.sampling).c_str(),
+                  method_status("fused", v.fused).c_str(),
                   v.alerted_by.empty() ? "" : ("  ALERTED by " + v.alerted_by).c_str(), v.episodes,
                   v.successes, v.alerts);
     }
