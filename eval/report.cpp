@@ -68,15 +68,6 @@ double max_of(const std::vector<double>& windows) {
                          : *std::max_element(windows.begin(), windows.end());
 }
 
-MethodEpisodeScore* find_mutable(EpisodeOutcome& e, const std::string& method) {
-  for (auto& s : e.scores) {
-    if (s.method != method) continue;
-    if (method == "consistency" || method == "fused") return &s;
-    if (s.K == e.K && (method == "sampling" || std::abs(s.sigma - e.sigma) < 1e-6f)) return &s;
-  }
-  return nullptr;
-}
-
 std::string shift_of(const std::string& suite) {
   const auto dash = suite.find('-');
   return dash == std::string::npos ? "" : suite.substr(dash + 1);
@@ -323,12 +314,14 @@ void rewindow(std::vector<EpisodeOutcome>& episodes, int window, int consistency
           std::tuple{"sampling", &e.chunk_sampling, &e.window_sampling},
           std::tuple{"consistency", &e.chunk_consistency, &e.window_consistency}}) {
       if (chunks->empty()) continue;
+      // Consistency keeps its own T_w unless one is given: re-windowing at the same T_w
+      // reproduces the stored windows.
       const bool consistency = std::string(method) == "consistency";
-      const int w = consistency && consistency_window > 0 ? consistency_window : window;
-      if (consistency && consistency_window > 0) e.consistency_window = w;
-      if (!consistency) e.window = w;
-      *windows = uq::windowed_scores(*chunks, w);
-      if (MethodEpisodeScore* s = find_mutable(e, method)) {
+      if (!consistency) e.window = window;
+      if (consistency && consistency_window > 0) e.consistency_window = consistency_window;
+      *windows = uq::windowed_scores(*chunks, consistency ? e.consistency_window : e.window);
+      // The score of the stored window: K_max at the main sigma (find_score's matching).
+      if (auto* s = const_cast<MethodEpisodeScore*>(find_score(e, method, e.K, e.sigma))) {
         s->full = uq::episode_score(*windows);
         s->early = uq::early_episode_score(*windows, e.query_steps, e.max_steps, early_fraction);
         kept.push_back(*s);

@@ -462,6 +462,34 @@ TEST_F(EvalTest, FusedScoresAtOtherKUseTheMembersScoresAtThatK) {
   EXPECT_FALSE(std::isnan(method_auc(episodes, "fused", 1, 0.25f)));
 }
 
+// Re-windowing perturbation leaves consistency at its own T_w unless one is given.
+TEST_F(EvalTest, RewindowKeepsConsistencysOwnWindowUnlessGiven) {
+  EpisodeOutcome e;
+  e.spec = {"goal-pos", 0, 1};
+  e.K = 2;
+  e.sigma = 0.25f;
+  e.max_steps = 100;
+  e.window = 5;
+  e.consistency_window = 1;
+  for (int q = 0; q < 8; ++q) {
+    e.query_steps.push_back(4 * q);
+    e.chunk_perturbation.push_back(0.01 * ((q * 7) % 5));
+    e.chunk_consistency.push_back(q == 0 ? 0.0 : 0.02 * ((q * 3) % 4));
+  }
+  e.window_perturbation = uq::windowed_scores(e.chunk_perturbation, 5);
+  e.window_consistency = uq::windowed_scores(e.chunk_consistency, 1);
+  e.scores = {{"perturbation", 2, 0.25f, 0, 0}, {"consistency", 0, 0.f, 0, 0}};
+  std::vector<EpisodeOutcome> episodes{e};
+  rewindow(episodes, 3, 0);
+  EXPECT_EQ(episodes[0].window, 3);
+  EXPECT_EQ(episodes[0].consistency_window, 1);
+  EXPECT_EQ(episodes[0].window_perturbation, uq::windowed_scores(e.chunk_perturbation, 3));
+  EXPECT_EQ(episodes[0].window_consistency, e.window_consistency);
+  rewindow(episodes, 3, 4);
+  EXPECT_EQ(episodes[0].consistency_window, 4);
+  EXPECT_EQ(episodes[0].window_consistency, uq::windowed_scores(e.chunk_consistency, 4));
+}
+
 TEST_F(EvalTest, CalibrationFileRoundTripsIntoTheUncertaintyService) {
   auto nominal = with_consistency(synthetic_outcomes(60, 7), 70);
   const auto c = make_calibration(nominal, {0.1, 0.2}, 5, "tiny", uq::FusionRule::bonferroni);
