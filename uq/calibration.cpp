@@ -115,6 +115,33 @@ T field_of(const json& j, const std::string& key, const std::string& path,
   }
 }
 
+// The entry's method, one of `allowed` (empty: any of kMethods).
+std::string method_of(const json& e, const std::string& path, const std::string& where,
+                      const std::vector<std::string>& allowed) {
+  const auto method = field_of<std::string>(e, "method", path, where);
+  const bool ok = allowed.empty()
+                      ? is_method(method)
+                      : std::find(allowed.begin(), allowed.end(), method) != allowed.end();
+  if (!ok) {
+    std::string names;
+    for (const auto& m : allowed.empty()
+                             ? std::vector<std::string>(std::begin(kMethods), std::end(kMethods))
+                             : allowed)
+      names += (names.empty() ? "" : ", ") + m;
+    fail(path, where + "method", "must be one of " + names + ", not \"" + method + "\"");
+  }
+  return method;
+}
+
+// K: 1..64 for the chunk-drawing methods, 0 for consistency (it draws none).
+int samples_of(const json& e, const std::string& method, const std::string& path,
+               const std::string& where) {
+  const int K = field_of<int>(e, "K", path, where);
+  if (method == "consistency" && K != 0) fail(path, where + "K", "must be 0 for consistency");
+  if (method != "consistency" && (K < 1 || K > 64)) fail(path, where + "K", "must be 1..64");
+  return K;
+}
+
 }  // namespace
 
 Calibration load_calibration(const std::string& path) {
@@ -150,19 +177,11 @@ Calibration load_calibration(const std::string& path) {
     const std::string where = "thresholds[" + std::to_string(i) + "].";
     if (!e.is_object()) fail(path, where, "must be an object");
     ThresholdEntry t;
-    t.method = field_of<std::string>(e, "method", path, where);
-    if (!is_method(t.method) ||
-        (version == 1 && t.method != "perturbation" && t.method != "sampling")) {
-      fail(path, where + "method",
-           "must be perturbation, sampling" +
-               std::string(version == 1 ? "" : ", consistency or fused") + ", not \"" + t.method +
-               "\"");
-    }
-    t.samples = field_of<int>(e, "K", path, where);
-    if (t.method != "consistency" && (t.samples < 1 || t.samples > 64))
-      fail(path, where + "K", "must be 1..64");
-    if (t.method == "consistency" && t.samples != 0)
-      fail(path, where + "K", "must be 0 for consistency");
+    const bool v1 = version == 1;
+    t.method = method_of(
+        e, path, where,
+        v1 ? std::vector<std::string>{"perturbation", "sampling"} : std::vector<std::string>{});
+    t.samples = samples_of(e, t.method, path, where);
     t.sigma = e.contains("sigma") ? field_of<double>(e, "sigma", path, where) : 0.0;
     t.window = e.contains("window") ? field_of<int>(e, "window", path, where) : 5;
     if (t.window < 1) fail(path, where + "window", "must be >= 1");
@@ -182,12 +201,8 @@ Calibration load_calibration(const std::string& path) {
     const std::string where = "references[" + std::to_string(i) + "].";
     if (!e.is_object()) fail(path, where, "must be an object");
     ReferenceEntry r;
-    r.method = field_of<std::string>(e, "method", path, where);
-    if (!is_method(r.method) || r.method == "fused")
-      fail(path, where + "method", "must be perturbation, sampling or consistency");
-    r.samples = field_of<int>(e, "K", path, where);
-    if (r.method != "consistency" && (r.samples < 1 || r.samples > 64))
-      fail(path, where + "K", "must be 1..64");
+    r.method = method_of(e, path, where, {"perturbation", "sampling", "consistency"});
+    r.samples = samples_of(e, r.method, path, where);
     r.sigma = e.contains("sigma") ? field_of<double>(e, "sigma", path, where) : 0.0;
     r.window = field_of<int>(e, "window", path, where);
     if (r.window < 1) fail(path, where + "window", "must be >= 1");
