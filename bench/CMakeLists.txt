@@ -8,12 +8,13 @@ function(qualm_bench name)
 endfunction()
 
 qualm_bench(bench_uncertainty_latency SOURCES uncertainty_latency.cpp
-            DEPS qualm::dds qualm::uq spdlog::spdlog CLI11::CLI11)
+            DEPS qualm::dds qualm::uq spdlog::spdlog CLI11::CLI11 nlohmann_json::nlohmann_json)
 if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/sim.cpp)
   qualm_bench(bench_sim SOURCES sim.cpp DEPS qualm::sim benchmark::benchmark)
 endif()
 if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/model.cpp)
-  qualm_bench(bench_model SOURCES model.cpp DEPS qualm::model benchmark::benchmark)
+  qualm_bench(bench_model SOURCES model.cpp DEPS qualm::model benchmark::benchmark
+              nlohmann_json::nlohmann_json)
 endif()
 if(TARGET qualm::model)
   qualm_bench(bench_detector_cost SOURCES detector_cost.cpp
@@ -25,7 +26,7 @@ if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/torch_peer.cpp)
   find_package(LibTorch QUIET)
   if(LibTorch_FOUND)
     qualm_bench(bench_torch_peer SOURCES torch_peer.cpp
-                DEPS qualm::model LibTorch::LibTorch CLI11::CLI11)
+                DEPS qualm::model LibTorch::LibTorch CLI11::CLI11 nlohmann_json::nlohmann_json)
   else()
     message(STATUS "LibTorch not found: bench_torch_peer skipped (apt-get install libtorch-dev)")
   endif()
@@ -34,7 +35,8 @@ if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/render.cpp)
   qualm_bench(bench_render SOURCES render.cpp DEPS qualm::sim benchmark::benchmark)
 endif()
 if(TARGET qualm::dashboard AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/dashboard.cpp)
-  qualm_bench(bench_dashboard SOURCES dashboard.cpp DEPS qualm::dashboard CLI11::CLI11)
+  qualm_bench(bench_dashboard SOURCES dashboard.cpp DEPS qualm::dashboard CLI11::CLI11
+              nlohmann_json::nlohmann_json)
 endif()
 if(TARGET qualm-dashboard AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/dashboard_attack.cpp)
   qualm_bench(bench_dashboard_attack SOURCES dashboard_attack.cpp

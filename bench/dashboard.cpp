@@ -1,19 +1,25 @@
 // bench_dashboard: API latency of the fleet dashboard on a 10 000-episode database.
-// Generates the database through the storage library (qualm::dashboard::write_fixture,
-// kept next to the binary for the next run), starts the server in-process on an
-// ephemeral port and times a bounded loop of keep-alive requests from httplib::Client:
-// the episode list (filters, sorts, pages) and the episode detail (random episodes).
-// The peer, measured in the same run, is the same API call without HTTP (the JSON the
-// handler builds, serialised), so the ratio shows what the HTTP layer costs.
+// Generates the database through the storage library (qualm::dashboard::write_fixture)
+// into a temporary directory removed at exit (or into --db PATH, kept and reused), starts
+// the server in-process on 127.0.0.1 (--port, default 0: a free port the kernel picks) and
+// times a bounded loop of keep-alive requests from httplib::Client: the episode list
+// (filters, sorts, pages) and the episode detail (random episodes). The peer, measured in
+// the same run, is the same API call without HTTP (the JSON the handler builds,
+// serialised), so the ratio shows what the HTTP layer costs. The two alternate in blocks
+// of --block requests (HTTP, direct, HTTP, ...), so a change in the machine's load hits
+// both.
 //
-//   build/bench/bench_dashboard [--db PATH] [--episodes 10000] [--requests 1000]
+//   build/bench/bench_dashboard [--db PATH] [--port 0] [--episodes 10000] [--requests 1000]
+//                               [--block 50] [--json PATH]
 #include "services/dashboard/api.hpp"
 #include "services/dashboard/fixture.hpp"
 #include "services/dashboard/server.hpp"
 
 #include <httplib.h>
 #include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
 
+#include <unistd.h>
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -21,6 +27,7 @@
 #include <fstream>
 #include <functional>
 #include <random>
+#include <system_error>
 #include <thread>
 
 namespace {
@@ -51,14 +58,38 @@ std::string cpu_model() {
 
 int main(int argc, char** argv) {
   CLI::App app{"bench_dashboard: dashboard API p50/p95 on a generated episode database"};
-  std::string db = (std::filesystem::path(argv[0]).parent_path() / "bench-dashboard.db").string();
-  int episodes = 10000, requests = 1000;
+  std::string db, json_path;
+  int episodes = 10000, requests = 1000, port = 0, block = 50;
   std::uint64_t seed = 1;
-  app.add_option("--db", db, "database (generated if missing)")->capture_default_str();
+  app.add_option("--db", db,
+                 "database, generated if missing and kept (default: a temporary one, removed "
+                 "at exit)");
+  app.add_option("--port", port, "loopback port of the server (0: a free one)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 65535));
   app.add_option("--episodes", episodes, "episodes when generating")->capture_default_str();
   app.add_option("--requests", requests, "requests per scenario")->capture_default_str();
+  app.add_option("--block", block, "requests per alternating block (HTTP, direct, ...)")
+      ->capture_default_str()
+      ->check(CLI::PositiveNumber);
   app.add_option("--seed", seed, "request mix seed")->capture_default_str();
+  app.add_option("--json", json_path, "also write the figures as JSON to this file");
   CLI11_PARSE(app, argc, argv);
+
+  // The temporary database's directory goes when main returns, however it returns.
+  struct TempDir {
+    std::filesystem::path path;
+    ~TempDir() {
+      std::error_code ec;
+      if (!path.empty()) std::filesystem::remove_all(path, ec);
+    }
+  } temp;
+  if (db.empty()) {
+    temp.path = std::filesystem::temp_directory_path() /
+                ("qualm-bench-dashboard-" + std::to_string(::getpid()));
+    std::filesystem::create_directories(temp.path);
+    db = (temp.path / "bench-dashboard.db").string();
+  }
 
   if (!std::filesystem::exists(db)) {
     std::fprintf(stderr, "generating %d episodes into %s ...\n", episodes, db.c_str());
@@ -78,7 +109,7 @@ int main(int argc, char** argv) {
 
   qualm::dashboard::DashboardConfig config;
   config.db_path = db;
-  config.port = 0;
+  config.port = port;
   config.live = false;
   qualm::dashboard::DashboardServer server(config);
   server.start();
@@ -141,38 +172,61 @@ int main(int argc, char** argv) {
   std::printf("%-16s %9s %9s %9s %9s   %s\n", "scenario", "p50 ms", "p95 ms", "p99 ms", "max ms",
               "peer: same call without HTTP (p50 / p95 ms)");
   int failures = 0;
+  nlohmann::json json;
+  json["cpu"] = cpu_model();
+  json["episodes"] = stats.episodes;
+  json["requests"] = requests;
+  json["block"] = block;
   auto scenario = [&](const char* name, const std::function<Request()>& make) {
     std::vector<Request> mix;
     for (int i = 0; i < requests; ++i) mix.push_back(make());
     for (int i = 0; i < 20; ++i) client.Get(mix[std::size_t(i) % mix.size()].path.c_str());  // warm
     std::vector<double> http_ms, direct_ms;
     std::size_t bytes = 0;
-    for (const auto& r : mix) {
-      const auto t0 = Clock::now();
-      auto res = client.Get(r.path.c_str());
-      http_ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
-      if (!res || res->status != 200) {
-        ++failures;
-      } else {
-        bytes += res->body.size();
+    for (std::size_t from = 0; from < mix.size(); from += std::size_t(block)) {
+      const std::size_t to = std::min(mix.size(), from + std::size_t(block));
+      for (std::size_t i = from; i < to; ++i) {
+        const auto& r = mix[i];
+        const auto t0 = Clock::now();
+        auto res = client.Get(r.path.c_str());
+        http_ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+        if (!res || res->status != 200) {
+          ++failures;
+        } else {
+          bytes += res->body.size();
+        }
       }
-    }
-    for (const auto& r : mix) {
-      const auto t0 = Clock::now();
-      const auto j = r.id.empty() ? qualm::dashboard::list_episodes(*reader.value(), r.params)
-                                  : qualm::dashboard::episode_detail(*reader.value(), r.id);
-      const std::string body = j.dump();
-      direct_ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+      for (std::size_t i = from; i < to; ++i) {
+        const auto& r = mix[i];
+        const auto t0 = Clock::now();
+        const auto j = r.id.empty() ? qualm::dashboard::list_episodes(*reader.value(), r.params)
+                                    : qualm::dashboard::episode_detail(*reader.value(), r.id);
+        const std::string body = j.dump();
+        direct_ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+      }
     }
     const auto h = summarise(http_ms), d = summarise(direct_ms);
     std::printf("%-16s %9.2f %9.2f %9.2f %9.2f   %.2f / %.2f (HTTP p95 %.2fx); %.0f KB/response\n",
                 name, h.p50, h.p95, h.p99, h.max, d.p50, d.p95, h.p95 / d.p95,
                 double(bytes) / double(mix.size()) / 1024.0);
+    json["scenarios"][name] = {{"http_p50_ms", h.p50},      {"http_p95_ms", h.p95},
+                               {"http_p99_ms", h.p99},      {"http_max_ms", h.max},
+                               {"direct_p50_ms", d.p50},    {"direct_p95_ms", d.p95},
+                               {"ratio_p95", h.p95 / d.p95}};
   };
   scenario("episode list", list_request);
   scenario("episode detail", detail_request);
   std::printf("goal: p95 <= 50 ms; %d requests per scenario, one keep-alive client, %d failed\n",
               requests, failures);
   server.stop();
+  json["failures"] = failures;
+  if (!json_path.empty()) {
+    std::ofstream f(json_path);
+    f << json.dump(2) << "\n";
+    if (!f) {
+      std::fprintf(stderr, "bench_dashboard: cannot write %s\n", json_path.c_str());
+      return 1;
+    }
+  }
   return failures ? 1 : 0;
 }

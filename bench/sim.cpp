@@ -1,15 +1,25 @@
 // Simulator speed: rendering both cameras through the observation function, Bullet physics
 // steps, and whole expert episodes (with and without observations).
-//   build-sim/bench/bench_sim --benchmark_min_time=1
+//   build/bench/bench_sim --benchmark_min_time=1
+//   build/bench/bench_sim --benchmark_filter=PhysicsStep --benchmark_repetitions=10
+//       --benchmark_enable_random_interleaving=true (--benchmark_out=F.json for scripts/bench)
 // Counters: obs_per_s (both cameras = one observation), physics_steps_per_s,
 // control_steps_per_s. The peer in the same run: the same World on an empty table
-// (BM_PhysicsStepEmptyTable), the floor any scene's physics step is compared to.
+// (BM_PhysicsStepEmptyTable), the floor any scene's physics step is compared to. Both sides
+// replay the same actions: the expert planner's, recorded once per suite on the full scene
+// (the planner needs the scene's objects, so it cannot run on the empty table), so the
+// ratio is what the scene's objects cost Bullet and neither side pays for planning. With
+// --benchmark_enable_random_interleaving and repetitions, the two run in alternating
+// (shuffled) blocks, which is how scripts/bench runs them.
 #include <benchmark/benchmark.h>
 
 #include "sim/episode.hpp"
 #include "sim/expert.hpp"
 #include "sim/scene.hpp"
 #include "sim/world.hpp"
+
+#include <memory>
+#include <vector>
 
 namespace {
 
@@ -35,38 +45,67 @@ void BM_RenderObservation(benchmark::State& state) {
 }
 BENCHMARK(BM_RenderObservation)->Arg(64)->Arg(128)->Unit(benchmark::kMicrosecond);
 
-void BM_PhysicsStep(benchmark::State& state) {
-  const char* suites[] = {"goal", "object", "long"};
-  World world(library().scene(suites[state.range(0)], 1), 1);
-  Expert expert(1);
+const char* const kPhysicsSuites[] = {"goal", "object", "long"};
+constexpr int kRecordedSteps = 300;
+
+// The expert's actions on suite's task 1 (seed 1), kRecordedSteps control steps; after a
+// success the expert's last action repeats.
+const std::vector<Action>& expert_actions(int suite) {
+  static std::vector<Action> recorded[3];
+  auto& actions = recorded[suite];
+  if (actions.empty()) {
+    World world(library().scene(kPhysicsSuites[suite], 1), 1);
+    Expert expert(1);
+    Action last{};
+    for (int n = 0; n < kRecordedSteps; ++n) {
+      if (!world.success()) last = expert.act(world);
+      actions.push_back(last);
+      world.step(last);
+    }
+  }
+  return actions;
+}
+
+// Replays the recorded actions on `scene`, a fresh World every kRecordedSteps steps
+// (construction untimed).
+void replay_physics(benchmark::State& state, const Scene& scene, int suite) {
+  const auto& actions = expert_actions(suite);
+  auto world = std::make_unique<World>(scene, 1);
+  std::size_t at = 0;
   std::int64_t n = 0;
   for (auto _ : state) {
-    world.step(expert.act(world));  // one control step = 12 physics steps
+    if (at == actions.size()) {
+      state.PauseTiming();
+      world = std::make_unique<World>(scene, 1);
+      at = 0;
+      state.ResumeTiming();
+    }
+    world->step(actions[at++]);  // one control step = 12 physics steps
     ++n;
   }
-  state.SetLabel(suites[state.range(0)]);
+  state.SetLabel(kPhysicsSuites[suite]);
   state.counters["physics_steps_per_s"] =
       benchmark::Counter(static_cast<double>(n * Control::kSubsteps), benchmark::Counter::kIsRate);
 }
+
+void BM_PhysicsStep(benchmark::State& state) {
+  const int suite = static_cast<int>(state.range(0));
+  replay_physics(state, library().scene(kPhysicsSuites[suite], 1), suite);
+}
 BENCHMARK(BM_PhysicsStep)->DenseRange(0, 2)->Unit(benchmark::kMicrosecond);
 
-// Peer: the same World with an empty table (only the table and the gripper).
+// Peer: the same World with an empty table (only the table and the gripper), the same
+// expert actions.
 void BM_PhysicsStepEmptyTable(benchmark::State& state) {
-  Scene scene = library().scene("goal", 1);
+  const int suite = static_cast<int>(state.range(0));
+  Scene scene = library().scene(kPhysicsSuites[suite], 1);
   scene.objects.clear();
   scene.fixtures.clear();
   scene.regions.clear();
   scene.goal.clear();
-  World world(scene, 1);
-  std::int64_t n = 0;
-  for (auto _ : state) {
-    world.step({0.1f, 0, 0, 0, 0, 0, -1});
-    ++n;
-  }
-  state.counters["physics_steps_per_s"] =
-      benchmark::Counter(static_cast<double>(n * Control::kSubsteps), benchmark::Counter::kIsRate);
+  replay_physics(state, scene, suite);
 }
-BENCHMARK(BM_PhysicsStepEmptyTable)->Unit(benchmark::kMicrosecond);
+BENCHMARK(BM_PhysicsStepEmptyTable)->DenseRange(0, 2)->Unit(benchmark::kMicrosecond);
 
 // A whole expert episode (world construction included), no rendering.
 void BM_ExpertEpisode(benchmark::State& state) {

@@ -5,10 +5,13 @@
 //
 //   build-torch/bench/bench_torch_peer [--flow models/flow.qvla] [--l1 models/l1.qvla]
 //                                      [--threads 1] [--query-reps 10] [--train-reps 5]
+//                                      [--json PATH]
 //
 // Timing: the two implementations alternate in blocks (Qualm n calls, LibTorch n calls,
 // repeated `reps` times), so a change in the machine's load hits both; best and median
 // per-call wall time and process CPU time are printed, with the ratio torch / qualm.
+// --json writes the same figures (medians, spread = slowest / fastest block, the median of
+// the per-block-pair ratios, the GEMM peaks, threads and the BLAS loaded) for scripts/bench.
 // Google Benchmark runs one benchmark after the other, which on this shared machine
 // would let a load change between the two runs decide the ratio; hence a plain main().
 //
@@ -24,6 +27,7 @@
 
 #include <torch/torch.h>
 #include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
 
 #include <algorithm>
 #include <cmath>
@@ -316,7 +320,31 @@ struct Timing {
     return v[v.size() / 2];
   }
   double best_cpu() const { return *std::min_element(cpu.begin(), cpu.end()); }
+  double spread() const { return *std::max_element(wall.begin(), wall.end()) / best(); }
 };
+
+// The median over blocks of torch / qualm, each pair measured back to back.
+double pair_ratio(const Timing& q, const Timing& t) {
+  std::vector<double> r;
+  for (std::size_t i = 0; i < q.wall.size() && i < t.wall.size(); ++i)
+    r.push_back(t.wall[i] / q.wall[i]);
+  std::sort(r.begin(), r.end());
+  return r.empty() ? 0 : r[r.size() / 2];
+}
+
+nlohmann::json timing_json(const Timing& q, const Timing& t, double flops) {
+  return {{"qualm_ms_median", q.median()},
+          {"qualm_ms_best", q.best()},
+          {"qualm_spread", q.spread()},
+          {"torch_ms_median", t.median()},
+          {"torch_ms_best", t.best()},
+          {"torch_spread", t.spread()},
+          {"ratio_median", t.median() / q.median()},
+          {"ratio_best", t.best() / q.best()},
+          {"ratio_pairs_median", pair_ratio(q, t)},
+          {"blocks", q.wall.size()},
+          {"gflop", flops * 1e-9}};
+}
 
 // reps blocks of n calls each, alternating a (Qualm) and b (LibTorch).
 void interleave(const std::function<void()>& a, const std::function<void()>& b, int reps, int n,
@@ -400,6 +428,8 @@ int main(int argc, char** argv) {
   std::string flow_path = "models/flow.qvla", l1_path = "models/l1.qvla";
   int nthreads = 1, query_reps = 10, train_reps = 5;
   bool inference_mode = false;
+  std::string json_path;
+  app.add_option("--json", json_path, "also write the timings as JSON to this file");
   app.add_option("--flow", flow_path, "flow-head weights");
   app.add_option("--l1", l1_path, "L1-head weights");
   app.add_option("--threads", nthreads, "threads for both (Qualm set_threads, torch)");
@@ -585,6 +615,12 @@ int main(int argc, char** argv) {
   // ---- speed ----------------------------------------------------------------------------
   std::printf("\nspeed (threads %d):\n", nthreads);
   const GemmPeak peak = gemm_peak();
+  nlohmann::json json;
+  json["threads"] = nthreads;
+  json["torch_version"] = TORCH_VERSION;
+  json["blas"] = loaded_blas();
+  json["gemm_peak_gflops"] = {{"qualm", peak.qualm}, {"torch", peak.torch}};
+  json["flow"] = flow_path;
   std::printf("GEMM peak, 512^3 float: qualm (Eigen) %.1f GFLOP/s, torch::mm %.1f GFLOP/s\n",
               peak.qualm, peak.torch);
   {
@@ -616,13 +652,25 @@ int main(int argc, char** argv) {
                           : "query, flow, K 5, perturbation + sampling (torch: NoGradGuard)",
            tqualm, ttorch, query_reps, 5);
     report_bound(qm::query_flops(c, qf), peak, tqualm, ttorch);
+    json["query"] = timing_json(tqualm, ttorch, qm::query_flops(c, qf));
   }
   {
     Timing tqualm, ttorch;
     interleave([&] { (void)qualm_step(); }, torch_step, train_reps, 2, tqualm, ttorch);
     report("training step, batch 32, forward + backward, flow + L1", tqualm, ttorch, train_reps, 2);
     report_bound(qm::train_step_flops(jc, B), peak, tqualm, ttorch);
+    json["train_step"] = timing_json(tqualm, ttorch, qm::train_step_flops(jc, B));
+    json["train_step"]["qualm_shards"] = graph.shards();
   }
   std::printf("\nagreement: %s\n", pass ? "PASS" : "FAIL");
+  json["agreement"] = pass;
+  if (!json_path.empty()) {
+    std::ofstream f(json_path);
+    f << json.dump(2) << "\n";
+    if (!f) {
+      std::fprintf(stderr, "bench_torch_peer: cannot write %s\n", json_path.c_str());
+      return 1;
+    }
+  }
   return pass ? 0 : 1;
 }

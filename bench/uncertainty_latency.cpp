@@ -1,22 +1,33 @@
 // PolicyOutput -> Uncertainty latency through the real qualm-uncertainty process, next to
-// a bare Fast DDS echo of the same payload between two processes, measured in one run.
+// a bare Fast DDS peer that answers like the service, measured in one run, interleaved.
 //
-//   bench_uncertainty_latency [--samples N] [--domain D] [--service PATH] [--security]
+//   bench_uncertainty_latency [--samples N] [--blocks B] [--domain D] [--service PATH]
+//                             [--security] [--json PATH]
 //
-// The driver (this process) sends one PolicyOutput (K = 5, H = 8, d = 7) at a time and
-// waits for the reply: from the echo peer (a child process that writes every PolicyOutput
-// it reads straight back, from a Fast DDS listener) or from qualm-uncertainty (its
-// Uncertainty message for that step). Round-trip p50/p99 are printed for both, and the
-// service's overhead beyond the echo. With --security the service path is measured again,
-// in the same run, on domain D + 1 under DDS Security (certificates made for the run by
-// scripts/make-certs: the driver is the `feed` identity, the service `uncertainty`), and
-// the secure path's p50/p99 are given as ratios to the plain one's.
+// The driver (this process) sends one PolicyOutput (K = 5, H = 8, d = 7, ~2.4 KB) at a time
+// and waits for the reply, from one of two child processes:
+//  - the peer: a bare Fast DDS process that reads PolicyOutput as the service does (its
+//    reader profile qualm.stream.recorder, dispatched by the same dds::Dispatcher loop) and
+//    answers with an Uncertainty of the same shape as the service's (four MethodScores,
+//    the request's ids and step) on the state QoS the service writes it with. Only its
+//    topic names differ. So the difference is what the service does: validation, tracking
+//    and scoring the four detectors;
+//  - qualm-uncertainty: its Uncertainty message for that step.
+// The two are measured in alternating blocks (peer, service, peer, service, ...; B blocks
+// of N / B round trips each, after a warm-up of each), so a change in the machine's load
+// hits both. Printed: pooled p50/p99/mean of each, the service's overhead, and the ratio
+// service p50 / peer p50 per block pair (median and range over the pairs).
+// With --security the service path is measured again, after the plain run, on domain
+// D + 1 under DDS Security (certificates made for the run by scripts/make-certs: the
+// driver is the `feed` identity, the service `uncertainty`), and the secure path's p50/p99
+// are given as ratios to the plain one's.
 #include "install/paths.hpp"
 #include "services/common/dds.hpp"
+#include "services/common/dispatcher.hpp"
 
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
-#include <fastdds/dds/subscriber/DataReaderListener.hpp>
+#include <nlohmann/json.hpp>
 
 #include <signal.h>
 #include <sys/wait.h>
@@ -26,6 +37,8 @@
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
+#include <limits>
 #include <optional>
 #include <random>
 #include <thread>
@@ -59,26 +72,46 @@ PolicyOutput payload(std::uint32_t step, std::mt19937_64& rng) {
   return o;
 }
 
-// The bare peer: a listener that writes each request back unchanged.
+// The bare peer: reads each request as the service reads PolicyOutput and answers with an
+// Uncertainty of the service's shape on the service's QoS (state), from a Dispatcher loop.
+qualm::topics::MethodScore score(double u) {
+  qualm::topics::MethodScore m;
+  m.valid(true);
+  m.chunk(u);
+  m.window(u);
+  m.running_max(u);
+  m.threshold(std::numeric_limits<double>::infinity());
+  m.alert(false);
+  return m;
+}
+
 int run_echo(int domain) {
-  qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-echo", ""});
-  auto reply = participant.make_writer<PolicyOutput>(kEchoReply);
-  struct Echo : eprosima::fastdds::dds::DataReaderListener {
-    qualm::dds::Writer<PolicyOutput>* reply;
-    void on_data_available(eprosima::fastdds::dds::DataReader* reader) override {
-      PolicyOutput o;
-      eprosima::fastdds::dds::SampleInfo info;
-      while (reader->take_next_sample(&o, &info) ==
-             eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK) {
-        if (info.valid_data) reply->write(o);
-      }
-    }
-  } echo;
-  echo.reply = &reply;
-  auto request = participant.make_reader<PolicyOutput>(kEchoRequest);
-  request.raw()->set_listener(&echo);
-  // Runs until the driver kills it.
-  for (;;) std::this_thread::sleep_for(1s);
+  qualm::dds::ParticipantOptions options;
+  options.domain_id = domain;
+  options.name = "bench-echo";
+  qualm::dds::Participant participant(options);
+  auto reply = participant.make_writer<qualm::topics::Uncertainty>(kEchoReply);
+  auto request = participant.make_reader<PolicyOutput>(kEchoRequest, "qualm.stream.recorder");
+  qualm::dds::Dispatcher dispatcher;
+  std::uint32_t query = 0;
+  dispatcher.on<PolicyOutput>(request, [&](PolicyOutput& o) {
+    qualm::topics::Uncertainty u;
+    u.robot_id(o.robot_id());
+    u.version(qualm::topics::TOPIC_VERSION);
+    u.episode_id(o.episode_id());
+    u.step(o.step());
+    u.stamp_ns(qualm::dds::now_ns());
+    u.query(query++);
+    const double x = o.perturbed().empty() ? 0.0 : double(o.perturbed()[0]);
+    u.perturbation(score(x));
+    u.sampling(score(x));
+    u.consistency(score(x));
+    u.fused(score(x));
+    u.dropped(0);
+    reply.write(u);
+  });
+  dispatcher.run();  // until the driver kills it
+  return 0;
 }
 
 struct Stats {
@@ -130,7 +163,8 @@ std::string self_path() { return std::filesystem::canonical("/proc/self/exe").st
 // One run: the echo child (plain only) and a qualm-uncertainty child on `domain`, this
 // process driving both; prints the table; the service path's figures into `service_stats`.
 int measure(const std::string& self, const std::string& service, int domain,
-            const std::string& security_dir, int samples, int warmup, Stats* service_stats) {
+            const std::string& security_dir, int samples, int blocks, int warmup,
+            Stats* service_stats, nlohmann::json* json) {
   const bool secure = !security_dir.empty();
   auto spawn = [](std::vector<std::string> args) {
     const pid_t pid = fork();
@@ -160,10 +194,10 @@ int measure(const std::string& self, const std::string& service, int domain,
     qualm::dds::Participant participant(options);
     // The echo's topics are not in the permissions: plain runs only.
     std::optional<qualm::dds::Writer<PolicyOutput>> echo_out;
-    std::optional<qualm::dds::Reader<PolicyOutput>> echo_in;
+    std::optional<qualm::dds::Reader<qualm::topics::Uncertainty>> echo_in;
     if (!secure) {
       echo_out = participant.make_writer<PolicyOutput>(kEchoRequest);
-      echo_in = participant.make_reader<PolicyOutput>(kEchoReply);
+      echo_in = participant.make_reader<qualm::topics::Uncertainty>(kEchoReply);
     }
     auto events = participant.make_writer<qualm::topics::EpisodeEvent>();
     auto outputs = participant.make_writer<PolicyOutput>();
@@ -178,12 +212,6 @@ int measure(const std::string& self, const std::string& service, int domain,
     if (scores.matched_writers() < 1)
       throw std::runtime_error("qualm-uncertainty not found at " + service);
 
-    Stats echo{};
-    if (!secure) {
-      echo = summarise(
-          ping_pong(*echo_out, *echo_in, samples, warmup, 0,
-                    [](const PolicyOutput& r, std::uint32_t s) { return r.step() == s; }));
-    }
     qualm::topics::EpisodeEvent start;
     start.robot_id("bench-robot");
     start.version(qualm::topics::TOPIC_VERSION);
@@ -192,22 +220,61 @@ int measure(const std::string& self, const std::string& service, int domain,
     start.max_steps(100000);  // the validators' bound (dds::validate)
     events.write(start);
     std::this_thread::sleep_for(200ms);
-    const auto svc = summarise(ping_pong(
-        outputs, scores, samples, warmup, 0,
-        [](const qualm::topics::Uncertainty& r, std::uint32_t s) { return r.step() == s; }));
 
+    auto same_step = [](const qualm::topics::Uncertainty& r, std::uint32_t s) {
+      return r.step() == s;
+    };
+    // Steps keep rising across blocks: the service's tracker refuses a step that does not.
+    std::uint32_t echo_step = 0, service_step = 0;
+    std::vector<double> echo_us, service_us, ratios;
+    const int per_block = std::max(1, samples / std::max(1, blocks));
+    auto block = [&](bool echo_path, int n, int skip) {
+      auto& out = echo_path ? *echo_out : outputs;
+      auto& in = echo_path ? *echo_in : scores;
+      std::uint32_t& step = echo_path ? echo_step : service_step;
+      auto v = ping_pong(out, in, n, skip, step, same_step);
+      step += std::uint32_t(n + skip) * 4;
+      return v;
+    };
+    if (!secure) block(true, 0, warmup);
+    block(false, 0, warmup);
+    for (int b = 0; b < blocks; ++b) {
+      std::vector<double> e;
+      if (!secure) {
+        e = block(true, per_block, 0);
+        echo_us.insert(echo_us.end(), e.begin(), e.end());
+      }
+      const auto v = block(false, per_block, 0);
+      service_us.insert(service_us.end(), v.begin(), v.end());
+      if (!secure) ratios.push_back(summarise(v).p50 / summarise(e).p50);
+    }
+    const auto svc = summarise(service_us);
     if (service_stats) *service_stats = svc;
     if (!secure) {
-      std::printf("PolicyOutput K=5 H=8 d=7, %d round trips each, two processes over Fast DDS\n",
-                  samples);
-      std::printf("%-28s %10s %10s %10s\n", "peer", "p50 us", "p99 us", "mean us");
-      std::printf("%-28s %10.1f %10.1f %10.1f\n", "bare Fast DDS echo", echo.p50, echo.p99,
+      const auto echo = summarise(echo_us);
+      std::sort(ratios.begin(), ratios.end());
+      const double ratio = ratios[ratios.size() / 2];
+      std::printf(
+          "PolicyOutput K=5 H=8 d=7 -> Uncertainty, %d blocks x %d round trips each, "
+          "alternating, two processes over Fast DDS\n",
+          blocks, per_block);
+      std::printf("%-28s %10s %10s %10s\n", "answered by", "p50 us", "p99 us", "mean us");
+      std::printf("%-28s %10.1f %10.1f %10.1f\n", "bare Fast DDS peer", echo.p50, echo.p99,
                   echo.mean);
       std::printf("%-28s %10.1f %10.1f %10.1f\n", "qualm-uncertainty", svc.p50, svc.p99, svc.mean);
       std::printf(
-          "overhead beyond echo: p50 %+.1f us (goal <= 2000), p99 %+.1f us (goal <= 10000); "
-          "ratio p50 %.2fx\n",
-          svc.p50 - echo.p50, svc.p99 - echo.p99, svc.p50 / echo.p50);
+          "overhead beyond the peer: p50 %+.1f us (goal <= 2000), p99 %+.1f us (goal <= 10000); "
+          "ratio p50 per block pair: median %.2fx (%.2f-%.2f)\n",
+          svc.p50 - echo.p50, svc.p99 - echo.p99, ratio, ratios.front(), ratios.back());
+      if (json) {
+        (*json)["peer"] = {{"p50_us", echo.p50}, {"p99_us", echo.p99}, {"mean_us", echo.mean}};
+        (*json)["service"] = {{"p50_us", svc.p50}, {"p99_us", svc.p99}, {"mean_us", svc.mean}};
+        (*json)["ratio_p50_median"] = ratio;
+        (*json)["ratio_p50_min"] = ratios.front();
+        (*json)["ratio_p50_max"] = ratios.back();
+        (*json)["blocks"] = blocks;
+        (*json)["per_block"] = per_block;
+      }
     }
   } catch (const std::exception& e) {
     std::fprintf(stderr, "bench_uncertainty_latency: %s\n", e.what());
@@ -223,10 +290,16 @@ int measure(const std::string& self, const std::string& service, int domain,
 }  // namespace
 
 int main(int argc, char** argv) {
-  CLI::App app{"PolicyOutput -> Uncertainty latency over Fast DDS, against a bare echo peer"};
-  int samples = 2000, warmup = 200, domain = 80;
-  std::string role = "driver", service;
+  CLI::App app{
+      "PolicyOutput -> Uncertainty latency over Fast DDS, against a bare peer answering "
+      "like the service, in alternating blocks"};
+  int samples = 2000, warmup = 200, domain = 80, blocks = 20;
+  std::string role = "driver", service, json_path;
   app.add_option("--samples", samples, "measured round trips per peer")->capture_default_str();
+  app.add_option("--blocks", blocks, "alternating blocks (peer, service, ...) the samples form")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 100000));
+  app.add_option("--json", json_path, "also write the figures as JSON to this file");
   app.add_option("--warmup", warmup, "round trips before measuring")->capture_default_str();
   app.add_option("--domain", domain, "DDS domain id for the run")->capture_default_str();
   app.add_option("--service", service, "path of qualm-uncertainty (default: from the build tree)");
@@ -239,7 +312,20 @@ int main(int argc, char** argv) {
   if (role == "echo") return run_echo(domain);
   if (service.empty()) service = default_service_path(argv[0]);
 
-  if (!security) return measure(self_path(), service, domain, "", samples, warmup, nullptr);
+  nlohmann::json json;
+  auto write_json = [&] {
+    if (json_path.empty()) return 0;
+    std::ofstream f(json_path);
+    f << json.dump(2) << "\n";
+    if (f) return 0;
+    std::fprintf(stderr, "bench_uncertainty_latency: cannot write %s\n", json_path.c_str());
+    return 1;
+  };
+  if (!security) {
+    const int rc =
+        measure(self_path(), service, domain, "", samples, blocks, warmup, nullptr, &json);
+    return rc != 0 ? rc : write_json();
+  }
 
   const auto dir = std::filesystem::temp_directory_path() /
                    ("qualm-bench-security-" + std::to_string(::getpid()));
@@ -250,9 +336,10 @@ int main(int argc, char** argv) {
     return 1;
   }
   Stats plain{}, secure{};
-  int rc = measure(self_path(), service, domain, "", samples, warmup, &plain);
+  int rc = measure(self_path(), service, domain, "", samples, blocks, warmup, &plain, &json);
   if (rc == 0)
-    rc = measure(self_path(), service, domain + 1, dir.string(), samples, warmup, &secure);
+    rc = measure(self_path(), service, domain + 1, dir.string(), samples, blocks, warmup, &secure,
+                 nullptr);
   std::filesystem::remove_all(dir);
   if (rc != 0) return rc;
   std::printf("\nDDS Security (AES-GCM-GMAC: discovery, submessages and data encrypted):\n");
@@ -261,5 +348,6 @@ int main(int argc, char** argv) {
   std::printf("%-28s %10.1f %10.1f %10.1f\n", "secure", secure.p50, secure.p99, secure.mean);
   std::printf("secure / plain: p50 %.2fx, p99 %.2fx (+%.1f us, +%.1f us)\n", secure.p50 / plain.p50,
               secure.p99 / plain.p99, secure.p50 - plain.p50, secure.p99 - plain.p99);
-  return 0;
+  json["secure"] = {{"p50_us", secure.p50}, {"p99_us", secure.p99}, {"mean_us", secure.mean}};
+  return write_json();
 }
