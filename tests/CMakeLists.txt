@@ -51,6 +51,13 @@ if(TARGET qualm AND TARGET qualm::dashboard)
   target_compile_definitions(cli_test PRIVATE QUALM_BINARY="$<TARGET_FILE:qualm>")
   add_dependencies(cli_test qualm)
 endif()
+if(TARGET qualm)
+  # `qualm eval run --shard` and `qualm eval merge` end to end: 3 shards merged into the
+  # whole run's directory, byte for byte, and the refusals.
+  qualm_test(eval_shard_test SOURCES eval_shard_test.cpp DEPS nlohmann_json::nlohmann_json)
+  target_compile_definitions(eval_shard_test PRIVATE QUALM_BINARY="$<TARGET_FILE:qualm>")
+  add_dependencies(eval_shard_test qualm)
+endif()
 if(TARGET qualm AND TARGET qualm-robot AND TARGET qualm-storage)
   # `qualm demo` with its real children: storage, then policy and uncertainty killed mid-run,
   # and shared services; domains 92, 94, 95.

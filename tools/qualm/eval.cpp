@@ -1,5 +1,6 @@
 // `qualm eval`: the paper's evaluation on Qualm's simulator. `run` rolls a model out on
-// suites with every detector on the same rollouts (resumable, episodes in parallel);
+// suites with every detector on the same rollouts (resumable, episodes in parallel; with
+// `--shard I/N` one machine's part of the run), `merge` joins the shards' directories;
 // `report` turns a run into Table I / Table II / the sigma sweep / conformal alert
 // metrics (text, results.json, episodes.csv, and the database); `calibrate` writes the
 // alert thresholds file the uncertainty service loads.
@@ -7,6 +8,7 @@
 #include "base/time.hpp"
 #include "eval/report.hpp"
 #include "eval/runner.hpp"
+#include "eval/shard.hpp"
 #include "install/paths.hpp"
 #include "model/build_info.hpp"
 #include "model/layers.hpp"
@@ -21,6 +23,10 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <map>
+#include <memory>
+#include <optional>
+#include <set>
 #include <sstream>
 
 namespace qualm::tools {
@@ -50,6 +56,7 @@ struct RunOptions {
   bool replace = false;
   bool quiet = false;
   std::string scenes;
+  std::string shard;  // "I/N"; empty: the whole run
 };
 
 std::string fmt(double v, const char* f = "%.3f") {
@@ -256,11 +263,40 @@ void store_in_db(const std::string& db_path, const std::string& run_id,
   std::fprintf(stderr, "qualm eval: stored run '%s' in %s\n", run_id.c_str(), db_path.c_str());
 }
 
+// Every episode of a run, in the order its episodes.jsonl and tables use: suite by suite,
+// tasks and seeds spread evenly. A shard takes every N-th of them (eval/shard.hpp).
+std::vector<eval::EpisodeSpec> run_specs(const sim::SceneLibrary& library,
+                                         const std::vector<std::string>& suites, int episodes,
+                                         const std::string& seeds) {
+  std::vector<eval::EpisodeSpec> specs;
+  const auto base = seeds == "test" ? eval::kTestSeedBase : eval::kCalibrationSeedBase;
+  for (const auto& suite : suites) {
+    try {
+      for (auto& s : eval::spread_episodes(library, suite, episodes, base)) specs.push_back(s);
+    } catch (const std::exception& e) {
+      throw UsageError("suite '" + suite + "': " + e.what());
+    }
+  }
+  return specs;
+}
+
 void run(RunOptions o) {
   if (o.out.empty()) throw UsageError("--out DIR is required (where the run's episodes are kept)");
   if (o.quick) o.episodes = std::min(o.episodes, 30);
   if (o.seeds != "test" && o.seeds != "calibration")
     throw UsageError("--seeds must be test or calibration");
+  std::optional<eval::Shard> shard;
+  if (!o.shard.empty()) {
+    try {
+      shard = eval::parse_shard(o.shard);
+    } catch (const std::invalid_argument& e) {
+      throw UsageError("--shard " + o.shard + ": " + e.what());
+    }
+    if (!o.db.empty())
+      throw UsageError(
+          "--db with --shard: a shard is a part of a run, the database keeps whole runs; store "
+          "the merged run (qualm eval merge --db)");
+  }
   model::Weights weights;
   try {
     weights = model::Weights::load(o.model_path);
@@ -283,15 +319,9 @@ void run(RunOptions o) {
   rc.sampled_start_noise_scale = o.sampled_start_noise;
   rc.image_size = weights.config.image_size;
 
-  std::vector<eval::EpisodeSpec> specs;
-  const auto base = o.seeds == "test" ? eval::kTestSeedBase : eval::kCalibrationSeedBase;
-  for (const auto& suite : o.suites) {
-    try {
-      for (auto& s : eval::spread_episodes(library, suite, o.episodes, base)) specs.push_back(s);
-    } catch (const std::exception& e) {
-      throw UsageError("suite '" + suite + "': " + e.what());
-    }
-  }
+  std::vector<eval::EpisodeSpec> specs = run_specs(library, o.suites, o.episodes, o.seeds);
+  const std::size_t run_size = specs.size();
+  if (shard) specs = eval::shard_specs(specs, *shard);
   fs::create_directories(o.out);
   nlohmann::json config = {{"model", o.model_path},
                            {"head", head},
@@ -314,6 +344,9 @@ void run(RunOptions o) {
   nlohmann::json scenes = nlohmann::json::object();
   for (const auto& suite : o.suites) scenes[suite] = library.digest(suite);
   config["scenes"] = scenes;
+  // A shard's run.json says which, so a resume of it stays that shard and `eval merge`
+  // finds the run's shards (absent: the whole run).
+  if (shard) config["shard"] = {{"index", shard->index}, {"count", shard->count}};
   // The build: episodes are bit-identical across runs only on the same instruction set
   // and model thread count (model/build_info.hpp). Not a setting: a run resumed on
   // another machine goes on, with a warning, since its figures still hold to rounding.
@@ -342,9 +375,10 @@ void run(RunOptions o) {
     const bool has_digests = previous.contains("scenes");
     const nlohmann::json previous_scenes = has_digests ? previous["scenes"] : scenes;
     previous["scenes"] = scenes;
-    if (previous != config) {
-      throw UsageError(o.out + " holds a run with other settings (" + config_path +
-                       "); use another --out or delete it");
+    if (const auto d = eval::first_difference(previous, config)) {
+      throw UsageError(o.out + " holds a run with other settings (" + config_path + ": '" +
+                       d->path + "' is " + d->a + " there, " + d->b +
+                       " here); use another --out or delete it");
     }
     if (previous_scenes != scenes) {
       std::string changed;
@@ -364,9 +398,11 @@ void run(RunOptions o) {
     written["build"] = build;
     std::ofstream(config_path) << written.dump(2) << "\n";
   }
-  std::fprintf(stderr,
-               "qualm eval: %zu episodes (%s head, K=%d, sigma=%g%s) on %d threads into %s\n",
-               specs.size(), head.c_str(), o.K, o.sigma, rc.extra_sigmas.empty() ? "" : " + sweep",
+  const std::string which = shard ? "shard " + shard->text() + ": " + std::to_string(specs.size()) +
+                                        " of " + std::to_string(run_size) + " episodes"
+                                  : std::to_string(specs.size()) + " episodes";
+  std::fprintf(stderr, "qualm eval: %s (%s head, K=%d, sigma=%g%s) on %d threads into %s\n",
+               which.c_str(), head.c_str(), o.K, o.sigma, rc.extra_sigmas.empty() ? "" : " + sweep",
                o.threads, o.out.c_str());
   // Refused before the rollouts, not after them: a clash of run ids costs nothing yet.
   const std::string run_id = o.run_id.empty() ? fs::path(o.out).filename().string() : o.run_id;
@@ -392,6 +428,11 @@ void run(RunOptions o) {
         progress->advance(1, note);
       });
   if (progress) progress->finish();
+  if (outcomes.empty()) {  // a shard of a run with fewer episodes than shards
+    std::fprintf(stderr, "qualm eval: shard %s of %zu episodes has none; nothing to report\n",
+                 shard ? shard->text().c_str() : "", run_size);
+    return;
+  }
   eval::ReportConfig report;
   report.K = o.K;
   report.sigma = o.sigma;
@@ -402,6 +443,206 @@ void run(RunOptions o) {
   std::fprintf(stderr, "qualm eval: wrote %s/results.json and %s/episodes.csv\n", o.out.c_str(),
                o.out.c_str());
   if (!o.db.empty()) store_in_db(o.db, run_id, config, results, outcomes, o.replace);
+}
+
+struct MergeOptions {
+  std::vector<std::string> shards;
+  std::string out;
+  std::string scenes;
+  std::string db;
+  std::string run_id;  // default: --out's basename
+  bool replace = false;
+  bool quiet = false;
+};
+
+// One shard's run directory: its run.json without "shard" and "build", and which shard.
+struct ShardRun {
+  std::string dir;
+  nlohmann::json config;
+  nlohmann::json build;
+  eval::Shard shard;
+};
+
+ShardRun read_shard(const std::string& dir) {
+  const auto path = fs::path(dir) / "run.json";
+  if (!fs::exists(path)) throw UsageError(dir + ": no run.json (not a qualm eval run directory)");
+  ShardRun s{dir, {}, {}, {}};
+  try {
+    std::ifstream in(path);
+    s.config = nlohmann::json::parse(in);
+    if (!s.config.is_object()) throw std::runtime_error("not a JSON object");
+    if (!s.config.contains("shard"))
+      throw UsageError(dir +
+                       " is not a shard: its run.json has no \"shard\" (run without "
+                       "--shard); a whole run needs no merge");
+    s.shard.index = s.config["shard"].at("index").get<int>();
+    s.shard.count = s.config["shard"].at("count").get<int>();
+  } catch (const UsageError&) {
+    throw;
+  } catch (const std::exception& e) {
+    throw UsageError(path.string() + ": " + e.what());
+  }
+  if (s.shard.count < 1 || s.shard.index < 0 || s.shard.index >= s.shard.count)
+    throw UsageError(path.string() + ": shard " + s.shard.text() + " is not a valid shard");
+  s.build = s.config.value("build", nlohmann::json());
+  s.config.erase("shard");
+  s.config.erase("build");
+  return s;
+}
+
+// Throws UsageError unless `shards` are all N shards of one run, each once.
+void check_shards_of_one_run(const std::vector<ShardRun>& shards) {
+  const ShardRun& first = shards.front();
+  for (const auto& s : shards) {
+    if (s.shard.count != first.shard.count)
+      throw UsageError("the shards split the run differently: " + first.dir + " is shard " +
+                       first.shard.text() + ", " + s.dir + " is shard " + s.shard.text());
+    if (const auto d = eval::first_difference(first.config, s.config))
+      throw UsageError("the shards are not of one run: '" + d->path + "' is " + d->a + " in " +
+                       first.dir + " but " + d->b + " in " + s.dir);
+  }
+  std::map<int, const ShardRun*> by_index;
+  for (const auto& s : shards) {
+    const auto [at, fresh] = by_index.emplace(s.shard.index, &s);
+    if (!fresh)
+      throw UsageError("shard " + s.shard.text() + " given twice: " + at->second->dir + " and " +
+                       s.dir);
+  }
+  std::string missing;
+  for (int i = 0; i < first.shard.count; ++i)
+    if (!by_index.count(i))
+      missing += (missing.empty() ? "" : ", ") + eval::Shard{i, first.shard.count}.text();
+  if (!missing.empty())
+    throw UsageError("missing shard" + std::string(missing.find(',') == missing.npos ? " " : "s ") +
+                     missing + " of the run (given " + std::to_string(shards.size()) + " of " +
+                     std::to_string(first.shard.count) + ")");
+  for (const auto& s : shards) {
+    if (s.build != first.build)
+      std::fprintf(stderr,
+                   "qualm eval: warning: %s and %s were run by other builds (%s; %s): their "
+                   "episodes agree to rounding, not bit for bit, with an unsharded run's\n",
+                   first.dir.c_str(), s.dir.c_str(), first.build.dump().c_str(),
+                   s.build.dump().c_str());
+  }
+}
+
+void merge(const MergeOptions& o) {
+  std::vector<ShardRun> shards;
+  for (const auto& dir : o.shards) shards.push_back(read_shard(dir));
+  for (const auto& s : shards) {
+    if (fs::exists(o.out) && fs::equivalent(o.out, s.dir))
+      throw UsageError("--out " + o.out + " is one of the shards; merge into another directory");
+  }
+  if (fs::exists(fs::path(o.out) / "run.json") || fs::exists(fs::path(o.out) / "episodes.jsonl"))
+    throw UsageError(o.out + " holds a run already; use another --out or delete it");
+  check_shards_of_one_run(shards);
+  std::sort(shards.begin(), shards.end(),
+            [](const ShardRun& a, const ShardRun& b) { return a.shard.index < b.shard.index; });
+  const nlohmann::json& config = shards.front().config;
+
+  // The run's specs, made as `eval run` made them, from the scene files the shards used.
+  std::unique_ptr<sim::SceneLibrary> library;
+  try {
+    library = std::make_unique<sim::SceneLibrary>(o.scenes.empty() ? sim::default_scene_directory()
+                                                                   : o.scenes);
+  } catch (const std::exception& e) {
+    throw UsageError(e.what());
+  }
+  std::vector<std::string> suites;
+  int episodes = 0;
+  std::string seeds;
+  try {
+    suites = config.at("suites").get<std::vector<std::string>>();
+    episodes = config.at("episodes").get<int>();
+    seeds = config.at("seeds").get<std::string>();
+  } catch (const std::exception& e) {
+    throw UsageError(shards.front().dir + "/run.json: " + e.what());
+  }
+  const auto recorded = config.value("scenes", nlohmann::json::object());
+  for (const auto& suite : suites) {
+    if (recorded.contains(suite) && recorded[suite] != library->digest(suite))
+      throw UsageError("the scene files of suite '" + suite + "' are not those the shards ran " +
+                       "with; pass their directory with --scenes");
+  }
+  const auto specs = run_specs(*library, suites, episodes, seeds);
+
+  // Each shard's episodes, checked against its slice of the specs. The lines are kept as
+  // the shard wrote them: the merged episodes.jsonl holds the same bytes.
+  std::map<std::string, std::pair<std::string, eval::EpisodeOutcome>> done;
+  base::Progress progress("qualm eval merge", std::int64_t(shards.size()),
+                          base::ProgressOptions{.quiet = o.quiet});
+  for (const auto& s : shards) {
+    const auto slice = eval::shard_specs(specs, s.shard);
+    std::set<std::string> wanted;
+    for (const auto& spec : slice) wanted.insert(spec.key());
+    std::map<std::string, std::pair<std::string, eval::EpisodeOutcome>> got;
+    std::ifstream in(fs::path(s.dir) / "episodes.jsonl");
+    std::string line;
+    while (std::getline(in, line)) {
+      if (line.empty()) continue;
+      eval::EpisodeOutcome outcome;
+      try {
+        outcome = eval::outcome_from_json(nlohmann::json::parse(line));
+      } catch (const std::exception&) {
+        continue;  // a partial last line of a killed shard: that episode is missing
+      }
+      const std::string key = outcome.spec.key();
+      if (!wanted.count(key))
+        throw UsageError(s.dir + " holds episode " + key + ", which is not of shard " +
+                         s.shard.text());
+      got[key] = {line, std::move(outcome)};
+    }
+    if (got.size() < slice.size()) {
+      std::string first_missing;
+      for (const auto& spec : slice)
+        if (!got.count(spec.key())) {
+          first_missing = spec.key();
+          break;
+        }
+      throw UsageError("shard " + s.shard.text() + " (" + s.dir +
+                       ") is incomplete: " + std::to_string(got.size()) + " of its " +
+                       std::to_string(slice.size()) + " episodes (first missing: " + first_missing +
+                       "); finish it with its qualm eval run --shard " + s.shard.text() +
+                       " command, which resumes");
+    }
+    progress.advance(1,
+                     "shard " + s.shard.text() + ": " + std::to_string(got.size()) + " episodes");
+    done.merge(got);
+  }
+  progress.finish();
+
+  // What the unsharded run writes: run.json (its settings and the first shard's build),
+  // episodes.jsonl in spec order, the report, results.json and episodes.csv.
+  fs::create_directories(o.out);
+  nlohmann::json written = config;
+  written["build"] = shards.front().build;
+  std::ofstream(fs::path(o.out) / "run.json") << written.dump(2) << "\n";
+  std::vector<eval::EpisodeOutcome> outcomes;
+  {
+    std::ofstream out(fs::path(o.out) / "episodes.jsonl");
+    for (const auto& spec : specs) {
+      auto& [line, outcome] = done.at(spec.key());
+      out << line << '\n';
+      outcomes.push_back(std::move(outcome));
+    }
+    if (!out) throw std::runtime_error("cannot write " + o.out + "/episodes.jsonl");
+  }
+  std::fprintf(stderr, "qualm eval: merged %zu shards, %zu episodes into %s\n", shards.size(),
+               outcomes.size(), o.out.c_str());
+  if (outcomes.empty()) return;
+  eval::ReportConfig report;
+  report.K = config.value("K", 5);
+  report.sigma = config.value("sigma", 0.25f);
+  print_report(outcomes, report, {});
+  const auto results = eval::results_json(outcomes, report);
+  std::ofstream(fs::path(o.out) / "results.json") << results.dump(2) << "\n";
+  eval::write_csv((fs::path(o.out) / "episodes.csv").string(), outcomes);
+  std::fprintf(stderr, "qualm eval: wrote %s/results.json and %s/episodes.csv\n", o.out.c_str(),
+               o.out.c_str());
+  if (!o.db.empty()) {
+    const std::string run_id = o.run_id.empty() ? fs::path(o.out).filename().string() : o.run_id;
+    store_in_db(o.db, run_id, config, results, outcomes, o.replace);
+  }
 }
 
 struct ReportOptions {
@@ -581,9 +822,38 @@ void add_eval(CLI::App& verb) {
   r->add_flag("-q,--quiet", ro->quiet, "no progress lines");
   r->add_option("--scenes", ro->scenes,
                 "scene directory (default: " + sim::default_scene_directory() + ")");
+  r->add_option("--shard", ro->shard,
+                "I/N: run only the episodes whose index in the run is I modulo N (0-based I), "
+                "one machine's part; join the N run directories with eval merge")
+      ->type_name("I/N");
   r->callback([ro, run_db] {
     if (run_db->count() > 0 && ro->db.empty()) ro->db = storage::default_database_path();
     run(*ro);
+  });
+
+  auto mo = std::make_shared<MergeOptions>();
+  auto* m = verb.add_subcommand(
+      "merge", "Join the run directories of a run's shards (eval run --shard) into one run");
+  m->add_option("shards", mo->shards, "the shards' run directories, every shard once")
+      ->required()
+      ->check(CLI::ExistingDirectory);
+  m->add_option("--out", mo->out,
+                "the merged run directory: what one unsharded eval run would have written")
+      ->required();
+  m->add_option(
+      "--scenes", mo->scenes,
+      "the scene directory the shards ran with (default: " + sim::default_scene_directory() + ")");
+  auto* merge_db = m->add_option("--db", mo->db,
+                                 "also store the merged run in this episode database (without a "
+                                 "value: $QUALM_DB, else data/qualm.db)")
+                       ->expected(0, 1);
+  m->add_option("--run-id", mo->run_id, "the run's id in the database (default: --out's name)");
+  m->add_flag("--replace", mo->replace,
+              "replace a stored run of the same id made with other settings (default: refuse)");
+  m->add_flag("-q,--quiet", mo->quiet, "no progress lines");
+  m->callback([mo, merge_db] {
+    if (merge_db->count() > 0 && mo->db.empty()) mo->db = storage::default_database_path();
+    merge(*mo);
   });
 
   auto po = std::make_shared<ReportOptions>();
@@ -649,7 +919,9 @@ void add_eval(CLI::App& verb) {
 }
 
 VerbRegistrar registrar{
-    "eval", "Evaluate failure detection: run rollouts, report tables, calibrate thresholds",
+    "eval",
+    "Evaluate failure detection: run rollouts (or shards of them), merge shards, report tables, "
+    "calibrate thresholds",
     add_eval};
 
 }  // namespace
