@@ -165,6 +165,12 @@ struct Perturb {
   const float* eps = nullptr;    // [K, l1-l0, T, F]
   const float* w2eps = nullptr;  // [K, l1-l0, T, D]
   bool direct = false;
+  // Per sequence b, the eps / w2eps of its own robot's state (query_batch: every robot
+  // has its own noise); null: eps / w2eps above for every sequence.
+  const float* const* eps_of = nullptr;
+  const float* const* w2eps_of = nullptr;
+  const float* eps_at(int b) const { return eps_of ? eps_of[b] : eps; }
+  const float* w2eps_at(int b) const { return w2eps_of ? w2eps_of[b] : w2eps; }
 };
 
 template <class T>
@@ -379,18 +385,30 @@ struct Net {
     positions_forward(x0.data(), P + ix.pos, B, Tn, D);
   }
 
+  // Copies rows in place so that sequence b of B holds row obs_of[b] (row 0 for all when
+  // obs_of is null). obs_of is non-decreasing with obs_of[b] <= b, so filling from the
+  // last sequence down never overwrites a row still to be read.
+  static void spread(T* x, int B, const int* obs_of, std::int64_t rowsz) {
+    for (int b = B - 1; b >= 1; --b) {
+      const int src = obs_of ? obs_of[b] : 0;
+      if (src != b) std::memcpy(x + b * rowsz, x + src * rowsz, sizeof(T) * rowsz);
+    }
+  }
+
   // Backbone over B sequences whose embeddings are in x0. With `replicate` (inference),
-  // x0 holds one observation that all B sequences share: layers below `shared_until` run
-  // for sequence 0 only and are then copied to all B (the sequences differ only from the
-  // first perturbed layer on).
-  void backbone(const T* P, int B, bool replicate, int shared_until, const Perturb* pert) {
+  // x0 holds the observations the B sequences share: sequence b's is row obs_of[b]
+  // (non-decreasing, obs_of[b] <= b; null: one observation, row 0, for all). Layers below
+  // `shared_until` run once per observation and are then copied to its sequences (they
+  // differ only from the first perturbed layer on).
+  void backbone(const T* P, int B, bool replicate, int shared_until, const Perturb* pert,
+                const int* obs_of = nullptr) {
     const std::int64_t rowsz = std::int64_t(Tn) * D;
+    const int G = obs_of ? obs_of[B - 1] + 1 : 1;  // observations in x0
     if (!replicate) shared_until = 0;
-    if (replicate && shared_until <= 0)
-      for (int b = 1; b < B; ++b) std::memcpy(x0.data() + b * rowsz, x0.data(), sizeof(T) * rowsz);
+    if (replicate && shared_until <= 0) spread(x0.data(), B, obs_of, rowsz);
     observe("inp_embd", -1, x0.data(), B * Tn, D);
     for (int l = 0; l < c.layers; ++l) {
-      const int nb = l < shared_until ? 1 : B;
+      const int nb = l < shared_until ? G : B;
       const int N = nb * Tn;
       const BBlock& w = ix.blocks[l];
       BlockActs<T>& a = blocks[l];
@@ -414,9 +432,10 @@ struct Net {
         if (site && pert->direct)
           for (int b = 0; b < nb; ++b)
             if (pert->sample[b] >= 0)
-              add_to(a.g.data() + std::int64_t(b) * Tn * F,
-                     pert->eps + (std::int64_t(pert->sample[b]) * nl + (l - pert->l0)) * Tn * F,
-                     std::int64_t(Tn) * F);
+              add_to(
+                  a.g.data() + std::int64_t(b) * Tn * F,
+                  pert->eps_at(b) + (std::int64_t(pert->sample[b]) * nl + (l - pert->l0)) * Tn * F,
+                  std::int64_t(Tn) * F);
       }
       linear_forward(a.out.data(), a.g.data(), P + w.fc2.w, P + w.fc2.b, N, F, D);
       if constexpr (std::is_same_v<T, float>) {
@@ -424,14 +443,13 @@ struct Net {
         if (site && !pert->direct)
           for (int b = 0; b < nb; ++b)
             if (pert->sample[b] >= 0)
-              add_to(a.out.data() + b * rowsz,
-                     pert->w2eps + (std::int64_t(pert->sample[b]) * nl + (l - pert->l0)) * rowsz,
-                     rowsz);
+              add_to(
+                  a.out.data() + b * rowsz,
+                  pert->w2eps_at(b) + (std::int64_t(pert->sample[b]) * nl + (l - pert->l0)) * rowsz,
+                  rowsz);
       }
       add_to(a.out.data(), a.x1.data(), std::int64_t(N) * D);
-      if (nb == 1 && l + 1 == shared_until)
-        for (int b = 1; b < B; ++b)
-          std::memcpy(a.out.data() + b * rowsz, a.out.data(), sizeof(T) * rowsz);
+      if (nb < B && l + 1 == shared_until) spread(a.out.data(), B, obs_of, rowsz);
       observe("backbone.out", l, a.out.data(), B * Tn, D);
     }
     layernorm_forward(mem.data(), mem_m.data(), mem_r.data(), blocks.back().out.data(),
@@ -860,6 +878,36 @@ struct InferenceState::Impl {
             CMapR<float>(weights->data.data() + net.ix.blocks[l0 + l].fc2.w, F, D);
       }
   }
+
+  // One observation's inputs: patches [cameras·P, patch_dim], words [max_words], proprio
+  // [8] normalised with the config's mean and std.
+  static void load_inputs(const Weights& w, const Observation& obs, float* patches,
+                          std::int32_t* words, float* proprio) {
+    const ModelConfig& c = w.config;
+    if (obs.image_size != c.image_size || !obs.agentview || !obs.wrist)
+      throw std::invalid_argument("observation images must be " + std::to_string(c.image_size) +
+                                  "x" + std::to_string(c.image_size) + " RGB");
+    patchify(patches, obs.agentview, c.image_size, c.image_size, c.patch);
+    if (c.cameras > 1)
+      patchify(patches + std::size_t(c.patches_per_camera()) * c.patch_dim(), obs.wrist,
+               c.image_size, c.image_size, c.patch);
+    const auto ids = w.vocab.encode(obs.instruction, c.max_words);
+    std::copy(ids.begin(), ids.end(), words);
+    for (int i = 0; i < c.proprio_dim; ++i)
+      proprio[i] = (obs.proprio[i] - c.proprio_mean[i]) / c.proprio_std[i];
+  }
+
+  // This query's flow start noises into xs [Bh, H, d]: one x0 for the nominal and the K
+  // perturbed chunks from the start stream, K more for the sampled chunks from the
+  // sampled stream. Scaled after the draw, so no stream depends on the scales.
+  void draw_start(float* xs) {
+    const std::size_t Hd = start.size();
+    for (auto& v : start) v = q.start_noise_scale * float(start_rng.normal());
+    for (int j = 0; j <= q.K; ++j) std::memcpy(xs + j * Hd, start.data(), sizeof(float) * Hd);
+    for (int j = q.K + 1; j < Bh; ++j)
+      for (std::size_t i = 0; i < Hd; ++i)
+        xs[j * Hd + i] = q.sampled_start_noise_scale * float(sampled_rng.normal());
+  }
 };
 
 InferenceState::InferenceState(const Weights& weights, const QueryConfig& config,
@@ -906,26 +954,14 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   if (s.weights != &weights)
     throw std::invalid_argument("InferenceState was made for other weights");
   const ModelConfig& c = weights.config;
-  if (obs.image_size != c.image_size || !obs.agentview || !obs.wrist)
-    throw std::invalid_argument("observation images must be " + std::to_string(c.image_size) + "x" +
-                                std::to_string(c.image_size) + " RGB");
+  // Inputs (one observation, shared by all sequences).
+  InferenceState::Impl::load_inputs(weights, obs, s.patches.data(), s.words.data(),
+                                    s.proprio.data());
   Net<float>& net = s.net;
   net.cb = &observer;
   const float* P = weights.data.data();
-  const int ppc = c.patches_per_camera(), pd = c.patch_dim(), H = c.horizon, d = c.action_dim;
+  const int H = c.horizon, d = c.action_dim;
   const int Hd = H * d, K = s.q.K, Tn = c.tokens();
-
-  // Inputs (one observation, shared by all sequences).
-  patchify(s.patches.data(), obs.agentview, c.image_size, c.image_size, c.patch);
-  if (c.cameras > 1)
-    patchify(s.patches.data() + std::size_t(ppc) * pd, obs.wrist, c.image_size, c.image_size,
-             c.patch);
-  {
-    const auto ids = weights.vocab.encode(obs.instruction, c.max_words);
-    std::copy(ids.begin(), ids.end(), s.words.begin());
-  }
-  for (int i = 0; i < c.proprio_dim; ++i)
-    s.proprio[i] = (obs.proprio[i] - c.proprio_mean[i]) / c.proprio_std[i];
 
   Perturb pert{s.sample.data(), s.l0, s.l1, s.eps.data(), s.w2eps.data(), s.direct};
   const HeadIx& hx = s.q.head == Head::flow ? net.ix.flow : net.ix.l1;
@@ -1016,16 +1052,7 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   };
 
   if (s.q.head == Head::flow) {
-    // Start noise: one x0 for the nominal and the K perturbed chunks from the start stream,
-    // K more for the sampled chunks from the sampled stream. Scaled after the draw, so no
-    // stream depends on the scales.
-    for (auto& v : s.start) v = s.q.start_noise_scale * float(s.start_rng.normal());
-    for (int j = 0; j <= K; ++j)
-      std::memcpy(s.x.data() + std::size_t(j) * Hd, s.start.data(), sizeof(float) * Hd);
-    for (int j = K + 1; j < s.Bh; ++j)
-      for (int i = 0; i < Hd; ++i)
-        s.x[std::size_t(j) * Hd + i] =
-            s.q.sampled_start_noise_scale * float(s.sampled_rng.normal());
+    s.draw_start(s.x.data());
     const int steps = c.flow_steps;
     const float dt = 1.0f / float(steps);
     for (int st = 0; st < steps; ++st) {
@@ -1046,6 +1073,209 @@ void query(const Weights& weights, InferenceState& state, const Observation& obs
   }
   net.cb = nullptr;
   ++s.step;
+}
+
+bool batchable(const QueryConfig& a, const QueryConfig& b) {
+  return a.head == b.head && a.K == b.K && a.site_begin == b.site_begin &&
+         a.site_end == b.site_end && (a.head == Head::l1 || a.sampling == b.sampling);
+}
+
+// The buffers of a batch of up to `robots` robots' queries of one shape: `net` holds every
+// sequence and chunk (one half of them on two threads, `second_net` and `second_half` the
+// other), the inputs are per robot, the maps per sequence or chunk.
+struct BatchWorkspace::Impl {
+  const Weights* weights = nullptr;
+  Head head = Head::flow;
+  int M = 0, C = 0;  // sequences (1 + K) and chunks per robot
+  int robots = 0;
+  std::unique_ptr<Net<float>> net, second_net;
+  HeadWs<float> second_half;
+  V<float> patches, proprio, x, t;    // [R, CP, pd], [R, 8], [R·C, H, d], [R·C]
+  AlignedVector<std::int32_t> words;  // [R, max_words]
+  // Per sequence: its perturbation sample (-1: nominal), its robot, its robot's noise;
+  // obs_of2 the second half's sequences' observations, counted from its first robot.
+  std::vector<int> sample, obs_of, obs_of2;
+  std::vector<const float*> eps_of, w2eps_of;
+  std::vector<int> kv_map;  // per chunk: the memory sequence it attends to
+
+  void ensure(const Weights& w, Head h, int m, int c, int r, bool halves) {
+    const bool same = weights == &w && head == h && M == m && C == c && robots >= r;
+    if (same && (!halves || second_net)) return;
+    if (!same) {
+      weights = &w, head = h, M = m, C = c, robots = r;
+      const ModelConfig& mc = w.config;
+      net = std::make_unique<Net<float>>(mc, w.tensors, r * m, r * c, r * m, false);
+      second_net.reset();
+      patches.resize(std::size_t(r) * mc.cameras * mc.patches_per_camera() * mc.patch_dim());
+      proprio.resize(std::size_t(r) * mc.proprio_dim);
+      words.resize(std::size_t(r) * mc.max_words);
+      x.resize(std::size_t(r) * c * mc.horizon * mc.action_dim);
+      t.resize(std::size_t(r) * c);
+      for (auto* v : {&sample, &obs_of, &obs_of2}) v->resize(std::size_t(r) * m);
+      for (auto* v : {&eps_of, &w2eps_of}) v->resize(std::size_t(r) * m);
+      kv_map.resize(std::size_t(r) * c);
+    }
+    if (halves) {
+      second_net =
+          std::make_unique<Net<float>>(w.config, w.tensors, std::max(1, r * m / 2), 1, 1, false);
+      second_half = HeadWs<float>{};
+      net->alloc_head(second_half, h == Head::flow);
+    }
+  }
+};
+
+BatchWorkspace::BatchWorkspace() : impl_(std::make_unique<Impl>()) {}
+BatchWorkspace::~BatchWorkspace() = default;
+BatchWorkspace::BatchWorkspace(BatchWorkspace&&) noexcept = default;
+BatchWorkspace& BatchWorkspace::operator=(BatchWorkspace&&) noexcept = default;
+int BatchWorkspace::capacity() const { return impl_->robots; }
+
+void query_batch(const Weights& weights, BatchWorkspace& workspace,
+                 std::span<InferenceState* const> states, std::span<const Observation> obs,
+                 std::span<QueryResult> out) {
+  const int R = int(states.size());
+  if (obs.size() != states.size() || out.size() != states.size())
+    throw std::invalid_argument("query_batch: " + std::to_string(states.size()) + " states, " +
+                                std::to_string(obs.size()) + " observations and " +
+                                std::to_string(out.size()) + " results");
+  const ModelConfig& c = weights.config;
+  for (int i = 0; i < R; ++i) {
+    const std::string at = "query_batch: state " + std::to_string(i);
+    if (!states[i]) throw std::invalid_argument(at + " is null");
+    if (states[i]->impl_->weights != &weights)
+      throw std::invalid_argument(at + ": InferenceState was made for other weights");
+    for (int j = 0; j < i; ++j)
+      if (states[j] == states[i])
+        throw std::invalid_argument(at + " is state " + std::to_string(j));
+    const InferenceState::Impl &si = *states[i]->impl_, &s0 = *states[0]->impl_;
+    if (si.q.head != s0.q.head || si.q.K != s0.q.K || si.l0 != s0.l0 || si.l1 != s0.l1 ||
+        si.Bh != s0.Bh)
+      throw std::invalid_argument(at +
+                                  " has another head, K, perturbed layers or sampling than state "
+                                  "0 (see batchable)");
+    if (obs[i].image_size != c.image_size || !obs[i].agentview || !obs[i].wrist)
+      throw std::invalid_argument("query_batch: observation " + std::to_string(i) +
+                                  ": images must be " + std::to_string(c.image_size) + "x" +
+                                  std::to_string(c.image_size) + " RGB");
+  }
+  if (R == 0) return;
+  const InferenceState::Impl& s0 = *states[0]->impl_;
+  bool one_by_one = R == 1;
+  for (int i = 0; i < R; ++i)
+    one_by_one |= states[i]->impl_->unbatched || states[i]->impl_->direct != s0.direct;
+  if (one_by_one) {
+    for (int i = 0; i < R; ++i) query(weights, *states[i], obs[i], out[i]);
+    return;
+  }
+
+  const int M = s0.Bm, C = s0.Bh, K = s0.q.K, S = R * M, CH = R * C;
+  const int CP = c.cameras * c.patches_per_camera(), pd = c.patch_dim(), Lw = c.max_words;
+  const int Hd = c.horizon * c.action_dim, Tn = c.tokens(), D = c.width;
+  const bool halves = threads() >= 2;  // S >= 2 with two robots or more
+  BatchWorkspace::Impl& ws = *workspace.impl_;
+  ws.ensure(weights, s0.q.head, M, C, R, halves);
+  Net<float>& net = *ws.net;
+  const float* P = weights.data.data();
+
+  for (int r = 0; r < R; ++r) {
+    InferenceState::Impl::load_inputs(weights, obs[r], ws.patches.data() + std::size_t(r) * CP * pd,
+                                      ws.words.data() + std::size_t(r) * Lw,
+                                      ws.proprio.data() + std::size_t(r) * c.proprio_dim);
+    const InferenceState::Impl& s = *states[r]->impl_;
+    for (int j = 0; j < M; ++j) {
+      const int b = r * M + j;  // robot r's nominal, then its K perturbed sequences
+      ws.sample[b] = j - 1;
+      ws.obs_of[b] = r;
+      ws.eps_of[b] = s.eps.data();
+      ws.w2eps_of[b] = s.w2eps.data();
+    }
+    for (int j = 0; j < C; ++j) ws.kv_map[r * C + j] = r * M + (j <= K ? j : 0);
+  }
+  Perturb pert{ws.sample.data(),  s0.l0, s0.l1, nullptr, nullptr, s0.direct, ws.eps_of.data(),
+               ws.w2eps_of.data()};
+  const HeadIx& hx = s0.q.head == Head::flow ? net.ix.flow : net.ix.l1;
+  HeadWs<float>& hw = s0.q.head == Head::flow ? net.flow_ws : net.l1_ws;
+
+  // Backbone: on two threads sequences [0, S1) in `net`, [S1, S) in `second_net`, each
+  // embedding the observations of the robots its sequences belong to.
+  if (halves) {
+    const int S1 = S - S / 2, G1 = (S1 - 1) / M + 1, first2 = S1 / M;
+    for (int b = S1; b < S; ++b) ws.obs_of2[b - S1] = b / M - first2;
+    Perturb pert2 = pert;
+    pert2.sample += S1;
+    pert2.eps_of += S1;
+    pert2.w2eps_of += S1;
+    Net<float>& net2 = *ws.second_net;
+#pragma omp parallel sections num_threads(2)
+    {
+#pragma omp section
+      {
+        net.embed(P, G1, ws.patches.data(), ws.words.data(), ws.proprio.data());
+        net.backbone(P, S1, true, s0.l0, &pert, ws.obs_of.data());
+      }
+#pragma omp section
+      {
+        net2.embed(P, R - first2, ws.patches.data() + std::size_t(first2) * CP * pd,
+                   ws.words.data() + std::size_t(first2) * Lw,
+                   ws.proprio.data() + std::size_t(first2) * c.proprio_dim);
+        net2.backbone(P, S - S1, true, s0.l0, &pert2, ws.obs_of2.data());
+      }
+    }
+    std::memcpy(net.mem.data() + std::size_t(S1) * Tn * D, net2.mem.data(),
+                sizeof(float) * std::size_t(S - S1) * Tn * D);
+  } else {
+    net.embed(P, R, ws.patches.data(), ws.words.data(), ws.proprio.data());
+    net.backbone(P, S, true, s0.l0, &pert, ws.obs_of.data());
+  }
+  net.head_memory(P, hx, hw, net.mem.data(), S);
+
+  // Head: on two threads chunks [0, C1) in hw, [C1, CH) in second_half.
+  const int C1 = CH - CH / 2;
+  if (halves)
+    for (int j = 0; j < c.head_layers; ++j)
+      std::memcpy(ws.second_half.blocks[j].kv.data(), hw.blocks[j].kv.data(),
+                  sizeof(float) * std::size_t(S) * Tn * 2 * D);
+  auto run_head = [&](const float* xt, const float* t) {
+    if (!halves) return net.head(P, hx, hw, CH, ws.kv_map.data(), xt, t);
+#pragma omp parallel sections num_threads(2)
+    {
+#pragma omp section
+      net.head(P, hx, hw, C1, ws.kv_map.data(), xt, t);
+#pragma omp section
+      net.head(P, hx, ws.second_half, CH - C1, ws.kv_map.data() + C1,
+               xt ? xt + std::size_t(C1) * Hd : nullptr, t ? t + C1 : nullptr);
+    }
+    std::memcpy(hw.out.data() + std::size_t(C1) * Hd, ws.second_half.out.data(),
+                sizeof(float) * std::size_t(CH - C1) * Hd);
+  };
+
+  const float* chunks = hw.out.data();
+  if (s0.q.head == Head::flow) {
+    for (int r = 0; r < R; ++r) states[r]->impl_->draw_start(ws.x.data() + std::size_t(r) * C * Hd);
+    const int steps = c.flow_steps;
+    const float dt = 1.0f / float(steps);
+    for (int st = 0; st < steps; ++st) {
+      std::fill(ws.t.begin(), ws.t.begin() + CH, float(st) * dt);
+      run_head(ws.x.data(), ws.t.data());
+      MapR<float>(ws.x.data(), CH, Hd) += dt * CMapR<float>(hw.out.data(), CH, Hd);
+    }
+    chunks = ws.x.data();
+  } else {
+    run_head(nullptr, nullptr);
+  }
+  const bool sampled = s0.q.head == Head::flow && s0.q.sampling;
+  for (int r = 0; r < R; ++r) {
+    const float* x = chunks + std::size_t(r) * C * Hd;
+    QueryResult& o = out[r];
+    o.K = K, o.H = c.horizon, o.d = c.action_dim;
+    o.nominal.assign(x, x + Hd);
+    o.perturbed.assign(x + Hd, x + std::size_t(1 + K) * Hd);
+    if (sampled)
+      o.sampled.assign(x + std::size_t(1 + K) * Hd, x + std::size_t(1 + 2 * K) * Hd);
+    else
+      o.sampled.clear();
+    ++states[r]->impl_->step;
+  }
 }
 
 namespace {

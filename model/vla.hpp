@@ -32,6 +32,7 @@
 #include <cstdint>
 #include <functional>
 #include <memory>
+#include <span>
 #include <string>
 #include <vector>
 
@@ -89,6 +90,8 @@ struct QueryResult {
   int K = 0, H = 0, d = 0;
 };
 
+class BatchWorkspace;
+
 /// One episode's state. Not thread-safe; use one per robot.
 ///
 /// Randomness, from three streams derived from the episode seed, so the executed nominal
@@ -129,6 +132,8 @@ class InferenceState {
  private:
   friend void query(const Weights&, InferenceState&, const Observation&, QueryResult&,
                     const Observer&);
+  friend void query_batch(const Weights&, BatchWorkspace&, std::span<InferenceState* const>,
+                          std::span<const Observation>, std::span<QueryResult>);
   std::unique_ptr<Impl> impl_;
 };
 
@@ -139,6 +144,47 @@ class InferenceState {
 /// observation's images have the wrong size or the state was made for other weights.
 void query(const Weights& weights, InferenceState& state, const Observation& obs, QueryResult& out,
            const Observer& observer = {});
+
+/// Scratch for query_batch: the activation buffers of several robots' queries run as one
+/// (backbone sequences and head chunks of all of them), allocated at the first batch and
+/// again only when a batch needs more robots or another shape. Not thread-safe; one per
+/// thread that calls query_batch.
+class BatchWorkspace {
+ public:
+  BatchWorkspace();
+  ~BatchWorkspace();
+  BatchWorkspace(BatchWorkspace&&) noexcept;
+  BatchWorkspace& operator=(BatchWorkspace&&) noexcept;
+  /// Robots the buffers hold now (0 before the first batch of two or more).
+  int capacity() const;
+
+  struct Impl;
+
+ private:
+  friend void query_batch(const Weights&, BatchWorkspace&, std::span<InferenceState* const>,
+                          std::span<const Observation>, std::span<QueryResult>);
+  std::unique_ptr<Impl> impl_;
+};
+
+/// Whether queries of states made with `a` and `b` can share one query_batch: the same
+/// head, K, perturbed layers and sampling. Sigma and the start-noise scales may differ:
+/// they act through each state's own draws.
+bool batchable(const QueryConfig& a, const QueryConfig& b);
+
+/// Several robots' uncertainty queries as one forward pass: the backbone over all their
+/// 1 + K sequences together (each observation embedded once, its layers below the first
+/// perturbed one run once), the head over all their chunks together, in two halves side by
+/// side on two or more threads (as query()). out[i] equals what query(weights,
+/// *states[i], obs[i], out[i]) would give to float rounding (1e-5), and each state
+/// advances exactly as that query would (its own noise and random streams), so a robot's
+/// outputs do not depend on the others in its batch beyond rounding. One state (or a state
+/// with set_unbatched) runs query() itself. No observer. Throws std::invalid_argument
+/// before any state changes when the three spans' sizes differ, a state is null, appears
+/// twice or was made for other weights, two states are not batchable, or an observation's
+/// images have the wrong size.
+void query_batch(const Weights& weights, BatchWorkspace& workspace,
+                 std::span<InferenceState* const> states, std::span<const Observation> obs,
+                 std::span<QueryResult> out);
 
 /// The waypoint head's target for a TCP-relative waypoint o (metres): o / (|o| + 5 cm),
 /// linear (×20) within a few centimetres and bounded (|y| < 1) further out.

@@ -1131,3 +1131,159 @@ TEST(WeightsFile, HeadVariantsKeepTheSharedBackbone) {
     EXPECT_EQ(ra.perturbed, rb.perturbed);
   }
 }
+
+// ---- several robots' queries in one pass (query_batch) ------------------------------------
+
+namespace {
+// Robot i's observation: its own images, proprio and instruction.
+struct RobotInputs {
+  std::vector<std::uint8_t> a, b;
+  qm::Observation obs;
+  explicit RobotInputs(int i) : a(test_image(16, 10 + 2 * i)), b(test_image(16, 11 + 2 * i)) {
+    obs.agentview = a.data();
+    obs.wrist = b.data();
+    obs.image_size = 16;
+    obs.proprio = {0.1f * i, -0.2f, 0.3f, 0, 0, 0.5f - 0.1f * i, 0.01f, 0.01f};
+    obs.instruction = i % 2 ? "put the bowl on the plate" : "pick up the red block";
+  }
+};
+}  // namespace
+
+// A batch of robots answers as each robot alone would: per robot its own perturbation
+// noise and random streams, over three queries (the streams advance as query()'s), with
+// the batch's members in another order at the second query and the last robot left out
+// of the third (it then queries alone, still in step with its reference). Float rounding
+// as BatchOfOnePlusKEqualsSeparateCalls: the rows sit elsewhere in a larger batch.
+TEST(QueryBatch, EachRobotEqualsItsOwnQuery) {
+  auto with_stem = tiny_config();
+  with_stem.keypoints = 3;
+  with_stem.stem_channels = 2;
+  const int threads_before = qm::threads();
+  qm::BatchWorkspace workspace;  // reused across shapes: it reallocates as needed
+  for (int threads : {1, 2}) {
+    qm::set_threads(threads);
+    for (const auto& config : {tiny_config(), with_stem}) {
+      QueryFixture f(21, config);
+      for (auto head : {qm::Head::flow, qm::Head::l1}) {
+        for (int begin : {0, 1}) {
+          for (int K : {0, 1, 4}) {
+            for (int n = 1; n <= 4; ++n) {
+              qm::QueryConfig q;
+              q.head = head;
+              q.K = K;
+              q.sigma = 0.4f;
+              q.site_begin = begin;
+              std::vector<RobotInputs> inputs;
+              std::vector<qm::InferenceState> alone, batched;
+              for (int i = 0; i < n; ++i) {
+                inputs.emplace_back(i);
+                qm::QueryConfig qi = q;
+                qi.start_noise_scale = 0.5f + 0.25f * i;  // may differ within a batch
+                alone.emplace_back(f.w, qi, 1000 + 17 * i);
+                batched.emplace_back(f.w, qi, 1000 + 17 * i);
+              }
+              for (int step = 0; step < 3; ++step) {
+                std::vector<int> members(n);
+                for (int i = 0; i < n; ++i) members[i] = step == 1 ? n - 1 - i : i;
+                if (step == 2 && n > 1) members.pop_back();
+                std::vector<qm::InferenceState*> states;
+                std::vector<qm::Observation> obs;
+                for (int i : members) {
+                  states.push_back(&batched[i]);
+                  obs.push_back(inputs[i].obs);
+                }
+                std::vector<qm::QueryResult> got(members.size());
+                qm::query_batch(f.w, workspace, states, obs, got);
+                if (step == 2 && n > 1) {  // the robot left out queries alone
+                  qm::QueryResult last;
+                  qm::query(f.w, batched[n - 1], inputs[n - 1].obs, last);
+                  got.push_back(last);
+                  members.push_back(n - 1);
+                }
+                for (std::size_t m = 0; m < members.size(); ++m) {
+                  const int i = members[m];
+                  qm::QueryResult want;
+                  qm::query(f.w, alone[i], inputs[i].obs, want);
+                  const std::string at = "threads " + std::to_string(threads) + " K " +
+                                         std::to_string(K) + " begin " + std::to_string(begin) +
+                                         " robots " + std::to_string(n) + " robot " +
+                                         std::to_string(i) + " step " + std::to_string(step);
+                  ASSERT_EQ(got[m].nominal.size(), want.nominal.size()) << at;
+                  ASSERT_EQ(got[m].perturbed.size(), want.perturbed.size()) << at;
+                  ASSERT_EQ(got[m].sampled.size(), want.sampled.size()) << at;
+                  EXPECT_EQ(got[m].K, K) << at;
+                  EXPECT_LE(max_abs_diff(got[m].nominal, want.nominal), 1e-5f) << at;
+                  EXPECT_LE(max_abs_diff(got[m].perturbed, want.perturbed), 1e-5f) << at;
+                  EXPECT_LE(max_abs_diff(got[m].sampled, want.sampled), 1e-5f) << at;
+                  EXPECT_EQ(batched[i].step(), alone[i].step()) << at;
+                }
+              }
+            }
+          }
+        }
+      }
+    }
+  }
+  qm::set_threads(threads_before);
+  EXPECT_GE(workspace.capacity(), 2);
+}
+
+// The robots of a batch differ (their own noise, observations and start noise): a
+// batch that mixed up rows would fail EachRobotEqualsItsOwnQuery, and this shows that
+// test can fail. Two robots with the same observation but different episode seeds get
+// different chunks; the same seed, the same chunks.
+TEST(QueryBatch, RobotsKeepTheirOwnSeeds) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 3;
+  q.sigma = 0.5f;
+  qm::InferenceState a(f.w, q, 5), b(f.w, q, 6), c(f.w, q, 5);
+  std::vector<qm::InferenceState*> states = {&a, &b, &c};
+  std::vector<qm::Observation> obs(3, f.obs);
+  std::vector<qm::QueryResult> out(3);
+  qm::BatchWorkspace workspace;
+  qm::query_batch(f.w, workspace, states, obs, out);
+  EXPECT_GT(max_abs_diff(out[0].nominal, out[1].nominal), 1e-4f);
+  EXPECT_GT(max_abs_diff(out[0].perturbed, out[1].perturbed), 1e-4f);
+  EXPECT_LE(max_abs_diff(out[0].nominal, out[2].nominal), 1e-5f);
+  EXPECT_LE(max_abs_diff(out[0].perturbed, out[2].perturbed), 1e-5f);
+  EXPECT_LE(max_abs_diff(out[0].sampled, out[2].sampled), 1e-5f);
+}
+
+// A batch is refused as a whole, before any state advances.
+TEST(QueryBatch, RejectsMismatchedBatchesBeforeAnyStateChanges) {
+  QueryFixture f;
+  qm::QueryConfig q;
+  q.K = 2;
+  qm::QueryConfig other_k = q, other_layers = q, other_sigma = q;
+  other_k.K = 3;
+  other_layers.site_begin = 1;
+  other_sigma.sigma = 0.9f;
+  EXPECT_FALSE(qm::batchable(q, other_k));
+  EXPECT_FALSE(qm::batchable(q, other_layers));
+  EXPECT_TRUE(qm::batchable(q, other_sigma));
+  qm::InferenceState a(f.w, q, 1), b(f.w, other_k, 2), c(f.w, other_layers, 3);
+  qm::BatchWorkspace workspace;
+  auto run = [&](std::vector<qm::InferenceState*> states, std::vector<qm::Observation> obs,
+                 std::size_t results) {
+    std::vector<qm::QueryResult> out(results);
+    qm::query_batch(f.w, workspace, states, obs, out);
+  };
+  EXPECT_THROW(run({&a, &b}, {f.obs, f.obs}, 2), std::invalid_argument);
+  EXPECT_THROW(run({&a, &c}, {f.obs, f.obs}, 2), std::invalid_argument);
+  EXPECT_THROW(run({&a, &a}, {f.obs, f.obs}, 2), std::invalid_argument);
+  EXPECT_THROW(run({&a, nullptr}, {f.obs, f.obs}, 2), std::invalid_argument);
+  EXPECT_THROW(run({&a}, {f.obs, f.obs}, 2), std::invalid_argument);
+  EXPECT_THROW(run({&a}, {f.obs}, 2), std::invalid_argument);
+  qm::InferenceState d(f.w, other_sigma, 4);
+  auto small = f.obs;
+  small.image_size = 8;
+  EXPECT_THROW(run({&a, &d}, {f.obs, small}, 2), std::invalid_argument);
+  const auto other_weights = qm::Weights::init(tiny_config(), tiny_vocab(), 99);
+  qm::InferenceState e(other_weights, q, 5);
+  EXPECT_THROW(run({&a, &e}, {f.obs, f.obs}, 2), std::invalid_argument);
+  for (const auto* s : {&a, &b, &c, &d}) EXPECT_EQ(s->step(), 0);
+  run({&a, &d}, {f.obs, f.obs}, 2);  // sigma may differ
+  EXPECT_EQ(a.step(), 1);
+  EXPECT_EQ(d.step(), 1);
+}
