@@ -55,6 +55,9 @@ struct AttentionShape {
   int NH = 1;                     // heads
   int ldq = 0, ldk = 0, ldv = 0;  // row strides of q, k, v (0 = D)
   const int* kv_map = nullptr;    // [B] memory sequence per query sequence, or identity
+  // Whether att is written (a backward pass reads it); inference passes false and att may
+  // then be null. Forward passes in double always write it.
+  bool keep_probabilities = true;
 };
 template <class T>
 void attention_forward(T* out, T* att, const T* q, const T* k, const T* v, const AttentionShape& s);

@@ -23,6 +23,8 @@ if(TARGET qualm::sim AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/render_test.cpp)
 endif()
 if(TARGET qualm::model AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/model_test.cpp)
   qualm_test(model_test SOURCES model_test.cpp DEPS qualm::model)
+  # The hand-written float kernels (packed products, attention) against double references.
+  qualm_test(kernels_test SOURCES kernels_test.cpp DEPS qualm::model)
 endif()
 if(TARGET qualm::dashboard AND EXISTS ${CMAKE_CURRENT_SOURCE_DIR}/dashboard_test.cpp)
   qualm_test(dashboard_test SOURCES dashboard_test.cpp DEPS qualm::dashboard)

@@ -1,0 +1,49 @@
+// Inference matrix products against weights packed once: out[N,O] = in[N,I] · W[I,O] + b.
+//
+// Why not Eigen's GEMM for these: a query's products are small (N = 88 rows in the action
+// head, 306 in the backbone; I, O ≤ 512), and Eigen repacks both operands and zeroes the
+// output on every call. Profiled on a query (docs/model.md, "Where a query's time goes"),
+// packing and zeroing took 15 % of the time, as much as the whole attention. The weights
+// never change during inference, so they are packed here once per InferenceState into
+// column panels of kPanel floats, [O / kPanel][I][kPanel], and each product reads the
+// activations in place (row-major, one broadcast per row and depth) and writes each output
+// element once, with the bias (or into an existing sum) added at the store.
+//
+// The kernel is plain C++ with GCC vector extensions, so it compiles to whatever
+// instruction set qualm::model is built for (QUALM_MODEL_ARCH): 16 floats per vector with
+// AVX-512, 8 with AVX, 4 otherwise. Each output element is a sum over the depth in order,
+// computed by one thread, so results do not depend on the thread count.
+#pragma once
+
+#include "model/aligned.hpp"
+
+#include <cstddef>
+
+namespace qualm::model {
+
+/// W [I, O] (row-major) in column panels for gemm_packed. Empty when O is not a multiple
+/// of panel_width() (those few products — the 7-wide action output — stay with Eigen).
+class PackedWeight {
+ public:
+  PackedWeight() = default;
+  PackedWeight(const float* W, int I, int O);
+  bool empty() const { return panels_.empty(); }
+  int rows() const { return I_; }
+  int cols() const { return O_; }
+  const float* panels() const { return panels_.data(); }
+  /// Floats per panel: two vectors of the build's SIMD width.
+  static int panel_width();
+
+ private:
+  AlignedVector<float> panels_;
+  int I_ = 0, O_ = 0;
+};
+
+/// out[N, O] = in[N, I] · W + b (b may be null). With `accumulate`, out += in · W + b
+/// instead (a residual branch added where it is stored). `in` and `out` must not overlap.
+/// Runs on threads() threads when called outside a parallel region and the product is
+/// large enough to gain; the result is the same either way.
+void gemm_packed(float* out, const float* in, const PackedWeight& W, const float* b, int N,
+                 bool accumulate = false);
+
+}  // namespace qualm::model
