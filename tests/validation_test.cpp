@@ -750,5 +750,100 @@ TEST(PolicyServiceValidation, AnObservationThatOvertakesItsStartIsAnsweredWhenTh
   loop.stop();
 }
 
+// Robots in lock-step are answered by one forward pass, each as its own query() would
+// answer it: at step 0 nobody has been answered, so each is answered at once; at step 1
+// the three are expected and go out as one batch (one inference time for all three),
+// with the chunks of a local query() on states of the same seeds. A robot whose peers
+// stay silent is answered after batch_wait.
+TEST(PolicyServiceBatching, LockStepRobotsShareOnePassAndGetTheirOwnAnswers) {
+  constexpr int kDomain = 171;
+  const auto weights = testing::tiny_model();
+  policy::PolicyConfig config;
+  config.model_id = "tiny";
+  config.defaults.query.K = 2;
+  config.max_batch = 4;
+  config.batch_wait = 300ms;  // long, so the batch cannot split on a busy machine
+  auto service_participant = participant_on(kDomain, "policy-under-test");
+  policy::PolicyService service(service_participant, weights, config);
+  Running loop(service);
+
+  auto peer = participant_on(kDomain, "lock-step-robots");
+  auto events = peer.make_writer<topics::EpisodeEvent>();
+  auto observations = peer.make_writer<topics::Observation>();
+  auto answers = peer.make_reader<topics::PolicyOutput>();
+  ASSERT_TRUE(matched(events) && matched(observations) && matched(answers));
+  const std::vector<std::string> robots = {"r1", "r2", "r3"};
+  for (std::size_t i = 0; i < robots.size(); ++i) {
+    auto e = test::episode_event(robots[i], "ep-" + robots[i]);
+    e.seed(500 + i);
+    ASSERT_TRUE(events.write(e));
+  }
+  std::this_thread::sleep_for(200ms);  // the starts before the observations
+  auto observation = [&](std::size_t i, std::uint32_t step) {
+    auto o = model_observation(robots[i], "ep-" + robots[i], step, weights.config.image_size);
+    o.proprio()[0] = 0.1f * float(i) + 0.01f * float(step);
+    o.images()[0].data()[7] = std::uint8_t(30 * i);
+    return o;
+  };
+  auto answers_for = [&](std::size_t n) {
+    std::vector<topics::PolicyOutput> got;
+    const auto end = std::chrono::steady_clock::now() + 10s;
+    while (got.size() < n && std::chrono::steady_clock::now() < end) {
+      for (auto& a : answers.take()) got.push_back(std::move(a));
+      std::this_thread::sleep_for(5ms);
+    }
+    return got;
+  };
+  std::map<std::string, std::vector<topics::PolicyOutput>> by_robot;
+  for (std::uint32_t step : {0u, 1u}) {
+    for (std::size_t i = 0; i < robots.size(); ++i)
+      ASSERT_TRUE(observations.write(observation(i, step)));
+    const auto got = answers_for(robots.size());
+    ASSERT_EQ(got.size(), robots.size()) << "step " << step;
+    for (const auto& a : got) {
+      EXPECT_EQ(a.step(), step);
+      by_robot[a.robot_id()].push_back(a);
+    }
+    if (step == 1) {  // one pass: its time is every member's inference time
+      for (const auto& a : got) EXPECT_EQ(a.inference_ms(), got[0].inference_ms()) << a.robot_id();
+    }
+  }
+  for (std::size_t i = 0; i < robots.size(); ++i) {
+    model::QueryConfig q = config.defaults.query;
+    model::InferenceState state(weights, q, 500 + i);
+    const auto& got = by_robot[robots[i]];
+    ASSERT_EQ(got.size(), 2u) << robots[i];
+    for (std::uint32_t step : {0u, 1u}) {
+      const auto o = observation(i, step);
+      model::Observation input;
+      input.agentview = o.images()[0].data().data();
+      input.wrist = o.images()[1].data().data();
+      input.image_size = weights.config.image_size;
+      std::copy(o.proprio().begin(), o.proprio().end(), input.proprio.begin());
+      input.instruction = o.instruction();
+      model::QueryResult want;
+      model::query(weights, state, input, want);
+      // Float rounding: the batch puts the robot's rows elsewhere (model_test's QueryBatch).
+      for (std::size_t k = 0; k < want.nominal.size(); ++k)
+        EXPECT_NEAR(got[step].nominal()[k], want.nominal[k], 1e-5) << robots[i] << " step " << step;
+      ASSERT_EQ(got[step].perturbed().size(), want.perturbed.size());
+      for (std::size_t k = 0; k < want.perturbed.size(); ++k)
+        EXPECT_NEAR(got[step].perturbed()[k], want.perturbed[k], 1e-5) << robots[i];
+      ASSERT_EQ(got[step].sampled().size(), want.sampled.size());
+      for (std::size_t k = 0; k < want.sampled.size(); ++k)
+        EXPECT_NEAR(got[step].sampled()[k], want.sampled[k], 1e-5) << robots[i];
+    }
+  }
+  // r1 alone: r2 and r3 stay silent, so it is answered once batch_wait has passed.
+  const auto sent = std::chrono::steady_clock::now();
+  ASSERT_TRUE(observations.write(observation(0, 2)));
+  const auto got = answers_for(1);
+  ASSERT_EQ(got.size(), 1u);
+  EXPECT_EQ(got[0].robot_id(), "r1");
+  EXPECT_EQ(got[0].step(), 2u);
+  EXPECT_GE(std::chrono::steady_clock::now() - sent, 250ms);
+  loop.stop();
+}
+
 }  // namespace
 }  // namespace qualm

@@ -61,6 +61,17 @@ int main(int argc, char** argv) {
                  "last bits, so replay with the same count)")
       ->capture_default_str()
       ->check(CLI::Range(1, 64));
+  int batch_wait_ms = int(config.batch_wait.count());
+  app.add_option("--max-batch", config.max_batch,
+                 "observations answered by one forward pass, at most: those of robots that "
+                 "arrive together (a lock-step fleet) share it; 1 answers each alone")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 256));
+  app.add_option("--batch-wait-ms", batch_wait_ms,
+                 "longest a ready observation waits for other served robots' to join its batch "
+                 "(none when no other robot is expected)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1000));
   app.add_option("--service-id", config.service_id,
                  "id in ServiceStatus (default: policy/<robots>, or policy when serving every "
                  "robot)");
@@ -88,14 +99,16 @@ int main(int argc, char** argv) {
     if (!robot_config.empty()) qualm::policy::load_robot_config(robot_config, config);
     config.robots = qualm::dds::robot_set(robots);
     config.status_period = std::chrono::milliseconds(std::int64_t(status_seconds * 1000));
+    config.batch_wait = std::chrono::milliseconds(batch_wait_ms);
     qualm::dds::Participant participant(options);
     qualm::policy::PolicyService s(participant, weights, config);
     auto stopping = signals.stop_with([&] { s.stop(); });
     // DDS Security: a peer left half-joined ends the service for its supervisor to restart.
     qualm::dds::StalledPeerWatch rejoin(participant, [&] { s.stop(); });
-    spdlog::info("{}: {} ({} head, K={}, sigma={}, start noise {}) on domain {}", s.service_id(),
-                 config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
-                 q.start_noise_scale, options.domain_id);
+    spdlog::info(
+        "{}: {} ({} head, K={}, sigma={}, start noise {}, batches of up to {}) on domain {}",
+        s.service_id(), config.model_id, qualm::model::head_name(q.head), q.K, q.sigma,
+        q.start_noise_scale, config.max_batch, options.domain_id);
     s.run();
     spdlog::info("stopped after {} queries", s.answered());
     if (rejoin.tripped()) return qualm::dds::kExitRejoin;

@@ -7,6 +7,7 @@
 
 #include <spdlog/spdlog.h>
 
+#include <algorithm>
 #include <chrono>
 #include <fstream>
 #include <stdexcept>
@@ -59,6 +60,15 @@ PolicyService::PolicyService(dds::Participant& participant, const model::Weights
   for (const auto& [robot, c] : config_.per_robot) model::InferenceState(weights_, c.query, 0);
   dispatcher_.on<topics::EpisodeEvent>(events_, [this](auto& e) { on_event(e); });
   dispatcher_.on<topics::Observation>(observations_, [this](auto& o) { on_observation(o); });
+  if (config_.max_batch < 1) throw std::invalid_argument("max_batch must be at least 1");
+  // A queued observation is answered within batch_wait of its arrival (maybe_flush answers
+  // at once when nothing else is expected): checked every millisecond.
+  if (config_.max_batch > 1)
+    dispatcher_.every(std::chrono::milliseconds(1), [this] {
+      if (!pending_.empty() &&
+          std::chrono::steady_clock::now() - pending_.front().since >= config_.batch_wait)
+        flush();
+    });
   dispatcher_.every(config_.status_period, [this] {
     publish_status();
     std::string drops;
@@ -115,6 +125,8 @@ void PolicyService::on_event(const topics::EpisodeEvent& e) {
                 "episode event: " + invalid->detail);
   }
   Robot& robot = robots_[e.robot_id()];
+  // Its queued observation is answered with the state it was queued for.
+  if (robot.pending) flush();
   if (e.phase() == topics::EPISODE_START) {
     robot.episode_id = e.episode_id();
     robot.last_answered_step = -1;
@@ -165,12 +177,23 @@ void PolicyService::on_observation(const topics::Observation& o) {
 
 void PolicyService::answer(const topics::Observation& o) {
   auto it = robots_.find(o.robot_id());
+  if (it->second.pending) {
+    const auto queued = std::find_if(pending_.begin(), pending_.end(), [&](const Pending& p) {
+      return p.observation.robot_id() == o.robot_id();
+    });
+    if (queued != pending_.end() && queued->observation.episode_id() == o.episode_id() &&
+        o.step() <= queued->observation.step())
+      return;  // sent again while queued
+    flush();   // one observation per robot in a batch, in order
+  }
   if (std::int64_t(o.step()) <= it->second.last_answered_step) return;  // sent again
   const int size = weights_.config.image_size;
   const topics::Image* cams[2] = {nullptr, nullptr};
-  for (const auto& image : o.images()) {
-    if (image.camera() == "agentview") cams[0] = &image;
-    if (image.camera() == "wrist") cams[1] = &image;
+  std::size_t index[2] = {0, 0};
+  for (std::size_t i = 0; i < o.images().size(); ++i) {
+    const auto& image = o.images()[i];
+    if (image.camera() == "agentview") cams[0] = &image, index[0] = i;
+    if (image.camera() == "wrist") cams[1] = &image, index[1] = i;
   }
   for (const auto* image : cams) {
     if (!image) return drop(o.robot_id(), "missing_camera", "needs agentview and wrist");
@@ -184,18 +207,72 @@ void PolicyService::answer(const topics::Observation& o) {
   }
   if (o.proprio().size() != 8) return drop(o.robot_id(), "bad_proprio", "needs 8 values");
 
-  model::Observation input;
-  input.agentview = cams[0]->data().data();
-  input.wrist = cams[1]->data().data();
-  input.image_size = size;
-  std::copy(o.proprio().begin(), o.proprio().end(), input.proprio.begin());
-  input.instruction = o.instruction();
-  const auto t0 = std::chrono::steady_clock::now();
-  model::query(weights_, *it->second.state, input, result_);
-  const double ms =
-      std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+  pending_.push_back({o, {index[0], index[1]}, std::chrono::steady_clock::now()});
+  it->second.pending = true;
+  maybe_flush();
+}
 
-  const auto& q = it->second.state->config();
+void PolicyService::maybe_flush() {
+  if (pending_.empty()) return;
+  if (int(pending_.size()) < config_.max_batch) {
+    // Wait for a served robot in a running episode that was answered lately and has not
+    // sent its next observation yet (a lock-step peer a few milliseconds behind); one
+    // silent for a second has stopped or is between episodes.
+    const auto now = std::chrono::steady_clock::now();
+    for (const auto& [id, robot] : robots_) {
+      if (!robot.pending && robot.state && !robot.episode_id.empty() &&
+          robot.last_answered_step >= 0 && now - robot.last_answered < std::chrono::seconds(1))
+        return;  // the periodic check answers the queue at batch_wait
+    }
+  }
+  flush();
+}
+
+void PolicyService::flush() {
+  std::vector<Pending> batch;
+  batch.swap(pending_);
+  for (const auto& p : batch) robots_.at(p.observation.robot_id()).pending = false;
+  std::vector<bool> done(batch.size(), false);
+  std::vector<model::InferenceState*> states;
+  std::vector<model::Observation> inputs;
+  std::vector<std::size_t> members;
+  const int size = weights_.config.image_size;
+  for (std::size_t first = 0; first < batch.size(); ++first) {
+    if (done[first]) continue;
+    // The queued observations whose queries can share one pass with this one's.
+    states.clear(), inputs.clear(), members.clear();
+    const model::QueryConfig& q = robots_.at(batch[first].observation.robot_id()).state->config();
+    for (std::size_t i = first; i < batch.size(); ++i) {
+      Robot& robot = robots_.at(batch[i].observation.robot_id());
+      if (done[i] || !model::batchable(q, robot.state->config())) continue;
+      done[i] = true;
+      const topics::Observation& o = batch[i].observation;
+      model::Observation input;
+      input.agentview = o.images()[batch[i].cams[0]].data().data();
+      input.wrist = o.images()[batch[i].cams[1]].data().data();
+      input.image_size = size;
+      std::copy(o.proprio().begin(), o.proprio().end(), input.proprio.begin());
+      input.instruction = o.instruction();
+      states.push_back(&*robot.state);
+      inputs.push_back(std::move(input));
+      members.push_back(i);
+    }
+    results_.resize(std::max(results_.size(), members.size()));
+    const auto t0 = std::chrono::steady_clock::now();
+    model::query_batch(weights_, workspace_, states,
+                       std::span<const model::Observation>(inputs.data(), inputs.size()),
+                       std::span<model::QueryResult>(results_.data(), members.size()));
+    // In a batch each robot waited for the whole pass: that is its inference time.
+    const double ms =
+        std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+    for (std::size_t m = 0; m < members.size(); ++m) publish(batch[members[m]], results_[m], ms);
+  }
+}
+
+void PolicyService::publish(const Pending& p, const model::QueryResult& result, double ms) {
+  const topics::Observation& o = p.observation;
+  Robot& robot = robots_.at(o.robot_id());
+  const auto& q = robot.state->config();
   topics::PolicyOutput out;
   out.robot_id(o.robot_id());
   out.version(topics::TOPIC_VERSION);
@@ -204,19 +281,20 @@ void PolicyService::answer(const topics::Observation& o) {
   out.stamp_ns(dds::now_ns());
   out.model_id(config_.model_id);
   out.head(model::head_name(q.head));
-  out.horizon(std::uint16_t(result_.H));
-  out.action_dim(std::uint16_t(result_.d));
-  out.samples(std::uint16_t(result_.K));
+  out.horizon(std::uint16_t(result.H));
+  out.action_dim(std::uint16_t(result.d));
+  out.samples(std::uint16_t(result.K));
   out.sigma(q.sigma);
-  out.nominal(result_.nominal);
-  out.perturbed(result_.perturbed);
-  out.sampled(result_.sampled);
+  out.nominal(result.nominal);
+  out.perturbed(result.perturbed);
+  out.sampled(result.sampled);
   out.inference_ms(ms);
   out.build_isa(build_isa_);
   out.cpu_model(cpu_model_);
   out.model_threads(std::uint16_t(model::threads()));
   if (!outputs_.write(out)) spdlog::warn("policy: DDS refused a PolicyOutput for {}", o.robot_id());
-  it->second.last_answered_step = o.step();
+  robot.last_answered_step = o.step();
+  robot.last_answered = std::chrono::steady_clock::now();
   ++answered_;
 }
 

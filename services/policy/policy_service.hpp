@@ -6,6 +6,11 @@
 // empty for every robot, with its counters) goes out once at start and every status
 // period, so a robot can tell the policy that serves it is up before its first episode.
 //
+// Observations that arrive together (a lock-step fleet) are answered together, as one
+// forward pass (model::query_batch), up to max_batch: a ready observation waits while
+// another served robot in a running episode has not sent its next one yet, at most
+// batch_wait; with no such robot, or max_batch 1, it is answered at once.
+//
 // Bad input is counted and dropped (wrong topic version, an observation without a start
 // event, images of the wrong size or encoding), logged once per robot and reason.
 // Thread-safety: run() on one thread; stop() from any thread. Weights must outlive it.
@@ -34,6 +39,14 @@ struct PolicyConfig {
   std::set<std::string> robots;                        // serve only these (empty: every robot)
   std::string service_id;  // ServiceStatus id; empty: "policy/<robots>", "policy" for every robot
   std::chrono::milliseconds status_period{10000};  // ServiceStatus + one log line
+  // Observations answered by one forward pass, at most (1: each alone, as query()).
+  int max_batch = 8;
+  // The longest a ready observation waits for other robots' to join its batch. A robot
+  // of a lock-step fleet sends its next observation a few milliseconds (its simulator
+  // step and render, 2-3 ms of CPU) after its answer, so the fleet's observations
+  // arrive within this; it is a quarter of one query's model time (~14 ms), and a robot
+  // whose peers are idle or ended never waits.
+  std::chrono::milliseconds batch_wait{5};
 };
 
 /// Applies a per-robot config file (services/common/robot_config.hpp) on top of `config`:
@@ -58,11 +71,25 @@ class PolicyService {
     // A robot sends an observation again when a policy service joins while it waits
     // (services/robot); the service that already answered that step does not again.
     std::int64_t last_answered_step = -1;
+    std::chrono::steady_clock::time_point last_answered{};  // its peers wait for it a while
+    bool pending = false;                                   // its observation waits in pending_
+  };
+  // A validated observation of a started episode, waiting for its batch.
+  struct Pending {
+    topics::Observation observation;
+    std::size_t cams[2];  // the agentview's and the wrist's index in its images
+    std::chrono::steady_clock::time_point since;
   };
   void on_event(const topics::EpisodeEvent& e);
   void on_observation(const topics::Observation& o);
-  // Runs the model on a validated observation of a started episode and publishes the answer.
+  // Checks an observation of a started episode and queues it for the next batch.
   void answer(const topics::Observation& o);
+  // Answers the queue now if it is full or no other robot's observation is expected.
+  void maybe_flush();
+  // Runs the model on every queued observation, batched where their queries allow, and
+  // publishes the answers.
+  void flush();
+  void publish(const Pending& p, const model::QueryResult& r, double ms);
   void drop(const std::string& robot, const std::string& reason, const std::string& detail);
   const RobotPolicyConfig& config_for(const std::string& robot) const;
   void publish_status();
@@ -86,7 +113,9 @@ class PolicyService {
   std::set<std::pair<std::string, std::string>> logged_;
   std::uint64_t received_ = 0;  // observations for the robots it serves
   std::uint64_t answered_ = 0;
-  model::QueryResult result_;
+  std::vector<Pending> pending_;
+  model::BatchWorkspace workspace_;
+  std::vector<model::QueryResult> results_;
 };
 
 }  // namespace qualm::policy
