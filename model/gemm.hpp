@@ -46,4 +46,13 @@ class PackedWeight {
 void gemm_packed(float* out, const float* in, const PackedWeight& W, const float* b, int N,
                  bool accumulate = false);
 
+/// The same kernel on unpacked operands, for training (weights change every step, and
+/// packing a product's operands costs as much as Eigen's own): out[M, n] = op(a) · B + b,
+/// or += with `accumulate`. a is [M, K] row-major, or with `transpose_a` stored as [K, M]
+/// (a weight gradient in^T · dy); B [K, n] row-major; b [n] or null. Needs gemm_takes(n).
+void gemm(float* out, const float* a, bool transpose_a, const float* B, int M, int K, int n,
+          const float* b, bool accumulate);
+/// Whether gemm and PackedWeight take a width of n columns (a multiple of panel_width()).
+bool gemm_takes(int n);
+
 }  // namespace qualm::model

@@ -4,6 +4,7 @@
 #include "model/layers.hpp"
 
 #include "model/aligned.hpp"
+#include "model/gemm.hpp"
 #include "model/simd.hpp"
 
 #include <atomic>
@@ -43,8 +44,14 @@ using detail::MatR;
 using detail::StrideMap;
 
 // ---- linear ------------------------------------------------------------------------------
+// In float, products whose width the kernel of model/gemm.hpp takes go there: it runs at
+// about 1.4 times Eigen's speed on this model's shapes and writes each output once
+// (Eigen zeroes the output, then adds). Double (the gradient checks) stays with Eigen.
 template <class T>
 void linear_forward(T* out, const T* in, const T* W, const T* b, int N, int I, int O) {
+  if constexpr (std::is_same_v<T, float>) {
+    if (gemm_takes(O)) return gemm(out, in, false, W, N, I, O, b, false);
+  }
   MapR<T> y(out, N, O);
   y.noalias() = CMapR<T>(in, N, I) * CMapR<T>(W, I, O);
   if (b) y.rowwise() += CMapV<T>(b, O);
@@ -54,6 +61,21 @@ template <class T>
 void linear_backward(T* din, T* dW, T* db, const T* dout, const T* in, const T* W, int N, int I,
                      int O) {
   CMapR<T> dy(dout, N, O);
+  if constexpr (std::is_same_v<T, float>) {
+    if (din && gemm_takes(I)) {
+      // din += dy · Wᵀ against a transposed copy of W (I·O values, against N·I·O
+      // multiply-adds): the kernel reads its right operand by rows.
+      static thread_local AlignedVector<float> wt;
+      wt.resize(std::size_t(I) * O);
+      MapR<float>(wt.data(), O, I) = CMapR<float>(W, I, O).transpose();
+      gemm(din, dout, false, wt.data(), N, O, I, nullptr, true);
+      din = nullptr;
+    }
+    if (dW && gemm_takes(O)) {
+      gemm(dW, in, true, dout, I, N, O, nullptr, true);  // dW += inᵀ · dy
+      dW = nullptr;
+    }
+  }
   if (din) MapR<T>(din, N, I).noalias() += dy * CMapR<T>(W, I, O).transpose();
   if (dW) MapR<T>(dW, I, O).noalias() += CMapR<T>(in, N, I).transpose() * dy;
   if (db) MapV<T>(db, O) += dy.colwise().sum();

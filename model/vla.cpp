@@ -4,6 +4,7 @@
 //
 #include "model/vla.hpp"
 
+#include "model/gemm.hpp"
 #include "model/layers.hpp"
 #include "model/rng.hpp"
 
@@ -12,6 +13,7 @@
 #include <cstring>
 #include <map>
 #include <stdexcept>
+#include <unordered_map>
 
 namespace qualm::model {
 
@@ -147,6 +149,26 @@ Index build_index(const ModelConfig& c, const std::vector<TensorInfo>& layout) {
 template <class T>
 using V = AlignedVector<T>;
 
+// Inference copies of the linear layers' weights (every 2-D "*.w" tensor whose width
+// gemm_packed takes), packed once, by offset of W in the parameter buffer.
+class Packs {
+ public:
+  Packs(const std::vector<TensorInfo>& layout, const float* P) {
+    for (const auto& t : layout) {
+      const bool linear = t.name.size() > 2 && t.name.compare(t.name.size() - 2, 2, ".w") == 0;
+      if (!linear || t.shape.size() != 2 || t.shape[1] % PackedWeight::panel_width()) continue;
+      by_offset_.emplace(t.offset, PackedWeight(P + t.offset, t.shape[0], t.shape[1]));
+    }
+  }
+  const PackedWeight* find(std::int64_t w) const {
+    const auto it = by_offset_.find(w);
+    return it == by_offset_.end() ? nullptr : &it->second;
+  }
+
+ private:
+  std::unordered_map<std::int64_t, PackedWeight> by_offset_;
+};
+
 template <class T>
 void zero(V<T>& v, std::size_t n) {
   std::memset(v.data(), 0, sizeof(T) * n);
@@ -214,6 +236,18 @@ struct Net {
   V<T> dmem, dx, dx1, dln, dao, dqkv, dhid, dgather;
   HeadWs<T> flow_ws, l1_ws;
   const Observer* cb = nullptr;
+  const Packs* packs = nullptr;  // inference: packed weights (float only); null in training
+
+  // out[N, O] = in[N, I] · W + b for the linear layer l: packed when the weights are.
+  void lin(T* out, const T* in, const T* P, const Lin& l, int N, int I, int O) const {
+    if constexpr (std::is_same_v<T, float>) {
+      if (const PackedWeight* w = packs ? packs->find(l.w) : nullptr) {
+        gemm_packed(out, in, *w, P + l.b, N);
+        return;
+      }
+    }
+    linear_forward(out, in, P + l.w, P + l.b, N, I, O);
+  }
 
   Net(const ModelConfig& cfg, const std::vector<TensorInfo>& layout, int max_b, int max_bh,
       int max_bm, bool training)
@@ -296,8 +330,7 @@ struct Net {
     const int K2 = 2 * c.keypoints;
     for (int i = 0; i < NI; ++i) {
       const Lin& w = ix.kp_token[i % c.cameras];
-      linear_forward(kp_out.data() + std::size_t(i) * D, kp.data() + std::size_t(i) * K2, P + w.w,
-                     P + w.b, 1, K2, D);
+      lin(kp_out.data() + std::size_t(i) * D, kp.data() + std::size_t(i) * K2, P, w, 1, K2, D);
     }
   }
 
@@ -366,10 +399,9 @@ struct Net {
 
   // Embeds B observations into x0 [B·Tn, D].
   void embed(const T* P, int B, const T* patches, const std::int32_t* words, const T* proprio) {
-    patch_embed_forward(patch_out.data(), patches, P + ix.patch.w, P + ix.patch.b, B * CP, pd, D);
+    lin(patch_out.data(), patches, P, ix.patch, B * CP, pd, D);  // patch_embed_forward
     embedding_forward(word_out.data(), words, P + ix.word, B * Lw, D);
-    linear_forward(prop_out.data(), proprio, P + ix.proprio.w, P + ix.proprio.b, B, c.proprio_dim,
-                   D);
+    lin(prop_out.data(), proprio, P, ix.proprio, B, c.proprio_dim, D);
     if (KT) stem_forward(P, B, patches);
     for (int b = 0; b < B; ++b) {
       T* xb = x0.data() + std::size_t(b) * Tn * D;
@@ -415,15 +447,15 @@ struct Net {
       const T* xin = l ? blocks[l - 1].out.data() : x0.data();
       layernorm_forward(a.ln1.data(), a.ln1_m.data(), a.ln1_r.data(), xin, P + w.ln1.g, P + w.ln1.b,
                         N, D);
-      linear_forward(a.qkv.data(), a.ln1.data(), P + w.qkv.w, P + w.qkv.b, N, D, 3 * D);
-      AttentionShape s{nb, Tn, Tn, D, NH, 3 * D, 3 * D, 3 * D, nullptr};
+      lin(a.qkv.data(), a.ln1.data(), P, w.qkv, N, D, 3 * D);
+      AttentionShape s{nb, Tn, Tn, D, NH, 3 * D, 3 * D, 3 * D, nullptr, train};
       attention_forward(a.ao.data(), a.att.data(), a.qkv.data(), a.qkv.data() + D,
                         a.qkv.data() + 2 * D, s);
-      linear_forward(a.x1.data(), a.ao.data(), P + w.proj.w, P + w.proj.b, N, D, D);
+      lin(a.x1.data(), a.ao.data(), P, w.proj, N, D, D);
       add_to(a.x1.data(), xin, std::int64_t(N) * D);
       layernorm_forward(a.ln2.data(), a.ln2_m.data(), a.ln2_r.data(), a.x1.data(), P + w.ln2.g,
                         P + w.ln2.b, N, D);
-      linear_forward(a.h.data(), a.ln2.data(), P + w.fc1.w, P + w.fc1.b, N, D, F);
+      lin(a.h.data(), a.ln2.data(), P, w.fc1, N, D, F);
       gelu_forward(a.g.data(), a.h.data(), std::int64_t(N) * F);
       observe("backbone.mlp.hidden", l, a.g.data(), N, F);
       const bool site = pert && l >= pert->l0 && l < pert->l1;
@@ -437,7 +469,7 @@ struct Net {
                   pert->eps_at(b) + (std::int64_t(pert->sample[b]) * nl + (l - pert->l0)) * Tn * F,
                   std::int64_t(Tn) * F);
       }
-      linear_forward(a.out.data(), a.g.data(), P + w.fc2.w, P + w.fc2.b, N, F, D);
+      lin(a.out.data(), a.g.data(), P, w.fc2, N, F, D);
       if constexpr (std::is_same_v<T, float>) {
         // fc2(g + eps) = fc2(g) + W2·eps: the episode's precomputed term.
         if (site && !pert->direct)
@@ -515,8 +547,7 @@ struct Net {
   // Cross-attention keys and values of each head block over Bm memory sequences.
   void head_memory(const T* P, const HeadIx& hx, HeadWs<T>& w, const T* memory, int Bm) {
     for (int j = 0; j < c.head_layers; ++j)
-      linear_forward(w.blocks[j].kv.data(), memory, P + hx.blocks[j].ca_kv.w,
-                     P + hx.blocks[j].ca_kv.b, Bm * Tn, D, 2 * D);
+      lin(w.blocks[j].kv.data(), memory, P, hx.blocks[j].ca_kv, Bm * Tn, D, 2 * D);
   }
 
   // One head pass over Bh chunks. xt [Bh·H, d] and t [Bh] for the flow head (unused for
@@ -525,10 +556,18 @@ struct Net {
             const T* t) {
     const int Nh = Bh * H;
     if (hx.flow) {
-      for (int b = 0; b < Bh; ++b) time_features(w.tfeat.data() + std::size_t(b) * Dt, t[b], Dt);
-      linear_forward(w.tpre.data(), w.tfeat.data(), P + hx.time.w, P + hx.time.b, Bh, Dt, D);
+      // A query's chunks share one flow time per Euler step: its features (a sin and a cos
+      // per feature, in double) are computed once and copied.
+      for (int b = 0; b < Bh; ++b) {
+        T* f = w.tfeat.data() + std::size_t(b) * Dt;
+        if (b > 0 && t[b] == t[b - 1])
+          std::memcpy(f, f - Dt, sizeof(T) * Dt);
+        else
+          time_features(f, t[b], Dt);
+      }
+      lin(w.tpre.data(), w.tfeat.data(), P, hx.time, Bh, Dt, D);
       gelu_forward(w.temb.data(), w.tpre.data(), std::int64_t(Bh) * D);
-      linear_forward(w.z0.data(), xt, P + hx.action_in.w, P + hx.action_in.b, Nh, d, D);
+      lin(w.z0.data(), xt, P, hx.action_in, Nh, d, D);
       for (int b = 0; b < Bh; ++b)
         MapR<T>(w.z0.data() + std::size_t(b) * H * D, H, D).rowwise() +=
             detail::CMapV<T>(w.temb.data() + std::size_t(b) * D, D);
@@ -544,28 +583,29 @@ struct Net {
       const T* zin = j ? w.blocks[j - 1].out.data() : w.z0.data();
       layernorm_forward(a.ln1.data(), a.ln1_m.data(), a.ln1_r.data(), zin, P + p.ln1.g, P + p.ln1.b,
                         Nh, D);
-      linear_forward(a.qkv.data(), a.ln1.data(), P + p.sa_qkv.w, P + p.sa_qkv.b, Nh, D, 3 * D);
-      AttentionShape ss{Bh, H, H, D, NH, 3 * D, 3 * D, 3 * D, nullptr};
+      lin(a.qkv.data(), a.ln1.data(), P, p.sa_qkv, Nh, D, 3 * D);
+      AttentionShape ss{Bh, H, H, D, NH, 3 * D, 3 * D, 3 * D, nullptr, train};
       attention_forward(a.ao.data(), a.att.data(), a.qkv.data(), a.qkv.data() + D,
                         a.qkv.data() + 2 * D, ss);
-      linear_forward(a.z1.data(), a.ao.data(), P + p.sa_proj.w, P + p.sa_proj.b, Nh, D, D);
+      lin(a.z1.data(), a.ao.data(), P, p.sa_proj, Nh, D, D);
       add_to(a.z1.data(), zin, ND);
       layernorm_forward(a.ln2.data(), a.ln2_m.data(), a.ln2_r.data(), a.z1.data(), P + p.ln2.g,
                         P + p.ln2.b, Nh, D);
-      linear_forward(a.q.data(), a.ln2.data(), P + p.ca_q.w, P + p.ca_q.b, Nh, D, D);
-      AttentionShape cs{Bh, H, Tn, D, NH, D, 2 * D, 2 * D, kv_map};
+      lin(a.q.data(), a.ln2.data(), P, p.ca_q, Nh, D, D);
+      AttentionShape cs{Bh, H, Tn, D, NH, D, 2 * D, 2 * D, kv_map, train};
       attention_forward(a.cao.data(), a.catt.data(), a.q.data(), a.kv.data(), a.kv.data() + D, cs);
-      linear_forward(a.z2.data(), a.cao.data(), P + p.ca_proj.w, P + p.ca_proj.b, Nh, D, D);
+      lin(a.z2.data(), a.cao.data(), P, p.ca_proj, Nh, D, D);
       add_to(a.z2.data(), a.z1.data(), ND);
       layernorm_forward(a.ln3.data(), a.ln3_m.data(), a.ln3_r.data(), a.z2.data(), P + p.ln3.g,
                         P + p.ln3.b, Nh, D);
-      mlp_forward(a.out.data(), a.h.data(), a.g.data(), a.ln3.data(),
-                  MlpParams<T>{P + p.fc1.w, P + p.fc1.b, P + p.fc2.w, P + p.fc2.b}, Nh, D, Fh);
+      lin(a.h.data(), a.ln3.data(), P, p.fc1, Nh, D, Fh);  // mlp_forward, layer by layer
+      gelu_forward(a.g.data(), a.h.data(), std::int64_t(Nh) * Fh);
+      lin(a.out.data(), a.g.data(), P, p.fc2, Nh, Fh, D);
       add_to(a.out.data(), a.z2.data(), ND);
     }
     layernorm_forward(w.zf.data(), w.zf_m.data(), w.zf_r.data(), w.blocks.back().out.data(),
                       P + hx.ln_f.g, P + hx.ln_f.b, Nh, D);
-    linear_forward(w.out.data(), w.zf.data(), P + hx.out.w, P + hx.out.b, Nh, D, d);
+    lin(w.out.data(), w.zf.data(), P, hx.out, Nh, D, d);
   }
 
   // Backward of head() (training: kv_map identity, Bm = Bh) given dout [Bh·H, d];
@@ -811,6 +851,9 @@ struct InferenceState::Impl {
   // the episode seed alone: not on K, sigma, the perturbed layers, or whether sampling is
   // on. With one shared stream, the eps drawn at reset shifted every later start noise.
   Rng eps_rng, start_rng, sampled_rng;
+  // The weights' linear layers packed for gemm_packed (model/gemm.hpp): once per state,
+  // as the weights are constant while states made from them live.
+  Packs packs;
   Net<float> net;
   V<float> eps, w2eps;        // [K, l1-l0, T, F], [K, l1-l0, T, D]
   V<float> patches, proprio;  // [1, CP, pd], [1, 8]
@@ -829,6 +872,7 @@ struct InferenceState::Impl {
     if (second_net) return;
     second_net =
         std::make_unique<Net<float>>(weights->config, weights->tensors, (1 + q.K) / 2, 1, 1, false);
+    second_net->packs = &packs;
     net.alloc_head(second_half, q.head == Head::flow);
   }
 
@@ -836,7 +880,11 @@ struct InferenceState::Impl {
     return q.head == Head::flow && q.sampling ? 1 + 2 * q.K : 1 + q.K;
   }
   Impl(const Weights& w, const QueryConfig& cfg)
-      : weights(&w), q(cfg), net(w.config, w.tensors, 1 + cfg.K, chunks(cfg), 1 + cfg.K, false) {
+      : weights(&w),
+        q(cfg),
+        packs(w.tensors, w.data.data()),
+        net(w.config, w.tensors, 1 + cfg.K, chunks(cfg), 1 + cfg.K, false) {
+    net.packs = &packs;
     const ModelConfig& c = w.config;
     l0 = q.site_begin;
     l1 = q.site_end < 0 ? c.layers : q.site_end;
@@ -1175,6 +1223,7 @@ void query_batch(const Weights& weights, BatchWorkspace& workspace,
   BatchWorkspace::Impl& ws = *workspace.impl_;
   ws.ensure(weights, s0.q.head, M, C, R, halves);
   Net<float>& net = *ws.net;
+  net.packs = &s0.packs;  // the weights' packed layers: any state's serve
   const float* P = weights.data.data();
 
   for (int r = 0; r < R; ++r) {
@@ -1206,6 +1255,7 @@ void query_batch(const Weights& weights, BatchWorkspace& workspace,
     pert2.eps_of += S1;
     pert2.w2eps_of += S1;
     Net<float>& net2 = *ws.second_net;
+    net2.packs = &s0.packs;
 #pragma omp parallel sections num_threads(2)
     {
 #pragma omp section

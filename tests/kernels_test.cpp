@@ -152,3 +152,31 @@ TEST(AttentionFloat, MatchesDoubleAtTheModelsShapes) {
     for (float a : att2) ASSERT_EQ(a, -7.0f);
   }
 }
+
+// The unpacked form training uses: out (+)= a · B and out += aᵀ · B (a weight gradient).
+TEST(Gemm, MatchesTheExactProductPlainAndTransposed) {
+  const int panel = qm::PackedWeight::panel_width();
+  for (int M : {1, 5, 13, 128})
+    for (int K : {3, 64, 700}) {
+      const int n = 2 * panel;
+      const auto a = random(std::size_t(M) * K, 20), B = random(std::size_t(K) * n, 21);
+      std::vector<double> ref, mag;
+      reference(a, B, nullptr, M, K, n, ref, mag);
+      std::vector<float> plain(std::size_t(M) * n);
+      qm::gemm(plain.data(), a.data(), false, B.data(), M, K, n, nullptr, false);
+      // The same a stored transposed, [K, M], into an output that already holds 0.5.
+      std::vector<float> at(a.size()), acc(std::size_t(M) * n, 0.5f);
+      for (int r = 0; r < M; ++r)
+        for (int k = 0; k < K; ++k) at[std::size_t(k) * M + r] = a[std::size_t(r) * K + k];
+      qm::gemm(acc.data(), at.data(), true, B.data(), M, K, n, nullptr, true);
+      for (std::size_t i = 0; i < plain.size(); ++i) {
+        ASSERT_LE(std::fabs(plain[i] - ref[i]), gamma(K) * mag[i] + 1e-30) << M << " " << K;
+        ASSERT_LE(std::fabs(acc[i] - (ref[i] + 0.5)), gamma(K + 1) * (mag[i] + 0.5))
+            << M << " " << K;
+      }
+    }
+  std::vector<float> x(8);
+  EXPECT_FALSE(qm::gemm_takes(7));
+  EXPECT_THROW(qm::gemm(x.data(), x.data(), false, x.data(), 1, 1, 7, nullptr, false),
+               std::invalid_argument);
+}
