@@ -1,5 +1,9 @@
-// bench_model: the reference VLA's speed and thread scaling, next to an Eigen GEMM peak
-// measured in the same run (same library, same compiler flags, same thread count).
+// bench_model: the reference VLA's speed and thread scaling, next to a GEMM peak measured
+// in the same run (same library, same compiler flags, same thread count). The peak is a
+// 512^3 float product through model::linear_forward, which runs the kernel of
+// model/gemm.hpp: the fastest GEMM this machine has (it matches OpenBLAS's sgemm and beats
+// Eigen's by about 1.4x on AVX-512, bench_torch_peer), so the fractions are of the machine's
+// limit, not of a slower library's.
 //
 //   build/bench/bench_model [--blocks 12] [--threads 1,2] [--model models/flow-kp3.qvla]
 //                           [--json PATH]
@@ -453,7 +457,7 @@ int main(int argc, char** argv) {
   int n = int(rest.size());
   benchmark::Initialize(&n, rest.data());
   qm::threads();  // QUALM_MODEL_THREADS (default 1)
-  std::printf("Eigen GEMM peak (512^3 float, %d threads, best of 5): %.1f GFLOP/s\n", qm::threads(),
+  std::printf("GEMM peak (512^3 float, linear_forward, %d threads, best of 5): %.1f GFLOP/s\n", qm::threads(),
               peak_at(qm::threads()));
   benchmark::RunSpecifiedBenchmarks();
   benchmark::Shutdown();

@@ -371,7 +371,8 @@ void report(const char* what, const Timing& q, const Timing& t, int reps, int n)
               t.best() / q.best() >= 3 ? "MEETS" : "BELOW");
 }
 
-// Best GFLOP/s of a 512^3 float GEMM: Eigen through Qualm's linear layer, and torch::mm.
+// Best GFLOP/s of a 512^3 float GEMM: Qualm's linear layer (the kernel of model/gemm.hpp),
+// and torch::mm (the BLAS LibTorch loads).
 struct GemmPeak {
   double qualm = 0, torch = 0;
   double best() const { return std::max(qualm, torch); }
@@ -621,7 +622,7 @@ int main(int argc, char** argv) {
   json["blas"] = loaded_blas();
   json["gemm_peak_gflops"] = {{"qualm", peak.qualm}, {"torch", peak.torch}};
   json["flow"] = flow_path;
-  std::printf("GEMM peak, 512^3 float: qualm (Eigen) %.1f GFLOP/s, torch::mm %.1f GFLOP/s\n",
+  std::printf("GEMM peak, 512^3 float: qualm (linear_forward) %.1f GFLOP/s, torch::mm %.1f GFLOP/s\n",
               peak.qualm, peak.torch);
   {
     // Fresh states so the episode streams start where the torch side's start noise does.

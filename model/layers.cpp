@@ -7,11 +7,13 @@
 #include "model/gemm.hpp"
 #include "model/simd.hpp"
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdlib>
 #include <cstring>
 #include <type_traits>
+#include <vector>
 
 namespace qualm::model {
 
@@ -141,28 +143,46 @@ void gelu_backward(T* din, const T* in, const T* dout, std::int64_t n) {
 // ---- attention ---------------------------------------------------------------------------
 namespace {
 
-// One (sequence, head) of the float attention: loops written out with SIMD vectors rather
-// than Eigen products. A query's attention products are tiny (8 × 32 · 32 × 8 per head in
-// the action head's self-attention, 880 of them per query), and Eigen sends each through
-// its blocked GEMM (packing, blocking heuristics), which cost more than the arithmetic.
+// The float attention: loops written out with SIMD vectors rather than Eigen products. A
+// query's attention products are tiny (8 × 32 · 32 × 8 per head in the action head's
+// self-attention, 880 of them per query), and Eigen sends each through its blocked GEMM
+// (packing, blocking heuristics), which cost more than the arithmetic.
 //
-// The scores are computed transposed, st [Tk, Tqp] (Tqp = Tq rounded up to whole
-// vectors): a vector holds kLanes queries, so for each key the depth loop broadcasts one
-// key element against the transposed queries qt [hd, Tqp], and the softmax over the keys
-// is elementwise across vectors (no horizontal sums). Only the queries are transposed
-// (Tq × hd values), never the keys: in the cross-attention 8 queries meet 51 keys. The
-// output row is NV = hd / kLanes vectors summed over the value rows. The probabilities
-// are written to `P` [Tq, Tk] only when kept for a backward pass.
-// Output rows [i, i + R) of one head: o[r] = Σ_j p[j, i + r] · V[j] (NV vectors each).
+// Work is one head of one group: the query sequences that attend to the same memory
+// sequence (kv_map; in a query the nominal chunk and the K sampled chunks all read the
+// nominal memory), their rows stacked. The scores are computed transposed, st [Tk, Rp]
+// (R rows rounded up to whole vectors): a vector holds QL query rows, so for each key the
+// depth loop broadcasts one key element against the transposed queries qt [hd, Rp], and
+// the softmax over the keys is elementwise across vectors (no horizontal sums). Only the
+// queries are transposed, never the keys (in the cross-attention 8 queries per chunk meet
+// 51 keys). An output row is NV = hd / kLanes vectors summed over the value rows.
+struct HeadGroup {
+  const float* q;           // query row 0 of sequence 0, this head's columns
+  std::int64_t q_seq, ldq;  // stride between sequences, between rows
+  float* o;                 // output, alike
+  std::int64_t o_seq, ldo;
+  float* att;  // probabilities [Tq, Tk] of sequence 0 at this head, or null
+  std::int64_t att_seq;
+  const int* seqs;  // the group's query sequences
+  int n_seqs, Tq;
+  const float *k, *v;  // the memory sequence's keys and values, this head's columns
+  std::int64_t ldk, ldv;
+  int Tk;
+  int rows() const { return n_seqs * Tq; }
+  const float* q_row(int r) const { return q + seqs[r / Tq] * q_seq + (r % Tq) * ldq; }
+  float* o_row(int r) const { return o + seqs[r / Tq] * o_seq + (r % Tq) * ldo; }
+  float* att_row(int r) const { return att + seqs[r / Tq] * att_seq + (r % Tq) * Tk; }
+};
+
+// Output rows [r0, r0 + R) of a group: o[r] = Σ_j p[j, r] · V[j] (NV vectors each).
 template <int NV, int R>
-void output_rows(float* o_rows, int ldo, const float* st, int Tqp, const float* V, int ldv, int Tk,
-                 int i) {
+void output_rows(const HeadGroup& g, const float* st, int Rp, int r0) {
   using simd::kLanes;
   using simd::Vec;
   Vec acc[R][NV] = {};
-  for (int j = 0; j < Tk; ++j) {
-    const float* vr = V + std::int64_t(j) * ldv;
-    const float* pj = st + std::size_t(j) * Tqp + i;
+  for (int j = 0; j < g.Tk; ++j) {
+    const float* vr = g.v + j * g.ldv;
+    const float* pj = st + std::size_t(j) * Rp + r0;
     Vec v[NV];
 #pragma GCC unroll 8
     for (int u = 0; u < NV; ++u) v[u] = simd::load(vr + u * kLanes);
@@ -172,110 +192,162 @@ void output_rows(float* o_rows, int ldo, const float* st, int Tqp, const float* 
       for (int u = 0; u < NV; ++u) acc[r][u] += pj[r] * v[u];
   }
 #pragma GCC unroll 4
-  for (int r = 0; r < R; ++r)
+  for (int r = 0; r < R; ++r) {
+    float* o = g.o_row(r0 + r);
 #pragma GCC unroll 8
-    for (int u = 0; u < NV; ++u)
-      simd::store(o_rows + std::int64_t(i + r) * ldo + u * kLanes, acc[r][u]);
+    for (int u = 0; u < NV; ++u) simd::store(o + u * kLanes, acc[r][u]);
+  }
 }
 
 template <int NV, int QL>
-void attention_head_f32(float* o_rows, int ldo, float* P, float* scratch, const float* Q, int ldq,
-                        const float* K, int ldk, const float* V, int ldv, int Tq, int Tk,
-                        float scale) {
+void attention_group_f32(const HeadGroup& g, float* scratch, float scale) {
   using simd::kLanes;
   using Vec = typename simd::VecOf<QL>::type;
   constexpr int hd = NV * kLanes;
-  const int Tqp = (Tq + QL - 1) / QL * QL;
-  float* qt = scratch;                          // [hd, Tqp]
-  float* st = scratch + std::size_t(hd) * Tqp;  // [Tk, Tqp]
-  for (int i = 0; i < Tqp; ++i)
-    for (int e = 0; e < hd; ++e)
-      qt[std::size_t(e) * Tqp + i] = i < Tq ? Q[std::int64_t(i) * ldq + e] * scale : 0.0f;
+  const int R = g.rows(), Tk = g.Tk;
+  const int Rp = (R + QL - 1) / QL * QL;
+  float* qt = scratch;                         // [hd, Rp]
+  float* st = scratch + std::size_t(hd) * Rp;  // [Tk, Rp]
+  for (int r = 0; r < Rp; ++r) {
+    const float* qr = r < R ? g.q_row(r) : nullptr;
+    for (int e = 0; e < hd; ++e) qt[std::size_t(e) * Rp + r] = qr ? qr[e] * scale : 0.0f;
+  }
   // Scores, four keys at a time: four independent accumulators hide the FMA latency and
   // share each load of the transposed queries.
-  for (int i0 = 0; i0 < Tqp; i0 += QL) {
+  for (int i0 = 0; i0 < Rp; i0 += QL) {
     Vec mx = simd::load<Vec>(st);  // overwritten below before it is read (Tk ≥ 1)
     int j = 0;
     for (; j + 4 <= Tk; j += 4) {
-      const float* k0 = K + std::int64_t(j) * ldk;
-      const float *k1 = k0 + ldk, *k2 = k1 + ldk, *k3 = k2 + ldk;
+      const float* k0 = g.k + j * g.ldk;
+      const float *k1 = k0 + g.ldk, *k2 = k1 + g.ldk, *k3 = k2 + g.ldk;
       Vec a0{}, a1{}, a2{}, a3{};
 #pragma GCC unroll 32
       for (int e = 0; e < hd; ++e) {
-        const Vec qe = simd::load<Vec>(qt + std::size_t(e) * Tqp + i0);
+        const Vec qe = simd::load<Vec>(qt + std::size_t(e) * Rp + i0);
         a0 += k0[e] * qe, a1 += k1[e] * qe, a2 += k2[e] * qe, a3 += k3[e] * qe;
       }
-      simd::store<Vec>(st + std::size_t(j) * Tqp + i0, a0);
-      simd::store<Vec>(st + std::size_t(j + 1) * Tqp + i0, a1);
-      simd::store<Vec>(st + std::size_t(j + 2) * Tqp + i0, a2);
-      simd::store<Vec>(st + std::size_t(j + 3) * Tqp + i0, a3);
+      simd::store<Vec>(st + std::size_t(j) * Rp + i0, a0);
+      simd::store<Vec>(st + std::size_t(j + 1) * Rp + i0, a1);
+      simd::store<Vec>(st + std::size_t(j + 2) * Rp + i0, a2);
+      simd::store<Vec>(st + std::size_t(j + 3) * Rp + i0, a3);
       const Vec m01 = a0 > a1 ? a0 : a1, m23 = a2 > a3 ? a2 : a3, m = m01 > m23 ? m01 : m23;
       mx = j ? (m > mx ? m : mx) : m;
     }
     for (; j < Tk; ++j) {
-      const float* kj = K + std::int64_t(j) * ldk;
+      const float* kj = g.k + j * g.ldk;
       Vec acc{};
-      for (int e = 0; e < hd; ++e) acc += kj[e] * simd::load<Vec>(qt + std::size_t(e) * Tqp + i0);
-      simd::store<Vec>(st + std::size_t(j) * Tqp + i0, acc);
+      for (int e = 0; e < hd; ++e) acc += kj[e] * simd::load<Vec>(qt + std::size_t(e) * Rp + i0);
+      simd::store<Vec>(st + std::size_t(j) * Rp + i0, acc);
       mx = j ? (acc > mx ? acc : mx) : acc;
     }
     for (j = 0; j < Tk; ++j) {
-      float* sj = st + std::size_t(j) * Tqp + i0;
+      float* sj = st + std::size_t(j) * Rp + i0;
       simd::store<Vec>(sj, simd::load<Vec>(sj) - mx);
     }
   }
-  Eigen::Map<Eigen::ArrayXf> all(st, std::int64_t(Tk) * Tqp);
+  Eigen::Map<Eigen::ArrayXf> all(st, std::int64_t(Tk) * Rp);
   all = all.exp();  // vectorised over the whole block
-  for (int i0 = 0; i0 < Tqp; i0 += QL) {
+  for (int i0 = 0; i0 < Rp; i0 += QL) {
     Vec sum{};
-    for (int j = 0; j < Tk; ++j) sum += simd::load<Vec>(st + std::size_t(j) * Tqp + i0);
+    for (int j = 0; j < Tk; ++j) sum += simd::load<Vec>(st + std::size_t(j) * Rp + i0);
     const Vec inv = 1.0f / sum;
     for (int j = 0; j < Tk; ++j) {
-      float* sj = st + std::size_t(j) * Tqp + i0;
+      float* sj = st + std::size_t(j) * Rp + i0;
       simd::store<Vec>(sj, simd::load<Vec>(sj) * inv);
     }
   }
   // Output rows, four at a time (independent accumulators again; each value row is loaded
   // once for the four).
-  int i = 0;
-  for (; i + 4 <= Tq; i += 4) output_rows<NV, 4>(o_rows, ldo, st, Tqp, V, ldv, Tk, i);
-  for (; i < Tq; ++i) output_rows<NV, 1>(o_rows, ldo, st, Tqp, V, ldv, Tk, i);
-  if (P)
-    for (int i = 0; i < Tq; ++i)
-      for (int j = 0; j < Tk; ++j) P[std::int64_t(i) * Tk + j] = st[std::size_t(j) * Tqp + i];
+  int r = 0;
+  for (; r + 4 <= R; r += 4) output_rows<NV, 4>(g, st, Rp, r);
+  for (; r < R; ++r) output_rows<NV, 1>(g, st, Rp, r);
+  if (g.att)
+    for (r = 0; r < R; ++r) {
+      float* p = g.att_row(r);
+      for (int j = 0; j < Tk; ++j) p[j] = st[std::size_t(j) * Rp + r];
+    }
 }
 
-using AttentionHead = void (*)(float*, int, float*, float*, const float*, int, const float*, int,
-                               const float*, int, int, int, float);
+using AttentionGroup = void (*)(const HeadGroup&, float*, float);
 
 // The kernel for head width hd, with query vectors of full width, or of half width when
-// the queries fit in half a vector (the action head's 8 tokens under AVX-512): the lanes
-// beyond the queries are padding that would cost as much as the queries.
+// a group's rows fit in half a vector (the action head's self-attention, 8 rows, under
+// AVX-512): lanes beyond the rows are padding that would cost as much as the rows.
 template <int QL>
-AttentionHead attention_head_with(int hd) {
+AttentionGroup attention_group_with(int hd) {
   if (hd % simd::kLanes) return nullptr;
   switch (hd / simd::kLanes) {
     case 1:
-      return attention_head_f32<1, QL>;
+      return attention_group_f32<1, QL>;
     case 2:
-      return attention_head_f32<2, QL>;
+      return attention_group_f32<2, QL>;
     case 4:
-      return attention_head_f32<4, QL>;
+      return attention_group_f32<4, QL>;
     case 8:
-      return attention_head_f32<8, QL>;
+      return attention_group_f32<8, QL>;
     default:
       return nullptr;
   }
 }
 
-int query_lanes(int Tq) {
-  return Tq <= simd::kLanes / 2 && simd::kLanes >= 8 ? simd::kLanes / 2 : simd::kLanes;
+bool half_lanes(int rows) { return simd::kLanes >= 8 && rows <= simd::kLanes / 2; }
+
+AttentionGroup attention_group_for(int hd, int rows) {
+  if constexpr (simd::kLanes >= 8)
+    if (half_lanes(rows)) return attention_group_with<simd::kLanes / 2>(hd);
+  return attention_group_with<simd::kLanes>(hd);
 }
 
-AttentionHead attention_head_for(int hd, int Tq) {
-  if constexpr (simd::kLanes >= 8)
-    if (query_lanes(Tq) < simd::kLanes) return attention_head_with<simd::kLanes / 2>(hd);
-  return attention_head_with<simd::kLanes>(hd);
+// Float attention over groups of query sequences sharing a memory sequence; false when the
+// head width is not whole vectors (the caller then uses Eigen).
+bool attention_forward_f32(float* out, float* att, const float* q, const float* k, const float* v,
+                           const AttentionShape& s) {
+  const int hd = s.D / s.NH;
+  if (!attention_group_with<simd::kLanes>(hd)) return false;
+  const int ldq = s.ldq ? s.ldq : s.D, ldk = s.ldk ? s.ldk : s.D, ldv = s.ldv ? s.ldv : s.D;
+  const float scale = 1.0f / std::sqrt(float(hd));
+  // Sequences ordered by memory; groups are runs of one memory.
+  std::vector<int> order(s.B), start;
+  for (int b = 0; b < s.B; ++b) order[b] = b;
+  if (s.kv_map)
+    std::stable_sort(order.begin(), order.end(),
+                     [&](int x, int y) { return s.kv_map[x] < s.kv_map[y]; });
+  for (int i = 0; i < s.B; ++i)
+    if (i == 0 || !s.kv_map || s.kv_map[order[i]] != s.kv_map[order[i - 1]]) start.push_back(i);
+  start.push_back(s.B);
+  const int groups = int(start.size()) - 1, work = groups * s.NH;
+  int max_rows = 0;
+  for (int g = 0; g < groups; ++g) max_rows = std::max(max_rows, (start[g + 1] - start[g]) * s.Tq);
+  const std::size_t scratch_size = std::size_t(hd + s.Tk) * (max_rows + simd::kLanes);
+#pragma omp parallel num_threads(threads()) if (std::int64_t(s.B) * s.NH * s.Tq * s.Tk * hd > 65536)
+  {
+    AlignedVector<float> scratch(scratch_size);
+#pragma omp for schedule(static)
+    for (int w = 0; w < work; ++w) {
+      const int g = w / s.NH, h = w % s.NH;
+      const int* seqs = order.data() + start[g];
+      const int n = start[g + 1] - start[g];
+      const int m = s.kv_map ? s.kv_map[seqs[0]] : seqs[0];
+      const HeadGroup hg{q + h * hd,
+                         std::int64_t(s.Tq) * ldq,
+                         ldq,
+                         out + h * hd,
+                         std::int64_t(s.Tq) * s.D,
+                         s.D,
+                         s.keep_probabilities ? att + std::int64_t(h) * s.Tq * s.Tk : nullptr,
+                         std::int64_t(s.NH) * s.Tq * s.Tk,
+                         seqs,
+                         n,
+                         s.Tq,
+                         k + std::int64_t(m) * s.Tk * ldk + h * hd,
+                         v + std::int64_t(m) * s.Tk * ldv + h * hd,
+                         ldk,
+                         ldv,
+                         s.Tk};
+      attention_group_for(hd, hg.rows())(hg, scratch.data(), scale);
+    }
+  }
+  return true;
 }
 
 }  // namespace
@@ -288,25 +360,7 @@ void attention_forward(T* out, T* att, const T* q, const T* k, const T* v,
   const T scale = T(1) / std::sqrt(T(hd));
   const int pairs = s.B * s.NH;
   if constexpr (std::is_same_v<T, float>) {
-    if (const AttentionHead head = attention_head_for(hd, s.Tq)) {
-      const int QL = query_lanes(s.Tq);
-      const int Tqp = (s.Tq + QL - 1) / QL * QL;
-#pragma omp parallel num_threads(threads()) if (std::int64_t(pairs) * s.Tq * s.Tk * hd > 65536)
-      {
-        AlignedVector<float> scratch(std::size_t(hd + s.Tk) * Tqp);
-#pragma omp for schedule(static)
-        for (int bh = 0; bh < pairs; ++bh) {
-          const int b = bh / s.NH, h = bh % s.NH;
-          const int m = s.kv_map ? s.kv_map[b] : b;
-          head(out + std::int64_t(b) * s.Tq * s.D + h * hd, s.D,
-               s.keep_probabilities ? att + std::int64_t(bh) * s.Tq * s.Tk : nullptr,
-               scratch.data(), q + std::int64_t(b) * s.Tq * ldq + h * hd, ldq,
-               k + std::int64_t(m) * s.Tk * ldk + h * hd, ldk,
-               v + std::int64_t(m) * s.Tk * ldv + h * hd, ldv, s.Tq, s.Tk, scale);
-        }
-      }
-      return;
-    }
+    if (attention_forward_f32(out, att, q, k, v, s)) return;
   }
 #pragma omp parallel for schedule(static) \
     num_threads(threads()) if (std::int64_t(pairs) * s.Tq * s.Tk * hd > 65536)
