@@ -1,15 +1,19 @@
-// Inference matrix products against weights packed once: out[N,O] = in[N,I] · W[I,O] + b.
+// The model's float matrix products: out[N,O] = in[N,I] · W[I,O] + b, against weights
+// packed once (inference, gemm_packed) or read in place (training, gemm).
 //
-// Why not Eigen's GEMM for these: a query's products are small (N = 88 rows in the action
-// head, 306 in the backbone; I, O ≤ 512), and Eigen repacks both operands and zeroes the
-// output on every call. Profiled on a query (docs/model.md, "Where a query's time goes"),
-// packing and zeroing took 15 % of the time, as much as the whole attention. The weights
-// never change during inference, so they are packed here once per InferenceState into
-// column panels of kPanel floats, [O / kPanel][I][kPanel], and each product reads the
-// activations in place (row-major, one broadcast per row and depth) and writes each output
-// element once, with the bias (or into an existing sum) added at the store.
+// Why not Eigen's GEMM: a query's products are small (N = 88 rows in the action head, 306
+// in the backbone; I, O ≤ 512), and Eigen repacks both operands and zeroes the output on
+// every call; profiled on a query, packing and zeroing took 15 % of its time (docs/model.md,
+// "Where a query's time goes"). The weights never change during inference, so they are
+// packed here once per InferenceState into column panels of two vectors,
+// [O / panel][I][panel], and each product reads the activations in place (row-major, one
+// broadcast per row and depth) and writes each output element once, with the bias (or into
+// an existing sum) added at the store. The kernel itself keeps 12 rows × 2 vectors of
+// accumulators in registers (6 rows where there are 16 registers): on the AVX-512 EPYC it
+// runs a 512³ product at about 220 GFLOP/s per core, as OpenBLAS's sgemm does
+// (bench_torch_peer prints both), where Eigen's reached 165 in the same build.
 //
-// The kernel is plain C++ with GCC vector extensions, so it compiles to whatever
+// Plain C++ with GCC vector extensions (model/simd.hpp), so it compiles to whatever
 // instruction set qualm::model is built for (QUALM_MODEL_ARCH): 16 floats per vector with
 // AVX-512, 8 with AVX, 4 otherwise. Each output element is a sum over the depth in order,
 // computed by one thread, so results do not depend on the thread count.
