@@ -6,6 +6,7 @@
 #include "base/cli.hpp"
 #include "install/paths.hpp"
 #include "install/version.hpp"
+#include "services/common/dispatcher.hpp"
 #include "services/common/peer_watch.hpp"
 #include "services/common/service_flags.hpp"
 

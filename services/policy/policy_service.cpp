@@ -16,6 +16,9 @@ namespace qualm::policy {
 
 namespace {
 
+namespace fdds = eprosima::fastdds::dds;
+constexpr auto kOk = eprosima::fastrtps::types::ReturnCode_t::RETCODE_OK;
+
 void apply(const dds::RobotSettings& s, RobotPolicyConfig& c) {
   if (s.head) c.query.head = model::parse_head(*s.head);
   if (s.samples) c.query.K = *s.samples;
@@ -58,29 +61,72 @@ PolicyService::PolicyService(dds::Participant& participant, const model::Weights
   // Fail at start-up, not at the first episode, if a robot's settings cannot work.
   model::InferenceState(weights_, config_.defaults.query, 0);
   for (const auto& [robot, c] : config_.per_robot) model::InferenceState(weights_, c.query, 0);
-  dispatcher_.on<topics::EpisodeEvent>(events_, [this](auto& e) { on_event(e); });
-  dispatcher_.on<topics::Observation>(observations_, [this](auto& o) { on_observation(o); });
   if (config_.max_batch < 1) throw std::invalid_argument("max_batch must be at least 1");
-  // A queued observation is answered within batch_wait of its arrival (maybe_flush answers
-  // at once when nothing else is expected): checked every millisecond.
-  if (config_.max_batch > 1)
-    dispatcher_.every(std::chrono::milliseconds(1), [this] {
-      if (!pending_.empty() &&
-          std::chrono::steady_clock::now() - pending_.front().since >= config_.batch_wait)
-        flush();
-    });
-  dispatcher_.every(config_.status_period, [this] {
-    publish_status();
-    std::string drops;
-    for (const auto& [reason, n] : drops_) drops += " " + reason + "=" + std::to_string(n);
-    spdlog::info("policy: answered={} robots={}{}", answered_, robots_.size(),
-                 drops.empty() ? "" : " dropped:" + drops);
-  });
+  for (auto* condition :
+       {&events_.raw()->get_statuscondition(), &observations_.raw()->get_statuscondition()}) {
+    if (condition->set_enabled_statuses(fdds::StatusMask::data_available()) != kOk ||
+        wait_set_.attach_condition(*condition) != kOk)
+      throw std::runtime_error("policy: cannot wait on a reader");
+  }
+  if (wait_set_.attach_condition(stop_condition_) != kOk)
+    throw std::runtime_error("policy: cannot attach the stop condition to the WaitSet");
+}
+
+PolicyService::~PolicyService() {
+  wait_set_.detach_condition(events_.raw()->get_statuscondition());
+  wait_set_.detach_condition(observations_.raw()->get_statuscondition());
+  wait_set_.detach_condition(stop_condition_);
+}
+
+void PolicyService::stop() {
+  stopped_ = true;
+  if (stop_condition_.set_trigger_value(true) != kOk)
+    spdlog::warn("policy: could not trigger the stop condition");
+}
+
+void PolicyService::guarded(const char* what, const std::function<void()>& f) {
+  try {
+    f();
+  } catch (const std::exception& e) {
+    ++handler_errors_;
+    if (logged_errors_.size() < 256 && logged_errors_.insert({what, e.what()}).second)
+      spdlog::error("policy: handling {} threw: {} (skipped; logged once per kind and message)",
+                    what, e.what());
+  }
 }
 
 void PolicyService::run() {
   publish_status();  // at once: robots wait for it before their first episode
-  dispatcher_.run();
+  using clock = std::chrono::steady_clock;
+  auto next_status = clock::now() + config_.status_period;
+  fdds::ConditionSeq active;
+  while (!stopped_) {
+    // Until data, stop, the next status, or the moment the oldest queued observation has
+    // waited batch_wait (nanoseconds: the dispatcher's millisecond steps would spin).
+    auto until = std::min(next_status, clock::now() + std::chrono::seconds(1));
+    if (!pending_.empty()) until = std::min(until, pending_.front().since + config_.batch_wait);
+    const auto ns = std::max<std::int64_t>(
+        0, std::chrono::duration_cast<std::chrono::nanoseconds>(until - clock::now()).count());
+    const auto rc =
+        wait_set_.wait(active, eprosima::fastrtps::Duration_t(std::int32_t(ns / 1000000000),
+                                                              std::uint32_t(ns % 1000000000)));
+    if (rc != kOk && rc != eprosima::fastrtps::types::ReturnCode_t::RETCODE_TIMEOUT)
+      throw std::runtime_error("policy: WaitSet::wait failed");
+    if (stopped_) break;
+    for (auto& e : events_.take()) guarded("an EpisodeEvent", [&] { on_event(e); });
+    for (auto& o : observations_.take()) guarded("an Observation", [&] { on_observation(o); });
+    guarded("a batch", [&] { answer_due(); });
+    if (clock::now() >= next_status) {
+      guarded("the status", [&] {
+        publish_status();
+        std::string drops;
+        for (const auto& [reason, n] : drops_) drops += " " + reason + "=" + std::to_string(n);
+        spdlog::info("policy: answered={} robots={}{}", answered_, robots_.size(),
+                     drops.empty() ? "" : " dropped:" + drops);
+      });
+      next_status = clock::now() + config_.status_period;
+    }
+  }
 }
 
 void PolicyService::publish_status() {
@@ -209,23 +255,26 @@ void PolicyService::answer(const topics::Observation& o) {
 
   pending_.push_back({o, {index[0], index[1]}, std::chrono::steady_clock::now()});
   it->second.pending = true;
-  maybe_flush();
 }
 
-void PolicyService::maybe_flush() {
-  if (pending_.empty()) return;
-  if (int(pending_.size()) < config_.max_batch) {
-    // Wait for a served robot in a running episode that was answered lately and has not
-    // sent its next observation yet (a lock-step peer a few milliseconds behind); one
-    // silent for a second has stopped or is between episodes.
-    const auto now = std::chrono::steady_clock::now();
-    for (const auto& [id, robot] : robots_) {
-      if (!robot.pending && robot.state && !robot.episode_id.empty() &&
-          robot.last_answered_step >= 0 && now - robot.last_answered < std::chrono::seconds(1))
-        return;  // the periodic check answers the queue at batch_wait
-    }
+bool PolicyService::expecting_more() const {
+  // A served robot in a running episode that was answered lately and has not sent its
+  // next observation yet: a lock-step peer a few milliseconds behind. One silent for a
+  // second has stopped or is between episodes.
+  const auto now = std::chrono::steady_clock::now();
+  for (const auto& [id, robot] : robots_) {
+    if (!robot.pending && robot.state && !robot.episode_id.empty() &&
+        robot.last_answered_step >= 0 && now - robot.last_answered < std::chrono::seconds(1))
+      return true;
   }
-  flush();
+  return false;
+}
+
+void PolicyService::answer_due() {
+  if (pending_.empty()) return;
+  if (int(pending_.size()) >= config_.max_batch || !expecting_more() ||
+      std::chrono::steady_clock::now() - pending_.front().since >= config_.batch_wait)
+    flush();
 }
 
 void PolicyService::flush() {

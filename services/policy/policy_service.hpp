@@ -17,9 +17,15 @@
 #pragma once
 
 #include "model/vla.hpp"
-#include "services/common/dispatcher.hpp"
+#include "services/common/dds.hpp"
 
+#include <fastdds/dds/core/condition/GuardCondition.hpp>
+#include <fastdds/dds/core/condition/StatusCondition.hpp>
+#include <fastdds/dds/core/condition/WaitSet.hpp>
+
+#include <atomic>
 #include <chrono>
+#include <functional>
 #include <map>
 #include <optional>
 #include <set>
@@ -58,9 +64,10 @@ void load_robot_config(const std::string& path, PolicyConfig& config);
 class PolicyService {
  public:
   PolicyService(dds::Participant& participant, const model::Weights& weights, PolicyConfig config);
+  ~PolicyService();
   /// Publishes a ServiceStatus, then serves until stop().
   void run();
-  void stop() { dispatcher_.stop(); }
+  void stop();
   const std::string& service_id() const { return config_.service_id; }
   std::uint64_t answered() const { return answered_; }
 
@@ -84,8 +91,12 @@ class PolicyService {
   void on_observation(const topics::Observation& o);
   // Checks an observation of a started episode and queues it for the next batch.
   void answer(const topics::Observation& o);
-  // Answers the queue now if it is full or no other robot's observation is expected.
-  void maybe_flush();
+  // Answers the queue if it is full, no other robot's observation is expected, or its
+  // oldest entry has waited batch_wait.
+  void answer_due();
+  // Runs f; an exception ends only that call, counted and logged once per kind and message.
+  void guarded(const char* what, const std::function<void()>& f);
+  bool expecting_more() const;
   // Runs the model on every queued observation, batched where their queries allow, and
   // publishes the answers.
   void flush();
@@ -101,7 +112,14 @@ class PolicyService {
   dds::Reader<topics::Observation> observations_;
   dds::Writer<topics::PolicyOutput> outputs_;
   dds::Writer<topics::ServiceStatus> status_;
-  dds::Dispatcher dispatcher_;
+  // The service's loop (run()) waits here for data, stop() or a batch's deadline. Not
+  // dds::Dispatcher: its per-sample handlers cannot see where the samples that arrived
+  // together end, which a batch needs, and its timed tasks step in whole milliseconds.
+  eprosima::fastdds::dds::WaitSet wait_set_;
+  eprosima::fastdds::dds::GuardCondition stop_condition_;
+  std::atomic<bool> stopped_{false};
+  std::uint64_t handler_errors_ = 0;
+  std::set<std::pair<std::string, std::string>> logged_errors_;
   std::map<std::string, Robot> robots_;
   std::map<std::string, std::uint64_t> drops_;
   // Per robot, its latest observation of an episode whose start has not arrived: the two
