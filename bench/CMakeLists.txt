@@ -53,3 +53,11 @@ if(TARGET qualm::eval AND TARGET qualm-robot AND TARGET qualm-policy)
   target_compile_definitions(bench_fleet PRIVATE QUALM_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
   add_dependencies(bench_fleet qualm-robot qualm-policy qualm-uncertainty qualm-storage)
 endif()
+if(TARGET qualm::sim AND TARGET qualm::storage AND TARGET qualm-robot AND TARGET qualm-storage)
+  find_package(OpenCV REQUIRED COMPONENTS core imgproc imgcodecs)
+  qualm_bench(bench_capacity SOURCES capacity.cpp
+              DEPS qualm::sim qualm::storage qualm::dds ${OpenCV_LIBS} spdlog::spdlog CLI11::CLI11
+                   nlohmann_json::nlohmann_json)
+  target_include_directories(bench_capacity PRIVATE ${OpenCV_INCLUDE_DIRS})
+  add_dependencies(bench_capacity qualm-robot qualm-policy qualm-uncertainty qualm-storage)
+endif()
