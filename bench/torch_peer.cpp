@@ -360,15 +360,20 @@ void interleave(const std::function<void()>& a, const std::function<void()>& b, 
     }
 }
 
-void report(const char* what, const Timing& q, const Timing& t, int reps, int n) {
+// goal: the ratio the query must reach (docs/bench.md: 2.5x on one thread, 3x on two), or 0
+// for none (the training step's goal is a fraction of the GEMM peak, not a ratio).
+void report(const char* what, const Timing& q, const Timing& t, int reps, int n, double goal) {
   std::printf("%s (%d blocks x %d calls, alternating):\n", what, reps, n);
   std::printf("  qualm : best %8.2f ms  median %8.2f ms  (cpu best %8.2f ms)\n", q.best(),
               q.median(), q.best_cpu());
   std::printf("  torch : best %8.2f ms  median %8.2f ms  (cpu best %8.2f ms)\n", t.best(),
               t.median(), t.best_cpu());
-  std::printf("  ratio torch/qualm: best %.2fx  median %.2fx  cpu %.2fx  -> %s (>= 3x)\n",
-              t.best() / q.best(), t.median() / q.median(), t.best_cpu() / q.best_cpu(),
-              t.best() / q.best() >= 3 ? "MEETS" : "BELOW");
+  std::printf("  ratio torch/qualm: best %.2fx  median %.2fx  cpu %.2fx", t.best() / q.best(),
+              t.median() / q.median(), t.best_cpu() / q.best_cpu());
+  if (goal > 0)
+    std::printf("  -> median %s (>= %.1fx)", t.median() / q.median() >= goal ? "MEETS" : "BELOW",
+                goal);
+  std::printf("\n");
 }
 
 // Best GFLOP/s of a 512^3 float GEMM: Qualm's linear layer (the kernel of model/gemm.hpp),
@@ -622,8 +627,9 @@ int main(int argc, char** argv) {
   json["blas"] = loaded_blas();
   json["gemm_peak_gflops"] = {{"qualm", peak.qualm}, {"torch", peak.torch}};
   json["flow"] = flow_path;
-  std::printf("GEMM peak, 512^3 float: qualm (linear_forward) %.1f GFLOP/s, torch::mm %.1f GFLOP/s\n",
-              peak.qualm, peak.torch);
+  std::printf(
+      "GEMM peak, 512^3 float: qualm (linear_forward) %.1f GFLOP/s, torch::mm %.1f GFLOP/s\n",
+      peak.qualm, peak.torch);
   {
     // Fresh states so the episode streams start where the torch side's start noise does.
     qm::InferenceState st(flow_w, qf, seed);
@@ -651,14 +657,15 @@ int main(int argc, char** argv) {
                query_reps, 5, tqualm, ttorch);
     report(inference_mode ? "query, flow, K 5, perturbation + sampling (torch: InferenceMode)"
                           : "query, flow, K 5, perturbation + sampling (torch: NoGradGuard)",
-           tqualm, ttorch, query_reps, 5);
+           tqualm, ttorch, query_reps, 5, nthreads == 1 ? 2.5 : 3.0);
     report_bound(qm::query_flops(c, qf), peak, tqualm, ttorch);
     json["query"] = timing_json(tqualm, ttorch, qm::query_flops(c, qf));
   }
   {
     Timing tqualm, ttorch;
     interleave([&] { (void)qualm_step(); }, torch_step, train_reps, 2, tqualm, ttorch);
-    report("training step, batch 32, forward + backward, flow + L1", tqualm, ttorch, train_reps, 2);
+    report("training step, batch 32, forward + backward, flow + L1", tqualm, ttorch, train_reps, 2,
+           0);
     report_bound(qm::train_step_flops(jc, B), peak, tqualm, ttorch);
     json["train_step"] = timing_json(tqualm, ttorch, qm::train_step_flops(jc, B));
     json["train_step"]["qualm_shards"] = graph.shards();
