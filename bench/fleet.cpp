@@ -1,18 +1,31 @@
-// Fleet throughput: N simulated robots in lock-step, each with its own qualm-policy and
-// qualm-uncertainty process (as `qualm demo` runs them) and one qualm-storage for the
-// fleet, measured as policy queries per second for the whole fleet, the latency from an
-// observation's send to its answer's publication (p50 / p95), episodes aborted, and CPU
-// seconds (utime + stime from /proc/<pid>/stat over the measured window, DDS threads
-// included) and resident memory (VmRSS at the window's end) per service process. The peer,
-// measured in the same run: the same closed loop (simulator, renderer, model query with K
-// perturbed and K sampled chunks, both detectors) without DDS, in N threads of this process
-// (eval::run_rollout). ratio = fleet q/s / direct q/s: what the services and DDS cost.
+// Fleet throughput: N simulated robots in lock-step over DDS, measured as policy queries
+// per second for the whole fleet, in three modes measured in the same run:
+//  - batched:   the policy services answer the observations that arrive together with
+//               one forward pass (qualm-policy's default --max-batch 8);
+//  - unbatched: the same services with --max-batch 1 (each observation its own query());
+//  - direct:    the same closed loop (simulator, renderer, model query with K perturbed
+//               and K sampled chunks, both detectors) without DDS, in N threads of this
+//               process (eval::run_rollout), one model thread per query as each policy.
+// The modes are measured interleaved, in blocks (batched, unbatched, direct) repeated
+// --repeats times per fleet size, so a change of the shared machine's load between them
+// falls on every mode alike; each figure is the median over the blocks with its range,
+// and the ratios are medians of the blocks' paired ratios.
 //
-//   bench_fleet [--robots 4,8] [--seconds 10] [--model models/flow-kp3.qvla] [--domain 90]
-//               [--no-peer] [--no-storage] [--shared]
+// Layout: shared (as `qualm demo --services shared`): one qualm-policy per core (the
+// robots dealt out in turn: at 8 robots on 2 cores, two policies of 4), one
+// qualm-uncertainty for the fleet; --per-robot runs a pair per robot instead (then a
+// policy serves one robot and batched equals unbatched). One qualm-storage either way.
+// Also per run: latency from an observation's send to its answer's publication (p50 /
+// p95), episodes aborted, CPU seconds per process (utime + stime from /proc/<pid>/stat
+// over the window, DDS threads included) and resident memory at the window's end.
+//
+//   bench_fleet [--robots 1,2,4,8] [--seconds 3] [--repeats 3] [--modes batched,unbatched,direct]
+//               [--model models/flow-kp3.qvla] [--domain 172] [--per-robot] [--no-storage]
+//               [--json PATH]
 //
 // A query is counted when its Uncertainty sample reaches this process (one per query).
-// With --robots 1,2,4,8,16,32 --no-peer it is the scaling table of docs/architecture.md.
+// Each fleet run uses its own DDS domain (--domain + the run's index modulo 4), so a run
+// never matches the previous run's participants while they are being stopped.
 #include "eval/rollout.hpp"
 #include "eval/runner.hpp"
 #include "model/weights.hpp"
@@ -20,6 +33,7 @@
 
 #include <spdlog/spdlog.h>
 #include <CLI/CLI.hpp>
+#include <nlohmann/json.hpp>
 
 #include <fcntl.h>
 #include <signal.h>
@@ -31,6 +45,7 @@
 #include <atomic>
 #include <chrono>
 #include <cstdio>
+#include <ctime>
 #include <filesystem>
 #include <fstream>
 #include <limits>
@@ -135,15 +150,20 @@ struct FleetResult {
   int episodes_ended = 0, episodes_aborted = 0;
   std::string abort_reason;  // the first one seen
   double seconds = 0;
+  double start_seconds = 0, stop_seconds = 0;  // spawn to window's end minus the window; stop
 };
 
 FleetResult run_fleet(int robots, double seconds, const std::string& model, int domain,
-                      const fs::path& bin, bool with_storage, bool shared) {
+                      const fs::path& bin, bool with_storage, bool shared, int max_batch,
+                      int policies, int policy_threads, int batch_wait_ms) {
   const std::string d = std::to_string(domain);
   const auto service = [&](const std::string& name) {
     return (bin / "services" / name / ("qualm-" + name)).string();
   };
-  qualm::dds::Participant participant({domain, "", "qualm.participant", "bench-fleet", ""});
+  qualm::dds::ParticipantOptions options;
+  options.domain_id = domain;
+  options.name = "bench-fleet";
+  qualm::dds::Participant participant(options);
   auto scores = participant.make_reader<qualm::topics::Uncertainty>();
   auto observations = participant.make_reader<qualm::topics::Observation>();
   auto outputs = participant.make_reader<qualm::topics::PolicyOutput>();
@@ -163,7 +183,7 @@ FleetResult run_fleet(int robots, double seconds, const std::string& model, int 
   std::vector<std::string> unc_groups, policy_groups;
   const auto robot_id = [](int r) { return "robot-" + std::to_string(r); };
   if (shared) {
-    const int pools = std::max(1, std::min<int>(robots, int(std::thread::hardware_concurrency())));
+    const int pools = std::max(1, std::min<int>(robots, policies));
     policy_groups.resize(std::size_t(pools));
     std::string all;
     for (int r = 1; r <= robots; ++r) {
@@ -185,9 +205,27 @@ FleetResult run_fleet(int robots, double seconds, const std::string& model, int 
   for (std::size_t g = 0; g < policy_groups.size(); ++g) {
     const std::string name =
         shared ? "policy/pool-" + std::to_string(g + 1) : "policy/" + policy_groups[g];
-    workers.push_back({"policy", spawn({service("policy"), "--domain", d, "--model", model,
-                                        "--robots", policy_groups[g], "--service-id", name, "--K",
-                                        "5", "--sigma", "0.25", "--log-level", "warn"})});
+    workers.push_back({"policy", spawn({service("policy"),
+                                        "--domain",
+                                        d,
+                                        "--model",
+                                        model,
+                                        "--robots",
+                                        policy_groups[g],
+                                        "--service-id",
+                                        name,
+                                        "--K",
+                                        "5",
+                                        "--sigma",
+                                        "0.25",
+                                        "--max-batch",
+                                        std::to_string(max_batch),
+                                        "--batch-wait-ms",
+                                        std::to_string(batch_wait_ms),
+                                        "--threads",
+                                        std::to_string(policy_threads),
+                                        "--log-level",
+                                        "warn"})});
   }
   // The robots wait for their services' ServiceStatus (as in `qualm demo`, with its
   // 120 s), then run lock-step with the default answer deadline.
@@ -211,6 +249,7 @@ FleetResult run_fleet(int robots, double seconds, const std::string& model, int 
     }
   };
   // Warm up until every robot has been answered, then measure a window.
+  const auto t_spawned = Clock::now();
   std::map<std::string, int> seen;
   const auto warmup_deadline = Clock::now() + 150s;
   while (int(seen.size()) < robots && Clock::now() < warmup_deadline) {
@@ -276,8 +315,11 @@ FleetResult run_fleet(int robots, double seconds, const std::string& model, int 
     result.qps = double(queries) / result.seconds;
   }
   // Not counted from here on: a robot stopped mid-episode ends it aborted ("shutdown").
+  const auto t_stop = Clock::now();
   stop(fleet, 10s);
   stop(workers, 10s);
+  result.start_seconds = std::chrono::duration<double>(t_stop - t_spawned).count() - result.seconds;
+  result.stop_seconds = std::chrono::duration<double>(Clock::now() - t_stop).count();
   fs::remove_all(db_dir);
   return result;
 }
@@ -326,62 +368,230 @@ DirectResult run_direct(int threads, double seconds, const std::string& model_pa
   return r;
 }
 
+// One mode's runs at one fleet size.
+struct ModeRuns {
+  std::vector<double> qps;
+  std::vector<double> policy_ms_per_query;  // fleet modes: policy CPU per query
+  std::vector<double> cpu_ms_per_query;     // every process's CPU per query (direct: this one)
+  std::vector<double> p50_ms, p95_ms;
+  int aborted = 0, ended = 0;
+  std::string abort_reason;
+};
+
+double median(std::vector<double> v) {
+  if (v.empty()) return 0;
+  std::sort(v.begin(), v.end());
+  const std::size_t n = v.size();
+  return n % 2 ? v[n / 2] : 0.5 * (v[n / 2 - 1] + v[n / 2]);
+}
+double min_of(const std::vector<double>& v) {
+  return v.empty() ? 0 : *std::min_element(v.begin(), v.end());
+}
+double max_of(const std::vector<double>& v) {
+  return v.empty() ? 0 : *std::max_element(v.begin(), v.end());
+}
+
+std::string now_utc() {
+  const std::time_t t = std::time(nullptr);
+  char buf[32];
+  std::strftime(buf, sizeof buf, "%Y-%m-%dT%H:%M:%SZ", std::gmtime(&t));
+  return buf;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   CLI::App app{
-      "Fleet queries/s, latency, aborts and memory per service over DDS, against the "
-      "same loop without DDS"};
-  std::vector<int> robot_counts = {4, 8};
-  double seconds = 10;
-  std::string model = std::string(QUALM_SOURCE_DIR) + "/models/flow-kp3.qvla";
-  int domain = 90;
-  bool peer = true, with_storage = true, shared = false;
+      "Fleet queries/s over DDS with the policy's batching on and off, against the same loop "
+      "without DDS, interleaved in blocks"};
+  std::vector<int> robot_counts = {1, 2, 4, 8};
+  std::vector<std::string> modes = {"batched", "unbatched", "direct"};
+  double seconds = 3;
+  int repeats = 3;
+  std::string model = std::string(QUALM_SOURCE_DIR) + "/models/flow-kp3.qvla", json_path;
+  int domain = 172;
+  bool with_storage = true, per_robot = false;
+  int policies = int(std::thread::hardware_concurrency()), policy_threads = 1;
+  int batch_wait_ms = 5;
   app.add_option("--robots", robot_counts, "fleet sizes to measure")->delimiter(',');
-  app.add_option("--seconds", seconds, "measured window per fleet size")->capture_default_str();
+  app.add_option("--modes", modes, "modes of each block: batched, unbatched, direct")
+      ->delimiter(',')
+      ->check(CLI::IsMember({"batched", "unbatched", "direct"}));
+  app.add_option("--seconds", seconds, "measured window per run")->capture_default_str();
+  app.add_option("--repeats", repeats, "blocks per fleet size (each runs every mode once)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 100));
   app.add_option("--model", model, "weights file")->capture_default_str();
-  app.add_option("--domain", domain, "DDS domain id for the run")->capture_default_str();
-  app.add_flag("!--no-peer", peer, "skip the direct loop (the ratio column)");
+  app.add_option("--domain", domain, "first DDS domain id (the runs use it to +3; at most 229)")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 229));
   app.add_flag("!--no-storage", with_storage, "run the fleet without qualm-storage");
-  app.add_flag("--shared", shared,
-               "services shared by the fleet (a policy per core, one uncertainty service), not "
-               "a pair per robot");
+  app.add_flag("--per-robot", per_robot,
+               "a policy and an uncertainty service per robot (batching then has nothing to "
+               "batch), not a policy per core and one uncertainty service");
+  app.add_option("--policies", policies, "shared layout: policy processes (default one per core)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 256));
+  app.add_option("--policy-threads", policy_threads,
+                 "model threads per policy process (qualm-policy --threads; 2: queries and "
+                 "batches in halves)")
+      ->capture_default_str()
+      ->check(CLI::Range(1, 64));
+  app.add_option("--batch-wait-ms", batch_wait_ms, "batched mode: qualm-policy --batch-wait-ms")
+      ->capture_default_str()
+      ->check(CLI::Range(0, 1000));
+  app.add_option("--json", json_path, "also write the figures as one JSON object to this file");
+  bool no_peer = false;
+  app.add_flag("--no-peer", no_peer, "skip the direct mode (as --modes batched,unbatched)");
+  app.add_flag_callback(
+      "--shared", [] {}, "the default layout (kept for older command lines)");
   CLI11_PARSE(app, argc, argv);
+  if (no_peer) modes.erase(std::remove(modes.begin(), modes.end(), "direct"), modes.end());
   spdlog::set_level(spdlog::level::warn);
   const fs::path bin = fs::canonical("/proc/self/exe").parent_path().parent_path();
+  const bool shared = !per_robot;
 
-  std::printf("load average at start: %s (%u cores)\n", loadavg().c_str(),
-              std::thread::hardware_concurrency());
-  std::printf("%6s %9s %9s %6s %8s %8s %9s | %26s | %36s | %31s\n", "robots", "fleet q/s", "direct",
-              "ratio", "p50 ms", "p95 ms", "aborted", "CPU s: robot policy unc",
-              "CPU ms/query: robot policy unc direct", "RSS MiB/proc: robot policy unc");
+  const std::string load_start = loadavg();
+  const auto t_start = Clock::now();
+  std::printf(
+      "load average at start: %s (%u cores); %s layout (%d policy processes of %d model "
+      "threads), %d blocks of %.0f s per mode\n",
+      load_start.c_str(), std::thread::hardware_concurrency(), shared ? "shared" : "per-robot",
+      policies, policy_threads, repeats, seconds);
+  std::fflush(stdout);
+  std::map<int, std::map<std::string, ModeRuns>> runs;              // robots -> mode -> runs
+  std::map<int, std::vector<double>> ratio_bu, ratio_bd, ratio_ud;  // per block
+  int run_index = 0;
+  double last_start = 0, last_stop = 0;
   for (const int n : robot_counts) {
-    auto fleet = run_fleet(n, seconds, model, domain, bin, with_storage, shared);
-    const auto direct = peer ? run_direct(n, seconds, model) : DirectResult{};
-    const double queries = fleet.qps * fleet.seconds;
-    const auto per_query = [&](double cpu) { return queries > 0 ? 1000.0 * cpu / queries : 0.0; };
-    const auto rss_mean = [&](const std::string& role) {
-      return fleet.processes[role] ? fleet.rss_sum[role] / fleet.processes[role] : 0.0;
-    };
-    std::printf(
-        "%6d %9.1f %9.1f %6.2f %8.1f %8.1f %4d/%-4d | %8.2f %8.2f %8.2f | %8.2f %6.2f %6.2f "
-        "%6.2f | %8.0f %8.0f %8.0f\n",
-        n, fleet.qps, direct.qps, direct.qps > 0 ? fleet.qps / direct.qps : 0.0,
-        percentile(fleet.latency_ms, 0.5), percentile(fleet.latency_ms, 0.95),
-        fleet.episodes_aborted, fleet.episodes_ended, fleet.cpu["robot"], fleet.cpu["policy"],
-        fleet.cpu["uncertainty"], per_query(fleet.cpu["robot"]), per_query(fleet.cpu["policy"]),
-        per_query(fleet.cpu["uncertainty"]),
-        direct.queries > 0 ? 1000.0 * direct.cpu_seconds / direct.queries : 0.0, rss_mean("robot"),
-        rss_mean("policy"), rss_mean("uncertainty"));
-    if (with_storage) {
-      std::printf("%6s storage: RSS %.0f MiB, CPU %.2f s\n", "", fleet.rss_max["storage"],
-                  fleet.cpu["storage"]);
+    for (int block = 0; block < repeats; ++block) {
+      std::map<std::string, double> block_qps;
+      for (const auto& mode : modes) {
+        ModeRuns& m = runs[n][mode];
+        if (mode == "direct") {
+          const auto direct = run_direct(n, seconds, model);
+          m.qps.push_back(direct.qps);
+          m.cpu_ms_per_query.push_back(
+              direct.queries > 0 ? 1000.0 * direct.cpu_seconds / direct.queries : 0.0);
+        } else {
+          const auto fleet =
+              run_fleet(n, seconds, model, domain + run_index++ % 4, bin, with_storage, shared,
+                        mode == "batched" ? 8 : 1, policies, policy_threads, batch_wait_ms);
+          const double queries = fleet.qps * fleet.seconds;
+          last_start = fleet.start_seconds, last_stop = fleet.stop_seconds;
+          double cpu = 0;
+          for (const auto& [role, s] : fleet.cpu) cpu += s;
+          m.qps.push_back(fleet.qps);
+          m.policy_ms_per_query.push_back(queries > 0 ? 1000.0 * fleet.cpu.at("policy") / queries
+                                                      : 0.0);
+          m.cpu_ms_per_query.push_back(queries > 0 ? 1000.0 * cpu / queries : 0.0);
+          m.p50_ms.push_back(percentile(fleet.latency_ms, 0.5));
+          m.p95_ms.push_back(percentile(fleet.latency_ms, 0.95));
+          m.aborted += fleet.episodes_aborted;
+          m.ended += fleet.episodes_ended;
+          if (m.abort_reason.empty()) m.abort_reason = fleet.abort_reason;
+        }
+        block_qps[mode] = m.qps.back();
+        if (mode != "direct")
+          std::fprintf(stderr, "bench_fleet: start-up %.1f s, stop %.1f s\n", last_start,
+                       last_stop);
+        std::fprintf(stderr, "bench_fleet: %d robots, block %d, %s: %.1f queries/s (load %s)\n", n,
+                     block + 1, mode.c_str(), m.qps.back(), loadavg().c_str());
+      }
+      const auto ratio = [&](const char* a, const char* b, std::vector<double>& into) {
+        if (block_qps.count(a) && block_qps.count(b) && block_qps[b] > 0)
+          into.push_back(block_qps[a] / block_qps[b]);
+      };
+      ratio("batched", "unbatched", ratio_bu[n]);
+      ratio("batched", "direct", ratio_bd[n]);
+      ratio("unbatched", "direct", ratio_ud[n]);
     }
-    if (!fleet.abort_reason.empty()) {
-      std::printf("%6s first abort: %s\n", "", fleet.abort_reason.c_str());
-    }
-    std::fflush(stdout);
   }
-  std::printf("load average at end: %s\n", loadavg().c_str());
+  const std::string load_end = loadavg();
+  const double wall = std::chrono::duration<double>(Clock::now() - t_start).count();
+
+  // queries/s: median [min-max] over the blocks.
+  const auto cell = [](const ModeRuns* m) {
+    char buf[64];
+    if (!m || m->qps.empty()) return std::string("-");
+    std::snprintf(buf, sizeof buf, "%.1f [%.1f-%.1f]", median(m->qps), min_of(m->qps),
+                  max_of(m->qps));
+    return std::string(buf);
+  };
+  const auto find = [&](int n, const char* mode) -> const ModeRuns* {
+    auto it = runs[n].find(mode);
+    return it == runs[n].end() ? nullptr : &it->second;
+  };
+  std::printf("\nqueries/s, median [min-max] of %d blocks; ratios: median of the blocks' ratios\n",
+              repeats);
+  std::printf("%6s | %20s | %20s | %20s | %8s %8s | %13s %13s | %9s %9s | %11s\n", "robots",
+              "batched", "unbatched", "direct", "b/unb", "b/direct", "p50/p95 ms b", "p50/p95 unb",
+              "policy b", "ms/q unb", "aborted b/u");
+  for (const int n : robot_counts) {
+    const ModeRuns *b = find(n, "batched"), *u = find(n, "unbatched"), *d = find(n, "direct");
+    const auto lat = [](const ModeRuns* m) {
+      char buf[32];
+      if (!m) return std::string("-");
+      std::snprintf(buf, sizeof buf, "%.0f / %.0f", median(m->p50_ms), median(m->p95_ms));
+      return std::string(buf);
+    };
+    const auto ms = [](const ModeRuns* m) { return m ? median(m->policy_ms_per_query) : 0.0; };
+    std::printf("%6d | %20s | %20s | %20s | %8.2f %8.2f | %13s %13s | %9.1f %9.1f | %5d/%-5d\n", n,
+                cell(b).c_str(), cell(u).c_str(), cell(d).c_str(), median(ratio_bu[n]),
+                median(ratio_bd[n]), lat(b).c_str(), lat(u).c_str(), ms(b), ms(u),
+                b ? b->aborted : 0, u ? u->aborted : 0);
+    for (const auto* m : {b, u})
+      if (m && !m->abort_reason.empty())
+        std::printf("%6s first abort (%s): %s\n", "", m == b ? "batched" : "unbatched",
+                    m->abort_reason.c_str());
+  }
+  std::printf("load average at end: %s; %.0f s in all\n", load_end.c_str(), wall);
+
+  if (!json_path.empty()) {
+    nlohmann::json j;
+    j["bench"] = "fleet";
+    j["date"] = now_utc();
+    j["cores"] = std::thread::hardware_concurrency();
+    j["layout"] = shared ? "shared" : "per-robot";
+    j["policy_processes"] = policies;
+    j["policy_threads"] = policy_threads;
+    j["batch_wait_ms"] = batch_wait_ms;
+    j["seconds_per_run"] = seconds;
+    j["blocks"] = repeats;
+    j["load_average_start"] = load_start;
+    j["load_average_end"] = load_end;
+    j["wall_seconds"] = wall;
+    j["results"] = nlohmann::json::array();
+    j["ratios"] = nlohmann::json::array();
+    for (const int n : robot_counts) {
+      for (const auto& [mode, m] : runs[n]) {
+        nlohmann::json r = {{"robots", n},
+                            {"mode", mode},
+                            {"qps", median(m.qps)},
+                            {"qps_min", min_of(m.qps)},
+                            {"qps_max", max_of(m.qps)},
+                            {"qps_blocks", m.qps},
+                            {"cpu_ms_per_query", median(m.cpu_ms_per_query)}};
+        if (mode != "direct") {
+          r["policy_cpu_ms_per_query"] = median(m.policy_ms_per_query);
+          r["p50_ms"] = median(m.p50_ms);
+          r["p95_ms"] = median(m.p95_ms);
+          r["episodes_aborted"] = m.aborted;
+          r["episodes_ended"] = m.ended;
+        }
+        j["results"].push_back(r);
+      }
+      j["ratios"].push_back({{"robots", n},
+                             {"batched_over_unbatched", median(ratio_bu[n])},
+                             {"batched_over_direct", median(ratio_bd[n])},
+                             {"unbatched_over_direct", median(ratio_ud[n])}});
+    }
+    std::ofstream f(json_path);
+    f << j.dump() << "\n";
+    if (!f) {
+      std::fprintf(stderr, "bench_fleet: cannot write %s\n", json_path.c_str());
+      return 1;
+    }
+  }
   return 0;
 }
