@@ -24,8 +24,8 @@
 //               [--json PATH]
 //
 // A query is counted when its Uncertainty sample reaches this process (one per query).
-// Each fleet run uses its own DDS domain (--domain + the run's index modulo 4), so a run
-// never matches the previous run's participants while they are being stopped.
+// Each fleet run uses its own DDS domain (--domain plus, or above 229 minus, the run's index
+// modulo 4), so a run never matches the previous run's participants while they stop.
 #include "eval/rollout.hpp"
 #include "eval/runner.hpp"
 #include "model/weights.hpp"
@@ -422,9 +422,11 @@ int main(int argc, char** argv) {
       ->capture_default_str()
       ->check(CLI::Range(1, 100));
   app.add_option("--model", model, "weights file")->capture_default_str();
-  app.add_option("--domain", domain, "first DDS domain id (the runs use it to +3; at most 229)")
+  app.add_option("--domain", domain,
+                 "first DDS domain id: the runs use it to +3 (to -3 above 229; Fast DDS takes "
+                 "0-232)")
       ->capture_default_str()
-      ->check(CLI::Range(0, 229));
+      ->check(CLI::Range(0, 232));
   app.add_flag("!--no-storage", with_storage, "run the fleet without qualm-storage");
   app.add_flag("--per-robot", per_robot,
                "a policy and an uncertainty service per robot (batching then has nothing to "
@@ -475,8 +477,10 @@ int main(int argc, char** argv) {
               direct.queries > 0 ? 1000.0 * direct.cpu_seconds / direct.queries : 0.0);
         } else {
           const auto fleet =
-              run_fleet(n, seconds, model, domain + run_index++ % 4, bin, with_storage, shared,
-                        mode == "batched" ? 8 : 1, policies, policy_threads, batch_wait_ms);
+              run_fleet(n, seconds, model,
+                        domain <= 229 ? domain + run_index++ % 4 : domain - run_index++ % 4, bin,
+                        with_storage, shared, mode == "batched" ? 8 : 1, policies, policy_threads,
+                        batch_wait_ms);
           const double queries = fleet.qps * fleet.seconds;
           last_start = fleet.start_seconds, last_stop = fleet.stop_seconds;
           double cpu = 0;
