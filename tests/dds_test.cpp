@@ -18,8 +18,10 @@
 #include <fastdds/dds/subscriber/DataReaderListener.hpp>
 
 #include <algorithm>
+#include <atomic>
 #include <chrono>
 #include <cmath>
+#include <csignal>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -561,6 +563,31 @@ TEST(DispatcherTest, StopEndsRunFromAnotherThreadAndPeriodicTasksRun) {
   loop.join();
   EXPECT_GE(ticks.load(), 3);
   EXPECT_TRUE(dispatcher.stopped());
+}
+
+// A thread that started before main() blocked the signals (a library's pool: OpenBLAS
+// starts its threads while it loads, and OpenCV pulls it in where it is installed) may be
+// the thread SIGINT lands on. The service must still stop through its watcher, not die.
+TEST(StopOnSignalsDeathTest, ASignalOnAThreadStartedBeforeItStopsTheServiceCleanly) {
+  GTEST_FLAG_SET(death_test_style, "threadsafe");
+  EXPECT_EXIT(
+      {
+        std::atomic<bool> quit{false};
+        std::thread early([&] {
+          while (!quit) std::this_thread::sleep_for(1ms);
+        });
+        std::atomic<bool> stopped{false};
+        {
+          dds::StopOnSignals signals;
+          auto binding = signals.stop_with([&] { stopped = true; });
+          pthread_kill(early.native_handle(), SIGINT);
+          for (int i = 0; i < 5000 && !stopped; ++i) std::this_thread::sleep_for(1ms);
+        }
+        quit = true;
+        early.join();
+        std::exit(stopped ? 0 : 3);
+      },
+      ::testing::ExitedWithCode(0), "");
 }
 
 TEST(DdsConfig, DomainIdFromFlagEnvOrDefault) {

@@ -3,6 +3,7 @@
 #include <pthread.h>
 #include <spdlog/spdlog.h>
 
+#include <atomic>
 #include <csignal>
 #include <stdexcept>
 
@@ -91,6 +92,24 @@ void Dispatcher::stop() {
   }
 }
 
+namespace {
+
+// The watcher thread, for forward_to_watcher (set before the handler is installed).
+pthread_t g_watcher;
+std::atomic<bool> g_watcher_set{false};
+
+// A thread that started before main() blocked the signals never blocked them: shared
+// libraries start thread pools while they load (OpenBLAS, which OpenCV's LAPACK pulls in
+// where it is installed, starts its threads then). The kernel may hand SIGINT to such a
+// thread; without a handler that killed the process instead of stopping it cleanly. This
+// handler forwards the signal to the watcher, which takes it in sigwait. pthread_kill is
+// async-signal-safe (POSIX.1-2008), and so is a lock-free atomic load.
+extern "C" void forward_to_watcher(int signal) {
+  if (g_watcher_set.load(std::memory_order_acquire)) pthread_kill(g_watcher, signal);
+}
+
+}  // namespace
+
 StopOnSignals::StopOnSignals() {
   sigset_t set;
   sigemptyset(&set);
@@ -106,6 +125,14 @@ StopOnSignals::StopOnSignals() {
     received_ = signal;
     if (stop_) stop_();
   });
+  g_watcher = watcher_.native_handle();
+  g_watcher_set.store(true, std::memory_order_release);
+  struct sigaction forward {};
+  forward.sa_handler = forward_to_watcher;
+  sigemptyset(&forward.sa_mask);
+  forward.sa_flags = SA_RESTART;
+  sigaction(SIGINT, &forward, nullptr);
+  sigaction(SIGTERM, &forward, nullptr);
 }
 
 StopOnSignals::Binding StopOnSignals::stop_with(std::function<void()> stop) {
@@ -122,6 +149,12 @@ StopOnSignals::Binding::~Binding() {
 
 StopOnSignals::~StopOnSignals() {
   closing_ = true;
+  struct sigaction plain {};
+  plain.sa_handler = SIG_DFL;
+  sigemptyset(&plain.sa_mask);
+  sigaction(SIGINT, &plain, nullptr);
+  sigaction(SIGTERM, &plain, nullptr);
+  g_watcher_set.store(false, std::memory_order_release);
   // Wake the watcher if no signal came: a signal sent to that thread alone, which it
   // takes in sigwait and ignores because closing_ is set.
   if (watcher_.joinable()) {

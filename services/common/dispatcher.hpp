@@ -86,9 +86,10 @@ class Dispatcher {
 
 /// Blocks SIGINT and SIGTERM in the calling thread (construct it first in main(), before
 /// any thread starts, so every thread inherits the mask) and waits for them on a watcher
-/// thread. Once the service exists, `stop_with()` says how to stop it; a signal that came
-/// earlier stops it at once, so no signal is lost in between. The destructor ends the
-/// watcher.
+/// thread. A thread a shared library started before main() (OpenBLAS's pool) has them
+/// unblocked; a handler forwards what such a thread receives to the watcher. Once the service
+/// exists, `stop_with()` says how to stop it; a signal that came earlier stops it at once, so no
+/// signal is lost in between. The destructor ends the watcher.
 ///
 ///   qualm::dds::StopOnSignals signals;          // first line of main()
 ///   ...
