@@ -5,16 +5,16 @@
 // Eigen's by about 1.4x on AVX-512, bench_torch_peer), so the fractions are of the machine's
 // limit, not of a slower library's.
 //
-//   build/bench/bench_model [--blocks 12] [--threads 1,2] [--model models/flow-kp3.qvla]
-//                           [--json PATH]
+//   build/bench/bench_model [--blocks 12] [--queries 20] [--threads 1,2]
+//                           [--model models/flow-kp3.qvla] [--json PATH]
 //   build/bench/bench_model --gbench [--benchmark_filter=Query]   # the per-shape benchmarks
 //
 // Default: one process measures every thread count, in interleaved blocks (block b runs
 // 1 thread, then 2 threads, ...; qualm::model::set_threads switches between them), so a
 // change in the machine's load hits every thread count alike. Each block, per thread
-// count: a 512^3 float GEMM through the model's linear_forward (4 calls), 5 uncertainty
-// queries (flow head, K = 5, perturbation + sampling, 10 Euler steps) and 2 training steps
-// (batch 32, forward + backward, flow + L1, split over one shard per thread as `qualm train
+// count: a 512^3 float GEMM through the model's linear_forward (4 calls), 20 uncertainty
+// queries (--queries; flow head, K = 5, perturbation + sampling, 10 Euler steps) and 2 training
+// steps (batch 32, forward + backward, flow + L1, split over one shard per thread as `qualm train
 // --shards N`). Printed per thread count: the median query time over the blocks, its spread
 // (slowest block / fastest block), the GEMM peak (best block: a peak is what the machine
 // can do, so best-of is its honest figure; the median is printed beside it), the query's
@@ -280,9 +280,9 @@ std::vector<int> parse_list(const std::string& s) {
   return out;
 }
 
-int scaling(int blocks, const std::vector<int>& thread_counts, const std::string& model_path,
-            const std::string& json_path) {
-  constexpr int kQueries = 5, kSteps = 2, kBatch = 32;
+int scaling(int blocks, int kQueries, const std::vector<int>& thread_counts,
+            const std::string& model_path, const std::string& json_path) {
+  constexpr int kSteps = 2, kBatch = 32;
   QueryFixture f(16, 16, model_path);
   qm::QueryConfig q;
   q.head = qm::Head::flow;
@@ -403,7 +403,7 @@ int scaling(int blocks, const std::vector<int>& thread_counts, const std::string
 }  // namespace
 
 int main(int argc, char** argv) {
-  int blocks = 12;
+  int blocks = 12, queries = 20;
   std::string threads = "1,2", model_path = "models/flow-kp3.qvla", json_path;
   bool gbench = false;
   std::vector<char*> rest = {argv[0]};
@@ -422,6 +422,8 @@ int main(int argc, char** argv) {
           "peak\n"
           "  --blocks N      interleaved blocks per thread count (default 12, at least 10 for a "
           "spread)\n"
+          "  --queries N     queries per block (default 20: a block of ~0.1 s, so a spread is\n"
+          "                  of runs, not of one descheduled query)\n"
           "  --threads LIST  thread counts, interleaved (default 1,2)\n"
           "  --model PATH    weights for the shapes (default models/flow-kp3.qvla; random if "
           "missing)\n"
@@ -431,6 +433,8 @@ int main(int argc, char** argv) {
     }
     if (a == "--blocks") {
       blocks = std::stoi(value());
+    } else if (a == "--queries") {
+      queries = std::stoi(value());
     } else if (a == "--threads") {
       threads = value();
     } else if (a == "--model") {
@@ -452,13 +456,17 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "bench_model: --blocks must be >= 1\n");
       return 2;
     }
-    return scaling(blocks, parse_list(threads), model_path, json_path);
+    if (queries < 1) {
+      std::fprintf(stderr, "bench_model: --queries must be >= 1\n");
+      return 2;
+    }
+    return scaling(blocks, queries, parse_list(threads), model_path, json_path);
   }
   int n = int(rest.size());
   benchmark::Initialize(&n, rest.data());
   qm::threads();  // QUALM_MODEL_THREADS (default 1)
-  std::printf("GEMM peak (512^3 float, linear_forward, %d threads, best of 5): %.1f GFLOP/s\n", qm::threads(),
-              peak_at(qm::threads()));
+  std::printf("GEMM peak (512^3 float, linear_forward, %d threads, best of 5): %.1f GFLOP/s\n",
+              qm::threads(), peak_at(qm::threads()));
   benchmark::RunSpecifiedBenchmarks();
   benchmark::Shutdown();
   return 0;
