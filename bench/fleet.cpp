@@ -26,6 +26,7 @@
 // A query is counted when its Uncertainty sample reaches this process (one per query).
 // Each fleet run uses its own DDS domain (--domain plus, or above 229 minus, the run's index
 // modulo 4), so a run never matches the previous run's participants while they stop.
+#include "bench/processes.hpp"
 #include "eval/rollout.hpp"
 #include "eval/runner.hpp"
 #include "model/weights.hpp"
@@ -60,64 +61,11 @@ namespace fs = std::filesystem;
 using namespace std::chrono_literals;
 using Clock = std::chrono::steady_clock;
 
-struct Child {
-  std::string role;  // robot | policy | uncertainty
-  pid_t pid = -1;
-};
-
-pid_t spawn(std::vector<std::string> args) {
-  std::vector<char*> argv;
-  for (auto& a : args) argv.push_back(a.data());
-  argv.push_back(nullptr);
-  const pid_t pid = fork();
-  if (pid == 0) {
-    const int null = ::open("/dev/null", O_WRONLY);
-    if (null >= 0) dup2(null, 1);  // keep stderr: a failing service says why
-    execv(argv[0], argv.data());
-    _exit(127);
-  }
-  return pid;
-}
-
-void stop(std::vector<Child>& children, std::chrono::milliseconds grace) {
-  for (auto& c : children) {
-    if (c.pid > 0) kill(c.pid, SIGINT);
-  }
-  const auto deadline = Clock::now() + grace;
-  for (auto& c : children) {
-    while (c.pid > 0 && waitpid(c.pid, nullptr, WNOHANG) != c.pid) {
-      if (Clock::now() > deadline) {
-        kill(c.pid, SIGKILL);
-        waitpid(c.pid, nullptr, 0);
-        break;
-      }
-      std::this_thread::sleep_for(20ms);
-    }
-    c.pid = -1;
-  }
-}
-
-// utime + stime of a process, seconds (fields 14 and 15 of /proc/<pid>/stat).
-double cpu_seconds(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/stat");
-  std::string line;
-  if (!std::getline(in, line)) return 0;
-  std::istringstream rest(line.substr(line.rfind(')') + 2));  // the name may hold spaces
-  std::string field;
-  unsigned long long utime = 0, stime = 0;
-  for (int i = 3; i <= 15 && rest >> field; ++i) {
-    if (i == 14) utime = std::stoull(field);
-    if (i == 15) stime = std::stoull(field);
-  }
-  return double(utime + stime) / double(sysconf(_SC_CLK_TCK));
-}
-
-std::string loadavg() {
-  std::ifstream in("/proc/loadavg");
-  std::string a, b, c;
-  in >> a >> b >> c;
-  return a + " " + b + " " + c;
-}
+using qualm::bench::Child;
+using qualm::bench::cpu_seconds;
+using qualm::bench::loadavg;
+using qualm::bench::spawn;
+using qualm::bench::stop;
 
 // Resident memory of a process, MiB (VmRSS of /proc/<pid>/status).
 double rss_mib(pid_t pid) {
