@@ -50,8 +50,8 @@ struct PolicyConfig {
   // The longest a ready observation waits for other robots' to join its batch. A robot
   // of a lock-step fleet sends its next observation a few milliseconds (its simulator
   // step and render, 2-3 ms of CPU) after its answer, so the fleet's observations
-  // arrive within this; it is a quarter of one query's model time (~14 ms), and a robot
-  // whose peers are idle or ended never waits.
+  // arrive within this; it is under one query's model time (about 8 ms on one thread),
+  // and a robot whose peers are idle or ended never waits.
   std::chrono::milliseconds batch_wait{5};
 };
 
