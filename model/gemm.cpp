@@ -1,5 +1,6 @@
-// The packed inference product (see gemm.hpp): a register-blocked kernel of kRows output
-// rows × one panel (two vectors) of columns, broadcasting one activation per row and depth.
+// The float products of gemm.hpp, packed or not: one register-blocked kernel of kRows
+// output rows × one panel (two vectors) of columns, broadcasting one element of the left
+// operand per row and depth against the panel's row.
 #include "model/gemm.hpp"
 
 #include "model/layers.hpp"
