@@ -86,22 +86,9 @@ constexpr double kControlPeriodMs = 50.0;  // 20 Hz
 using qualm::bench::Child;
 using qualm::bench::cpu_seconds;
 using qualm::bench::loadavg;
+using qualm::bench::rss_mib;
 using qualm::bench::spawn;
 using qualm::bench::stop;
-
-double cpu_seconds(pid_t pid, pid_t tid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/task/" + std::to_string(tid) + "/stat");
-  std::string line;
-  if (!std::getline(in, line)) return 0;
-  std::istringstream rest(line.substr(line.rfind(')') + 2));
-  std::string field;
-  unsigned long long utime = 0, stime = 0;
-  for (int i = 3; i <= 15 && rest >> field; ++i) {
-    if (i == 14) utime = std::stoull(field);
-    if (i == 15) stime = std::stoull(field);
-  }
-  return double(utime + stime) / double(sysconf(_SC_CLK_TCK));
-}
 
 // CPU seconds of each thread of a process, by thread id.
 std::map<pid_t, double> thread_cpu(pid_t pid) {
@@ -145,20 +132,6 @@ double self_cpu_seconds() {
   getrusage(RUSAGE_SELF, &u);
   return double(u.ru_utime.tv_sec + u.ru_stime.tv_sec) +
          1e-6 * double(u.ru_utime.tv_usec + u.ru_stime.tv_usec);
-}
-
-double rss_mib(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
-  std::string key;
-  while (in >> key) {
-    if (key == "VmRSS:") {
-      double kib = 0;
-      in >> kib;
-      return kib / 1024.0;
-    }
-    in.ignore(std::numeric_limits<std::streamsize>::max(), '\n');
-  }
-  return 0;
 }
 
 // The host's UDP datagrams dropped for a full socket receive buffer (RcvbufErrors of

@@ -64,23 +64,9 @@ using Clock = std::chrono::steady_clock;
 using qualm::bench::Child;
 using qualm::bench::cpu_seconds;
 using qualm::bench::loadavg;
+using qualm::bench::rss_mib;
 using qualm::bench::spawn;
 using qualm::bench::stop;
-
-// Resident memory of a process, MiB (VmRSS of /proc/<pid>/status).
-double rss_mib(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
-  std::string key;
-  while (in >> key) {
-    if (key == "VmRSS:") {
-      double kib = 0;
-      in >> kib;
-      return kib / 1024.0;
-    }
-    in.ignore(std::numeric_limits<std::streamsize>::max(), '\n');
-  }
-  return 0;
-}
 
 double percentile(std::vector<double> v, double q) {
   if (v.empty()) return 0;

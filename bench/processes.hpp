@@ -1,5 +1,5 @@
 // The service processes a benchmark starts and what they cost: spawn and stop children,
-// their CPU seconds from /proc, the load average. Shared by bench_fleet and
+// their CPU seconds and resident memory from /proc, the load average. Shared by bench_fleet and
 // bench_capacity (header-only: benchmarks have no library of their own).
 #pragma once
 
@@ -10,6 +10,7 @@
 
 #include <chrono>
 #include <fstream>
+#include <limits>
 #include <sstream>
 #include <string>
 #include <thread>
@@ -58,9 +59,9 @@ inline void stop(std::vector<Child>& children, std::chrono::milliseconds grace) 
   }
 }
 
-/// utime + stime of a process, seconds (fields 14 and 15 of /proc/<pid>/stat).
-inline double cpu_seconds(pid_t pid) {
-  std::ifstream in("/proc/" + std::to_string(pid) + "/stat");
+/// utime + stime in a /proc stat file (fields 14 and 15), seconds; 0 if it cannot be read.
+inline double stat_cpu_seconds(const std::string& stat_path) {
+  std::ifstream in(stat_path);
   std::string line;
   if (!std::getline(in, line)) return 0;
   std::istringstream rest(line.substr(line.rfind(')') + 2));  // the name may hold spaces
@@ -71,6 +72,32 @@ inline double cpu_seconds(pid_t pid) {
     if (i == 15) stime = std::stoull(field);
   }
   return double(utime + stime) / double(sysconf(_SC_CLK_TCK));
+}
+
+/// CPU seconds of a process (all its threads).
+inline double cpu_seconds(pid_t pid) {
+  return stat_cpu_seconds("/proc/" + std::to_string(pid) + "/stat");
+}
+
+/// CPU seconds of one thread of a process.
+inline double cpu_seconds(pid_t pid, pid_t tid) {
+  return stat_cpu_seconds("/proc/" + std::to_string(pid) + "/task/" + std::to_string(tid) +
+                          "/stat");
+}
+
+/// Resident memory of a process, MiB (VmRSS of /proc/<pid>/status); 0 if unknown.
+inline double rss_mib(pid_t pid) {
+  std::ifstream in("/proc/" + std::to_string(pid) + "/status");
+  std::string key;
+  while (in >> key) {
+    if (key == "VmRSS:") {
+      double kib = 0;
+      in >> kib;
+      return kib / 1024.0;
+    }
+    in.ignore(std::numeric_limits<std::streamsize>::max(), '\n');
+  }
+  return 0;
 }
 
 /// The 1, 5 and 15 minute load averages, as /proc/loadavg prints them.
