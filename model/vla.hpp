@@ -92,7 +92,9 @@ struct QueryResult {
 
 class BatchWorkspace;
 
-/// One episode's state. Not thread-safe; use one per robot.
+/// One episode's state. Not thread-safe; use one per robot. It holds a packed copy of the
+/// weights' linear layers (model/gemm.hpp), about the weights' size, made at construction:
+/// the Weights must not change while a state made from them lives.
 ///
 /// Randomness, from three streams derived from the episode seed, so the executed nominal
 /// chunk depends on the seed alone (not on K, sigma, the perturbed layers or sampling):
